@@ -1,0 +1,44 @@
+"""The `gaitopt` console script: one argparse front for every package's commands.
+
+Each package contributes its subcommands through a ``register(subparsers)`` function; this
+module only assembles them and maps errors to exit codes (2 for bad input or config).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from model.configtools import ConfigError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gaitopt", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from model import cli as model_cli
+    from model import output_cli
+    from worker import cli as worker_cli
+    from coordinator import commands as coordinator_cli
+    for mod in (model_cli, output_cli, worker_cli, coordinator_cli):
+        mod.register(sub)
+    bench = sub.add_parser("bench", help="speed benchmarks (CPU time and throughput)")
+    bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    model_cli.register_bench(bench_sub)
+    coordinator_cli.register_bench(bench_sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except ConfigError as exc:
+        print(f"gaitopt: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Sets up a virtual environment (first run only) and runs the whole test suite.
+# pytest's exit code 5 ("no tests ran") is turned into a failure on purpose.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./deploy/setup.sh
+. .venv/bin/activate
+set +e
+python -m pytest -q "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then echo "no tests ran: failing" >&2; exit 1; fi
+exit "$rc"

@@ -1,0 +1,89 @@
+"""What every optimization problem offers the job server: its shape, and evaluations of x.
+
+The coordinator uses only ``ProblemSpec`` (sizes, bounds, start point); a worker calls
+``Problem.evaluate`` / ``Problem.evaluate_perturbed``. Expected outcomes (a fall, a diverged
+simulation) are fields of ``Evaluation``, never exceptions.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ProblemSpec:
+    """Shape of a problem: n variables in [lower, upper], n_eq equalities c(x) = 0 and
+    n_ineq inequalities g(x) >= 0.
+
+    ``digest`` identifies the problem and its config exactly (sha256 hex), so a worker can
+    cache a built problem and refuse a job whose digest differs from what it built.
+    """
+
+    name: str
+    n: int
+    n_eq: int
+    n_ineq: int
+    lower: np.ndarray  # (n,)
+    upper: np.ndarray  # (n,)
+    x0: np.ndarray  # (n,) default start point
+    digest: str
+    variable_names: tuple[str, ...] = ()
+    eq_names: tuple[str, ...] = ()
+    ineq_names: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One evaluation of a problem at x.
+
+    cost: objective value (problem units; gait: J/m + ligament penalty).
+    eq: (n_eq,) equality residuals, zero when satisfied.
+    ineq: (n_ineq,) inequality values, feasible when >= 0.
+    ok: False when no usable value could be computed (e.g. NaN from a diverged simulation);
+        cost/eq/ineq are then NaN-free placeholders and must not be used.
+    reason: "" when fine, otherwise a short machine-readable word plus detail ("diverged: ...").
+    info: extra named scalars (gait: metabolic terms, distance_m, speed_m_s, fell as 0/1...).
+    """
+
+    cost: float
+    eq: np.ndarray
+    ineq: np.ndarray
+    ok: bool = True
+    reason: str = ""
+    info: Mapping[str, float] = field(default_factory=dict)
+
+
+def perturb(x: np.ndarray, index: int, step: float) -> np.ndarray:
+    """x with x[index] replaced by x[index] + step: the one definition of a perturbed point,
+    used by the optimizer, the worker and the tests, so all of them get the same bits."""
+    xp = np.array(x, dtype=np.float64, copy=True)
+    xp[index] = xp[index] + step
+    return xp
+
+
+def failed(spec: ProblemSpec, reason: str, info: Mapping[str, float] | None = None) -> Evaluation:
+    """An Evaluation meaning "no usable value": finite placeholders, ok=False."""
+    return Evaluation(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq),
+                      ok=False, reason=reason, info=dict(info or {}))
+
+
+class Problem(Protocol):
+    """A problem a worker can evaluate. Implementations must be deterministic: the same x
+    gives bitwise the same Evaluation, in any process."""
+
+    spec: ProblemSpec
+
+    def evaluate(self, x: np.ndarray) -> Evaluation:
+        """Evaluate at x, shape (n,)."""
+        ...
+
+    def nominal(self, x: np.ndarray) -> Any:
+        """Prepare for perturbations of base point x (e.g. simulate it and keep snapshots).
+        Returns an opaque cache object that ``evaluate_perturbed`` takes."""
+        ...
+
+    def evaluate_perturbed(self, nominal: Any, index: int, step: float) -> Evaluation:
+        """Evaluate at ``perturb(x, index, step)``; bitwise equal to ``evaluate`` there."""
+        ...

@@ -1,0 +1,103 @@
+"""The gait2354 model data (OpenSim, CC BY 3.0; see model/data/LICENSE-NOTES.md), loaded once.
+
+Order conventions used everywhere in gaitopt:
+- coordinates: gait2354's ``dof_list`` order (23 names, ``COORDINATES``);
+- muscles: the order of ``gait2354_muscles.json`` (54 names, ``MUSCLES``).
+Frames are Y-up, X forward, Z right; knee flexion is negative.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+
+MODEL_VERSION = "gait2354@20a888b9+gaitopt-1"
+
+
+def _load(name: str) -> dict:
+    return json.loads(resources.files("model.data").joinpath(name).read_text())
+
+
+@lru_cache(maxsize=None)
+def bodies_json() -> dict:
+    """The raw converted body/joint data (see data/GAIT2354_SUMMARY.md)."""
+    return _load("gait2354_bodies.json")
+
+
+@lru_cache(maxsize=None)
+def muscles_json() -> dict:
+    """The raw converted muscle data (parameters and path points)."""
+    return _load("gait2354_muscles.json")
+
+
+@lru_cache(maxsize=None)
+def initial_state_json() -> dict:
+    """Measured coordinates at left toe-off (for the initial state; caveats inside)."""
+    return _load("initial_state_left_toe_off.json")
+
+
+@lru_cache(maxsize=None)
+def reference_half_cycle_json() -> dict:
+    """Measured coordinates over one half cycle (initial guesses and comparison plots only)."""
+    return _load("reference_half_cycle.json")
+
+
+COORDINATES: tuple[str, ...] = tuple(d["name"] for d in bodies_json()["dof_list"])
+N_DOF = len(COORDINATES)  # 23
+COORD_INDEX = {n: i for i, n in enumerate(COORDINATES)}
+#: True for the 20 rotational coordinates (pelvis_tx/ty/tz are translations).
+ROTATIONAL = np.array([d["motion_type"] == "rotational" for d in bodies_json()["dof_list"]])
+#: The 17 joint (non-pelvis) rotational coordinates at which ligament torques act (paper Eq. 2).
+JOINT_COORDS: tuple[int, ...] = tuple(range(6, 23))
+
+MUSCLES: tuple[str, ...] = tuple(m["name"] for m in muscles_json()["muscles"])
+N_MUSCLES = len(MUSCLES)  # 54
+MUSCLE_INDEX = {n: i for i, n in enumerate(MUSCLES)}
+TOTAL_MASS = float(sum(b["mass"] for b in bodies_json()["bodies"]))  # 75.1646 kg
+
+
+def _mirror_name(name: str) -> str:
+    if name.endswith("_r"):
+        return name[:-2] + "_l"
+    if name.endswith("_l"):
+        return name[:-2] + "_r"
+    return name
+
+
+#: MUSCLE_MIRROR[i] = index of the left/right mirror of muscle i (all 54 are paired).
+MUSCLE_MIRROR = np.array([MUSCLE_INDEX[_mirror_name(n)] for n in MUSCLES])
+
+
+@dataclass(frozen=True)
+class MuscleTable:
+    """Per-muscle parameters, each shape (54,), SI units, in MUSCLES order."""
+
+    fmax: np.ndarray  # N, peak isometric force
+    lopt: np.ndarray  # m, optimal fibre length
+    lts: np.ndarray  # m, tendon slack length
+    alpha0: np.ndarray  # rad, pennation at optimal fibre length
+    vmax: np.ndarray  # m/s, max shortening velocity = 10 lopt/s (paper; Zajac 1989)
+
+
+@lru_cache(maxsize=None)
+def muscle_table() -> MuscleTable:
+    ms = muscles_json()["muscles"]
+    lopt = np.array([m["optimal_fiber_length"] for m in ms])
+    return MuscleTable(
+        fmax=np.array([m["max_isometric_force"] for m in ms]),
+        lopt=lopt,
+        lts=np.array([m["tendon_slack_length"] for m in ms]),
+        alpha0=np.array([m["pennation_angle_at_optimal"] for m in ms]),
+        vmax=10.0 * lopt,
+    )
+
+
+def body(name: str) -> dict:
+    """The raw record of one body (mass, mass_center, inertia, joint) by name."""
+    for b in bodies_json()["bodies"]:
+        if b["name"] == name:
+            return b
+    raise KeyError(f"gait2354 has no body {name!r}")

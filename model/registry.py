@@ -1,0 +1,28 @@
+"""The problems a worker can evaluate, by name. A problem is built from its TOML section."""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from .api import Problem
+from .configtools import ConfigError, from_mapping
+
+PROBLEMS: dict[str, str] = {
+    "gait": "Anderson & Pandy (2001) half gait cycle: 810 controls, 90 terminal constraints (PyBullet)",
+    "hs071": "Hock-Schittkowski 71: 4 variables, 1 equality, 1 inequality, f* = 17.0140173 (seconds)",
+}
+
+
+def problem_names() -> list[str]:
+    return sorted(PROBLEMS)
+
+
+def make_problem(name: str, section: Mapping[str, Any] | None = None, where: str = "config") -> Problem:
+    """Build problem ``name`` from its config table ``section`` (may be empty)."""
+    section = dict(section or {})
+    if name == "hs071":
+        from .hs071 import HS071, HS071Config
+        return HS071(from_mapping(HS071Config, section, f"{where} [hs071]"))
+    if name == "gait":
+        from .problem import GaitConfig, GaitProblem
+        return GaitProblem(from_mapping(GaitConfig, section, f"{where} [gait]"))
+    raise ConfigError(f"{where}: unknown problem {name!r}; known: {', '.join(problem_names())}")
