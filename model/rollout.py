@@ -1,0 +1,190 @@
+"""The step loop of one half cycle: PyBullet skeleton + our muscles, contact and ligaments.
+
+One step of length dt (explicit in the skeleton, each pure module's own stable update):
+ 1. read q, qd and the 10 foot points' positions/velocities from the body;
+ 2. musculotendon lengths and moment arms from the fitted geometry, vmt = -R qd;
+ 3. muscle step (tendon force now, fibre length next), joint torques R^T F + ligaments;
+ 4. contact forces from foot springs, anchor update;
+ 5. metabolic rates and the ligament penalty integrand accumulated (rectangle rule);
+ 6. activation step, then the skeleton step with the torques and contact forces.
+Everything the loop needs to resume lives in ``SimState`` plus a PyBullet saved state, so a
+run restarted from a snapshot is bitwise identical to the uninterrupted one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from . import activation, contact, ligaments, metabolics, muscle
+from .body import Body
+from .gait2354 import N_DOF, muscle_table
+from .geometry import MuscleGeometry
+from .trajectory import Trajectory
+
+#: Numerical guard for a blown-up simulation: joint rates beyond this (rad/s or m/s) mean the
+#: integration diverged (walking peaks are ~10-20 rad/s at the knee in swing).
+DIVERGED_RATE = 1.0e3
+CHECK_EVERY = 10  # steps between divergence checks (cheap, and a diverged run stops early)
+
+
+@dataclass(frozen=True)
+class SimState:
+    """Python-side state of the rollout at the start of step ``step``.
+
+    lm: (54,) m fibre lengths. a: (54,) activations. anchor: (10, 2) m contact anchors (x, z).
+    energy: (5,) J accumulated basal, activation, maintenance, shortening, work.
+    ligament_penalty: integral of summed squared ligament torques, N^2 m^2 s.
+    min_pelvis_height: m, lowest pelvis_ty so far (fall detection).
+    """
+
+    step: int
+    lm: np.ndarray
+    a: np.ndarray
+    anchor: np.ndarray
+    energy: np.ndarray
+    ligament_penalty: float
+    min_pelvis_height: float
+
+
+@dataclass(frozen=True)
+class RunEnd:
+    """What the loop returns: the final state and how the run ended."""
+
+    state: SimState
+    q: np.ndarray  # (23,) final coordinates
+    qd: np.ndarray  # (23,) final rates
+    com: np.ndarray  # (3,) final centre of mass, m
+    diverged: bool
+    reason: str
+
+
+class Simulator:
+    """Owns one PyBullet body and the model's parameters; runs stretches of simulation."""
+
+    def __init__(self, dt: float):
+        self.dt = dt
+        self.body = Body(dt=dt)
+        self.geometry = MuscleGeometry.load()
+        self.table = muscle_table()
+        self.contact_params = contact.ContactParams()
+        self.metabolic_params = metabolics.MetabolicParams()
+        self.masses = metabolics.muscle_masses(self.table)
+        self.basal_w = float(metabolics.basal_rate(self.body.mass))
+        self.lig_index = np.asarray(ligaments.LIGAMENT_COORDS)
+
+    def close(self) -> None:
+        self.body.close()
+
+    # -- set-up ---------------------------------------------------------------------------
+    def start(self, q0: np.ndarray, qd0: np.ndarray, a0: np.ndarray) -> SimState:
+        """Put the body in (q0, qd0) and build the muscle/contact state for activations a0:
+        fibre lengths in static equilibrium (zero fibre velocity), anchors under the points."""
+        self.body.set_state(q0, qd0)
+        lmt, _ = self.geometry.evaluate(q0)
+        lm = muscle.equilibrium_fiber_length(self.table, a0, lmt)
+        pos, _ = self.body.contact_kinematics()
+        return SimState(step=0, lm=lm, a=np.array(a0, dtype=np.float64), anchor=contact.initial_anchor(pos),
+                        energy=np.zeros(5), ligament_penalty=0.0, min_pelvis_height=float(q0[4]))
+
+    def snapshot(self, state: SimState) -> tuple[int, SimState]:
+        """Save the PyBullet state; SimState is immutable so it is kept as it is."""
+        return self.body.save(), state
+
+    def restore(self, snap: tuple[int, SimState]) -> SimState:
+        self.body.restore(snap[0])
+        return snap[1]
+
+    def forget(self, snap: tuple[int, SimState]) -> None:
+        self.body.remove(snap[0])
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(self, state: SimState, u_hist: np.ndarray, stop: int, snapshot_at: frozenset = frozenset(),
+            recorder: "Recorder | None" = None) -> tuple[RunEnd, dict]:
+        """Simulate from ``state.step`` up to (not including) step ``stop``.
+
+        u_hist: (n_steps, 54) excitations per step. snapshot_at: steps at whose start a
+        snapshot is taken (returned as {step: snapshot}). recorder: optional, gets every step.
+        """
+        body, geom, table, dt = self.body, self.geometry, self.table, self.dt
+        cp, mp, masses, lig = self.contact_params, self.metabolic_params, self.masses, self.lig_index
+        lm, a, anchor = state.lm, state.a, state.anchor
+        energy = state.energy.copy()
+        penalty = state.ligament_penalty
+        min_h = state.min_pelvis_height
+        basal_j = self.basal_w * dt
+        snaps: dict = {}
+        n = state.step
+        while n < stop:
+            if n in snapshot_at:
+                snaps[n] = self.snapshot(SimState(n, lm, a, anchor, energy.copy(), penalty, min_h))
+            q, qd = body.get_state()
+            if n % CHECK_EVERY == 0 and not (np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE):
+                st = SimState(n, lm, a, anchor, energy, penalty, min_h)
+                return RunEnd(st, q, qd, np.full(3, np.nan), True,
+                              f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
+            pos, vel = body.contact_kinematics()
+            u = u_hist[n]
+            lmt, arms = geom.evaluate(q)
+            vmt = -(arms @ qd)
+            lm_next, mo = muscle.muscle_step(table, lm, a, lmt, vmt, dt)
+            tau = arms.T @ mo.tendon_force
+            t_lig = ligaments.ligament_torques(q[lig], qd[lig])
+            tau[lig] += t_lig
+            forces = contact.contact_forces(cp, pos, vel, anchor)
+            act, mnt, sht, wrk = metabolics.metabolic_rates(mp, masses, table, u, a, mo.fiber_length,
+                                                            mo.fiber_velocity, mo.active_fiber_force, mo.fl)
+            if recorder is not None:
+                recorder.add(n * dt, q, qd, u, a, mo, pos, forces,
+                             (self.basal_w, act.sum(), mnt.sum(), sht.sum(), wrk.sum()), t_lig)
+            energy[0] += basal_j
+            energy[1] += act.sum() * dt
+            energy[2] += mnt.sum() * dt
+            energy[3] += sht.sum() * dt
+            energy[4] += wrk.sum() * dt
+            penalty += float(t_lig @ t_lig) * dt
+            if q[4] < min_h:
+                min_h = float(q[4])
+            anchor = contact.anchor_step(cp, pos, anchor, dt)
+            a = activation.activation_step(u, a, dt)
+            lm = lm_next
+            body.step(tau, forces)
+            n += 1
+        q, qd = body.get_state()
+        diverged = not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE)
+        com, _ = body.com()
+        st = SimState(n, lm, a, anchor, energy, penalty, min_h)
+        return RunEnd(st, q, qd, com, diverged, "diverged: non-finite final state" if diverged else ""), snaps
+
+
+class Recorder:
+    """Collects per-step samples into a Trajectory (only when recording is asked for)."""
+
+    def __init__(self, sim: Simulator):
+        self.sim = sim
+        self.rows: list[tuple] = []
+
+    def add(self, t, q, qd, u, a, mo, pos, forces, rates, t_lig) -> None:
+        body = self.sim.body
+        com, com_v = body.com()
+        bpos, bquat = body.body_poses()
+        self.rows.append((t, q.copy(), qd.copy(), np.array(u), np.array(a), mo.fiber_length.copy(),
+                          mo.fiber_velocity.copy(), mo.tendon_force.copy(), pos.copy(), forces.copy(),
+                          np.array(rates, dtype=np.float64), com, com_v, bpos, bquat, np.array(t_lig)))
+
+    def trajectory(self, metadata: dict | None = None) -> Trajectory:
+        from .gait2354 import COORDINATES, MUSCLES
+        cols = list(zip(*self.rows))
+        stack = [np.array(c) for c in cols]
+        cf = stack[9]
+        grf = np.stack([cf[:, :5].sum(axis=1), cf[:, 5:].sum(axis=1)], axis=1)
+        return Trajectory(
+            t=stack[0], q=stack[1], qd=stack[2], excitation=stack[3], activation=stack[4],
+            fiber_length=stack[5], fiber_velocity=stack[6], muscle_force=stack[7],
+            contact_position=stack[8], contact_force=cf, grf=grf, metabolic_rate=stack[10],
+            com=stack[11], com_velocity=stack[12], body_position=stack[13], body_orientation=stack[14],
+            ligament_torque=stack[15], coordinate_names=COORDINATES, muscle_names=MUSCLES,
+            body_names=tuple(self.sim.body.body_names), metadata=dict(metadata or {}))
+
+
+__all__ = ["Simulator", "SimState", "RunEnd", "Recorder", "N_DOF", "replace"]
