@@ -2,11 +2,178 @@
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .configtools import ConfigError, load_toml
+
+
+def _gait_config(path: str | None):
+    from .configtools import from_mapping
+    from .problem import GaitConfig
+    if not path:
+        return GaitConfig()
+    data = load_toml(path)
+    return from_mapping(GaitConfig, data.get("gait", {}), f"{path} [gait]")
+
+
+def load_controls(path: str, n: int) -> np.ndarray:
+    """A controls file: .npy float64 vector of n values in [0, 1]; clear errors otherwise."""
+    try:
+        x = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: controls file not found") from None
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not a .npy array file ({exc})") from None
+    if x.dtype != np.float64 or x.shape != (n,):
+        raise ConfigError(f"{path}: controls must be a float64 vector of shape ({n},), got {x.dtype} {x.shape}")
+    bad = np.flatnonzero(~np.isfinite(x) | (x < 0) | (x > 1))
+    if bad.size:
+        raise ConfigError(f"{path}: controls must be finite and in [0, 1]; first bad index {bad[0]} = {x[bad[0]]!r}")
+    return x
+
+
+def cmd_info(args) -> int:
+    from . import gait2354 as g
+    from .problem import GaitProblem
+    cfg = _gait_config(args.config)
+    prob = GaitProblem(cfg)
+    info = {
+        "dof": g.N_DOF, "muscles": g.N_MUSCLES, "mass_kg": g.TOTAL_MASS,
+        "coordinates": list(g.COORDINATES), "muscle_names": list(g.MUSCLES),
+        "controls": prob.spec.n, "constraints": prob.spec.n_eq,
+        "controls_layout": "x[m*(nodes-1)+k] = excitation node k of muscle m (k < nodes-1, the last node is tied to "
+                           "the mirror muscle's first); x[54*(nodes-1)+m] = initial activation of muscle m",
+        "control_names": list(prob.spec.variable_names), "constraint_names": list(prob.spec.eq_names),
+        "nodes": cfg.nodes, "duration_s": cfg.duration_s, "dt_s": cfg.dt_s, "model_version": g.MODEL_VERSION,
+    }
+    if args.json:
+        print(json.dumps(info))
+    else:
+        for k in ("dof", "muscles", "mass_kg", "controls", "constraints", "nodes", "duration_s", "dt_s", "model_version"):
+            print(f"{k:>14}: {info[k]}")
+        print(f"{'layout':>14}: {info['controls_layout']}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from . import gait2354 as g
+    from .problem import GaitProblem
+    cfg = _gait_config(args.config)
+    prob = GaitProblem(cfg)
+    x = load_controls(args.controls, prob.spec.n) if args.controls else prob.spec.x0
+    try:
+        if args.out:
+            ev, traj = prob.simulate(x)
+        else:
+            ev = prob.evaluate(x)
+            traj = None
+    finally:
+        pass
+    terms = ("basal", "activation", "maintenance", "shortening", "work")
+    metabolic = {t: ev.info.get(f"metabolic_{t}_J", float("nan")) for t in terms}
+    metabolic["total"] = ev.info.get("metabolic_total_J", float("nan"))
+    out = {
+        "ok": ev.ok, "cost": ev.cost, "constraint_norm": float(np.linalg.norm(ev.eq)),
+        "max_violation": float(np.max(np.abs(ev.eq))) if ev.eq.size else 0.0,
+        "constraints": [float(v) for v in ev.eq], "metabolic": metabolic,
+        "distance_m": ev.info.get("distance_m", float("nan")), "speed_m_s": ev.info.get("speed_m_s", float("nan")),
+        "ligament_penalty": ev.info.get("ligament_penalty", float("nan")),
+        "fell": bool(ev.info.get("fell", 1.0) > 0.5) or not ev.ok, "reason": ev.reason,
+    }
+    if traj is not None:
+        from .record import write_trajectory_mcap
+        meta = {"cost": repr(ev.cost), "constraint_violation": repr(out["max_violation"]),
+                "model_version": g.MODEL_VERSION, "config": json.dumps(_cfg_dict(cfg)), "git_commit": _git_commit()}
+        write_trajectory_mcap(args.out, traj, meta)
+        out["mcap"] = str(args.out)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"cost {out['cost']:.6g}  |c| {out['constraint_norm']:.4g}  distance {out['distance_m']:.3f} m  "
+              f"speed {out['speed_m_s']:.3f} m/s  fell {out['fell']}  {out['reason']}")
+        print("metabolic (J per half cycle): " + ", ".join(f"{k} {v:.1f}" for k, v in metabolic.items()))
+    return 0 if ev.ok else 1
+
+
+def _cfg_dict(cfg) -> dict:
+    from .configtools import to_mapping
+    return to_mapping(cfg)
+
+
+def _git_commit() -> str:
+    import subprocess
+    try:
+        here = Path(__file__).resolve().parent.parent
+        return subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def bench_rollout(config=None, repeats: int = 7) -> dict:
+    """CPU time of full rollouts and of a restart from the snapshot halfway through."""
+    from .problem import GaitConfig, GaitProblem
+    prob = GaitProblem(config or GaitConfig())
+    x = prob.spec.x0
+    prob.evaluate(x)  # warm-up: builds the body and solves the initial state
+    full = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        prob.evaluate(x)
+        full.append(time.process_time() - t0)
+    nom = prob.nominal(x)
+    k_half = prob.layout.free_nodes // 2 + 1  # node whose influence starts at T/2 (for 15 nodes)
+    idx = prob.layout.excitation_index(0, k_half)
+    restart = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        prob.evaluate_perturbed(nom, idx, 1e-4)
+        restart.append(time.process_time() - t0)
+    med = statistics.median(full)
+    return {
+        "rollout_cpu_ms": 1e3 * med, "rollout_cpu_ms_min": 1e3 * min(full),
+        "realtime_factor": prob.config.duration_s / med, "restart_cpu_ms": 1e3 * statistics.median(restart),
+        "restart_from_s": prob.restart_step(idx) * prob.config.dt_s, "steps": prob.n_steps,
+        "us_per_step": 1e6 * med / prob.n_steps, "repeats": repeats,
+    }
+
+
+def cmd_bench_rollout(args) -> int:
+    res = bench_rollout(_gait_config(args.config), args.repeats)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:>20}: {v:.4g}" if isinstance(v, float) else f"{k:>20}: {v}")
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the model's commands to the `gaitopt` parser."""
+    m = sub.add_parser("model", help="facts about the walking model")
+    msub = m.add_subparsers(dest="model_cmd", required=True, metavar="WHAT")
+    info = msub.add_parser("info", help="sizes, names and control layout")
+    info.add_argument("--config", help="run TOML with a [gait] section")
+    info.add_argument("--json", action="store_true")
+    info.set_defaults(func=cmd_info)
+    sim = sub.add_parser("simulate", help="simulate one half cycle and print cost and constraints")
+    sim.add_argument("--config", help="run TOML with a [gait] section")
+    sim.add_argument("--controls", help=".npy float64 vector of the 810 controls (default: the initial guess)")
+    sim.add_argument("--out", help="write the trajectory as MCAP here")
+    sim.add_argument("--json", action="store_true")
+    sim.set_defaults(func=cmd_simulate)
 
 
 def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     """Add `bench rollout`."""
+    b = bench_sub.add_parser("rollout", help="CPU time of one half-cycle rollout and of a mid-way restart")
+    b.add_argument("--config", help="run TOML with a [gait] section")
+    b.add_argument("--repeats", type=int, default=7)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_rollout)
