@@ -1,0 +1,236 @@
+"""Explicit binary encoding of protocol messages (no pickle, nothing executable).
+
+Layout (little-endian):
+    header  = magic b"GOPT" | version u16 | type u8
+    fields in the order of the message's schema below:
+        str   = u32 byte length | utf-8 bytes
+        int   = i64
+        bool  = u8 (0 or 1)
+        f64   = float64, must be finite
+        arr   = u32 count | count float64, all finite   (a 1-D array, shape (count,))
+        jobs  = u32 count | count x (u32 index | u8 kind | i32 var | f64 step | u8 has_x | [arr])
+Nothing may follow the last field.
+
+``decode`` raises ProtocolError naming the message type and the field for: wrong magic,
+version or type, truncated data, trailing bytes, an invalid enum or bool, non-finite numbers,
+bad utf-8. Checks that need context (run id, batch, array sizes against the problem) belong
+to the service.
+"""
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+
+from . import messages as m
+
+MAGIC = b"GOPT"
+_HEADER = struct.Struct("<4sHB")
+_U32 = struct.Struct("<I")
+_I64 = struct.Struct("<q")
+_F64 = struct.Struct("<d")
+_JOB = struct.Struct("<IBid")
+MAX_ARRAY = 1 << 24  # floats; far above any problem (gait: 810), guards absurd counts
+
+# Stable wire ids: never renumber, only append.
+TYPE_IDS: dict[type, int] = {
+    m.RunQuery: 1, m.RunInfo: 2, m.BatchQuery: 3, m.BatchAnnounce: 4, m.LeaseRequest: 5,
+    m.Lease: 6, m.NoWork: 7, m.ResultMsg: 8, m.Ack: 9, m.ErrorReply: 10,
+}
+_BY_ID = {v: k for k, v in TYPE_IDS.items()}
+
+SCHEMA: dict[type, tuple[tuple[str, str], ...]] = {
+    m.RunQuery: (("worker_id", "str"),),
+    m.RunInfo: (("run_id", "str"), ("problem", "str"), ("state", "str")),
+    m.BatchQuery: (("run_id", "str"), ("batch_id", "int"), ("worker_id", "str")),
+    m.BatchAnnounce: (("run_id", "str"), ("iteration", "int"), ("batch_id", "int"),
+                      ("phase", "str"), ("problem", "str"), ("problem_digest", "str"),
+                      ("problem_config_toml", "str"), ("base_x", "arr"), ("n_jobs", "int")),
+    m.LeaseRequest: (("run_id", "str"), ("worker_id", "str"), ("host", "str"),
+                     ("max_jobs", "int"), ("known_batch", "int")),
+    m.Lease: (("run_id", "str"), ("batch_id", "int"), ("iteration", "int"),
+              ("deadline_s", "f64"), ("jobs", "jobs")),
+    m.NoWork: (("run_id", "str"), ("retry_s", "f64"), ("reason", "str")),
+    m.ResultMsg: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("worker_id", "str"),
+                  ("cost", "f64"), ("eq", "arr"), ("ineq", "arr"), ("ok", "bool"),
+                  ("reason", "str"), ("cpu_s", "f64")),
+    m.Ack: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("status", "str")),
+    m.ErrorReply: (("reason", "str"),),
+}
+
+
+class ProtocolError(ValueError):
+    """Bytes that are not a valid message, or a message that is invalid here; says where."""
+
+
+def _name(cls: type) -> str:
+    return cls.__name__
+
+
+# ----------------------------------------------------------------------------- encoding
+def _put_arr(out: list[bytes], value, where: str) -> None:
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != 1:
+        raise ProtocolError(f"{where}: expected a 1-D array, got shape {a.shape}")
+    if a.size > MAX_ARRAY:
+        raise ProtocolError(f"{where}: array of {a.size} floats exceeds {MAX_ARRAY}")
+    if not np.all(np.isfinite(a)):
+        raise ProtocolError(f"{where}: array holds non-finite values")
+    out.append(_U32.pack(a.size))
+    out.append(a.astype("<f8", copy=False).tobytes())
+
+
+def _put(out: list[bytes], code: str, value, where: str) -> None:
+    if code == "str":
+        if not isinstance(value, str):
+            raise ProtocolError(f"{where}: expected str, got {type(value).__name__}")
+        b = value.encode("utf-8")
+        out.append(_U32.pack(len(b)))
+        out.append(b)
+    elif code == "int":
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ProtocolError(f"{where}: expected int, got {value!r}")
+        out.append(_I64.pack(int(value)))
+    elif code == "bool":
+        out.append(b"\x01" if bool(value) else b"\x00")
+    elif code == "f64":
+        v = float(value)
+        if not math.isfinite(v):
+            raise ProtocolError(f"{where}: must be finite, got {v!r}")
+        out.append(_F64.pack(v))
+    elif code == "arr":
+        _put_arr(out, value, where)
+    elif code == "jobs":
+        out.append(_U32.pack(len(value)))
+        for i, job in enumerate(value):
+            w = f"{where}[{i}]"
+            if job.kind not in m.JOB_KINDS:
+                raise ProtocolError(f"{w}.kind: unknown job kind {job.kind!r}")
+            step = float(job.step)
+            if not math.isfinite(step):
+                raise ProtocolError(f"{w}.step: must be finite, got {step!r}")
+            out.append(_JOB.pack(int(job.index), m.JOB_KINDS.index(job.kind), int(job.var), step))
+            if job.x is None:
+                out.append(b"\x00")
+            else:
+                out.append(b"\x01")
+                _put_arr(out, job.x, f"{w}.x")
+    else:  # pragma: no cover - schema typo
+        raise AssertionError(code)
+
+
+def encode(msg) -> bytes:
+    """The bytes of ``msg`` (one of protocol.messages.MESSAGE_TYPES)."""
+    cls = type(msg)
+    if cls not in TYPE_IDS:
+        raise ProtocolError(f"cannot encode {cls.__name__}: not a protocol message")
+    if msg.VERSION != m.VERSION:
+        raise ProtocolError(f"{_name(cls)}.VERSION: is {msg.VERSION}, this codec speaks {m.VERSION}")
+    out = [_HEADER.pack(MAGIC, m.VERSION, TYPE_IDS[cls])]
+    for fname, code in SCHEMA[cls]:
+        where = f"{_name(cls)}.{fname}"
+        try:
+            _put(out, code, getattr(msg, fname), where)
+        except struct.error as exc:  # an int out of its wire range
+            raise ProtocolError(f"{where}: {exc}") from None
+    return b"".join(out)
+
+
+# ----------------------------------------------------------------------------- decoding
+class _Reader:
+    def __init__(self, data: bytes, pos: int):
+        self.data = data
+        self.pos = pos
+
+    def take(self, n: int, where: str) -> bytes:
+        if n < 0 or self.pos + n > len(self.data):
+            raise ProtocolError(f"{where}: truncated (need {n} bytes at offset {self.pos}, "
+                                f"have {len(self.data) - self.pos})")
+        b = self.data[self.pos:self.pos + n]
+        self.pos += n
+        return b
+
+    def unpack(self, st: struct.Struct, where: str):
+        return st.unpack(self.take(st.size, where))
+
+    def arr(self, where: str) -> np.ndarray:
+        (count,) = self.unpack(_U32, where)
+        if count > MAX_ARRAY:
+            raise ProtocolError(f"{where}: array count {count} exceeds {MAX_ARRAY}")
+        a = np.frombuffer(self.take(8 * count, where), dtype="<f8").astype(np.float64)
+        if not np.all(np.isfinite(a)):
+            raise ProtocolError(f"{where}: array holds non-finite values")
+        return a
+
+    def field(self, code: str, where: str):
+        if code == "str":
+            (n,) = self.unpack(_U32, where)
+            raw = self.take(n, where)
+            try:
+                return raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise ProtocolError(f"{where}: not valid utf-8 ({exc.reason})") from None
+        if code == "int":
+            return self.unpack(_I64, where)[0]
+        if code == "bool":
+            b = self.take(1, where)[0]
+            if b not in (0, 1):
+                raise ProtocolError(f"{where}: bool byte must be 0 or 1, got {b}")
+            return b == 1
+        if code == "f64":
+            (v,) = self.unpack(_F64, where)
+            if not math.isfinite(v):
+                raise ProtocolError(f"{where}: must be finite, got {v!r}")
+            return v
+        if code == "arr":
+            return self.arr(where)
+        if code == "jobs":
+            (count,) = self.unpack(_U32, where)
+            if count > MAX_ARRAY:
+                raise ProtocolError(f"{where}: job count {count} exceeds {MAX_ARRAY}")
+            jobs = []
+            for i in range(count):
+                w = f"{where}[{i}]"
+                index, kind, var, step = self.unpack(_JOB, w)
+                if kind >= len(m.JOB_KINDS):
+                    raise ProtocolError(f"{w}.kind: unknown job kind code {kind}")
+                if not math.isfinite(step):
+                    raise ProtocolError(f"{w}.step: must be finite, got {step!r}")
+                has_x = self.take(1, f"{w}.x")[0]
+                if has_x not in (0, 1):
+                    raise ProtocolError(f"{w}.x: presence byte must be 0 or 1, got {has_x}")
+                x = self.arr(f"{w}.x") if has_x else None
+                jobs.append(m.Job(index=index, kind=m.JOB_KINDS[kind], var=var, step=step, x=x))
+            return tuple(jobs)
+        raise AssertionError(code)  # pragma: no cover
+
+
+def decode(data: bytes, expect: type | tuple[type, ...] | None = None):
+    """The message in ``data``; ProtocolError (naming type and field) if malformed, or if it
+    is not of the type(s) ``expect``."""
+    if not isinstance(data, (bytes, bytearray)):
+        raise ProtocolError(f"decode: expected bytes, got {type(data).__name__}")
+    data = bytes(data)
+    if len(data) < _HEADER.size:
+        raise ProtocolError(f"header: truncated ({len(data)} bytes, need {_HEADER.size})")
+    magic, version, type_id = _HEADER.unpack_from(data, 0)
+    if magic != MAGIC:
+        raise ProtocolError(f"header: bad magic {magic!r}, expected {MAGIC!r}")
+    cls = _BY_ID.get(type_id)
+    if cls is None:
+        raise ProtocolError(f"header: unknown message type id {type_id}")
+    if version != m.VERSION:
+        raise ProtocolError(f"{_name(cls)}: protocol version {version}, this side speaks {m.VERSION}")
+    if expect is not None:
+        allowed = expect if isinstance(expect, tuple) else (expect,)
+        if cls not in allowed:
+            names = "|".join(c.__name__ for c in allowed)
+            raise ProtocolError(f"header: got {_name(cls)}, expected {names}")
+    r = _Reader(data, _HEADER.size)
+    kwargs = {}
+    for fname, code in SCHEMA[cls]:
+        kwargs[fname] = r.field(code, f"{_name(cls)}.{fname}")
+    if r.pos != len(data):
+        raise ProtocolError(f"{_name(cls)}: {len(data) - r.pos} trailing bytes after the last field")
+    return cls(**kwargs)

@@ -1,0 +1,77 @@
+"""Every Zenoh key expression of gaitopt, in one place.
+
+    gaitopt/run                          coordinator queryable: RunQuery -> RunInfo (discovery)
+    gaitopt/status                       coordinator queryable: status JSON (run-independent alias)
+    gaitopt/<run>/status                 coordinator queryable: status JSON
+    gaitopt/<run>/lease                  coordinator queryable: LeaseRequest -> Lease|NoWork|ErrorReply
+    gaitopt/<run>/result                 coordinator queryable: ResultMsg -> Ack|ErrorReply
+    gaitopt/<run>/batch/<batch_id>       coordinator queryable: BatchQuery -> BatchAnnounce|ErrorReply
+    gaitopt/<run>/workers/<worker_id>    worker liveliness token
+
+Workers PULL work by query (one coordinator queryable hands out each job once: Zenoh is not
+a work queue, so jobs are never put on a key several workers answer).
+"""
+from __future__ import annotations
+
+import re
+
+ROOT = "gaitopt"
+RUN = f"{ROOT}/run"
+STATUS_ANY = f"{ROOT}/status"
+STATUS_ALL_RUNS = f"{ROOT}/*/status"
+
+_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+
+
+def check_id(value: str, what: str) -> str:
+    """``value`` if it can be one chunk of a key expression (no '/', '*', '$', '?', '#')."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(f"{what} {value!r}: must be 1-128 chars of A-Z a-z 0-9 _ . -")
+    return value
+
+
+def status(run_id: str) -> str:
+    return f"{ROOT}/{check_id(run_id, 'run id')}/status"
+
+
+def lease(run_id: str) -> str:
+    return f"{ROOT}/{check_id(run_id, 'run id')}/lease"
+
+
+def result(run_id: str) -> str:
+    return f"{ROOT}/{check_id(run_id, 'run id')}/result"
+
+
+def batch(run_id: str, batch_id: int) -> str:
+    return f"{ROOT}/{check_id(run_id, 'run id')}/batch/{int(batch_id)}"
+
+
+def batch_all(run_id: str) -> str:
+    return f"{ROOT}/{check_id(run_id, 'run id')}/batch/*"
+
+
+def worker_token(run_id: str, worker_id: str) -> str:
+    return f"{ROOT}/{check_id(run_id, 'run id')}/workers/{check_id(worker_id, 'worker id')}"
+
+
+def workers_all(run_id: str) -> str:
+    return f"{ROOT}/{check_id(run_id, 'run id')}/workers/*"
+
+
+def worker_of_token(key: str) -> str | None:
+    """The worker id in a liveliness token key, or None if ``key`` is not one."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[2] == "workers":
+        return parts[3]
+    return None
+
+
+def batch_id_of(key: str) -> int | None:
+    """The batch id in a batch key, or None if malformed."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[2] == "batch":
+        try:
+            return int(parts[3])
+        except ValueError:
+            return None
+    return None

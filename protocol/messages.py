@@ -1,0 +1,167 @@
+"""The messages that cross the wire between coordinator and workers (frozen dataclasses).
+
+Every message carries ``VERSION`` (the protocol version it was built for); the codec writes
+it into the header and refuses any other. Arrays are float64 numpy arrays, shape (k,).
+
+Flow (workers pull; see protocol/keys.py for the keys):
+
+    worker                                    coordinator
+    RunQuery      -> gaitopt/run            -> RunInfo (run id, problem, state)
+    LeaseRequest  -> gaitopt/<run>/lease    -> Lease (jobs) | NoWork (retry in s) | ErrorReply
+    BatchQuery    -> gaitopt/<run>/batch/<b> -> BatchAnnounce (base x, problem, config) | ErrorReply
+    ResultMsg     -> gaitopt/<run>/result   -> Ack (accepted|duplicate|late|unknown) | ErrorReply
+
+Status is JSON (a dict), not a binary message: it is for people and scripts.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+VERSION = 1
+
+JOB_KINDS = ("base", "perturb", "point")
+
+
+def _empty() -> np.ndarray:
+    return np.zeros(0, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class RunQuery:
+    """"Which run is being served here?" (a worker started with only --connect asks this)."""
+
+    worker_id: str
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """The run a coordinator serves. state: starting|waiting|running|converged|stopped|failed."""
+
+    run_id: str
+    problem: str
+    state: str
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class BatchQuery:
+    """Ask for the announcement of batch ``batch_id`` (sent once per worker per batch)."""
+
+    run_id: str
+    batch_id: int
+    worker_id: str
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class BatchAnnounce:
+    """Everything a worker needs to evaluate the jobs of one batch.
+
+    problem_config_toml: the TOML text of the problem's config section (what
+    model.registry.make_problem takes); problem_digest must equal the built problem's
+    spec.digest. base_x: (n,) the iteration's base point; perturb jobs are relative to it.
+    """
+
+    run_id: str
+    iteration: int
+    batch_id: int
+    phase: str
+    problem: str
+    problem_digest: str
+    problem_config_toml: str
+    base_x: np.ndarray = field(default_factory=_empty)
+    n_jobs: int = 0
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class LeaseRequest:
+    """A worker asks for up to ``max_jobs`` jobs; ``known_batch`` is the batch id whose
+    announcement it holds (-1: none)."""
+
+    run_id: str
+    worker_id: str
+    host: str
+    max_jobs: int
+    known_batch: int = -1
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class Job:
+    """One evaluation: kind "base" (at base_x), "perturb" (base_x with x[var] += step) or
+    "point" (at the explicit x, shape (n,)). var is -1 and step 0.0 when unused."""
+
+    index: int
+    kind: str
+    var: int = -1
+    step: float = 0.0
+    x: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Lease:
+    """Jobs leased to one worker until ``deadline_s`` seconds after the coordinator sent it."""
+
+    run_id: str
+    batch_id: int
+    iteration: int
+    deadline_s: float
+    jobs: tuple[Job, ...] = ()
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class NoWork:
+    """Nothing to lease now; ask again in ``retry_s`` seconds. reason: e.g. "all jobs leased",
+    "between batches", "run finished"."""
+
+    run_id: str
+    retry_s: float
+    reason: str
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class ResultMsg:
+    """The evaluation of job (run_id, batch_id, index) by worker_id. cost, eq (n_eq,),
+    ineq (n_ineq,) are finite always (placeholders when ok is False); cpu_s is the worker's
+    CPU time for this job, s."""
+
+    run_id: str
+    batch_id: int
+    index: int
+    worker_id: str
+    cost: float
+    eq: np.ndarray
+    ineq: np.ndarray
+    ok: bool
+    reason: str
+    cpu_s: float
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class Ack:
+    """The coordinator's verdict on a ResultMsg: accepted|duplicate|late|unknown."""
+
+    run_id: str
+    batch_id: int
+    index: int
+    status: str
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class ErrorReply:
+    """The request was refused; reason says what was wrong and where."""
+
+    reason: str
+    VERSION: int = VERSION
+
+
+MESSAGE_TYPES = (RunQuery, RunInfo, BatchQuery, BatchAnnounce, LeaseRequest, Lease, NoWork,
+                 ResultMsg, Ack, ErrorReply)

@@ -1,0 +1,282 @@
+"""The one module of gaitopt that imports zenoh (1.x API).
+
+What it gives the services:
+- ``open_session(mode, listen, connect)``: multicast scouting off, explicit endpoints, a short
+  link lease (so a frozen or partitioned peer's liveliness tokens vanish in ~2-3 s); a context
+  manager that always closes (a session left open can hang the interpreter at exit).
+- ``Session.serve(key, tag, inbox)``: a queryable whose queries are handed, as ``Incoming``
+  items, to the caller's thread-safe ``queue.Queue``. Nothing is done inside a zenoh callback:
+  a daemon pump thread reads the queryable's channel and forwards; the owner replies from its
+  own thread with ``Incoming.reply`` (which always finalizes the query).
+- ``Session.request(key, payload, timeout)``: one query; an empty reply set, a ReplyError or a
+  timeout are failures (``Reply.data is None`` and ``Reply.reason`` says why).
+- liveliness tokens and a liveliness watcher that forwards PUT/DELETE to a queue.
+- ``StopFlag``: SIGTERM/SIGINT set an event instead of raising, so loops end and close cleanly.
+"""
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import threading
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import zenoh
+
+DEFAULT_LEASE_MS = 2000  # link lease: a silent peer is declared dead after ~this (notes 1.5)
+
+
+@dataclass(frozen=True)
+class Reply:
+    """Outcome of ``Session.request``: data (bytes) on success, else None and a reason."""
+
+    data: bytes | None
+    reason: str = ""
+
+
+@dataclass
+class Incoming:
+    """A query handed to the owner's queue. ``reply``/``reply_error`` finalize it (exactly
+    once; later calls do nothing)."""
+
+    tag: str
+    key: str
+    payload: bytes
+    _query: Any
+    _reply_key: str
+    _done: bool = False
+
+    def reply(self, data: bytes) -> None:
+        self._finish(data, error=False)
+
+    def reply_error(self, data: bytes) -> None:
+        self._finish(data, error=True)
+
+    def drop(self) -> None:
+        """Finalize without a reply (the querier then sees an empty reply set)."""
+        if not self._done:
+            self._done = True
+            try:
+                self._query.drop()
+            except Exception:  # session already closed
+                pass
+
+    def _finish(self, data: bytes, error: bool) -> None:
+        if self._done:
+            return
+        self._done = True
+        try:
+            with self._query:  # __exit__ drops the query = final reply (zenoh #1409)
+                if error:
+                    self._query.reply_err(data)
+                else:
+                    self._query.reply(self._reply_key, data)
+        except Exception:  # the querier is gone or the session closed: nothing to tell
+            pass
+
+
+@dataclass(frozen=True)
+class LivelinessEvent:
+    """A worker token appeared (alive=True) or disappeared (alive=False)."""
+
+    tag: str
+    key: str
+    alive: bool
+
+
+class StopFlag:
+    """An event set by SIGTERM/SIGINT (installed only in the main thread)."""
+
+    def __init__(self, install: bool = True):
+        self.event = threading.Event()
+        self.signal_name = ""
+        if install and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.signal_name = signal.Signals(signum).name
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def set(self) -> None:
+        self.event.set()
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds``, waking early when stopped; True if stopped."""
+        return self.event.wait(max(0.0, seconds))
+
+
+def make_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
+                lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
+    """A zenoh Config: mode peer|client|router, explicit endpoints, no multicast scouting."""
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+    conf.insert_json5("transport/link/tx/keep_alive", "4")
+    # A client's open() fails at once when its endpoint is unreachable (the caller retries
+    # with backoff, interruptibly); once open, zenoh reconnects by itself after a restart.
+    return conf
+
+
+class Session:
+    """A zenoh session plus the entities gaitopt declares on it; close() undeclares all."""
+
+    def __init__(self, zsession: Any):
+        self._z = zsession
+        self._entities: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+        self._lock = threading.Lock()
+
+    # --- context manager: always close
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def zid(self) -> str:
+        return str(self._z.zid())
+
+    def serve(self, key: str, tag: str, inbox: "queue.Queue", complete: bool = True) -> None:
+        """Declare a queryable on ``key``; every query becomes ``Incoming(tag, ...)`` in inbox."""
+        qable = self._z.declare_queryable(key, complete=complete)
+        self._entities.append(qable)
+        wildcard = "*" in key
+
+        def pump() -> None:
+            while True:
+                try:
+                    query = qable.recv()
+                except Exception:  # channel closed: queryable undeclared or session closed
+                    return
+                try:
+                    qkey = str(query.key_expr)
+                    payload = query.payload.to_bytes() if query.payload is not None else b""
+                except Exception:
+                    try:
+                        query.drop()
+                    except Exception:
+                        pass
+                    continue
+                inbox.put(Incoming(tag=tag, key=qkey, payload=payload, _query=query,
+                                   _reply_key=qkey if wildcard else key))
+
+        self._start(pump, f"serve:{key}")
+
+    def request(self, key: str, payload: bytes = b"", timeout: float = 5.0) -> Reply:
+        """One query on ``key``; the first OK reply's bytes, or None with the reason."""
+        if self._closed:
+            return Reply(None, "session closed")
+        try:
+            replies = self._z.get(key, payload=payload, timeout=float(timeout))
+            errors = []
+            for r in replies:
+                if r.ok is not None:
+                    return Reply(r.ok.payload.to_bytes())
+                try:
+                    errors.append(r.err.payload.to_string())
+                except Exception:
+                    errors.append("unreadable error reply")
+        except Exception as exc:  # session closing, bad key
+            return Reply(None, f"query failed: {exc}")
+        if errors:
+            return Reply(None, "error reply: " + "; ".join(errors))
+        return Reply(None, f"no reply on {key} (nothing answers, or it went away)")
+
+    def request_error_payload(self, key: str, payload: bytes = b"", timeout: float = 5.0
+                              ) -> tuple[bytes | None, bytes | None, str]:
+        """Like request, but also return the first ReplyError's payload: (ok, err, reason)."""
+        if self._closed:
+            return None, None, "session closed"
+        try:
+            for r in self._z.get(key, payload=payload, timeout=float(timeout)):
+                if r.ok is not None:
+                    return r.ok.payload.to_bytes(), None, ""
+                return None, r.err.payload.to_bytes(), "error reply"
+        except Exception as exc:
+            return None, None, f"query failed: {exc}"
+        return None, None, f"no reply on {key}"
+
+    def token(self, key: str) -> Any:
+        """Declare a liveliness token (undeclared on close, or by ``undeclare``)."""
+        tok = self._z.liveliness().declare_token(key)
+        self._entities.append(tok)
+        return tok
+
+    def undeclare(self, entity: Any) -> None:
+        try:
+            entity.undeclare()
+        except Exception:
+            pass
+        with self._lock:
+            if entity in self._entities:
+                self._entities.remove(entity)
+
+    def watch_liveliness(self, key: str, tag: str, inbox: "queue.Queue") -> None:
+        """Forward liveliness PUT/DELETE on ``key`` (tokens present now included) to inbox."""
+        sub = self._z.liveliness().declare_subscriber(key, history=True)
+        self._entities.append(sub)
+
+        def pump() -> None:
+            while True:
+                try:
+                    sample = sub.recv()
+                except Exception:
+                    return
+                alive = sample.kind == zenoh.SampleKind.PUT
+                inbox.put(LivelinessEvent(tag=tag, key=str(sample.key_expr), alive=alive))
+
+        self._start(pump, f"liveliness:{key}")
+
+    def alive_tokens(self, key: str, timeout: float = 2.0) -> list[str]:
+        """Keys of the liveliness tokens matching ``key`` now."""
+        out = []
+        try:
+            for r in self._z.liveliness().get(key, timeout=float(timeout)):
+                if r.ok is not None:
+                    out.append(str(r.ok.key_expr))
+        except Exception:
+            pass
+        return out
+
+    def _start(self, fn, name: str) -> None:
+        t = threading.Thread(target=fn, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent, never raises)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            entities, self._entities = self._entities, []
+        for e in reversed(entities):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        try:
+            self._z.close()
+        except Exception:
+            pass
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+
+def open_session(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
+                 lease_ms: int = DEFAULT_LEASE_MS) -> Session:
+    """Open a zenoh session (see make_config); use as ``with open_session(...) as s:``."""
+    zenoh.init_log_from_env_or("error")
+    return Session(zenoh.open(make_config(mode, listen, connect, lease_ms)))
