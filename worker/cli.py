@@ -1,8 +1,42 @@
-"""`gaitopt worker`."""
+"""`gaitopt worker --connect tcp/HOST:PORT [--processes N] [--id NAME]`."""
 from __future__ import annotations
 
 import argparse
+import socket
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the worker's commands to the `gaitopt` parser."""
+    p = sub.add_parser("worker", help="run a stateless worker that pulls jobs from a coordinator",
+                       description="Connect to a coordinator (or a zenoh router), find its run, "
+                                   "and evaluate leased jobs until SIGTERM/SIGINT (exit 0).")
+    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                   help="zenoh endpoint of the coordinator or a router, e.g. tcp/127.0.0.1:7447 "
+                        "(repeatable)")
+    p.add_argument("--processes", type=int, default=1, metavar="N",
+                   help="number of worker processes (spawned, each with its own session; default 1)")
+    p.add_argument("--id", default=None, metavar="NAME",
+                   help="worker id (default host-pid; with --processes N, NAME-0 .. NAME-N-1)")
+    p.add_argument("--max-jobs", type=int, default=64, metavar="K",
+                   help="jobs asked per lease (the coordinator caps it at its batch_size; default 64)")
+    p.add_argument("--verbose", action="store_true", help="log connection attempts and shutdown")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from model.configtools import ConfigError
+    from protocol import keys
+    from worker.service import WorkerConfig, default_worker_id, run_pool
+
+    if args.processes < 1:
+        raise ConfigError(f"--processes must be >= 1, got {args.processes}")
+    if args.max_jobs < 1:
+        raise ConfigError(f"--max-jobs must be >= 1, got {args.max_jobs}")
+    wid = args.id or default_worker_id()
+    try:
+        keys.check_id(wid, "--id")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    cfg = WorkerConfig(connect=tuple(args.connect), worker_id=wid, host=socket.gethostname(),
+                       max_jobs=args.max_jobs, verbose=args.verbose)
+    return run_pool(cfg, args.processes)

@@ -1,0 +1,346 @@
+"""The stateless worker: find the run, pull leases, evaluate jobs with model/, return results.
+
+The worker holds no state the run depends on: everything it needs arrives with the batch
+announcement (problem name, config TOML, digest, base x), and every result is keyed by
+(run id, batch id, index), so killing a worker at any moment loses at most its leased jobs,
+which the coordinator leases again. A bad job or an exception in evaluation becomes an
+ok=False result with the reason; the worker never dies of one job. When the coordinator is
+gone it waits with backoff and carries on with the same (resumed) or a new run.
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import socket
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.transport import Session, StopFlag, open_session
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """connect: zenoh endpoints of the coordinator (or a router), e.g. ("tcp/127.0.0.1:7447",).
+    worker_id: unique name (key chars only). max_jobs: jobs asked per lease (the coordinator
+    caps it at its batch_size). request_timeout_s: per query, s. backoff_max_s: longest wait
+    between attempts while the coordinator is unreachable, s."""
+
+    connect: tuple[str, ...]
+    worker_id: str
+    host: str
+    max_jobs: int = 64
+    request_timeout_s: float = 10.0
+    backoff_max_s: float = 2.0
+    verbose: bool = False
+
+
+def default_worker_id(suffix: str = "") -> str:
+    """host-pid[-suffix], reduced to the characters a key chunk allows."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "_", socket.gethostname())[:60] or "host"
+    return f"{host}-{os.getpid()}{('-' + suffix) if suffix else ''}"
+
+
+class _Backoff:
+    def __init__(self, lo: float, hi: float):
+        self.lo, self.hi, self.cur = lo, hi, lo
+
+    def next(self) -> float:
+        v = self.cur
+        self.cur = min(self.hi, self.cur * 2.0)
+        return v
+
+    def reset(self) -> None:
+        self.cur = self.lo
+
+
+@dataclass
+class _BatchCtx:
+    announce: m.BatchAnnounce
+    problem: Any  # model.api.Problem, or None if it could not be built
+    error: str  # why problem is None
+    nominal: Any = None
+    nominal_error: str = ""
+    nominal_done: bool = False
+
+
+def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.ResultMsg:
+    """Evaluate one job; never raises (failures become ok=False with the reason)."""
+    t0 = time.process_time()
+    spec = getattr(ctx.problem, "spec", None)
+    n_eq = spec.n_eq if spec is not None else 0
+    n_ineq = spec.n_ineq if spec is not None else 0
+
+    def fail(reason: str) -> m.ResultMsg:
+        return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
+                           worker_id=worker_id, cost=0.0, eq=np.zeros(n_eq),
+                           ineq=np.zeros(n_ineq), ok=False, reason=reason[:500],
+                           cpu_s=max(0.0, time.process_time() - t0))
+
+    if ctx.problem is None:
+        return fail(ctx.error)
+    base = ctx.announce.base_x
+    try:
+        if job.kind == "base":
+            ev = ctx.problem.evaluate(base)
+        elif job.kind == "point":
+            if job.x is None or job.x.shape != (spec.n,):
+                return fail(f"bad job {job.index}: point x must have shape ({spec.n},)")
+            ev = ctx.problem.evaluate(job.x)
+        elif job.kind == "perturb":
+            if not 0 <= job.var < spec.n:
+                return fail(f"bad job {job.index}: var {job.var} not in [0, {spec.n})")
+            if not ctx.nominal_done:
+                ctx.nominal_done = True
+                try:
+                    ctx.nominal = ctx.problem.nominal(base)
+                except Exception as exc:  # noqa: BLE001 - reported, not fatal
+                    ctx.nominal_error = f"nominal failed: {type(exc).__name__}: {exc}"
+            if ctx.nominal_error:
+                return fail(ctx.nominal_error)
+            ev = ctx.problem.evaluate_perturbed(ctx.nominal, job.var, job.step)
+        else:
+            return fail(f"bad job {job.index}: unknown kind {job.kind!r}")
+    except Exception as exc:  # noqa: BLE001 - one bad job must not kill the worker
+        return fail(f"exception: {type(exc).__name__}: {exc}")
+    eq = np.asarray(ev.eq, dtype=np.float64).reshape(-1)
+    ineq = np.asarray(ev.ineq, dtype=np.float64).reshape(-1)
+    cost = float(ev.cost)
+    if eq.shape != (n_eq,) or ineq.shape != (n_ineq,):
+        return fail(f"evaluation gave eq {eq.shape}, ineq {ineq.shape}; expected ({n_eq},), ({n_ineq},)")
+    if not ev.ok:
+        return fail(ev.reason or "evaluation not ok")
+    if not (math.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(ineq))):
+        return fail("non-finite evaluation")
+    return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
+                       worker_id=worker_id, cost=cost, eq=eq, ineq=ineq, ok=True,
+                       reason=ev.reason or "", cpu_s=max(0.0, time.process_time() - t0))
+
+
+class Worker:
+    """One worker process: ``run()`` loops until stopped, returns the exit code (0)."""
+
+    def __init__(self, config: WorkerConfig, stop: StopFlag):
+        keys.check_id(config.worker_id, "worker id")
+        self.cfg = config
+        self.stop = stop
+        self.session: Session | None = None
+        self.run_id: str | None = None
+        self.token: Any = None
+        self.ctx: _BatchCtx | None = None
+        self.problems: dict[tuple[str, str, str], Any] = {}
+        self.jobs_done = 0
+
+    def log(self, text: str, always: bool = True) -> None:
+        if always or self.cfg.verbose:
+            print(f"[worker {self.cfg.worker_id}] {text}", file=sys.stderr, flush=True)
+
+    # ------------------------------------------------------------------ session and run
+    def _open(self) -> bool:
+        back = _Backoff(0.1, self.cfg.backoff_max_s)
+        while not self.stop.is_set():
+            try:
+                self.session = open_session("client", connect=self.cfg.connect)
+                return True
+            except Exception as exc:  # endpoint not reachable yet
+                self.log(f"cannot connect to {', '.join(self.cfg.connect)}: {exc}; retrying",
+                         always=False)
+                self.stop.wait(back.next())
+        return False
+
+    def _query(self, key: str, msg, expect, timeout: float | None = None):
+        """Send msg, decode the reply as one of ``expect`` (+ ErrorReply); None on no reply."""
+        rep = self.session.request(key, codec.encode(msg), timeout or self.cfg.request_timeout_s)
+        if rep.data is None:
+            return None
+        try:
+            return codec.decode(rep.data, expect + (m.ErrorReply,))
+        except codec.ProtocolError as exc:
+            self.log(f"bad reply on {key}: {exc}")
+            return None
+
+    def _discover(self) -> bool:
+        info = self._query(keys.RUN, m.RunQuery(worker_id=self.cfg.worker_id), (m.RunInfo,),
+                           timeout=3.0)
+        if not isinstance(info, m.RunInfo):
+            return False
+        try:
+            keys.check_id(info.run_id, "run id")
+        except ValueError as exc:
+            self.log(f"coordinator announced an unusable run id: {exc}")
+            return False
+        if info.run_id != self.run_id:
+            self._forget_run()
+            self.run_id = info.run_id
+            self.token = self.session.token(keys.worker_token(self.run_id, self.cfg.worker_id))
+            self.log(f"serving run {self.run_id} (problem {info.problem}, state {info.state})")
+        return True
+
+    def _forget_run(self) -> None:
+        if self.token is not None:
+            self.session.undeclare(self.token)
+            self.token = None
+        self.run_id = None
+        self.ctx = None
+
+    # ------------------------------------------------------------------ batches and jobs
+    def _problem(self, ann: m.BatchAnnounce) -> tuple[Any, str]:
+        key = (ann.problem, ann.problem_digest, ann.problem_config_toml)
+        if key in self.problems:
+            return self.problems[key], ""
+        try:
+            from model.registry import make_problem
+            section = tomllib.loads(ann.problem_config_toml) if ann.problem_config_toml else {}
+            problem = make_problem(ann.problem, section, where="batch announcement")
+        except Exception as exc:  # noqa: BLE001 - reported in every result of the batch
+            return None, f"cannot build problem {ann.problem!r}: {type(exc).__name__}: {exc}"
+        if problem.spec.digest != ann.problem_digest:
+            return None, (f"problem digest mismatch: worker built {problem.spec.digest[:16]}, "
+                          f"run expects {ann.problem_digest[:16]}")
+        if ann.base_x.shape != (problem.spec.n,):
+            return None, f"base_x has shape {ann.base_x.shape}, problem needs ({problem.spec.n},)"
+        if len(self.problems) >= 2:  # keep memory bounded (a gait problem is large)
+            self.problems.pop(next(iter(self.problems)))
+        self.problems[key] = problem
+        return problem, ""
+
+    def _fetch_batch(self, batch_id: int) -> bool:
+        if self.ctx is not None and self.ctx.announce.batch_id == batch_id:
+            return True
+        for _ in range(3):
+            ann = self._query(keys.batch(self.run_id, batch_id),
+                              m.BatchQuery(run_id=self.run_id, batch_id=batch_id,
+                                           worker_id=self.cfg.worker_id), (m.BatchAnnounce,))
+            if isinstance(ann, m.BatchAnnounce) and ann.batch_id == batch_id:
+                problem, err = self._problem(ann)
+                if err:
+                    self.log(err)
+                self.ctx = _BatchCtx(announce=ann, problem=problem, error=err)
+                return True
+            if isinstance(ann, m.ErrorReply):
+                self.log(f"batch {batch_id} refused: {ann.reason}")
+                return False
+            if self.stop.wait(0.2):
+                return False
+        return False
+
+    def _send(self, res: m.ResultMsg) -> str:
+        """Deliver one result; the Ack status, "error" if refused, "gone" if given up."""
+        back = _Backoff(0.05, self.cfg.backoff_max_s)
+        failures = 0
+        while True:
+            ack = self._query(keys.result(self.run_id), res, (m.Ack,))
+            if isinstance(ack, m.Ack):
+                return ack.status
+            if isinstance(ack, m.ErrorReply):
+                self.log(f"result {res.batch_id}/{res.index} refused: {ack.reason}")
+                return "error"
+            failures += 1
+            # When stopping, try briefly, then hand the job back (its lease will be requeued).
+            if self.stop.is_set() and failures >= 3:
+                return "gone"
+            if failures % 10 == 0:  # is the run still there (perhaps resumed)? a new run?
+                info = self._query(keys.RUN, m.RunQuery(worker_id=self.cfg.worker_id),
+                                   (m.RunInfo,), timeout=3.0)
+                if isinstance(info, m.RunInfo) and info.run_id != self.run_id:
+                    return "gone"
+            self.stop.wait(back.next())
+
+    def _work(self, lease: m.Lease) -> None:
+        if not self._fetch_batch(lease.batch_id):
+            return  # the jobs come back to the pool when the lease expires
+        for job in lease.jobs:
+            if self.stop.is_set():
+                return  # hand back the rest: our token goes away, the coordinator requeues
+            res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id)
+            status = self._send(res)
+            if status in ("accepted", "duplicate", "late"):
+                self.jobs_done += status == "accepted"
+            else:  # unknown batch, refused, gone: the rest of this lease is moot
+                return
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> int:
+        if not self._open():
+            return 0
+        try:
+            back = _Backoff(0.05, self.cfg.backoff_max_s)
+            failures = 0
+            while not self.stop.is_set():
+                if self.run_id is None:
+                    if not self._discover():
+                        self.stop.wait(back.next())
+                        continue
+                    back.reset()
+                req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id,
+                                     host=self.cfg.host, max_jobs=self.cfg.max_jobs,
+                                     known_batch=self.ctx.announce.batch_id if self.ctx else -1)
+                rep = self._query(keys.lease(self.run_id), req, (m.Lease, m.NoWork))
+                if rep is None:  # coordinator gone or restarting: wait, then look again
+                    failures += 1
+                    if failures >= 5:
+                        failures = 0
+                        self._discover()
+                    self.stop.wait(back.next())
+                    continue
+                failures = 0
+                back.reset()
+                if isinstance(rep, m.ErrorReply):
+                    self.log(f"lease refused: {rep.reason}")
+                    self._forget_run()
+                    self.stop.wait(0.5)
+                elif isinstance(rep, m.NoWork):
+                    self.stop.wait(min(max(rep.retry_s, 0.01), 5.0))
+                elif rep.run_id == self.run_id:
+                    self._work(rep)
+        finally:
+            self.log(f"stopping ({self.stop.signal_name or 'done'}); {self.jobs_done} jobs accepted",
+                     always=self.cfg.verbose or bool(self.stop.signal_name))
+            self.session.close()
+        return 0
+
+
+def run_worker(config: WorkerConfig) -> int:
+    """Entry point of one worker process (also the target of spawned children)."""
+    stop = StopFlag()
+    return Worker(config, stop).run()
+
+
+def run_pool(config: WorkerConfig, processes: int) -> int:
+    """Run ``processes`` workers, each a spawned process with its own session (the parent
+    opens no zenoh session). SIGTERM/SIGINT are passed on; 0 if every child exits 0."""
+    import multiprocessing as mp
+    import signal
+
+    if processes <= 1:
+        return run_worker(config)
+    ctx = mp.get_context("spawn")
+    stop = StopFlag()
+    children = []
+    for i in range(processes):
+        cfg = WorkerConfig(**{**config.__dict__, "worker_id": f"{config.worker_id}-{i}"})
+        p = ctx.Process(target=run_worker, args=(cfg,), name=cfg.worker_id)
+        p.start()
+        children.append(p)
+    try:
+        while any(p.is_alive() for p in children):
+            if stop.wait(0.2):
+                for p in children:
+                    if p.is_alive() and p.pid:
+                        os.kill(p.pid, signal.SIGTERM)
+                for p in children:
+                    p.join(timeout=30)
+                break
+    finally:
+        for p in children:
+            if p.is_alive():
+                p.kill()
+            p.join(timeout=5)
+    return 0 if all(p.exitcode == 0 for p in children) else 1
