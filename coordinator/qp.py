@@ -1,0 +1,179 @@
+"""Dense convex QP by a primal-dual interior-point method (Mehrotra predictor-corrector).
+
+Solves   min  q^T z + 1/2 z^T H z
+         s.t. A z = b,  C z >= d,  lo <= z <= hi
+
+Symbols (shapes): N variables, m_e equalities, m_i inequalities.
+  H (N, N) symmetric positive semidefinite; q (N,); A (m_e, N) of full row rank; b (m_e,);
+  C (m_i, N); d (m_i,); lo, hi (N,) (may be -inf / +inf; every variable without any bound
+  must have positive curvature in H).
+Multipliers (sign convention of the Lagrangian  q^T z + 1/2 z^T H z - y^T (A z - b)
+  - lam^T (C z - d) - zl^T (z - lo) - zu^T (hi - z)):
+  y (m_e,) free; lam (m_i,) >= 0; zl, zu (N,) >= 0, zero where the bound is infinite.
+
+The method is the standard one of Mehrotra (1992, SIAM J. Optim. 2:575) as presented by
+Nocedal & Wright, Numerical Optimization (2006), section 16.6 (algorithm 16.4), with the
+inequality slack s (C z - s = d) kept as a variable and the bound slacks z - lo, hi - z kept
+implicit (z stays strictly inside its bounds). Each iteration factors the reduced matrix
+M = H + diag(zl/(z-lo) + zu/(hi-z)) + C^T diag(lam/s) C once (Cholesky) and the Schur
+complement A M^-1 A^T once. Everything is dense, sequential and free of randomness, so the same
+inputs give the same bits.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+
+@dataclass(frozen=True, eq=False)
+class QPResult:
+    """Solution of ``solve_qp``; ``converged`` False means the tolerance was not reached within
+    ``max_iter`` (the last iterate is returned, with ``message`` saying what was left)."""
+
+    z: np.ndarray  # (N,)
+    y: np.ndarray  # (m_e,)
+    lam: np.ndarray  # (m_i,)
+    zl: np.ndarray  # (N,)
+    zu: np.ndarray  # (N,)
+    converged: bool
+    iterations: int
+    message: str
+
+
+def _max_step(v: np.ndarray, dv: np.ndarray) -> float:
+    """Largest alpha in [0, 1] with v + alpha dv >= 0 (v > 0)."""
+    neg = dv < 0
+    if not np.any(neg):
+        return 1.0
+    return float(min(1.0, np.min(-v[neg] / dv[neg])))
+
+
+def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
+             C: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+             tol: float = 1e-10, max_iter: int = 100) -> QPResult:
+    """Solve the QP above; see the module doc for shapes and signs."""
+    H = np.asarray(H, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    N = q.shape[0]
+    A = np.asarray(A, dtype=np.float64).reshape(-1, N)
+    C = np.asarray(C, dtype=np.float64).reshape(-1, N)
+    b = np.asarray(b, dtype=np.float64).reshape(-1)
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    me, mi = A.shape[0], C.shape[0]
+    if H.shape != (N, N) or b.shape != (me,) or d.shape != (mi,) or lo.shape != (N,) or hi.shape != (N,):
+        raise ValueError("solve_qp: inconsistent shapes "
+                         f"H{H.shape} q{q.shape} A{A.shape} b{b.shape} C{C.shape} d{d.shape} "
+                         f"lo{lo.shape} hi{hi.shape}")
+    if np.any(lo >= hi):
+        raise ValueError("solve_qp: every lower bound must be below its upper bound")
+    hasL = np.isfinite(lo)
+    hasU = np.isfinite(hi)
+    loF = np.where(hasL, lo, 0.0)
+    hiF = np.where(hasU, hi, 0.0)
+    m_total = mi + int(hasL.sum()) + int(hasU.sum())
+
+    # Start: z strictly inside its box (a quarter of the width, at most 1, from each bound).
+    width = np.where(hasL & hasU, hi - lo, np.inf)
+    off = np.minimum(1.0, 0.25 * width)
+    z = np.zeros(N)
+    z = np.where(hasL, np.maximum(z, loF + off), z)
+    z = np.where(hasU, np.minimum(z, hiF - off), z)
+    zl = np.where(hasL, 1.0, 0.0)
+    zu = np.where(hasU, 1.0, 0.0)
+    y = np.zeros(me)
+    lam = np.ones(mi)
+    s = np.maximum(C @ z - d, 1.0)
+
+    scale_q = 1.0 + float(np.max(np.abs(q), initial=0.0))
+    scale_b = 1.0 + float(np.max(np.abs(b), initial=0.0))
+    scale_d = 1.0 + float(np.max(np.abs(d), initial=0.0))
+    message = "iteration limit"
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        sL = np.where(hasL, z - loF, 1.0)
+        sU = np.where(hasU, hiF - z, 1.0)
+        rd = H @ z + q - A.T @ y - C.T @ lam - zl + zu
+        re = A @ z - b
+        ri = C @ z - s - d
+        comp = float(s @ lam + np.sum(sL * zl) + np.sum(sU * zu))
+        mu = comp / m_total if m_total else 0.0
+        err_d = float(np.max(np.abs(rd), initial=0.0)) / scale_q
+        err_e = float(np.max(np.abs(re), initial=0.0)) / scale_b
+        err_i = float(np.max(np.abs(ri), initial=0.0)) / scale_d
+        if err_d <= tol and err_e <= tol and err_i <= tol and mu <= tol * scale_q:
+            converged = True
+            message = "converged"
+            it -= 1
+            break
+        SL = np.where(hasL, zl / sL, 0.0)
+        SU = np.where(hasU, zu / sU, 0.0)
+        Sc = lam / s
+        M = H + C.T @ (Sc[:, None] * C)
+        M[np.diag_indices(N)] += SL + SU
+        try:
+            Mf = sla.cho_factor(M, lower=True, check_finite=False)
+            MinvAT = sla.cho_solve(Mf, A.T, check_finite=False) if me else np.zeros((N, 0))
+            Sf = sla.cho_factor(A @ MinvAT, lower=True, check_finite=False) if me else None
+        except (np.linalg.LinAlgError, sla.LinAlgError) as exc:
+            message = f"factorization failed at iteration {it}: {exc}"
+            break
+
+        def newton(r_lam, r_zl, r_zu):
+            r1 = -rd + C.T @ ((r_lam - lam * ri) / s) + np.where(hasL, r_zl / sL, 0.0) \
+                - np.where(hasU, r_zu / sU, 0.0)
+            Minv_r1 = sla.cho_solve(Mf, r1, check_finite=False)
+            if me:
+                dy = sla.cho_solve(Sf, -re - A @ Minv_r1, check_finite=False)
+                dz = Minv_r1 + MinvAT @ dy
+            else:
+                dy = np.zeros(0)
+                dz = Minv_r1
+            ds = C @ dz + ri
+            dlam = (r_lam - lam * ds) / s
+            dzl = np.where(hasL, (r_zl - zl * dz) / sL, 0.0)
+            dzu = np.where(hasU, (r_zu + zu * dz) / sU, 0.0)
+            return dz, dy, ds, dlam, dzl, dzu
+
+        def step_len(dz, ds, dlam, dzl, dzu):
+            return min(_max_step(s, ds), _max_step(lam, dlam),
+                       _max_step(sL[hasL], dz[hasL]), _max_step(sU[hasU], -dz[hasU]),
+                       _max_step(zl[hasL], dzl[hasL]), _max_step(zu[hasU], dzu[hasU]))
+
+        # Predictor (affine scaling) step.
+        aff = newton(-lam * s, -zl * sL, -zu * sU)
+        dz_a, _, ds_a, dlam_a, dzl_a, dzu_a = aff
+        a_aff = step_len(dz_a, ds_a, dlam_a, dzl_a, dzu_a)
+        if m_total:
+            mu_aff = float((s + a_aff * ds_a) @ (lam + a_aff * dlam_a)
+                           + np.sum(np.where(hasL, (sL + a_aff * dz_a) * (zl + a_aff * dzl_a), 0.0))
+                           + np.sum(np.where(hasU, (sU - a_aff * dz_a) * (zu + a_aff * dzu_a), 0.0))
+                           ) / m_total
+            sigma = (mu_aff / mu) ** 3 if mu > 0 else 0.0
+        else:
+            sigma = 0.0
+        sm = sigma * mu
+        # Corrector: centring plus the second-order term of the complementarity products.
+        dz, dy, ds, dlam, dzl, dzu = newton(sm - lam * s - ds_a * dlam_a,
+                                            np.where(hasL, sm - zl * sL - dz_a * dzl_a, 0.0),
+                                            np.where(hasU, sm - zu * sU + dz_a * dzu_a, 0.0))
+        alpha = min(1.0, 0.995 * step_len(dz, ds, dlam, dzl, dzu)) if m_total else 1.0
+        z = z + alpha * dz
+        y = y + alpha * dy
+        s = s + alpha * ds
+        lam = lam + alpha * dlam
+        zl = zl + alpha * dzl
+        zu = zu + alpha * dzu
+        if m_total == 0:
+            converged = True
+            message = "converged (equality-constrained: one Newton step)"
+            break
+    else:
+        message = (f"iteration limit {max_iter}: dual residual {err_d:.3g}, eq residual {err_e:.3g}, "
+                   f"ineq residual {err_i:.3g}, complementarity {mu:.3g}")
+    return QPResult(z=z, y=y, lam=lam, zl=zl, zu=zu, converged=converged, iterations=it,
+                    message=message)
