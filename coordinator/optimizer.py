@@ -414,10 +414,7 @@ def _update_best(kw: dict, st: OptState, x, f: float, c, g) -> None:
     have = kw.get("have_best", st.have_best)
     bc, bv = kw.get("best_cost", st.best_cost), kw.get("best_violation", st.best_violation)
     if have:
-        if bv <= tol:
-            better = v <= tol and f < bc
-        else:
-            better = v < bv or (v <= tol)
+        better = (v <= tol and f < bc) if bv <= tol else v < bv
         if not better:
             return
     kw.update(have_best=True, best_x=_ro(x), best_cost=float(f), best_violation=v)
@@ -588,10 +585,6 @@ def _new_direction(st: OptState) -> OptState:
             break
         nu *= 10.0
     d = np.clip(r.z[:n], lo[:n], hi[:n])
-    # The interior-point iterate stays a hair inside active bounds; put it on them where the
-    # bound's multiplier exceeds the remaining gap (strict complementarity), so x lands there.
-    d = np.where(r.zl[:n] > d - lo[:n], lo[:n], d)
-    d = np.where(r.zu[:n] > hi[:n] - d, hi[:n], d)
     lam_eq, lam_ineq = r.y, r.lam
     # Exactness of the L1 merit needs nu > |multipliers| (N&W theorem 17.3).
     nu = max(nu, 1.1 * max(float(np.max(np.abs(lam_eq), initial=0.0)),
@@ -648,10 +641,13 @@ def _tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> 
                                     bfgs_updates=0, **kw)
         fresh = _new_direction(fresh)
         return dataclasses.replace(fresh, b_reset=True) if fresh.status == "running" else fresh
+    hint = ("; x is feasible, so this is likely the accuracy limit of the finite-difference "
+            "derivatives" if st.kkt_feasibility <= cfg.tol_feasibility else "")
     return _end(st, "stopped", "line_search",
                 f"iteration {st.iteration}: line search found no acceptable point "
                 f"({cfg.line_search_rounds} rounds, also after resetting B); "
-                f"merit {st.merit0:.6g}, directional derivative {st.dmerit:.3g}", **kw)
+                f"merit {st.merit0:.6g}, directional derivative {st.dmerit:.3g}, KKT optimality "
+                f"{st.kkt_optimality:.3g}{hint}", **kw)
 
 
 # -------------------------------------------------------------------------------- reports

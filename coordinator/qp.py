@@ -52,8 +52,9 @@ def _max_step(v: np.ndarray, dv: np.ndarray) -> float:
 
 def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
              C: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-             tol: float = 1e-10, max_iter: int = 100) -> QPResult:
-    """Solve the QP above; see the module doc for shapes and signs."""
+             tol: float = 1e-10, max_iter: int = 100, polish: bool = True) -> QPResult:
+    """Solve the QP above; see the module doc for shapes and signs. With ``polish`` the
+    active set guessed from the interior-point solution is solved exactly (``_polish``)."""
     H = np.asarray(H, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     N = q.shape[0]
@@ -175,5 +176,64 @@ def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
     else:
         message = (f"iteration limit {max_iter}: dual residual {err_d:.3g}, eq residual {err_e:.3g}, "
                    f"ineq residual {err_i:.3g}, complementarity {mu:.3g}")
-    return QPResult(z=z, y=y, lam=lam, zl=zl, zu=zu, converged=converged, iterations=it,
-                    message=message)
+    res = QPResult(z=z, y=y, lam=lam, zl=zl, zu=zu, converged=converged, iterations=it,
+                   message=message)
+    if converged and polish:
+        res = _polish(res, H, q, A, b, C, d, lo, hi, hasL, hasU, s) or res
+    return res
+
+
+def _polish(r: QPResult, H, q, A, b, C, d, lo, hi, hasL, hasU, s) -> QPResult | None:
+    """Exact solution on the active set the interior-point iterate points to.
+
+    Why: an interior-point iterate stays a distance ~ mu / multiplier inside active bounds;
+    the SQP needs x exactly on its active bounds (KKT test, constraint residuals to rounding).
+    Bounds whose multiplier exceeds the remaining gap are fixed, inequalities likewise are made
+    equalities, and the equality-constrained QP on the rest is solved by one dense LU solve.
+    The result is used only if it is primal and dual feasible (to 1e-9 relative); else None.
+    """
+    N = q.shape[0]
+    z, zl, zu = r.z, r.zl, r.zu
+    fixL = hasL & (zl > z - np.where(hasL, lo, 0.0))
+    fixU = hasU & (zu > np.where(hasU, hi, 0.0) - z) & ~fixL
+    fixed = fixL | fixU
+    act = r.lam > s
+    zf = np.where(fixL, lo, np.where(fixU, hi, 0.0))
+    F = np.flatnonzero(~fixed)
+    Ca = C[act]
+    me, ma, nf = A.shape[0], Ca.shape[0], F.size
+    K = np.zeros((nf + me + ma, nf + me + ma))
+    K[:nf, :nf] = H[np.ix_(F, F)]
+    K[:nf, nf:nf + me] = -A[:, F].T
+    K[:nf, nf + me:] = -Ca[:, F].T
+    K[nf:nf + me, :nf] = A[:, F]
+    K[nf + me:, :nf] = Ca[:, F]
+    rhs = np.concatenate([-q[F] - H[np.ix_(F, np.flatnonzero(fixed))] @ zf[fixed],
+                          b - A[:, fixed] @ zf[fixed], d[act] - Ca[:, fixed] @ zf[fixed]])
+    try:
+        sol = np.linalg.solve(K, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(sol)):
+        return None
+    zn = zf.copy()
+    zn[F] = sol[:nf]
+    y = sol[nf:nf + me]
+    lam = np.zeros(C.shape[0])
+    lam[act] = sol[nf + me:]
+    g = H @ zn + q - A.T @ y - C.T @ lam  # = zl - zu at the solution
+    zln = np.where(fixL, g, 0.0)
+    zun = np.where(fixU, -g, 0.0)
+    scale = 1e-9 * (1.0 + float(np.max(np.abs(q), initial=0.0)) + float(np.max(np.abs(zn), initial=0.0)))
+    ok = (np.all(zn[F] >= np.where(hasL, lo, -np.inf)[F] - scale)
+          and np.all(zn[F] <= np.where(hasU, hi, np.inf)[F] + scale)
+          and np.all(C @ zn - d >= -scale) and np.all(lam >= -scale)
+          and np.all(zln >= -scale) and np.all(zun >= -scale)
+          and float(np.max(np.abs(g[F]), initial=0.0)) <= scale
+          and float(np.max(np.abs(A @ zn - b), initial=0.0)) <= scale)
+    if not ok:
+        return None
+    zn[F] = np.clip(zn[F], lo[F], hi[F])
+    return QPResult(z=zn, y=y, lam=np.maximum(lam, 0.0), zl=np.maximum(zln, 0.0),
+                    zu=np.maximum(zun, 0.0), converged=True, iterations=r.iterations,
+                    message="converged (active set polished)")

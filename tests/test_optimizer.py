@@ -1,0 +1,238 @@
+"""SQP ask/tell: hs071 optimum, agreement with scipy SLSQP, determinism, purity, failures as data."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from coordinator import optimizer as opt
+from coordinator.qp import solve_qp
+from model.api import Evaluation, ProblemSpec, perturb
+from model.hs071 import F_STAR, HS071, X_STAR
+
+
+def run(problem, config=opt.OptConfig(), x0=None, fail=None, max_batches=2000):
+    """Evaluate every batch serially; ``fail(batch, request) -> bool`` injects ok=False."""
+    st = opt.init(problem.spec, config, x0)
+    for _ in range(max_batches):
+        b = opt.ask(st)
+        if b is None:
+            return st
+        res = []
+        for r in b.requests:
+            if fail is not None and fail(st, b, r):
+                res.append(opt.EvalResult(0.0, np.zeros(problem.spec.n_eq), np.zeros(problem.spec.n_ineq),
+                                          ok=False, reason="injected"))
+            else:
+                res.append(opt.EvalResult.from_evaluation(problem.evaluate(r.point(b.base_x))))
+        st = opt.tell(st, res)
+    raise AssertionError("optimizer did not finish")
+
+
+def fingerprint(st: opt.OptState) -> str:
+    h = hashlib.sha256()
+    for f in dataclasses.fields(st):
+        v = getattr(st, f.name)
+        h.update(f.name.encode())
+        if isinstance(v, np.ndarray):
+            h.update(str(v.dtype).encode() + str(v.shape).encode() + v.tobytes())
+        elif isinstance(v, float):
+            h.update(v.hex().encode())
+        else:
+            h.update(repr(v).encode())
+    return h.hexdigest()
+
+
+class ConvexProblem:
+    """f = 1/2 x^T Q x + p^T x + 1/4 sum x^4, c = A x - b (linear), g = r^2 - |x - m|^2 >= 0,
+    box bounds: convex, smooth, with a unique solution that scipy's SLSQP finds too."""
+
+    def __init__(self, n=7, me=2, seed=3):
+        rng = np.random.default_rng(seed)
+        G = rng.standard_normal((n, n))
+        self.Q = G @ G.T / n + 0.5 * np.eye(n)
+        self.p = rng.standard_normal(n) * 2.0
+        self.A = rng.standard_normal((me, n))
+        self.b = rng.standard_normal(me) * 0.3
+        self.m = rng.standard_normal(n) * 0.2
+        self.r2 = 1.5
+        lower = np.full(n, -0.6)
+        upper = np.full(n, 0.4)
+        self.spec = ProblemSpec(name="convex", n=n, n_eq=me, n_ineq=1, lower=lower, upper=upper,
+                                x0=np.zeros(n), digest="convex-test")
+
+    def evaluate(self, x):
+        f = 0.5 * x @ self.Q @ x + self.p @ x + 0.25 * np.sum(x ** 4)
+        return Evaluation(cost=float(f), eq=self.A @ x - self.b,
+                          ineq=np.array([self.r2 - np.sum((x - self.m) ** 2)]))
+
+    def scipy_solution(self):
+        res = minimize(lambda x: self.evaluate(x).cost, self.spec.x0,
+                       jac=lambda x: self.Q @ x + self.p + x ** 3, method="SLSQP",
+                       bounds=list(zip(self.spec.lower, self.spec.upper)),
+                       constraints=[{"type": "eq", "fun": lambda x: self.A @ x - self.b, "jac": lambda x: self.A},
+                                    {"type": "ineq", "fun": lambda x: self.evaluate(x).ineq,
+                                     "jac": lambda x: (-2 * (x - self.m))[None, :]}],
+                       options={"ftol": 1e-14, "maxiter": 500})
+        assert res.success, res.message
+        return res.x
+
+
+def test_hs071_reaches_known_optimum():
+    st = run(HS071())
+    r = opt.result(st)
+    assert r.status == "converged" and r.success, r.message
+    assert abs(r.cost - F_STAR) / F_STAR < 1e-6
+    np.testing.assert_allclose(r.x, X_STAR, atol=1e-3)
+    assert r.max_violation < 1e-6
+    assert r.evaluations == st.evaluations > 0
+    s = opt.summary(st)
+    assert s["status"] == "converged" and s["iteration"] == r.iterations
+
+
+@pytest.mark.parametrize("central,atol", [(True, 2e-6), (False, 1e-3)])
+def test_convex_problem_matches_scipy_slsqp(central, atol):
+    p = ConvexProblem()
+    ref = p.scipy_solution()
+    st = run(p, opt.OptConfig(central=central, tol_optimality=1e-8 if central else 1e-6))
+    r = opt.result(st)
+    assert r.success, r.message
+    np.testing.assert_allclose(r.x, ref, atol=atol)
+    # some bound is active at the solution, so the test exercises the bound handling
+    assert np.any(np.isclose(ref, p.spec.lower) | np.isclose(ref, p.spec.upper))
+
+
+def test_runs_are_bitwise_deterministic():
+    a, b = run(HS071()), run(HS071())
+    assert fingerprint(a) == fingerprint(b)
+    assert hashlib.sha256(a.x.tobytes()).hexdigest() == hashlib.sha256(b.x.tobytes()).hexdigest()
+
+
+def test_ask_and_tell_are_pure():
+    p = HS071()
+    st = opt.init(p.spec, opt.OptConfig())
+    for _ in range(5):  # a few batches in, so B, multipliers and history are non-trivial
+        b = opt.ask(st)
+        st = opt.tell(st, [opt.EvalResult.from_evaluation(p.evaluate(r.point(b.base_x))) for r in b.requests])
+    before = fingerprint(st)
+    b1, b2 = opt.ask(st), opt.ask(st)
+    assert b1.key() == b2.key()
+    res = [opt.EvalResult.from_evaluation(p.evaluate(r.point(b1.base_x))) for r in b1.requests]
+    n1, n2 = opt.tell(st, res), opt.tell(st, res)
+    assert fingerprint(st) == before
+    assert fingerprint(n1) == fingerprint(n2) != before
+    assert not st.x.flags.writeable and not st.B.flags.writeable
+
+
+def test_gradient_batch_layout_and_bound_side_steps():
+    p = HS071()  # x0 = (1, 5, 5, 1): x2 and x3 sit on their upper bound 5
+    st = opt.init(p.spec, opt.OptConfig(fd_step=1e-4))
+    b = opt.ask(st)
+    assert b.phase == "gradient" and b.iteration == 0
+    assert [r.kind for r in b.requests] == ["base"] + ["perturb"] * 4
+    assert [r.index for r in b.requests] == list(range(5))
+    assert [r.var for r in b.requests[1:]] == [0, 1, 2, 3]
+    assert [r.step for r in b.requests[1:]] == [1e-4, -1e-4, -1e-4, 1e-4]
+    for r in b.requests[1:]:
+        assert r.point(b.base_x).tobytes() == perturb(b.base_x, r.var, r.step).tobytes()
+    with pytest.raises(ValueError, match="5 requests but 4 results"):
+        opt.tell(st, [opt.EvalResult(0.0, [0.0], [0.0])] * 4)
+
+
+def test_failed_perturbation_is_retried_with_the_opposite_step():
+    calls = []
+
+    def fail(st, b, r):
+        hit = b.iteration == 1 and r.kind == "perturb" and r.var == 1 and r.step > 0
+        calls.append(hit)
+        return hit
+
+    st = run(HS071(), fail=fail)
+    assert st.status == "converged", st.message
+    assert sum(calls) == 1 and st.failed_evaluations == 1
+    assert abs(st.f - F_STAR) / F_STAR < 1e-6
+
+
+def test_gradient_failure_ends_run_with_a_clear_message():
+    st = run(HS071(), fail=lambda st, b, r: r.kind == "perturb" and r.var == 3 and b.iteration == 2)
+    r = opt.result(st)
+    assert r.status == "failed" and r.reason == "gradient_failed" and not r.success
+    assert "x[3]" in r.message and "injected" in r.message and "iteration 2" in r.message
+    assert opt.ask(st) is None
+    with pytest.raises(ValueError, match="run has ended"):
+        opt.tell(st, [])
+
+
+def test_failed_base_point_and_failed_trial_points_are_data():
+    st = run(HS071(), fail=lambda st, b, r: r.kind == "base")
+    assert st.status == "failed" and st.reason == "base_failed" and "injected" in st.message
+    # the full step's trial point always fails: the line search takes the next alpha
+    st = run(HS071(), fail=lambda st, b, r: r.kind == "point" and r.index == 0)
+    assert st.status == "converged", st.message
+    assert np.all(st.history[:, 4] < 1.0)
+    # non-finite numbers in an "ok" result count as a failure too
+    p = HS071()
+    st0 = opt.init(p.spec)
+    b = opt.ask(st0)
+    res = [opt.EvalResult.from_evaluation(p.evaluate(r.point(b.base_x))) for r in b.requests]
+    res[0] = opt.EvalResult(float("nan"), res[0].eq, res[0].ineq)
+    st1 = opt.tell(st0, res)
+    assert st1.status == "failed" and "non-finite" in st1.message
+
+
+def test_max_iterations_stops():
+    st = run(HS071(), opt.OptConfig(max_iterations=3))
+    assert st.status == "stopped" and st.reason == "max_iterations" and st.iteration == 3
+    assert st.history.shape == (3, 5)
+
+
+class GaitSizedQuadratic:
+    """n = 810 in [0, 1], 90 linear equalities: f = 1/2 |x - t|^2, so B = I is exact and
+    central differences are exact: one SQP step must land on the solution."""
+
+    def __init__(self, n=810, me=90):
+        rng = np.random.default_rng(7)
+        self.t = rng.uniform(-0.2, 1.2, n)  # some targets outside [0, 1]: active bounds
+        self.A = rng.standard_normal((me, n)) / np.sqrt(n)
+        self.b = self.A @ rng.uniform(0.2, 0.8, n)
+        self.spec = ProblemSpec(name="gaitsized", n=n, n_eq=me, n_ineq=0, lower=np.zeros(n),
+                                upper=np.ones(n), x0=np.full(n, 0.5), digest="gaitsized")
+
+    def evaluate(self, x):
+        return Evaluation(cost=float(0.5 * np.sum((x - self.t) ** 2)), eq=self.A @ x - self.b,
+                          ineq=np.zeros(0))
+
+
+def test_gait_sized_problem_solved_in_one_step():
+    p = GaitSizedQuadratic()
+    cfg = opt.OptConfig(central=True, fd_step=1e-3, tol_optimality=1e-6, tol_feasibility=1e-8)
+    st = run(p, cfg)
+    assert st.status == "converged", st.message
+    assert st.iteration == 1
+    assert np.max(np.abs(p.A @ st.x - p.b)) < 1e-8
+    assert np.all((st.x >= 0) & (st.x <= 1)) and np.sum(st.x == 0) + np.sum(st.x == 1) > 10
+
+
+def test_qp_solver_matches_scipy_on_random_qp():
+    rng = np.random.default_rng(11)
+    N, me, mi = 12, 3, 2
+    G = rng.standard_normal((N, N))
+    H = G @ G.T + 0.1 * np.eye(N)
+    q = rng.standard_normal(N)
+    A, b = rng.standard_normal((me, N)), rng.standard_normal(me) * 0.1
+    C, d = rng.standard_normal((mi, N)), rng.standard_normal(mi) * 0.1 - 0.5
+    lo, hi = np.full(N, -0.5), np.full(N, 0.5)
+    r = solve_qp(H, q, A, b, C, d, lo, hi)
+    assert r.converged, r.message
+    ref = minimize(lambda z: q @ z + 0.5 * z @ H @ z, np.zeros(N), jac=lambda z: q + H @ z, method="SLSQP",
+                   bounds=list(zip(lo, hi)),
+                   constraints=[{"type": "eq", "fun": lambda z: A @ z - b, "jac": lambda z: A},
+                                {"type": "ineq", "fun": lambda z: C @ z - d, "jac": lambda z: C}],
+                   options={"ftol": 1e-15, "maxiter": 500})
+    np.testing.assert_allclose(r.z, ref.x, atol=1e-6)
+    # KKT: stationarity with the returned multipliers
+    np.testing.assert_allclose(H @ r.z + q - A.T @ r.y - C.T @ r.lam - r.zl + r.zu, 0, atol=1e-8)
+    assert np.all(r.lam >= 0) and np.all(r.zl >= 0) and np.all(r.zu >= 0)
