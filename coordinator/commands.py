@@ -2,11 +2,151 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the coordinator's commands to the `gaitopt` parser."""
+    p = sub.add_parser("coordinator", help="run (or resume) an optimization and serve its jobs",
+                       description="Peer session listening on its own endpoint; workers connect "
+                                   "to it (no router needed) and pull leases.")
+    p.add_argument("--config", type=Path, help="run config TOML (see deploy/*.toml)")
+    p.add_argument("--problem", help="problem name (default config for it), see `gaitopt problems`")
+    p.add_argument("--run-dir", type=Path, required=True, help="run directory (config.toml, "
+                   "checkpoints, journal, iteration log, result.json)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on (repeatable; default from the config's "
+                        "[server] listen, else tcp/0.0.0.0:7447)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="zenoh router/peer endpoint to connect to as well (repeatable)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --run-dir from its latest valid checkpoint")
+    p.add_argument("--eval-delay", type=float, metavar="S",
+                   help="hs071 only: artificial delay per evaluation, s (timing, not numbers)")
+    p.set_defaults(func=_coordinator)
+
+    s = sub.add_parser("status", help="print the status of a running coordinator")
+    s.add_argument("--connect", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+                   help="coordinator or router endpoint (default tcp/127.0.0.1:7447)")
+    s.add_argument("--run", metavar="RUN_ID", help="a particular run (default: whichever answers)")
+    s.add_argument("--json", action="store_true", help="print the status document as JSON")
+    s.add_argument("--timeout", type=float, default=5.0, metavar="S", help="query timeout, s")
+    s.set_defaults(func=_status)
+
+    pr = sub.add_parser("problems", help="list the problems a worker can evaluate")
+    pr.set_defaults(func=_problems)
+
+    so = sub.add_parser("solve", help="embedded coordinator + N local workers (no router)")
+    so.add_argument("--config", type=Path, help="run config TOML")
+    so.add_argument("--problem", help="problem name (default config for it)")
+    so.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="N",
+                    help=f"local worker processes (default os.cpu_count() = {os.cpu_count()})")
+    so.add_argument("--run-dir", type=Path, help="run directory (default runs/<problem>-<time>)")
+    so.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
+    so.add_argument("--eval-delay", type=float, metavar="S", help="hs071 only: delay per evaluation, s")
+    so.add_argument("--quiet", action="store_true", help="no progress lines")
+    so.set_defaults(func=_solve)
 
 
 def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     """Add `bench gradient` and `bench dispatch`."""
+    d = bench_sub.add_parser("dispatch", help="job server throughput with a no-physics problem")
+    d.add_argument("--workers", type=int, default=2, metavar="N")
+    d.add_argument("--jobs", type=int, default=2000, metavar="K", help="jobs per timed batch")
+    d.add_argument("--rounds", type=int, default=3, help="timed batches (best is reported)")
+    d.add_argument("--batch-size", type=int, default=1, help="jobs per lease")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=_bench_dispatch)
+    g = bench_sub.add_parser("gradient", help="one gait gradient (811 evaluations): N workers vs 1")
+    g.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="N")
+    g.add_argument("--perturbations", type=int, default=None, metavar="K",
+                   help="perturbations to evaluate (default: all 810 variables)")
+    g.add_argument("--batch-size", type=int, default=1, help="jobs per lease")
+    g.add_argument("--json", action="store_true")
+    g.set_defaults(func=_bench_gradient)
+
+
+def _coordinator(args: argparse.Namespace) -> int:
+    from .service import CoordinatorOptions, RunFailed, run_coordinator
+    opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
+                              listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
+                              resume=args.resume, eval_delay_s=args.eval_delay)
+    if not opts.listen and not args.config and not args.resume:
+        opts = CoordinatorOptions(**{**opts.__dict__, "listen": ("tcp/0.0.0.0:7447",)})
+    try:
+        return run_coordinator(opts)
+    except RunFailed as exc:
+        print(f"gaitopt coordinator: {exc}", file=sys.stderr)
+        return 1
+
+
+def fetch_status(connect: str, run: str | None = None, timeout: float = 5.0) -> tuple[dict | None, str]:
+    """(status document, "") from the coordinator reachable at ``connect``, or (None, reason)."""
+    from protocol import keys
+    from protocol.transport import open_session
+    try:
+        session = open_session("client", connect=(connect,))
+    except Exception as exc:  # unreachable endpoint
+        return None, f"cannot connect to {connect}: {exc}"
+    with session:
+        key = keys.status(run) if run else keys.STATUS_ANY
+        rep = session.request(key, b"", timeout)
+    if rep.data is None:
+        return None, f"no status from {connect}: {rep.reason}"
+    try:
+        return json.loads(rep.data), ""
+    except ValueError as exc:
+        return None, f"status reply from {connect} is not JSON: {exc}"
+
+
+def _status(args: argparse.Namespace) -> int:
+    from .status import format_table
+    doc, why = fetch_status(args.connect, args.run, args.timeout)
+    if doc is None:
+        print(f"gaitopt status: {why}", file=sys.stderr)
+        return 1
+    print(json.dumps(doc, indent=1) if args.json else format_table(doc))
+    return 0
+
+
+def _problems(args: argparse.Namespace) -> int:
+    from model.registry import PROBLEMS
+    for name in sorted(PROBLEMS):
+        print(f"{name:<8} {PROBLEMS[name]}")
+    return 0
+
+
+def _solve(args: argparse.Namespace) -> int:
+    import time
+    from model.configtools import ConfigError
+    from .service import RunFailed
+    from .solve import solve
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    run_dir = args.run_dir
+    if run_dir is None:
+        if args.resume:
+            raise ConfigError("--resume needs --run-dir")
+        name = args.problem or (args.config.stem if args.config else "run")
+        run_dir = Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        return solve(args.config, args.problem, args.workers, run_dir, args.eval_delay,
+                     resume=args.resume, quiet=args.quiet)
+    except RunFailed as exc:
+        print(f"gaitopt solve: {exc}", file=sys.stderr)
+        return 1
+
+
+def _bench_dispatch(args: argparse.Namespace) -> int:
+    from .bench import dispatch, print_result
+    print_result(dispatch(args.workers, args.jobs, args.rounds, args.batch_size), args.json)
+    return 0
+
+
+def _bench_gradient(args: argparse.Namespace) -> int:
+    from .bench import gradient, print_result
+    print_result(gradient(args.workers, args.perturbations, args.batch_size), args.json)
+    return 0

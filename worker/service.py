@@ -87,6 +87,8 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
     if ctx.problem is None:
         return fail(ctx.error)
     base = ctx.announce.base_x
+    if job.kind in ("base", "perturb") and base.shape != (spec.n,):
+        return fail(f"bad batch: base_x has shape {base.shape}, problem needs ({spec.n},)")
     try:
         if job.kind == "base":
             ev = ctx.problem.evaluate(base)
@@ -127,9 +129,12 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
 class Worker:
     """One worker process: ``run()`` loops until stopped, returns the exit code (0)."""
 
-    def __init__(self, config: WorkerConfig, stop: StopFlag):
+    def __init__(self, config: WorkerConfig, stop: StopFlag, problem_factory=None):
         keys.check_id(config.worker_id, "worker id")
         self.cfg = config
+        # (name, section, where) -> Problem; model.registry.make_problem unless a benchmark
+        # substitutes its own (a module-level function, so spawned children can import it).
+        self.problem_factory = problem_factory
         self.stop = stop
         self.session: Session | None = None
         self.run_id: str | None = None
@@ -197,15 +202,14 @@ class Worker:
             return self.problems[key], ""
         try:
             from model.registry import make_problem
+            factory = self.problem_factory or make_problem
             section = tomllib.loads(ann.problem_config_toml) if ann.problem_config_toml else {}
-            problem = make_problem(ann.problem, section, where="batch announcement")
+            problem = factory(ann.problem, section, "batch announcement")
         except Exception as exc:  # noqa: BLE001 - reported in every result of the batch
             return None, f"cannot build problem {ann.problem!r}: {type(exc).__name__}: {exc}"
         if problem.spec.digest != ann.problem_digest:
             return None, (f"problem digest mismatch: worker built {problem.spec.digest[:16]}, "
                           f"run expects {ann.problem_digest[:16]}")
-        if ann.base_x.shape != (problem.spec.n,):
-            return None, f"base_x has shape {ann.base_x.shape}, problem needs ({problem.spec.n},)"
         if len(self.problems) >= 2:  # keep memory bounded (a gait problem is large)
             self.problems.pop(next(iter(self.problems)))
         self.problems[key] = problem
@@ -307,40 +311,57 @@ class Worker:
         return 0
 
 
-def run_worker(config: WorkerConfig) -> int:
+def run_worker(config: WorkerConfig, problem_factory=None) -> int:
     """Entry point of one worker process (also the target of spawned children)."""
     stop = StopFlag()
-    return Worker(config, stop).run()
+    return Worker(config, stop, problem_factory).run()
 
 
-def run_pool(config: WorkerConfig, processes: int) -> int:
-    """Run ``processes`` workers, each a spawned process with its own session (the parent
-    opens no zenoh session). SIGTERM/SIGINT are passed on; 0 if every child exits 0."""
+def spawn_workers(config: WorkerConfig, processes: int, problem_factory=None) -> list:
+    """Start ``processes`` worker processes with the "spawn" method (never fork: a child
+    forked after a zenoh session exists hangs); ids are <worker_id>-<i>."""
     import multiprocessing as mp
-    import signal
 
-    if processes <= 1:
-        return run_worker(config)
     ctx = mp.get_context("spawn")
-    stop = StopFlag()
     children = []
     for i in range(processes):
         cfg = WorkerConfig(**{**config.__dict__, "worker_id": f"{config.worker_id}-{i}"})
-        p = ctx.Process(target=run_worker, args=(cfg,), name=cfg.worker_id)
+        p = ctx.Process(target=run_worker, args=(cfg, problem_factory), name=cfg.worker_id)
         p.start()
         children.append(p)
+    return children
+
+
+def stop_workers(children: list, timeout: float = 30.0) -> None:
+    """SIGTERM every child, wait up to ``timeout`` s, then kill what is left."""
+    import signal
+
+    for p in children:
+        if p.is_alive() and p.pid:
+            try:
+                os.kill(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    end = time.monotonic() + timeout
+    for p in children:
+        p.join(timeout=max(0.1, end - time.monotonic()))
+    for p in children:
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=5)
+
+
+def run_pool(config: WorkerConfig, processes: int, problem_factory=None) -> int:
+    """Run ``processes`` workers, each a spawned process with its own session (the parent
+    opens no zenoh session). SIGTERM/SIGINT are passed on; 0 if every child exits 0."""
+    if processes <= 1:
+        return run_worker(config, problem_factory)
+    stop = StopFlag()
+    children = spawn_workers(config, processes, problem_factory)
     try:
         while any(p.is_alive() for p in children):
             if stop.wait(0.2):
-                for p in children:
-                    if p.is_alive() and p.pid:
-                        os.kill(p.pid, signal.SIGTERM)
-                for p in children:
-                    p.join(timeout=30)
                 break
     finally:
-        for p in children:
-            if p.is_alive():
-                p.kill()
-            p.join(timeout=5)
+        stop_workers(children)
     return 0 if all(p.exitcode == 0 for p in children) else 1

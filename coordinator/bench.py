@@ -1,0 +1,147 @@
+"""`gaitopt bench dispatch` and `gaitopt bench gradient`: the job server's throughput.
+
+dispatch: jobs/s through the real job server (leases, results, acks, journal off) with a
+trivial problem "null" that exists only here (so no physics is timed).
+gradient: one finite-difference gradient of the gait problem (1 base + 810 perturbations =
+811 evaluations) with N workers and with one worker: wall time, speedup, CPU fraction.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.api import Evaluation, ProblemSpec, perturb
+from protocol.transport import StopFlag, open_session
+
+from . import optimizer as opt
+from .service import JobServer, Served
+from .solve import free_port
+
+NULL_N = 16
+
+
+class NullProblem:
+    """A problem with no physics: cost = sum(x), no constraints (bench only)."""
+
+    def __init__(self):
+        self.spec = ProblemSpec(name="null", n=NULL_N, n_eq=0, n_ineq=0,
+                                lower=np.zeros(NULL_N), upper=np.ones(NULL_N),
+                                x0=np.full(NULL_N, 0.5),
+                                digest=hashlib.sha256(b"gaitopt-null-v1").hexdigest())
+
+    def evaluate(self, x):
+        return Evaluation(cost=float(np.sum(x)), eq=np.zeros(0), ineq=np.zeros(0))
+
+    def nominal(self, x):
+        return np.array(x, dtype=np.float64)
+
+    def evaluate_perturbed(self, nominal, index, step):
+        return self.evaluate(perturb(nominal, index, step))
+
+
+def bench_problem(name: str, section=None, where: str = "bench"):
+    """make_problem plus the bench-only "null" problem (module level: spawned workers import it)."""
+    if name == "null":
+        return NullProblem()
+    from model.registry import make_problem
+    return make_problem(name, section, where)
+
+
+@dataclass
+class _Pool:
+    children: list
+    endpoint: str
+
+
+def _start(n: int, tag: str) -> _Pool:
+    from worker.service import WorkerConfig, spawn_workers
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = WorkerConfig(connect=(endpoint,), worker_id=f"bench{tag}{os.getpid()}",
+                       host=socket.gethostname())
+    return _Pool(spawn_workers(cfg, n, bench_problem), endpoint)
+
+
+def _wait_workers(srv: JobServer, n: int, timeout: float = 120.0) -> None:
+    end = time.monotonic() + timeout
+    while len(srv.status.live_workers()) < n:
+        if time.monotonic() > end:
+            raise RuntimeError(f"only {len(srv.status.live_workers())} of {n} workers came up in {timeout} s")
+        srv.idle(0.1)
+
+
+def _gradient_batch(spec, seq: int, n_perturb: int, step: float) -> opt.Batch:
+    reqs = [opt.Request(index=0, kind="base")]
+    for i in range(n_perturb):
+        reqs.append(opt.Request(index=i + 1, kind="perturb", var=i % spec.n, step=step))
+    return opt.Batch(iteration=seq, phase="gradient", base_x=np.asarray(spec.x0, dtype=np.float64),
+                     requests=tuple(reqs), seq=seq)
+
+
+def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers: int,
+           lease_timeout_s: float = 600.0) -> tuple[list[float], float]:
+    """Serve ``batches`` (after the workers are up); (wall s per batch, workers' CPU s)."""
+    from worker.service import stop_workers
+    stop = StopFlag()
+    try:
+        with open_session("peer", listen=(pool.endpoint,)) as session:
+            served = Served(run_id=f"bench{os.getpid()}", problem=problem, problem_toml="",
+                            spec=spec, lease_timeout_s=lease_timeout_s, batch_size=batch_size)
+            srv = JobServer(served, session, stop, journal=None, log=lambda t: None)
+            _wait_workers(srv, n_workers)
+            walls = []
+            for b in batches:
+                t0 = time.perf_counter()
+                res = srv.serve_batch(b)
+                walls.append(time.perf_counter() - t0)
+                bad = [r.reason for r in res if not r.ok]
+                if bad:
+                    raise RuntimeError(f"{len(bad)} evaluations failed, e.g. {bad[0]}")
+            return walls, srv.cpu_s
+    finally:
+        stop_workers(pool.children)
+
+
+def dispatch(workers: int, jobs: int = 2000, rounds: int = 3, batch_size: int = 1) -> dict:
+    """jobs/s of the job server with the null problem (best of ``rounds`` batches)."""
+    spec = NullProblem().spec
+    pool = _start(workers, "d")
+    batches = [_gradient_batch(spec, 0, 20, 1e-3)]  # warm-up: first lease, batch fetch
+    batches += [_gradient_batch(spec, k + 1, jobs - 1, 1e-3) for k in range(rounds)]
+    walls, _ = _serve(pool, "null", spec, batches, batch_size, workers)
+    best = min(walls[1:])
+    return {"bench": "dispatch", "workers": workers, "jobs": jobs, "batch_size": batch_size,
+            "rounds": rounds, "wall_s": round(best, 4), "jobs_per_s": round(jobs / best, 1),
+            "wall_s_all": [round(w, 4) for w in walls[1:]]}
+
+
+def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1) -> dict:
+    """One gait gradient (1 + n evaluations) with ``workers`` workers and with one."""
+    problem = bench_problem("gait")
+    spec = problem.spec
+    del problem
+    n = spec.n if perturbations is None else int(perturbations)
+    step = 1e-4
+    out = {"bench": "gradient", "problem": "gait", "workers": workers, "evaluations": n + 1}
+    pool = _start(workers, "g")
+    walls, cpu = _serve(pool, "gait", spec, [_gradient_batch(spec, 0, n, step)], batch_size, workers)
+    out["wall_s"] = round(walls[0], 3)
+    out["cpu_fraction"] = round(cpu / (walls[0] * workers), 3)
+    pool1 = _start(1, "g1")
+    walls1, _ = _serve(pool1, "gait", spec, [_gradient_batch(spec, 0, n, step)], batch_size, 1)
+    out["wall_s_one_worker"] = round(walls1[0], 3)
+    out["speedup"] = round(walls1[0] / walls[0], 3)
+    return out
+
+
+def print_result(doc: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(doc))
+    else:
+        for k, v in doc.items():
+            print(f"{k:>18}: {v}")

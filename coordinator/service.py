@@ -1,0 +1,504 @@
+"""The coordinator service: the optimizer's loop, served to pulling workers over Zenoh.
+
+One thread owns all state. Zenoh queries (run discovery, leases, batch announcements,
+results, status) and liveliness changes arrive in one queue (protocol.transport pumps them
+there) and are answered from this thread, so no locks are needed and nothing runs inside a
+zenoh callback.
+
+Per batch: ``optimizer.ask`` -> JobBoard -> leases to workers (``batch_size`` jobs each) ->
+results validated, journaled (fsync) before they are acknowledged -> expired leases and jobs
+of workers whose liveliness token vanished go back to the queue -> when every job is done,
+``optimizer.tell`` with the results in INDEX order -> checkpoint -> iteration log.
+Resume: latest valid checkpoint + the journal of the batch in progress; only jobs missing
+from the journal are leased again, so a resumed run is bitwise identical.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import queue
+import secrets
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from model.configtools import ConfigError, dumps_toml
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag, open_session
+
+from . import optimizer as opt
+from .status import Status
+
+NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
+
+
+class RunFailed(RuntimeError):
+    """The run cannot go on (bad run dir, unreadable checkpoints...); the message says why."""
+
+
+def x_sha256(x: np.ndarray) -> str:
+    """sha256 hex of x as little-endian float64 bytes (the result's identity)."""
+    return hashlib.sha256(np.ascontiguousarray(x, dtype="<f8").tobytes()).hexdigest()
+
+
+def on_finished(run_dir: Path, problem: str, x: np.ndarray) -> None:
+    """Hook called once the run has ended, with the final x. Nothing for hs071; the gait
+    problem's MCAP trajectory of the best iterate is to be written here."""
+    return None
+
+
+@dataclass(frozen=True)
+class Served:
+    """What the service serves: the run id, the problem (name, digest, config TOML text), its
+    spec (sizes for validation) and the job server settings."""
+
+    run_id: str
+    problem: str
+    problem_toml: str
+    spec: Any  # model.api.ProblemSpec
+    lease_timeout_s: float
+    batch_size: int
+
+
+@dataclass
+class _Current:
+    batch: Any  # optimizer.Batch
+    board: Any  # jobboard.JobBoard
+    key: str  # batch key for the journal
+    announce: bytes  # encoded BatchAnnounce
+
+
+class JobServer:
+    """Serves batches to workers over one zenoh session; owns the status counters."""
+
+    def __init__(self, served: Served, session: Session, stop: StopFlag, journal: Any = None,
+                 log: Callable[[str], None] | None = None):
+        self.s = served
+        self.session = session
+        self.stop = stop
+        self.journal = journal
+        self.log = log or (lambda text: print(f"[coordinator] {text}", file=sys.stderr, flush=True))
+        self.inbox: queue.Queue = queue.Queue()
+        self.status = Status(run_id=served.run_id, problem=served.problem)
+        self.cur: _Current | None = None
+        self.cpu_s = 0.0  # workers' CPU time of accepted results, s
+        rid = served.run_id
+        session.serve(keys.RUN, "run", self.inbox)
+        session.serve(keys.STATUS_ANY, "status", self.inbox)
+        session.serve(keys.status(rid), "status", self.inbox)
+        session.serve(keys.lease(rid), "lease", self.inbox)
+        session.serve(keys.result(rid), "result", self.inbox)
+        session.serve(keys.batch_all(rid), "batch", self.inbox)
+        session.watch_liveliness(keys.workers_all(rid), "live", self.inbox)
+
+    # ------------------------------------------------------------------ serving one batch
+    def serve_batch(self, batch: Any, done_results: dict | None = None) -> list | None:
+        """Lease the jobs of ``batch`` until all are done; their results in index order
+        (None if stopped first). ``done_results``: {index: EvalResult} already known."""
+        from .jobboard import JobBoard
+
+        n = len(batch.requests)
+        board = JobBoard(self.s.run_id, batch.iteration, batch.seq, n, self.s.lease_timeout_s)
+        if done_results:
+            board.restore_results(done_results)
+        ann = m.BatchAnnounce(
+            run_id=self.s.run_id, iteration=batch.iteration, batch_id=batch.seq, phase=batch.phase,
+            problem=self.s.problem, problem_digest=self.s.spec.digest,
+            problem_config_toml=self.s.problem_toml,
+            base_x=np.asarray(batch.base_x, dtype=np.float64), n_jobs=n)
+        self.cur = _Current(batch=batch, board=board, key=opt.batch_key(batch),
+                            announce=codec.encode(ann))
+        self.status.iteration, self.status.phase, self.status.batch_id = (
+            batch.iteration, batch.phase, batch.seq)
+        next_expire = 0.0
+        while not board.done():
+            if self.stop.is_set():
+                return None
+            self._update_jobs()
+            self._pump(0.05)
+            now = time.monotonic()
+            if now >= next_expire:
+                next_expire = now + 0.1
+                expired = board.expire(now)
+                if expired:
+                    self.status.expired_leases += len(expired)
+                    self.log(f"batch {batch.seq}: lease of job(s) {list(expired)[:10]} expired; requeued")
+        self._update_jobs()
+        res = board.results()
+        if isinstance(res, dict):
+            res = [res[i] for i in range(n)]
+        return list(res)
+
+    def idle(self, seconds: float) -> None:
+        """Answer queries for ``seconds`` without a batch (e.g. before exit)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and not self.stop.is_set():
+            self._pump(min(0.05, end - time.monotonic()))
+
+    def _update_jobs(self) -> None:
+        st = self.status
+        if self.cur is None:
+            st.jobs = {"total": 0, "queued": 0, "in_flight": 0, "done": 0}
+        else:
+            c = self.cur.board.counts()
+            st.jobs = {"total": len(self.cur.batch.requests), "queued": int(c.get("queued", 0)),
+                       "in_flight": int(c.get("in_flight", c.get("leased", 0))),
+                       "done": int(c.get("done", 0))}
+        if st.state in ("starting", "waiting", "running"):
+            st.state = "running" if st.live_workers() else "waiting"
+            st.message = "" if st.state == "running" else "waiting for workers"
+
+    def _pump(self, timeout: float) -> None:
+        try:
+            item = self.inbox.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            return
+        while True:
+            self._handle(item)
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    # ------------------------------------------------------------------ messages
+    def _reject(self, inc: Incoming, reason: str) -> None:
+        self.status.rejected_messages += 1
+        self.log(f"rejected message on {inc.key}: {reason}")
+        inc.reply(codec.encode(m.ErrorReply(reason=reason)))
+
+    def _handle(self, item: Any) -> None:
+        if isinstance(item, LivelinessEvent):
+            wid = keys.worker_of_token(item.key)
+            if wid is None:
+                return
+            self.status.token(wid, item.alive)
+            self._update_jobs()
+            if not item.alive:
+                if self.cur is not None:
+                    self.cur.board.worker_lost(wid)
+                self.log(f"worker {wid} left (liveliness token gone); its jobs are requeued")
+            return
+        inc: Incoming = item
+        try:
+            if inc.tag == "status":
+                inc.reply(json.dumps(self.status.document()).encode())
+            elif inc.tag == "run":
+                codec.decode(inc.payload, m.RunQuery)
+                inc.reply(codec.encode(m.RunInfo(run_id=self.s.run_id, problem=self.s.problem,
+                                                 state=self.status.state)))
+            elif inc.tag == "lease":
+                self._on_lease(inc, codec.decode(inc.payload, m.LeaseRequest))
+            elif inc.tag == "batch":
+                self._on_batch(inc, codec.decode(inc.payload, m.BatchQuery))
+            elif inc.tag == "result":
+                self._on_result(inc, codec.decode(inc.payload, m.ResultMsg))
+            else:
+                self._reject(inc, f"no handler for {inc.tag!r}")
+        except codec.ProtocolError as exc:
+            self._reject(inc, str(exc))
+        finally:
+            inc.drop()  # no-op once replied; a query must always be finalized
+
+    def _check_run_worker(self, run_id: str, worker_id: str) -> str:
+        if run_id != self.s.run_id:
+            return f"unknown run id {run_id!r} (this coordinator serves {self.s.run_id!r})"
+        try:
+            keys.check_id(worker_id, "worker id")
+        except ValueError as exc:
+            return str(exc)
+        return ""
+
+    def _on_lease(self, inc: Incoming, req: m.LeaseRequest) -> None:
+        err = self._check_run_worker(req.run_id, req.worker_id)
+        if not err and req.max_jobs < 1:
+            err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
+        if err:
+            return self._reject(inc, err)
+        self.status.seen(req.worker_id, req.host)
+        if self.cur is None:
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
+                                                   reason="between batches")))
+        now = time.monotonic()
+        idx = self.cur.board.lease(req.worker_id, now, min(req.max_jobs, self.s.batch_size))
+        if not idx:
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S,
+                                                   reason="all jobs leased")))
+        reqs = self.cur.batch.requests
+        jobs = tuple(m.Job(index=int(i), kind=reqs[i].kind, var=int(reqs[i].var),
+                           step=float(reqs[i].step),
+                           x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
+                     for i in idx)
+        self._update_jobs()
+        inc.reply(codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
+                                       iteration=self.cur.batch.iteration,
+                                       deadline_s=self.s.lease_timeout_s, jobs=jobs)))
+
+    def _on_batch(self, inc: Incoming, q: m.BatchQuery) -> None:
+        err = self._check_run_worker(q.run_id, q.worker_id)
+        if err:
+            return self._reject(inc, err)
+        if keys.batch_id_of(inc.key) != q.batch_id:
+            return self._reject(inc, f"BatchQuery.batch_id {q.batch_id} does not match key {inc.key}")
+        if self.cur is None or q.batch_id != self.cur.batch.seq:
+            cur = None if self.cur is None else self.cur.batch.seq
+            return inc.reply(codec.encode(m.ErrorReply(
+                reason=f"batch {q.batch_id} is not being served (current: {cur})")))
+        inc.reply(self.cur.announce)
+
+    def _on_result(self, inc: Incoming, r: m.ResultMsg) -> None:
+        from .optimizer import EvalResult
+
+        err = self._check_run_worker(r.run_id, r.worker_id)
+        spec = self.s.spec
+        if not err:
+            if r.eq.shape != (spec.n_eq,):
+                err = f"ResultMsg.eq: {r.eq.size} values, problem {spec.name} has n_eq={spec.n_eq}"
+            elif r.ineq.shape != (spec.n_ineq,):
+                err = f"ResultMsg.ineq: {r.ineq.size} values, problem {spec.name} has n_ineq={spec.n_ineq}"
+            elif r.cpu_s < 0:
+                err = f"ResultMsg.cpu_s: must be >= 0, got {r.cpu_s}"
+        cur = self.cur
+        if not err and (r.batch_id < 0 or cur is None or r.batch_id > cur.batch.seq):
+            err = f"ResultMsg.batch_id: unknown batch {r.batch_id} (current: {None if cur is None else cur.batch.seq})"
+        if not err and r.batch_id == cur.batch.seq and not 0 <= r.index < len(cur.batch.requests):
+            err = f"ResultMsg.index: {r.index} not in [0, {len(cur.batch.requests)})"
+        if err:
+            return self._reject(inc, err)
+        self.status.seen(r.worker_id)
+        if r.batch_id < cur.batch.seq:  # an earlier batch, already told to the optimizer
+            self.status.late_results += 1
+            verdict = "late"
+        else:
+            res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason)
+            verdict = cur.board.complete(r.index, r.worker_id, res, time.monotonic())
+            if verdict == "accepted":
+                if self.journal is not None:
+                    self.journal.append(cur.key, r.index, res)  # durable before the ack
+                self.status.accepted(r.worker_id)
+                self.cpu_s += r.cpu_s
+            elif verdict == "duplicate":
+                self.status.duplicate_results += 1
+            elif verdict == "late":
+                self.status.late_results += 1
+            else:
+                self.status.unknown_results += 1
+        self._update_jobs()
+        inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
+                                     status=verdict)))
+
+
+# ---------------------------------------------------------------------------------- runs
+@dataclass(frozen=True)
+class CoordinatorOptions:
+    """Command-line choices of `gaitopt coordinator` (see coordinator/commands.py)."""
+
+    run_dir: Path
+    config: Path | None = None
+    problem: str | None = None
+    listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
+    connect: tuple[str, ...] = ()
+    resume: bool = False
+    eval_delay_s: float | None = None
+    linger_s: float = 0.5
+
+
+def _problem_section(cfg: Any) -> dict:
+    """The problem's config table of a RunConfig, as a plain dict."""
+    from . import runconfig
+    return dict(runconfig.problem_section(cfg))
+
+
+def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
+    """The run config to use (fresh: --config/--problem, frozen into config.toml; resume:
+    the frozen one, checked against any --config/--problem) and its problem section."""
+    from . import runconfig
+
+    run_dir = opts.run_dir
+    frozen_path = run_dir / "config.toml"
+    requested = None
+    if opts.config is not None:
+        requested = runconfig.load_run_config(opts.config)
+        if opts.problem is not None and opts.problem != requested.problem:
+            raise ConfigError(f"--problem {opts.problem} conflicts with {opts.config} "
+                              f"(problem = {requested.problem!r})")
+    elif opts.problem is not None:
+        requested = runconfig.default_run_config(opts.problem)
+    if opts.resume:
+        if not frozen_path.exists():
+            raise ConfigError(f"--resume: {frozen_path} not found (no run to resume in {run_dir})")
+        cfg = runconfig.load_run_config(frozen_path)
+        if requested is not None:
+            runconfig.check_resume_compatible(cfg, requested)
+    else:
+        if requested is None:
+            raise ConfigError("give --config FILE or --problem NAME (or --resume)")
+        if frozen_path.exists():
+            raise ConfigError(f"{run_dir} already holds a run ({frozen_path}); use --resume "
+                              f"or another --run-dir")
+        cfg = requested
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_atomic(frozen_path, runconfig.run_config_to_toml(cfg).encode())
+    section = _problem_section(cfg)
+    if opts.eval_delay_s is not None:
+        # Timing only, not numbers: a runtime override, never frozen into config.toml.
+        if cfg.problem != "hs071":
+            raise ConfigError(f"--eval-delay applies to problem hs071 only, not {cfg.problem}")
+        section["eval_delay_s"] = float(opts.eval_delay_s)
+    return cfg, section
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _run_id(run_dir: Path) -> str:
+    """The run's id, made once and kept in run_dir/run_id (a resumed run keeps it, so its
+    workers carry on without noticing)."""
+    p = run_dir / "run_id"
+    if p.exists():
+        rid = p.read_text().strip()
+        try:
+            return keys.check_id(rid, f"{p}")
+        except ValueError as exc:
+            raise RunFailed(str(exc)) from None
+    rid = f"{run_dir.name[:40]}-{secrets.token_hex(4)}"
+    rid = "".join(ch if ch.isalnum() or ch in "_.-" else "_" for ch in rid)
+    _write_atomic(p, rid.encode())
+    return rid
+
+
+def _result_doc(problem: str, res: Any) -> dict:
+    x = np.asarray(res.x, dtype=np.float64)
+    return {
+        "problem": problem, "success": bool(res.success), "status": res.status,
+        "message": res.message, "iterations": int(res.iterations),
+        "evaluations": int(res.evaluations),
+        "cost": float(res.cost) if math.isfinite(res.cost) else None,
+        "max_violation": float(res.max_violation) if math.isfinite(res.max_violation) else None,
+        "x": [float(v) for v in x], "x_sha256": x_sha256(x),
+    }
+
+
+def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
+                    on_iteration: Callable[[dict], None] | None = None,
+                    problem_factory: Callable | None = None) -> int:
+    """Run (or resume) one optimization to its end; the exit code (0 = run ended normally,
+    result.json written; 1 = failed or stopped, with the reason printed)."""
+    from . import checkpoint, iterlog
+    from model.registry import make_problem
+
+    def log(text: str) -> None:
+        print(f"[coordinator] {text}", file=sys.stderr, flush=True)
+
+    stop = stop or StopFlag()
+    cfg, section = _prepare(opts, log)
+    run_dir = opts.run_dir
+    factory = problem_factory or make_problem
+    spec = factory(cfg.problem, section, f"{run_dir / 'config.toml'}").spec
+    run_id = _run_id(run_dir)
+    extra: dict = {}
+    state = None
+    if opts.resume:
+        try:
+            state, extra, path, skipped = _load_latest(checkpoint, run_dir)
+        except checkpoint.CheckpointError as exc:
+            raise RunFailed(f"cannot resume from {run_dir}: {exc}") from None
+        for why in skipped:
+            log(f"skipped checkpoint: {why}")
+        if state is None:
+            log(f"no checkpoint in {run_dir}: starting from the beginning (journal kept)")
+        else:
+            log(f"resuming from {path} (iteration {state.iteration}, batch {state.batch_seq})")
+            if state.problem_digest != spec.digest:
+                raise RunFailed(f"{path}: checkpoint is for problem digest {state.problem_digest[:16]}, "
+                                f"the run config gives {spec.digest[:16]}")
+    if state is None:
+        state = opt.init(spec, cfg.optimizer)
+    server_cfg = cfg.server
+    served = Served(run_id=run_id, problem=cfg.problem, problem_toml=dumps_toml(section),
+                    spec=spec, lease_timeout_s=float(server_cfg.lease_timeout_s),
+                    batch_size=int(server_cfg.batch_size))
+    listen = tuple(opts.listen) if opts.listen else tuple(getattr(server_cfg, "listen", ()) or ())
+    connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
+    journal = checkpoint.Journal(run_dir)
+    ilog = iterlog.IterationLog(run_dir / "iterations.mcap")
+    rc = 1
+    with open_session("peer", listen=listen, connect=connect) as session:
+        srv = JobServer(served, session, stop, journal=journal, log=log)
+        st = srv.status
+        st.optimizer = opt.summary(state)
+        log(f"run {run_id}: problem {cfg.problem}, listening on {', '.join(listen) or '-'}"
+            + (f", connected to {', '.join(connect)}" if connect else ""))
+        try:
+            while True:
+                batch = opt.ask(state)
+                if batch is None:
+                    break
+                done = journal.load(opt.batch_key(batch)) or {}
+                results = srv.serve_batch(batch, done)
+                if results is None:
+                    break
+                state = opt.tell(state, results)
+                st.optimizer = opt.summary(state)
+                ck = checkpoint.save_checkpoint(run_dir, state, {"run_id": run_id})
+                st.checkpoint = {"path": str(ck), "time": time.time()}
+                row = {"time": time.time(), "batch": batch.seq, "batch_key": opt.batch_key(batch),
+                       "jobs": len(batch.requests), "evals_per_s": st.evals_per_s(),
+                       "workers": len(st.live_workers()), "checkpoint": str(ck),
+                       **opt.summary(state)}
+                ilog.write(row)
+                if on_iteration is not None:
+                    on_iteration(row)
+            srv.cur = None
+            srv._update_jobs()
+            if stop.is_set():
+                st.state, st.message = "stopped", f"stopped by {stop.signal_name or 'request'}"
+                log(f"{st.message}; resume with --resume --run-dir {run_dir}")
+                rc = 1
+            else:
+                res = opt.result(state)
+                doc = _result_doc(cfg.problem, res)
+                _write_atomic(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
+                on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
+                st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")
+                st.message = res.message
+                log(f"run ended ({res.status}): {res.message}; cost {res.cost:.10g}, "
+                    f"max_violation {res.max_violation:.3g}, x_sha256 {doc['x_sha256'][:16]}")
+                rc = 0 if res.status != "failed" else 1
+                srv.idle(opts.linger_s)  # let the last acks and a final status query through
+        except Exception as exc:
+            st.state, st.message = "failed", f"{type(exc).__name__}: {exc}"
+            log(f"run failed: {st.message}")
+            raise
+        finally:
+            ilog.close()
+    return rc
+
+
+def _load_latest(checkpoint: Any, run_dir: Path):
+    """(state, extra, path, skipped reasons) of the newest valid checkpoint; state None if
+    there is none at all."""
+    out = checkpoint.load_latest(run_dir)
+    if out is None:
+        return None, {}, None, []
+    if len(out) == 4:
+        return out
+    state, extra, path = out
+    return state, extra, path, []

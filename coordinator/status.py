@@ -1,0 +1,179 @@
+"""The job server's counters and the status document (JSON) the coordinator answers with.
+
+Pure bookkeeping, no zenoh: the service feeds events (lease given, result accepted, message
+rejected, worker token seen/lost) and asks for ``document()``. ``format_table`` renders a
+status document for people (`gaitopt status` without --json).
+"""
+from __future__ import annotations
+
+import collections
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+STATES = ("starting", "waiting", "running", "converged", "stopped", "failed")
+RATE_WINDOW_S = 30.0  # evals_per_s is measured over the last 30 s of accepted results
+
+
+@dataclass
+class WorkerStat:
+    """What the coordinator knows about one worker (ids come from the worker's messages)."""
+
+    id: str
+    host: str = ""
+    jobs_done: int = 0
+    last_seen: float = 0.0  # unix time, s
+    alive: bool = True  # liveliness token present (or seen recently by message)
+
+
+def _num(v: Any) -> float | None:
+    """JSON-safe float (None for missing/non-finite)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+@dataclass
+class Status:
+    """Mutable counters of one coordinator process."""
+
+    run_id: str
+    problem: str
+    state: str = "starting"
+    message: str = ""
+    iteration: int = 0
+    phase: str = ""
+    batch_id: int = -1
+    optimizer: dict = field(default_factory=dict)
+    jobs: dict = field(default_factory=lambda: {"total": 0, "queued": 0, "in_flight": 0, "done": 0})
+    workers: dict = field(default_factory=dict)
+    checkpoint: dict = field(default_factory=lambda: {"path": None, "time": None})
+    rejected_messages: int = 0
+    duplicate_results: int = 0
+    late_results: int = 0
+    unknown_results: int = 0
+    expired_leases: int = 0
+    lost_workers: int = 0
+    evaluations: int = 0
+    started: float = field(default_factory=time.time)
+    _accepts: collections.deque = field(default_factory=collections.deque)
+
+    # ------------------------------------------------------------------ events
+    def seen(self, worker_id: str, host: str | None = None, now: float | None = None) -> WorkerStat:
+        w = self.workers.get(worker_id)
+        if w is None:
+            w = self.workers[worker_id] = WorkerStat(id=worker_id)
+        if host:
+            w.host = host
+        w.last_seen = time.time() if now is None else now
+        w.alive = True
+        return w
+
+    def token(self, worker_id: str, alive: bool) -> None:
+        w = self.workers.get(worker_id)
+        if w is None:
+            if not alive:
+                return
+            w = self.workers[worker_id] = WorkerStat(id=worker_id, last_seen=time.time())
+        w.alive = alive
+        if not alive:
+            self.lost_workers += 1
+
+    def accepted(self, worker_id: str, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        self.seen(worker_id).jobs_done += 1
+        self.evaluations += 1
+        self._accepts.append(now)
+
+    def live_workers(self) -> list[WorkerStat]:
+        return [w for w in self.workers.values() if w.alive]
+
+    # ------------------------------------------------------------------ figures
+    def evals_per_s(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        while self._accepts and now - self._accepts[0] > RATE_WINDOW_S:
+            self._accepts.popleft()
+        if len(self._accepts) < 2:
+            return 0.0
+        span = max(now - self._accepts[0], 1e-3)
+        return len(self._accepts) / span
+
+    def document(self) -> dict:
+        """The status as a JSON-able dict (see coordinator/commands.py `status`)."""
+        rate = self.evals_per_s()
+        remaining = self.jobs.get("queued", 0) + self.jobs.get("in_flight", 0)
+        eta = remaining / rate if rate > 0 and self.state == "running" else None
+        opt = self.optimizer
+        return {
+            "run_id": self.run_id,
+            "problem": self.problem,
+            "state": self.state,
+            "message": self.message,
+            "iteration": self.iteration,
+            "phase": self.phase,
+            "batch_id": self.batch_id,
+            "cost": _num(opt.get("cost")),
+            "max_violation": _num(opt.get("max_violation")),
+            "step": _num(opt.get("step")),
+            "best_cost": _num(opt.get("best_cost")),
+            "jobs": dict(self.jobs),
+            "evaluations": self.evaluations,
+            "evals_per_s": round(rate, 3),
+            "eta_s": None if eta is None else round(eta, 2),
+            "workers": [
+                {"id": w.id, "host": w.host, "jobs_done": w.jobs_done,
+                 "last_seen": round(w.last_seen, 3), "alive": w.alive}
+                for w in sorted(self.workers.values(), key=lambda w: w.id)
+            ],
+            "live_workers": len(self.live_workers()),
+            "checkpoint": dict(self.checkpoint),
+            "rejected_messages": self.rejected_messages,
+            "duplicate_results": self.duplicate_results,
+            "late_results": self.late_results,
+            "unknown_results": self.unknown_results,
+            "expired_leases": self.expired_leases,
+            "lost_workers": self.lost_workers,
+            "uptime_s": round(time.time() - self.started, 3),
+            "time": round(time.time(), 3),
+        }
+
+
+def _fmt(v: Any, spec: str = ".6g") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return format(v, spec)
+    return str(v)
+
+
+def format_table(doc: dict) -> str:
+    """A readable multi-line rendering of a status document."""
+    jobs = doc.get("jobs", {})
+    ck = doc.get("checkpoint") or {}
+    lines = [
+        f"run        {doc.get('run_id')}   problem {doc.get('problem')}   state {doc.get('state')}"
+        + (f"   ({doc['message']})" if doc.get("message") else ""),
+        f"iteration  {doc.get('iteration')}   phase {doc.get('phase') or '-'}   batch {doc.get('batch_id')}",
+        f"cost       {_fmt(doc.get('cost'))}   max_violation {_fmt(doc.get('max_violation'))}"
+        f"   step {_fmt(doc.get('step'))}   best_cost {_fmt(doc.get('best_cost'))}",
+        f"jobs       queued {jobs.get('queued', 0)}   in_flight {jobs.get('in_flight', 0)}"
+        f"   done {jobs.get('done', 0)}/{jobs.get('total', 0)}   evals/s {_fmt(doc.get('evals_per_s'), '.1f')}"
+        f"   eta {_fmt(doc.get('eta_s'), '.1f')} s",
+        f"checkpoint {ck.get('path') or '-'}"
+        + (f"   at {time.strftime('%H:%M:%S', time.localtime(ck['time']))}" if ck.get("time") else ""),
+        f"messages   rejected {doc.get('rejected_messages', 0)}   duplicate {doc.get('duplicate_results', 0)}"
+        f"   late {doc.get('late_results', 0)}   expired leases {doc.get('expired_leases', 0)}",
+        f"workers    {doc.get('live_workers', 0)} live",
+    ]
+    workers = doc.get("workers") or []
+    if workers:
+        now = doc.get("time") or time.time()
+        lines.append(f"  {'id':<32} {'host':<20} {'jobs_done':>9} {'last_seen':>10} alive")
+        for w in workers:
+            ago = now - w["last_seen"] if w.get("last_seen") else None
+            lines.append(f"  {w['id']:<32} {w.get('host', ''):<20} {w['jobs_done']:>9} "
+                         f"{_fmt(ago, '.1f') + ' s ago':>10} {'yes' if w.get('alive') else 'no'}")
+    return "\n".join(lines)
