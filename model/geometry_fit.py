@@ -1,0 +1,256 @@
+"""Generator of data/muscle_geometry.json: polynomial fits of the 54 musculotendon lengths.
+
+    python -m model.geometry_fit            # writes model/data/muscle_geometry.json, prints report
+
+For each muscle, L(q) ~ sum_k w_k prod_v u_v^e_kv over the coordinates it crosses
+(``geometry.muscle_coordinates``), u = normalised coordinate (|u| <= 1 over FIT_RANGE_DEG),
+total degree <= d. w comes from linear least squares on exact lengths (``geometry.path_length``,
+hinge knee) at N_FIT random postures (fixed seed). d is chosen per muscle pair on a holdout part
+of the fitting sample; the validation report uses a third, independent sample (N_VAL postures,
+its own seed) and the central-difference moment arms of the exact paths.
+
+Deterministic: fixed seeds, fixed sample order, fixed monomial order; same machine, same bits.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from model import geometry, kinematics
+from model.gait2354 import COORD_INDEX, MUSCLES, MUSCLE_MIRROR, N_DOF, N_MUSCLES, bodies_json, muscles_json
+
+FORMAT = "gaitopt-muscle-geometry-1"
+#: Fitted range of motion [deg] per coordinate (both sides). Walking spans about hip flexion
+#: -20..+35, knee -65..0, ankle -20..+15, subtalar/hip add/rot within +-10 deg (Winter 1991,
+#: Anderson & Pandy 2001 Fig. 4); the box adds margin for the optimizer's excursions. Knee +5
+#: stays inside gait2354's range (max +10). Lumbar +-25 deg covers trunk sway with margin.
+FIT_RANGE_DEG = {
+    "hip_flexion": (-30.0, 60.0),
+    "hip_adduction": (-20.0, 20.0),
+    "hip_rotation": (-20.0, 20.0),
+    "knee_angle": (-100.0, 5.0),
+    "ankle_angle": (-40.0, 30.0),
+    "subtalar_angle": (-20.0, 20.0),
+    "lumbar_extension": (-25.0, 25.0),
+    "lumbar_bending": (-25.0, 25.0),
+    "lumbar_rotation": (-25.0, 25.0),
+}
+FIT_SEED, N_FIT = 2354, 3000  # fitting sample (last HOLDOUT_FRACTION used to choose the degree)
+VAL_SEED, N_VAL = 2001, 600  # independent validation sample
+HOLDOUT_FRACTION = 0.2
+#: Degree candidates and the length accuracy [m] at which the smallest sufficient one is taken.
+MIN_DEGREE = 3
+MAX_DEGREE = {1: 7, 2: 6, 3: 6, 4: 5}
+DEGREE_TARGET = 0.1e-3
+#: Half-width [rad] of the zone around a conditional-point switch that the "smooth" validation
+#: numbers exclude (5 deg).
+SWITCH_ZONE = np.deg2rad(5.0)
+OUTPUT = Path(__file__).resolve().parent / "data" / geometry.GEOMETRY_FILE
+
+
+def fit_box() -> tuple[np.ndarray, np.ndarray]:
+    """lower, upper (23,) rad of the fitted range; nan for coordinates no muscle crosses."""
+    lo, hi = np.full(N_DOF, np.nan), np.full(N_DOF, np.nan)
+    for name, i in COORD_INDEX.items():
+        base = name[:-2] if name.endswith(("_r", "_l")) else name
+        if base in FIT_RANGE_DEG:
+            lo[i], hi[i] = np.deg2rad(FIT_RANGE_DEG[base])
+    used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
+    if np.isnan(lo[used]).any():
+        raise ValueError("a coordinate crossed by a muscle has no FIT_RANGE_DEG entry")
+    return lo, hi
+
+
+def sample_postures(n: int, seed: int) -> np.ndarray:
+    """(n, 23) postures: first half uniform in the box, second half arcsine-distributed (denser
+    near the box edges, where least-squares polynomial errors peak). Other coordinates 0,
+    pelvis_ty at its default 0.95 m (lengths do not depend on them)."""
+    lo, hi = fit_box()
+    m = np.isfinite(lo)
+    v = np.random.default_rng(seed).random((n, int(m.sum())))
+    u = 2.0 * v - 1.0
+    u[n // 2:] = np.sin(np.pi * (v[n // 2:] - 0.5))
+    Q = np.zeros((n, N_DOF))
+    Q[:, COORD_INDEX["pelvis_ty"]] = 0.95
+    Q[:, m] = 0.5 * (lo[m] + hi[m]) + 0.5 * (hi[m] - lo[m]) * u
+    return Q
+
+
+def exact_lengths(Q: np.ndarray) -> np.ndarray:
+    """(n, 54) m: exact lengths at each posture row of Q (n, 23)."""
+    return np.array([geometry.path_length(q) for q in Q])
+
+
+def exponents(nv: int, degree: int) -> list[tuple[int, ...]]:
+    """All exponent tuples of nv variables with total degree <= degree, in a fixed order."""
+    out = []
+    for d in range(degree + 1):
+        out += [e for e in sorted(itertools.product(range(d + 1), repeat=nv), reverse=True) if sum(e) == d]
+    return out
+
+
+def _normalised(Q: np.ndarray, coords) -> np.ndarray:
+    lo, hi = fit_box()
+    c = list(coords)
+    return (Q[:, c] - 0.5 * (lo[c] + hi[c])) * (2.0 / (hi[c] - lo[c]))
+
+
+def _design(U: np.ndarray, E) -> np.ndarray:
+    return np.prod(U[:, None, :] ** np.array(E, dtype=np.float64)[None], axis=2)
+
+
+def fit_muscle(mi: int, Q: np.ndarray, L: np.ndarray, degree: int) -> list[float]:
+    """Least-squares coefficients of muscle mi (order of ``exponents``) on samples Q, L[:, mi]."""
+    coords = geometry.muscle_coordinates()[mi]
+    A = _design(_normalised(Q, coords), exponents(len(coords), degree))
+    w, *_ = np.linalg.lstsq(A, L[:, mi], rcond=None)
+    return [float(x) for x in w]
+
+
+def choose_degree(mi: int, Q: np.ndarray, L: np.ndarray) -> int:
+    """Smallest degree whose holdout max length error is <= DEGREE_TARGET, else the best one."""
+    coords = geometry.muscle_coordinates()[mi]
+    n_fit = int(round(len(Q) * (1.0 - HOLDOUT_FRACTION)))
+    U = _normalised(Q, coords)
+    best = (np.inf, MIN_DEGREE)
+    for d in range(MIN_DEGREE, MAX_DEGREE[len(coords)] + 1):
+        E = exponents(len(coords), d)
+        w, *_ = np.linalg.lstsq(_design(U[:n_fit], E), L[:n_fit, mi], rcond=None)
+        err = float(np.abs(_design(U[n_fit:], E) @ w - L[n_fit:, mi]).max())
+        if err <= DEGREE_TARGET:
+            return d
+        best = min(best, (err, d))
+    return best[1]
+
+
+def settings() -> dict:
+    return {"fit_range_deg": FIT_RANGE_DEG, "fit_seed": FIT_SEED, "n_fit": N_FIT,
+            "val_seed": VAL_SEED, "n_val": N_VAL, "holdout_fraction": HOLDOUT_FRACTION,
+            "min_degree": MIN_DEGREE, "max_degree": {str(k): v for k, v in MAX_DEGREE.items()},
+            "degree_target_m": DEGREE_TARGET, "switch_zone_rad": float(SWITCH_ZONE),
+            "knee": "hinge", "knee_ref_angle": kinematics.KNEE_REF_ANGLE,
+            "knee_offset": [float(x) for x in kinematics.knee_offset()]}
+
+
+def inputs_sha256() -> str:
+    """Hash of everything the fit depends on: both model JSONs and the fit settings."""
+    blob = json.dumps([muscles_json(), bodies_json(), settings()], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def fit_all(muscles=None) -> list[dict]:
+    """Fit records for muscle indices ``muscles`` (default all 54), in that order."""
+    Q = sample_postures(N_FIT, FIT_SEED)
+    L = exact_lengths(Q)
+    idx = range(N_MUSCLES) if muscles is None else muscles
+    # one degree per left/right pair (chosen on the right/first member) keeps blocks alike
+    degree = {}
+    for mi in idx:
+        key = min(mi, int(MUSCLE_MIRROR[mi]))
+        if key not in degree:
+            degree[key] = choose_degree(key, Q, L)
+    fits = []
+    for mi in idx:
+        coords = geometry.muscle_coordinates()[mi]
+        d = degree[min(mi, int(MUSCLE_MIRROR[mi]))]
+        fits.append({"name": MUSCLES[mi], "coords": list(coords), "degree": d,
+                     "exponents": [list(e) for e in exponents(len(coords), d)],
+                     "coefficients": fit_muscle(mi, Q, L, d)})
+    return fits
+
+
+def validate(model: geometry.MuscleGeometry) -> dict:
+    """Per-muscle worst errors [mm] of fitted vs exact over N_VAL fresh postures, all and
+    excluding the switching zones; also the largest exact length jump at each switch [mm]."""
+    Q = sample_postures(N_VAL, VAL_SEED)
+    used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
+    dl = np.zeros((N_VAL, N_MUSCLES))
+    dr = np.zeros((N_VAL, N_MUSCLES))
+    zone = np.zeros((N_VAL, N_MUSCLES), dtype=bool)
+    for n, q in enumerate(Q):
+        lf, rf = model.evaluate(q)
+        dl[n] = np.abs(lf - geometry.path_length(q))
+        dr[n] = np.abs(rf - geometry.moment_arms_numeric(q, coords=used)).max(axis=1)
+        zone[n] = geometry.switching_distance(q) < SWITCH_ZONE
+    smooth = np.where(zone, 0.0, 1.0)
+    out = {}
+    for mi, name in enumerate(MUSCLES):
+        out[name] = {"length_mm": 1e3 * dl[:, mi].max(), "moment_arm_mm": 1e3 * dr[:, mi].max(),
+                     "length_mm_smooth": 1e3 * (dl[:, mi] * smooth[:, mi]).max(),
+                     "moment_arm_mm_smooth": 1e3 * (dr[:, mi] * smooth[:, mi]).max(),
+                     "length_rms_mm": 1e3 * float(np.sqrt(np.mean(dl[:, mi] ** 2)))}
+    for name, jump in switch_jumps().items():
+        out[name]["switch_jump_mm"] = jump
+    return {k: {kk: round(float(vv), 4) for kk, vv in v.items()} for k, v in out.items()}
+
+
+def switch_jumps(n: int = 40) -> dict[str, float]:
+    """Largest |L(switch + 2e-5) - L(switch - 2e-5)| [mm] over n postures, per muscle with a
+    conditional point whose switch lies inside the fitted box (the exact length is discontinuous
+    there: the conditional point is not on the line of its neighbours at the switch)."""
+    t = geometry.path_tables()
+    lo, hi = fit_box()
+    Q = sample_postures(n, VAL_SEED + 1)
+    out: dict[str, float] = {}
+    for k in np.flatnonzero(t.cond >= 0):
+        c, mi = int(t.cond[k]), int(t.point_muscle[k])
+        for edge in (t.lo[k], t.hi[k]):
+            s = float(edge)  # the switch (range end widened by CONDITIONAL_TOLERANCE)
+            if not lo[c] < s < hi[c]:
+                continue
+            jumps = []
+            for q in Q:
+                a, b = q.copy(), q.copy()
+                a[c], b[c] = s - 2e-5, s + 2e-5
+                jumps.append(abs(geometry.path_length(a)[mi] - geometry.path_length(b)[mi]))
+            out[MUSCLES[mi]] = max(out.get(MUSCLES[mi], 0.0), 1e3 * max(jumps))
+    return out
+
+
+def build() -> dict:
+    lo, hi = fit_box()
+    d = {"format": FORMAT, "inputs_sha256": inputs_sha256(), "settings": settings(),
+         "convention": "L [m] = sum_k coefficients[k] * prod_v u_v**exponents[k][v], "
+                       "u_v = (q[coords[v]] - (lower+upper)/2) * 2/(upper-lower); "
+                       "moment arm = -dL/dq [m/rad]",
+         "muscles": list(MUSCLES),
+         "lower": [None if np.isnan(x) else float(x) for x in lo],
+         "upper": [None if np.isnan(x) else float(x) for x in hi],
+         "fits": fit_all()}
+    val = validate(geometry.MuscleGeometry.from_dict(d))
+    worst = lambda key, names=MUSCLES: max(val[n][key] for n in names)  # noqa: E731
+    d["summary"] = {
+        "worst_length_mm": worst("length_mm"), "worst_moment_arm_mm": worst("moment_arm_mm"),
+        "worst_length_mm_smooth": worst("length_mm_smooth"),
+        "worst_moment_arm_mm_smooth": worst("moment_arm_mm_smooth"),
+        "n_monomials": sum(len(f["exponents"]) for f in d["fits"])}
+    d["validation"] = val
+    return d
+
+
+def report(d: dict) -> str:
+    lines = [f"{'muscle':13s} deg  L_max  L_rms  r_max | smooth: L_max r_max | jump  [mm]"]
+    for f in d["fits"]:
+        v = d["validation"][f["name"]]
+        lines.append(f"{f['name']:13s} {f['degree']:3d} {v['length_mm']:6.2f} {v['length_rms_mm']:6.3f} "
+                     f"{v['moment_arm_mm']:6.2f} |        {v['length_mm_smooth']:6.2f} "
+                     f"{v['moment_arm_mm_smooth']:5.2f} | {v.get('switch_jump_mm', 0.0):5.2f}")
+    lines.append(json.dumps(d["summary"]))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    d = build()
+    OUTPUT.write_text(json.dumps(d, indent=1) + "\n")
+    print(report(d))
+    print(f"wrote {OUTPUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
