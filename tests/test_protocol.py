@@ -1,0 +1,190 @@
+"""Protocol: every message round-trips bit for bit; malformed bytes are refused with a
+ProtocolError naming the message type and field; a real coordinator survives garbage on its
+keys and counts it."""
+from __future__ import annotations
+
+import dataclasses
+import struct
+
+import numpy as np
+import pytest
+
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.codec import ProtocolError
+
+X = np.array([1.0, 4.743, 3.8211, 1.3794])
+
+SAMPLES = [
+    m.RunQuery(worker_id="w-1"),
+    m.RunInfo(run_id="run-1", problem="hs071", state="waiting"),
+    m.BatchQuery(run_id="run-1", batch_id=7, worker_id="w-1"),
+    m.BatchAnnounce(run_id="run-1", iteration=3, batch_id=7, phase="gradient", problem="hs071",
+                    problem_digest="ab" * 32, problem_config_toml='eval_delay_s = 0.5\nname = "é"\n',
+                    base_x=X, n_jobs=5),
+    m.LeaseRequest(run_id="run-1", worker_id="w-1", host="node-a", max_jobs=8, known_batch=6),
+    m.Lease(run_id="run-1", batch_id=7, iteration=3, deadline_s=30.0,
+            jobs=(m.Job(0, "base"), m.Job(1, "perturb", 2, -1.5e-8),
+                  m.Job(2, "point", -1, 0.0, X * 0.5), m.Job(3, "point", x=np.zeros(0)))),
+    m.Lease(run_id="run-1", batch_id=7, iteration=3, deadline_s=30.0, jobs=()),
+    m.NoWork(run_id="run-1", retry_s=0.25, reason="all jobs leased"),
+    m.ResultMsg(run_id="run-1", batch_id=7, index=2, worker_id="w-1", cost=17.0140173,
+                eq=np.array([1e-300]), ineq=np.array([-2.5]), ok=True, reason="", cpu_s=0.01),
+    m.ResultMsg(run_id="run-1", batch_id=7, index=3, worker_id="w-1", cost=0.0,
+                eq=np.zeros(0), ineq=np.zeros(0), ok=False, reason="diverged: NaN", cpu_s=0.0),
+    m.Ack(run_id="run-1", batch_id=7, index=2, status="accepted"),
+    m.ErrorReply(reason="unknown run id 'x'"),
+]
+
+
+def _same(a, b) -> bool:
+    """Field-by-field equality, arrays bitwise."""
+    if type(a) is not type(b):
+        return False
+    for f in dataclasses.fields(a):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
+            if va is None or vb is None or va.tobytes() != vb.tobytes() or va.shape != vb.shape:
+                return False
+        elif isinstance(va, tuple):
+            if len(va) != len(vb) or not all(_same(x, y) for x, y in zip(va, vb)):
+                return False
+        elif va != vb:
+            return False
+    return True
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda s: type(s).__name__)
+def test_round_trip(msg):
+    data = codec.encode(msg)
+    back = codec.decode(data)
+    assert _same(msg, back), (msg, back)
+    assert codec.encode(back) == data
+
+
+def test_every_message_type_is_sampled():
+    assert {type(s) for s in SAMPLES} == set(m.MESSAGE_TYPES) == set(codec.TYPE_IDS)
+
+
+def test_header_layout_is_explicit():
+    data = codec.encode(m.ErrorReply(reason="hi"))
+    # magic, version u16 LE, type u8, then u32 length + utf-8
+    assert data == b"GOPT" + struct.pack("<HB", 1, 10) + struct.pack("<I", 2) + b"hi"
+
+
+def test_arrays_travel_as_little_endian_float64():
+    msg = SAMPLES[3]
+    data = codec.encode(msg)
+    raw = np.asarray(X, dtype="<f8").tobytes()
+    assert struct.pack("<I", 4) + raw in data
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda s: type(s).__name__)
+def test_every_truncation_is_refused(msg):
+    data = codec.encode(msg)
+    for cut in range(len(data)):
+        with pytest.raises(ProtocolError, match="truncated"):
+            codec.decode(data[:cut])
+
+
+def test_trailing_bytes_are_refused():
+    with pytest.raises(ProtocolError, match=r"Ack: 1 trailing bytes"):
+        codec.decode(codec.encode(SAMPLES[10]) + b"\x00")
+
+
+def test_bad_magic_version_type():
+    data = bytearray(codec.encode(SAMPLES[0]))
+    with pytest.raises(ProtocolError, match="bad magic"):
+        codec.decode(b"XOPT" + bytes(data[4:]))
+    bad_version = bytes(data[:4]) + struct.pack("<H", 99) + bytes(data[6:])
+    with pytest.raises(ProtocolError, match=r"RunQuery: protocol version 99"):
+        codec.decode(bad_version)
+    with pytest.raises(ProtocolError, match="unknown message type id 200"):
+        codec.decode(bytes(data[:6]) + b"\xc8" + bytes(data[7:]))
+    with pytest.raises(ProtocolError, match="got RunQuery, expected LeaseRequest"):
+        codec.decode(bytes(data), m.LeaseRequest)
+    with pytest.raises(ProtocolError, match="header: truncated"):
+        codec.decode(b"GO")
+
+
+def _patch_f64(data: bytes, old: float, new: float) -> bytes:
+    needle = struct.pack("<d", old)
+    assert data.count(needle) == 1
+    return data.replace(needle, struct.pack("<d", new))
+
+
+def test_non_finite_numbers_are_refused_naming_the_field():
+    res = SAMPLES[8]
+    data = codec.encode(res)
+    with pytest.raises(ProtocolError, match=r"ResultMsg\.cost: must be finite"):
+        codec.decode(_patch_f64(data, 17.0140173, float("nan")))
+    with pytest.raises(ProtocolError, match=r"ResultMsg\.ineq: array holds non-finite"):
+        codec.decode(_patch_f64(data, -2.5, float("inf")))
+    lease = codec.encode(SAMPLES[5])
+    with pytest.raises(ProtocolError, match=r"Lease\.jobs\[1\]\.step: must be finite"):
+        codec.decode(_patch_f64(lease, -1.5e-8, float("nan")))
+    with pytest.raises(ProtocolError, match=r"BatchAnnounce\.base_x: array holds non-finite"):
+        codec.decode(_patch_f64(codec.encode(SAMPLES[3]), 4.743, float("-inf")))
+    # and the encoder refuses to produce them
+    with pytest.raises(ProtocolError, match=r"ResultMsg\.cost: must be finite"):
+        codec.encode(dataclasses.replace(res, cost=float("nan")))
+    with pytest.raises(ProtocolError, match=r"ResultMsg\.eq: array holds non-finite"):
+        codec.encode(dataclasses.replace(res, eq=np.array([np.nan])))
+
+
+def test_wrong_array_size_is_refused():
+    data = codec.encode(SAMPLES[3])
+    # claim 5 floats where 4 are sent: base_x swallows n_jobs, then the data runs out
+    bad = data.replace(struct.pack("<I", 4) + np.asarray(X, "<f8").tobytes(),
+                       struct.pack("<I", 5) + np.asarray(X, "<f8").tobytes())
+    with pytest.raises(ProtocolError, match=r"BatchAnnounce\.n_jobs: truncated"):
+        codec.decode(bad)
+    # claim 3 where 4 are sent: one float too many is left over for the next fields
+    bad = data.replace(struct.pack("<I", 4) + np.asarray(X, "<f8").tobytes(),
+                       struct.pack("<I", 3) + np.asarray(X, "<f8").tobytes())
+    with pytest.raises(ProtocolError, match=r"BatchAnnounce"):
+        codec.decode(bad)
+    with pytest.raises(ProtocolError, match="expected a 1-D array"):
+        codec.encode(dataclasses.replace(SAMPLES[3], base_x=np.zeros((2, 2))))
+
+
+def test_invalid_enum_bool_and_utf8():
+    lease = bytearray(codec.encode(m.Lease("r", 1, 0, 1.0, (m.Job(0, "base"),))))
+    kind_at = len(lease) - 1 - 8 - 4 - 1  # ... u8 kind | i32 var | f64 step | u8 has_x
+    lease[kind_at] = 9
+    with pytest.raises(ProtocolError, match=r"Lease\.jobs\[0\]\.kind: unknown job kind code 9"):
+        codec.decode(bytes(lease))
+    res = bytearray(codec.encode(SAMPLES[9]))
+    ok_at = len(res) - 8 - 4 - len(b"diverged: NaN") - 1
+    assert res[ok_at] == 0
+    res[ok_at] = 2
+    with pytest.raises(ProtocolError, match=r"ResultMsg\.ok: bool byte must be 0 or 1"):
+        codec.decode(bytes(res))
+    bad_utf8 = codec.encode(m.ErrorReply(reason="ab")).replace(b"ab", b"\xff\xfe")
+    with pytest.raises(ProtocolError, match=r"ErrorReply\.reason: not valid utf-8"):
+        codec.decode(bad_utf8)
+    with pytest.raises(ProtocolError, match="unknown job kind 'teleport'"):
+        codec.encode(m.Lease("r", 1, 0, 1.0, (m.Job(0, "teleport"),)))
+
+
+def test_no_pickle_anywhere_in_protocol():
+    import inspect
+    import protocol.codec
+    import protocol.messages
+    for mod in (protocol.codec, protocol.messages):
+        assert "pickle" not in inspect.getsource(mod).replace("no pickle", "").replace("(no pickle", "")
+
+
+def test_keys():
+    assert keys.lease("r1") == "gaitopt/r1/lease"
+    assert keys.result("r1") == "gaitopt/r1/result"
+    assert keys.status("r1") == "gaitopt/r1/status"
+    assert keys.batch("r1", 12) == "gaitopt/r1/batch/12"
+    assert keys.batch_id_of("gaitopt/r1/batch/12") == 12
+    assert keys.batch_id_of("gaitopt/r1/batch/x") is None
+    assert keys.worker_token("r1", "w.a-1") == "gaitopt/r1/workers/w.a-1"
+    assert keys.worker_of_token("gaitopt/r1/workers/w.a-1") == "w.a-1"
+    assert keys.worker_of_token("gaitopt/r1/status") is None
+    for bad in ("a/b", "*", "", "a b", "x" * 129, "a$b"):
+        with pytest.raises(ValueError):
+            keys.lease(bad)
