@@ -399,7 +399,7 @@ def synthetic_half_cycle(n: int = 57, duration: float = 0.56) -> Trajectory:
     cpos[:, 5:] = foot * np.array([1, 1, -1]) + (q[:, tx, None, None] * np.array([1, 0, 0])
                                                   + np.array([-0.2, 0.0, -0.09]))
     cpos[:, 5:, 1] = 0.05 * (1 - left_on[:, None])
-    met = np.stack([107.0 / 2 + 0 * s, 70 + 30 * np.sin(2 * np.pi * s),
+    met = np.stack([107.0 + 0 * s, 70 + 30 * np.sin(2 * np.pi * s),
                     109 + 20 * np.cos(2 * np.pi * s), 38 + 10 * np.sin(4 * np.pi * s),
                     148 + 50 * np.sin(2 * np.pi * s)], axis=1)
     pel = q[:, [tx, tx + 1, tx + 2]]
