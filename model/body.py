@@ -1,0 +1,429 @@
+"""gait2354 as a PyBullet multibody: the ONLY module in gaitopt that imports pybullet.
+
+Structure (link index == PyBullet joint index):
+
+    fixed base at the world origin (mass 0, no shapes)
+     0..2  prismatic along world X, Y, Z  (pelvis_tx, pelvis_ty, pelvis_tz)
+     3..5  revolute Z, X, Y               (pelvis_tilt, pelvis_list, pelvis_rotation); 5 = pelvis
+     6..8  hip_r: revolute Z, X, Y        (8 = femur_r)
+     9     knee_r hinge at kinematics.knee_offset()    (tibia_r)
+    10..12 ankle_r, subtalar_r, mtp_r: oblique hinges  (talus_r, calcn_r, toes_r)
+    13..19 the same for the left leg (hip_l adduction/rotation axes negated, as in the JSON)
+    20..22 back: revolute Z, X, Y        (22 = torso)
+
+This is gait2354's CustomJoint kinematics exactly (model/kinematics.py): R = Rot(a1) Rot(a2)
+Rot(a3) as a chain of revolute joints whose axes are fixed in the preceding link, translations
+along ground axes first (they are not rotated), every offset frame identity-oriented; except the
+knee, a hinge (kinematics.KNEE_REF_ANGLE). So joint positions read back ARE gait2354 coordinates:
+PyBullet joint j holds coordinate j for j >= 6; joints 0..5 hold (tx, ty, tz, tilt, list,
+rotation) = coordinates (3, 4, 5, 0, 1, 2), permuted by one jointIndices list (``PB_JOINT``).
+
+The 9 intermediate links of the 3-DOF chains (0..4, 6, 7, 13, 14, 20, 21) carry 1e-4 kg and
+1e-6 kg m^2 (Featherstone needs non-singular link inertias); their mass is taken from the body
+that ends the chain (COM rescaled so the chain keeps the JSON mass and COM: exact for the links at
+the joint centre, i.e. all except pelvis links 0 and 1, whose 2e-4 kg ride 1-2 translations behind
+the pelvis), so the total is the JSON 75.1646 kg. Rotational inertias are the JSON ones (the
+point masses change them by < 1e-5 kg m^2, < 0.03 %).
+
+Only our physics: no collision shapes at all (feet touch the ground through the contact model,
+applied as external forces), default velocity motors off (torque control), and Bullet's own
+linear/angular damping (default 0.04) and joint damping set to 0; no joint limits are created
+(createMultiBody sets none) and the joint velocity clamp (btMultiBody default 100 rad/s) is raised
+far above walking velocities. Gravity (0, -9.80665, 0) (gait2354, Y up).
+"""
+from __future__ import annotations
+
+import operator
+import time
+
+import numpy as np
+import pybullet as p
+
+from model import kinematics as K
+from model.gait2354 import COORD_INDEX, N_DOF, bodies_json
+
+GRAVITY = (0.0, -9.80665, 0.0)  # m/s^2, gait2354 file
+_TINY_MASS = 1e-4  # kg, intermediate links of 3-DOF chains
+_TINY_INERTIA = 1e-6  # kg m^2
+_MAX_JOINT_VELOCITY = 1.0e4  # rad/s or m/s; Bullet's default clamp of 100 is lifted
+
+# Pelvis chain: prismatic X, Y, Z then the CustomJoint's rotations (tilt Z, list X, rotation Y).
+_PELVIS_COORDS = ("pelvis_tx", "pelvis_ty", "pelvis_tz", "pelvis_tilt", "pelvis_list", "pelvis_rotation")
+#: PB_JOINT[i] = PyBullet joint index holding gait2354 coordinate i.
+PB_JOINT: tuple[int, ...] = tuple(
+    [_PELVIS_COORDS.index(c) for c in ("pelvis_tilt", "pelvis_list", "pelvis_rotation", "pelvis_tx", "pelvis_ty", "pelvis_tz")]
+    + list(range(6, N_DOF))
+)
+_TORQUE_JOINTS = list(range(6, N_DOF))
+_G0, _G1 = operator.itemgetter(0), operator.itemgetter(1)
+
+# ---- contact points (body frames; right foot; left = z mirrored) --------------------------
+# The sole: at q = 0 and pelvis_ty = 0.95 the calcn origin is 0.0143 m above ground and the
+# ankle (talus origin) 0.0563 m (kinematics). A sole 0.025 m below the calcn origin puts it
+# 0.067 m below the ankle centre (typical 0.065-0.08 m for a 1.8 m adult), so the foot stands
+# flat at pelvis_ty = 0.95 + 0.0107 (STANDING_PELVIS_TY). calcn and toes frames are parallel at
+# q = 0 and the toes origin (mtp centre) is 0.002 m below the calcn origin, hence toe y -0.023.
+_SOLE_Y = -0.025  # m, in calcn
+_CALCN_POINTS = (
+    # heel: 1 cm ahead of the calcn origin (which sits at the back of the calcaneus), heel pad
+    # about 4 cm wide; +z is lateral on the right foot.
+    (0.010, _SOLE_Y, -0.018),  # heel medial
+    (0.010, _SOLE_Y, 0.022),  # heel lateral
+    # metatarsal heads: just behind the oblique mtp axis, which runs through (0.1788, -0.002,
+    # 0.00108) along (-0.581, 0, 0.814): at z = -0.03 (1st met head) it is at x = 0.201, at
+    # z = +0.035 (5th) at x = 0.154; 1.5 cm behind each keeps the points on the calcn.
+    (0.186, _SOLE_Y, -0.030),  # forefoot medial
+    (0.139, _SOLE_Y, 0.035),  # forefoot lateral
+)
+# toe tip: 0.055 m ahead of the mtp centre, on the medial (hallux) side where the toes' COM is
+# (z = -0.0175); heel (calcn x ~ -0.015 with the heel pad) to toe tip = 0.1788 + 0.055 + 0.015
+# = 0.25 m, the foot length of a 1.8 m adult (~0.26 m, 15 % of height).
+_TOE_POINT = (0.055, _SOLE_Y + 0.002, -0.015)
+
+
+def _mirror(pt):
+    return (pt[0], pt[1], -pt[2])
+
+
+#: The 10 contact points: (body name, (x, y, z) m in that body's frame): right heel-med,
+#: heel-lat, fore-med, fore-lat, toe, then the same on the left (z mirrored).
+CONTACT_POINTS: tuple[tuple[str, tuple[float, float, float]], ...] = tuple(
+    [("calcn_r", pt) for pt in _CALCN_POINTS] + [("toes_r", _TOE_POINT)]
+    + [("calcn_l", _mirror(pt)) for pt in _CALCN_POINTS] + [("toes_l", _mirror(_TOE_POINT))]
+)
+
+
+def _standing_pelvis_ty() -> float:
+    q = np.zeros(N_DOF)
+    q[COORD_INDEX["pelvis_ty"]] = 0.95
+    fk = K.forward_kinematics(q)
+    y = [K.point_in_world(fk, b, pt)[1] for b, pt in CONTACT_POINTS]
+    return 0.95 - float(np.mean(y))
+
+
+#: m: pelvis_ty at which the neutral (q = 0) posture has its contact points at y = 0.
+STANDING_PELVIS_TY = _standing_pelvis_ty()
+
+
+def _links() -> list[dict]:
+    """The 23 links in index order: joint type, parent link (-1 base), position in parent link
+    frame, axis, mass, COM, inertia diagonal, and the body it completes (or None)."""
+    bodies = bodies_json()["bodies"]
+    names = [b["name"] for b in bodies]
+    links: list[dict] = []
+    body_link: dict[str, int] = {}
+
+    def add(jtype, parent, pos, axis, coord, body=None):
+        links.append(dict(type=jtype, parent=parent, pos=np.asarray(pos, float), axis=K._unit(axis),
+                          coord=coord, body=body, mass=_TINY_MASS, com=np.zeros(3),
+                          inertia=np.full(3, _TINY_INERTIA)))
+        return len(links) - 1
+
+    order = ["pelvis"] + [n for n in names if n != "pelvis"]  # pelvis, legs, torso (JSON order)
+    for name in order:
+        b = bodies[names.index(name)]
+        j = b["joint"]
+        parent = -1 if b["parent_body"] == "ground" else body_link[b["parent_body"]]
+        loc = np.array(j["parent_frame"]["location_in_parent"], float)
+        if name in ("tibia_r", "tibia_l"):
+            loc = loc + K.knee_offset()
+        chain = []
+        for t in j["spatial_transform"]:  # translations first: they act along the parent's axes
+            if t["kind"] == "translation" and t["function"]["type"] == "LinearFunction" and name == "pelvis":
+                chain.append((p.JOINT_PRISMATIC, t["axis"], t["coordinates"][0]))
+        for t in j["spatial_transform"]:
+            if t["kind"] == "rotation" and t["function"]["type"] == "LinearFunction":
+                f = t["function"]["coefficients"]
+                if f != [1.0, 0.0]:
+                    raise ValueError(f"{j['name']}.{t['name']}: only identity LinearFunctions map to joints")
+                chain.append((p.JOINT_REVOLUTE, t["axis"], t["coordinates"][0]))
+        for k, (jtype, axis, coord) in enumerate(chain):
+            last = k == len(chain) - 1
+            parent = add(jtype, parent, loc if k == 0 else np.zeros(3), axis, coord, name if last else None)
+        body_link[name] = parent
+        # the chain (n - 1 tiny links + body link) keeps the body's JSON mass and COM
+        lk = links[parent]
+        m, c = float(b["mass"]), np.array(b["mass_center"], float)
+        m_body = m - _TINY_MASS * (len(chain) - 1)
+        lk["mass"], lk["com"] = m_body, c * (m / m_body)
+        it = b["inertia"]
+        lk["inertia"] = np.array([it["Ixx"], it["Iyy"], it["Izz"]], float)
+        if any(it[k] != 0.0 for k in ("Ixy", "Ixz", "Iyz")):
+            raise ValueError(f"{name}: products of inertia are not supported")
+    for i, lk in enumerate(links):
+        if lk["coord"] is not None and i >= 6 and COORD_INDEX[lk["coord"]] != i:
+            raise AssertionError(f"link {i} holds {lk['coord']}, expected coordinate {i}")
+    return links
+
+
+_LINKS = _links()
+BODY_LINK: dict[str, int] = {lk["body"]: i for i, lk in enumerate(_LINKS) if lk["body"]}
+_BODY_NAMES = K.body_names()
+_BODY_LINKS = [BODY_LINK[n] for n in _BODY_NAMES]
+_FOOT_LINKS = [BODY_LINK[n] for n in ("calcn_r", "toes_r", "calcn_l", "toes_l")]
+# contact point i lives on foot link _CP_FOOT[i] (index into _FOOT_LINKS)
+_CP_FOOT = np.array([[0, 0, 0, 0, 1, 2, 2, 2, 2, 3][i] for i in range(10)])
+_CP_LINK = [_FOOT_LINKS[k] for k in _CP_FOOT]  # PyBullet link of each contact point
+_CP_LOCAL = np.array([pt for _, pt in CONTACT_POINTS], float)  # (10, 3)
+_BODY_MASS = np.array([b["mass"] for b in bodies_json()["bodies"]], float)  # JSON order
+_BODY_COM = np.array([b["mass_center"] for b in bodies_json()["bodies"]], float)
+# link inertial-frame offsets (the rescaled COMs PyBullet holds) of the body links / contact links
+_BODY_LINK_COM = np.array([_LINKS[i]["com"] for i in _BODY_LINKS])
+_CP_LINK_COM = np.array([_LINKS[_FOOT_LINKS[k]]["com"] for k in _CP_FOOT])
+
+
+def quat_to_matrix(qs: np.ndarray) -> np.ndarray:
+    """(n,3,3) rotation matrices from (n,4) unit quaternions (x, y, z, w)."""
+    x, y, z, w = qs[:, 0], qs[:, 1], qs[:, 2], qs[:, 3]
+    R = np.empty((len(qs), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+# quaternion (x, y, z, w) -> flattened R = C + (q q^T flattened) @ _QM, the standard formula
+_QM = np.zeros((16, 9))
+_QC = np.array([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0])
+for _e, _terms in enumerate([
+    [(1, 1, -2), (2, 2, -2)], [(0, 1, 2), (2, 3, -2)], [(0, 2, 2), (1, 3, 2)],
+    [(0, 1, 2), (2, 3, 2)], [(0, 0, -2), (2, 2, -2)], [(1, 2, 2), (0, 3, -2)],
+    [(0, 2, 2), (1, 3, -2)], [(1, 2, 2), (0, 3, 2)], [(0, 0, -2), (1, 1, -2)],
+]):
+    for _i, _j, _c in _terms:
+        _QM[4 * _i + _j, _e] += _c
+# w (3,) -> flattened skew matrix [w]x (9,)
+_SKEW = np.zeros((3, 9))
+_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3], _SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1, 1, 1, -1, -1, 1
+
+
+def _rotations(quats: np.ndarray) -> np.ndarray:
+    """(n,3,3) from (n,4) xyzw unit quaternions, in 2 numpy ops (hot path)."""
+    n = len(quats)
+    return (_QC + (quats[:, :, None] * quats[:, None, :]).reshape(n, 16) @ _QM).reshape(n, 3, 3)
+
+
+# Contact points grouped per foot link: (4 links, 3, 4 slots) offsets from the link COM in the
+# link frame, unused slots 0; _CP_SLOT[i] = 4 * foot link + slot of contact point i.
+_FOOT_OFFSETS = np.zeros((4, 3, 4))
+_CP_SLOT = np.zeros(10, dtype=np.intp)
+_used = [0, 0, 0, 0]
+for _i, (_k, _pt) in enumerate(zip(_CP_FOOT, _CP_LOCAL)):
+    _FOOT_OFFSETS[_k, :, _used[_k]] = _pt - _LINKS[_FOOT_LINKS[_k]]["com"]
+    _CP_SLOT[_i] = 4 * _k + _used[_k]
+    _used[_k] += 1
+_FOOT_OFFSETS_H = np.concatenate((_FOOT_OFFSETS, np.ones((4, 1, 4))), axis=1)  # homogeneous
+
+
+class Body:
+    """One gait2354 multibody in its own PyBullet DIRECT client.
+
+    State vectors are in gait2354 coordinate order (model.gait2354.COORDINATES): q (23,) [rad, m],
+    qd (23,) [rad/s, m/s]. World frame = ground, Y up.
+    """
+
+    n_dof = N_DOF
+
+    def __init__(self, dt: float = 0.001):
+        if not (dt > 0.0):
+            raise ValueError(f"Body: dt must be > 0 s, got {dt!r}")
+        self.dt = float(dt)
+        self.body_names = _BODY_NAMES
+        self._cid = cid = p.connect(p.DIRECT)
+        if cid < 0:
+            raise RuntimeError("Body: pybullet.connect(DIRECT) failed")
+        # Deterministic fixed step; there are no contacts or constraints for the solver to iterate.
+        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSubSteps=0, deterministicOverlappingPairs=1,
+                                    physicsClientId=cid)
+        p.setGravity(*GRAVITY, physicsClientId=cid)
+        L = _LINKS
+        n = len(L)
+        self._bid = bid = p.createMultiBody(
+            baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1,
+            basePosition=[0, 0, 0], baseOrientation=[0, 0, 0, 1],
+            linkMasses=[lk["mass"] for lk in L],
+            linkCollisionShapeIndices=[-1] * n, linkVisualShapeIndices=[-1] * n,
+            linkPositions=[lk["pos"].tolist() for lk in L], linkOrientations=[[0, 0, 0, 1]] * n,
+            linkInertialFramePositions=[lk["com"].tolist() for lk in L],
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+            linkParentIndices=[lk["parent"] + 1 for lk in L],  # 0 = base, i + 1 = link i
+            linkJointTypes=[lk["type"] for lk in L], linkJointAxis=[lk["axis"].tolist() for lk in L],
+            physicsClientId=cid)
+        if bid < 0:
+            raise RuntimeError("Body: createMultiBody failed")
+        # Bullet's linear/angular damping is one per-multibody setting, set through the base.
+        # (Measured pitfall, pybullet 3.2.7: passing linearDamping together with mass to a LINK
+        # also writes that link's mass and inertia into the base, which then floats.)
+        p.changeDynamics(bid, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
+        for i, lk in enumerate(L):
+            p.changeDynamics(bid, i, mass=lk["mass"], localInertiaDiagonal=lk["inertia"].tolist(),
+                             physicsClientId=cid)
+            p.changeDynamics(bid, i, jointDamping=0.0, maxJointVelocity=_MAX_JOINT_VELOCITY,
+                             physicsClientId=cid)
+        base = p.getDynamicsInfo(bid, -1, physicsClientId=cid)
+        if base[0] != 0.0:
+            raise RuntimeError(f"Body: the base must stay fixed (mass 0), got mass {base[0]}")
+        p.setJointMotorControlArray(bid, list(range(n)), p.VELOCITY_CONTROL, forces=[0.0] * n,
+                                    physicsClientId=cid)
+        info = [p.getDynamicsInfo(bid, i, physicsClientId=cid) for i in range(n)]
+        self._link_mass = np.array([d[0] for d in info])
+        self._link_inertia = np.array([d[2] for d in info])
+        #: kg, total simulated mass (all links, as PyBullet holds it)
+        self.mass = float(self._link_mass.sum())
+        self._cp_cache = None  # contact point world positions (10,3) valid for the current state
+        self._T = np.zeros((4, 6, 4))  # scratch for contact_kinematics
+
+    # ---- state ------------------------------------------------------------------------------
+    def set_state(self, q, qd) -> None:
+        """Reset all 23 coordinates q (23,) and speeds qd (23,) (gait2354 order)."""
+        q = np.asarray(q, dtype=np.float64)
+        qd = np.asarray(qd, dtype=np.float64)
+        if q.shape != (N_DOF,) or qd.shape != (N_DOF,):
+            raise ValueError(f"Body.set_state: q and qd must have shape ({N_DOF},), got {q.shape}, {qd.shape}")
+        bid, cid = self._bid, self._cid
+        for i, j in enumerate(PB_JOINT):
+            p.resetJointState(bid, j, float(q[i]), float(qd[i]), physicsClientId=cid)
+        self._cp_cache = None
+
+    def get_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q (23,), qd (23,)) in gait2354 order, from one getJointStates call."""
+        js = p.getJointStates(self._bid, PB_JOINT, physicsClientId=self._cid)
+        return np.fromiter(map(_G0, js), np.float64, N_DOF), np.fromiter(map(_G1, js), np.float64, N_DOF)
+
+    # ---- kinematics ---------------------------------------------------------------------------
+    def _link_states(self, links):
+        # computeForwardKinematics=1 is required: after restoreState/resetJointState the cached
+        # link frames are stale otherwise (shared/design/notes-pybullet.md).
+        return p.getLinkStates(self._bid, links, computeLinkVelocity=1, computeForwardKinematics=1,
+                               physicsClientId=self._cid)
+
+    def contact_kinematics(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position (10,3) [m] and velocity (10,3) [m/s] of the CONTACT_POINTS."""
+        ls = self._link_states(_FOOT_LINKS)
+        # Only the COM pose (items 0, 1) and velocities (6, 7) are doubles; the link-frame pose
+        # (items 4, 5) comes back rounded to float32 (measured: 1.2e-8 m at 0.95 m), so points
+        # are placed from the COM pose with offsets (point - inertial offset). Hot path: a few
+        # batched numpy ops over the 4 foot links (np.cross / einsum cost ~10 us each here).
+        a = np.array([s[0] + s[1] + s[6] + s[7] for s in ls])  # (4, 13): p_com, quat, v, w
+        R = _rotations(a[:, 3:7])  # (4,3,3)
+        T = self._T  # (4,6,4) = [[R, p_com], [[w]x R, v_com]] acting on homogeneous offsets
+        T[:, 0:3, 0:3] = R
+        T[:, 3:6, 0:3] = (a[:, 10:13] @ _SKEW).reshape(4, 3, 3) @ R
+        T[:, 0:3, 3] = a[:, 0:3]
+        T[:, 3:6, 3] = a[:, 7:10]
+        out = (T @ _FOOT_OFFSETS_H).transpose(0, 2, 1).reshape(16, 6)[_CP_SLOT]  # (10,6)
+        pos = out[:, 0:3]
+        self._cp_cache = pos
+        return pos, out[:, 3:6]
+
+    def com(self) -> tuple[np.ndarray, np.ndarray]:
+        """Whole-body centre of mass (3,) [m] and its velocity (3,) [m/s] (JSON masses/COMs)."""
+        ls = self._link_states(_BODY_LINKS)
+        a = np.array([s[0] + s[1] + s[6] + s[7] for s in ls])  # (12, 13)
+        R = quat_to_matrix(a[:, 3:7])
+        r = np.einsum("nij,nj->ni", R, _BODY_COM - _BODY_LINK_COM)  # link COM -> body COM
+        c = a[:, 0:3] + r
+        v = a[:, 7:10] + np.cross(a[:, 10:13], r)
+        m = _BODY_MASS
+        return m @ c / m.sum(), m @ v / m.sum()
+
+    def momentum(self, about=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+        """Linear (3,) [kg m/s] and angular momentum (3,) [kg m^2/s] about the world point
+        ``about`` (3,) [m], over ALL links with PyBullet's own masses and inertias (diagnostics
+        and tests: independent of the JSON bookkeeping in com())."""
+        ls = self._link_states(list(range(len(_LINKS))))
+        a = np.array([s[0] + s[1] + s[6] + s[7] for s in ls])
+        R = _rotations(a[:, 3:7])
+        r = a[:, 0:3] - np.asarray(about, dtype=np.float64)
+        mv = self._link_mass[:, None] * a[:, 7:10]
+        Iw = R @ (self._link_inertia[:, :, None] * np.swapaxes(R, 1, 2) @ a[:, 10:13, None])
+        return mv.sum(axis=0), (np.cross(r, mv) + Iw[:, :, 0]).sum(axis=0)
+
+    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World pose of the 12 body frames (JSON order): pos (12,3) [m], quat (12,4) xyzw."""
+        ls = p.getLinkStates(self._bid, _BODY_LINKS, computeForwardKinematics=1, physicsClientId=self._cid)
+        a = np.array([s[0] + s[1] for s in ls])  # double-precision COM pose (see above)
+        quat = a[:, 3:7]
+        pos = a[:, 0:3] - np.einsum("nij,nj->ni", quat_to_matrix(quat), _BODY_LINK_COM)
+        return pos, quat.copy()
+
+    # ---- dynamics -----------------------------------------------------------------------------
+    def step(self, tau, contact_forces) -> None:
+        """Advance one dt with joint torques tau (23,) [N m, N] and contact forces (10,3) [N].
+
+        tau[0:6] (pelvis) must be 0: the pelvis is unactuated (paper: the body moves only through
+        muscles and the ground). Forces act at the contact points' current world positions.
+        """
+        tau = np.asarray(tau, dtype=np.float64)
+        f = np.asarray(contact_forces, dtype=np.float64)
+        if tau.shape != (N_DOF,) or f.shape != (10, 3):
+            raise ValueError(f"Body.step: tau must be ({N_DOF},), contact_forces (10, 3); got {tau.shape}, {f.shape}")
+        tl = tau.tolist()  # python floats: cheaper to test and pass than numpy scalars
+        if any(tl[0:6]):
+            raise ValueError(f"Body.step: tau[0:6] (pelvis) must be 0, got {tl[0:6]}")
+        bid, cid = self._bid, self._cid
+        p.setJointMotorControlArray(bid, _TORQUE_JOINTS, p.TORQUE_CONTROL, forces=tl[6:], physicsClientId=cid)
+        pos = None
+        for i, fi in enumerate(f.tolist()):
+            if fi[0] or fi[1] or fi[2]:  # zero rows are skipped (adding 0 changes nothing)
+                if pos is None:
+                    pos = (self._cp_cache if self._cp_cache is not None else self.contact_kinematics()[0]).tolist()
+                p.applyExternalForce(bid, _CP_LINK[i], fi, pos[i], p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        self._cp_cache = None
+
+    # ---- snapshots ----------------------------------------------------------------------------
+    def save(self) -> int:
+        """Snapshot the simulation state in memory; returns its id."""
+        return p.saveState(physicsClientId=self._cid)
+
+    def restore(self, state_id: int) -> None:
+        p.restoreState(stateId=state_id, physicsClientId=self._cid)
+        self._cp_cache = None
+
+    def remove(self, state_id: int) -> None:
+        p.removeState(state_id, physicsClientId=self._cid)
+
+    def close(self) -> None:
+        if self._cid is not None:
+            p.disconnect(physicsClientId=self._cid)
+            self._cid = None
+
+    def __enter__(self) -> "Body":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def benchmark_step(n: int = 1000) -> dict:
+    """Time the hot-path sequence get_state, contact_kinematics, step (zero torques, heel forces
+    holding the body up) on a standing body; returns microseconds per step and parts."""
+    with Body() as b:
+        q = np.zeros(N_DOF)
+        q[COORD_INDEX["pelvis_ty"]] = STANDING_PELVIS_TY
+        b.set_state(q, np.zeros(N_DOF))
+        tau = np.zeros(N_DOF)
+        f = np.zeros((10, 3))
+        f[[0, 1, 5, 6], 1] = b.mass * 9.80665 / 4
+        t_get = t_ck = t_step = 0.0
+        for _ in range(n):
+            t0 = time.perf_counter()
+            b.get_state()
+            t1 = time.perf_counter()
+            b.contact_kinematics()
+            t2 = time.perf_counter()
+            b.step(tau, f)
+            t3 = time.perf_counter()
+            t_get += t1 - t0
+            t_ck += t2 - t1
+            t_step += t3 - t2
+        k = 1e6 / n
+        return {"n": n, "us_per_step": (t_get + t_ck + t_step) * k, "get_state_us": t_get * k,
+                "contact_kinematics_us": t_ck * k, "step_us": t_step * k}
