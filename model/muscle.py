@@ -1,0 +1,320 @@
+"""Hill-type musculotendon dynamics (54 muscles at once), stable at dt = 1 ms.
+
+Anderson & Pandy (2001): "Each actuator was modeled as a 3-element, Hill-type muscle in series
+with an elastic tendon [Zajac 1989] ... maximum shortening velocity ... 10 optimal muscle fiber
+lengths per second". Curves (all normalised by Fmax, lengths by lopt, velocities by vmax):
+
+    fl(l~)  = sum_i b1i exp(-0.5 (l~ - b2i)^2 / (b3i + b4i l~)^2)      De Groote et al. 2016,
+                                                                       Ann Biomed Eng 44:2922, Eq. 2
+    fv(v~)  = d1 asinh(d2 v~ + d3) + d4                                De Groote 2016 Eq. 3, with d4
+                                                                       shifted so fv(0) = 1 exactly
+    g(l~)   = (exp(kpe (l~ - 1)/e0) - 1) / (exp(kpe) - 1)              Thelen 2003, J Biomech Eng
+                                                                       125:70, Eq. 3 (kpe=4, e0=0.6,
+                                                                       gait2354's constants)
+    fp(l~)  = (g + sqrt(g^2 + dp^2))/2 - cc exp(-kc (l~ - lc))         smooth max(g, 0) (scale dp) plus
+                                                                       a fibre-compressive element
+                                                                       (Millard et al. 2013, J Biomech
+                                                                       Eng 135:021005) below ~0.5 lopt
+    ft(e)   = kT sT log(1 + exp((e - cT)/sT))                          softplus with Thelen 2003's
+                                                                       linear stiffness kT = 1.712/e0T,
+                                                                       e0T = 0.033 (gait2354); cT set
+                                                                       so that ft(e0T) = 1 exactly
+
+Pennation at constant thickness: l sin(alpha) = lopt sin(alpha0) = h, so cos(alpha) =
+sqrt(1 - (h/l)^2) and the fibre's projection on the tendon is x = l cos(alpha); tendon length
+lt = lmt - x, strain e = lt/lts - 1.
+
+Fibre velocity (well-posed inverse of the force balance ft = (a fl fv + fp) cos(alpha)):
+    y   = (ft / cos(alpha) - fp) / (a fl + eps)                           (M1)
+    ys  = y - sy log(1+exp((y - yhi)/sy)) + sy log(1+exp((ylo - y)/sy))    (M2, smooth clip)
+    v~  = fv^-1(ys) = (sinh((ys - d4)/d1) - d3) / d2                        (M3)
+eps = 0.01 is an activation floor inside the inverse (like OpenSim's minimum activation 0.01):
+it makes (M1) finite at a = 0 and acts like a always-on fibre of strength eps Fmax obeying fv
+(it adds eps fv Fmax to the fibre force; reported in ``passive_fiber_force``). The smooth clip
+(M2) bounds |v~| (v~ in about [-1.9, 2]) when the fibre cannot hold the tendon force (a ~ 0,
+eccentric overload): there the fibre yields at bounded speed and the balance (M1) is not met
+exactly until the tendon force has relaxed; inside [ylo, yhi] the clip changes y by < 1e-3.
+
+Time stepping (muscle_step): linearly implicit (Rosenbrock-) Euler on dl/dt = f(l, lmt(t)),
+    l' = l + dt (f + dt (df/dlmt) vmt) / (1 - dt J),  J ~ df/dl <= 0,
+with J from the stiff part of (M1)-(M3) (tendon and passive stiffness; the fl and pennation
+derivatives are left out, which keeps the method consistent (a W-method) and A-stable for the
+stiff tendon mode). 1 - dt J >= 1, so the step is bounded for any activation and any dt.
+
+Symbols
+-------
+| symbol  | meaning                                              | unit |
+|---------|------------------------------------------------------|------|
+| Fmax    | peak isometric force                                 | N    |
+| lopt    | optimal fibre length                                 | m    |
+| lts     | tendon slack length                                  | m    |
+| alpha0  | pennation at optimal fibre length                    | rad  |
+| vmax    | max shortening velocity, 10 lopt/s                   | m/s  |
+| l, lm   | fibre length (state)                                 | m    |
+| l~      | l / lopt                                             | -    |
+| v, v~   | fibre velocity (+ lengthening), v~ = v / vmax        | m/s, - |
+| lmt,vmt | musculotendon length and its rate                    | m, m/s |
+| a       | activation                                           | -    |
+| e       | tendon strain lt/lts - 1                             | -    |
+| eps     | activation floor in the inverse (M1), 0.01           | -    |
+| sT      | tendon softplus smoothing scale, 0.003 (strain)      | -    |
+| dp      | passive smooth-max scale, 1e-3 (force / Fmax)        | -    |
+| sy      | clip smoothing scale in (M2), 0.02 (force / Fmax)    | -    |
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# --- curve constants -------------------------------------------------------------------------
+#: De Groote et al. (2016) active force-length, three Gaussians (rows: b1, b2, b3, b4).
+FL_B1 = np.array([0.815, 0.433, 0.100])
+FL_B2 = np.array([1.055, 0.717, 1.000])
+FL_B3 = np.array([0.162, -0.030, 0.354])
+FL_B4 = np.array([0.063, 0.200, 0.000])
+#: De Groote et al. (2016) force-velocity; D4 shifted from 0.886 so that fv(0) = 1 exactly.
+FV_D1, FV_D2, FV_D3 = -0.318, -8.149, -0.374
+FV_D4 = 1.0 - FV_D1 * np.arcsinh(FV_D3)  # 0.88365
+#: Thelen (2003) passive fibre curve with gait2354's KshapePassive = 4, FmaxMuscleStrain = 0.6.
+PE_KPE, PE_E0 = 4.0, 0.6
+PE_DELTA = 1e-3  # smooth-max scale for max(g, 0), force/Fmax
+#: Fibre-compressive element (Millard 2013 idea): -CC exp(-KC (l~ - LC)); ~0 above 0.7 lopt.
+COMP_C, COMP_K, COMP_L = 0.01, 20.0, 0.5
+#: Tendon: Thelen (2003) FmaxTendonStrain 0.033 (gait2354) and linear stiffness 1.712/0.033.
+TENDON_STRAIN_FMAX = 0.033
+TENDON_K = 1.712 / TENDON_STRAIN_FMAX  # 51.9 (force/Fmax per unit strain)
+TENDON_S = 0.003  # softplus scale, strain units
+TENDON_C = TENDON_STRAIN_FMAX - TENDON_S * np.log(np.expm1(1.0 / (TENDON_K * TENDON_S)))
+#: Activation floor inside the force-velocity inverse, and the smooth clip of its argument.
+EPS_ACT = 0.01
+Y_LO, Y_HI, Y_S = -0.2, 2.0, 0.02
+#: Slope dv~/dy beyond the clip (linear-damper continuation, (M3)); ~ the slope of fv^-1 at
+#: the clip bounds (5.8 at ylo, 6.4 at yhi), so v~(y) is nearly C1 there.
+KAPPA = 6.0
+
+_PE_A = PE_KPE / PE_E0
+_PE_C = 1.0 / np.expm1(PE_KPE)
+_FL_B1 = FL_B1[:, None]
+_FL_B2 = FL_B2[:, None]
+_FL_B3 = FL_B3[:, None]
+_FL_B4 = FL_B4[:, None]
+_DV_DY = 1.0 / (FV_D1 * FV_D2)  # dv~/dys = cosh(w) / (d1 d2)
+
+
+# --- curves (public, normalised) --------------------------------------------------------------
+def force_length_active(lm_norm: np.ndarray) -> np.ndarray:
+    """Active force-length factor fl(l~) (De Groote 2016); any shape; ~1 at l~ = 1."""
+    ln = np.asarray(lm_norm, dtype=float)
+    r = (ln - _FL_B2.reshape((3,) + (1,) * ln.ndim)) / (
+        _FL_B3.reshape((3,) + (1,) * ln.ndim) + _FL_B4.reshape((3,) + (1,) * ln.ndim) * ln)
+    return np.tensordot(FL_B1, np.exp(-0.5 * r * r), axes=1)
+
+
+def force_length_passive(lm_norm: np.ndarray) -> np.ndarray:
+    """Passive fibre force fp(l~) / Fmax (smooth Thelen 2003 + compressive element); any shape."""
+    ln = np.asarray(lm_norm, dtype=float)
+    g = (np.exp(_PE_A * (ln - 1.0)) - 1.0) * _PE_C
+    return 0.5 * (g + np.sqrt(g * g + PE_DELTA**2)) - COMP_C * np.exp(-COMP_K * (ln - COMP_L))
+
+
+def force_velocity(v_norm: np.ndarray) -> np.ndarray:
+    """Force-velocity factor fv(v~), v~ = v / vmax, positive = lengthening (De Groote 2016)."""
+    return FV_D1 * np.arcsinh(FV_D2 * np.asarray(v_norm, dtype=float) + FV_D3) + FV_D4
+
+
+def force_velocity_inverse(fv: np.ndarray) -> np.ndarray:
+    """v~ such that force_velocity(v~) = fv (exact inverse, unbounded; see (M3))."""
+    return (np.sinh((np.asarray(fv, dtype=float) - FV_D4) / FV_D1) - FV_D3) / FV_D2
+
+
+def tendon_force(strain: np.ndarray) -> np.ndarray:
+    """Tendon force / Fmax at strain e = lt/lts - 1; equals 1 at e = 0.033, ~0 when slack."""
+    return (TENDON_K * TENDON_S) * np.logaddexp(0.0, (np.asarray(strain, dtype=float) - TENDON_C) / TENDON_S)
+
+
+# --- muscle state -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MuscleOutput:
+    """Muscle quantities for one state, each shape (n,) in SI units.
+
+    tendon_force: N, force the musculotendon applies along its path (what the skeleton sees).
+    fiber_length: m.  fiber_velocity: m/s, + lengthening.
+    active_fiber_force: N, a * fl * fv * Fmax along the fibre.
+    passive_fiber_force: N, (fp + eps * fv) * Fmax along the fibre (elastic + compressive
+        elements and the activation-floor fibre, see the module docstring).
+    pennation: rad.  fl: active force-length factor.  fv: force-velocity factor.
+    """
+
+    tendon_force: np.ndarray
+    fiber_length: np.ndarray
+    fiber_velocity: np.ndarray
+    active_fiber_force: np.ndarray
+    passive_fiber_force: np.ndarray
+    pennation: np.ndarray
+    fl: np.ndarray
+    fv: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Derived:
+    table: object
+    fmax: np.ndarray
+    vmax: np.ndarray
+    h: np.ndarray  # lopt sin(alpha0), m
+    h2: np.ndarray  # h^2, m^2
+    inv_lopt: np.ndarray
+    inv_lts: np.ndarray
+    zt_scale: np.ndarray  # 1 / (lts sT): tendon softplus argument per metre of tendon
+    dft_scale: np.ndarray  # kT / (2 lts): d ft / d lt = dft_scale (1 + tanh(zt/2))
+    dvdy_scale: np.ndarray  # vmax / (d1 d2): d v / d ys = dvdy_scale cosh(w)
+
+
+_CACHE: list[_Derived] = []
+
+
+def _derived(table) -> _Derived:
+    # Cache the per-table constants (identity check, not equality: tables are immutable).
+    for d in _CACHE:
+        if d.table is table:
+            return d
+    arrs = {}
+    for name in ("fmax", "lopt", "lts", "alpha0", "vmax"):
+        arr = np.asarray(getattr(table, name), dtype=float)
+        if arr.ndim != 1 or not np.all(np.isfinite(arr)):
+            raise ValueError(f"muscle table field {name!r} must be a finite 1-D array, got {arr!r}")
+        arrs[name] = arr
+    for name in ("fmax", "lopt", "lts", "vmax"):
+        if np.any(arrs[name] <= 0):
+            raise ValueError(f"muscle table field {name!r} must be > 0 everywhere")
+    h = arrs["lopt"] * np.sin(arrs["alpha0"])
+    d = _Derived(table=table, fmax=arrs["fmax"], vmax=arrs["vmax"], h=h, h2=h * h,
+                 inv_lopt=1.0 / arrs["lopt"], inv_lts=1.0 / arrs["lts"],
+                 zt_scale=1.0 / (arrs["lts"] * TENDON_S),
+                 dft_scale=0.5 * TENDON_K / arrs["lts"],
+                 dvdy_scale=_DV_DY * arrs["vmax"])
+    _CACHE.append(d)
+    if len(_CACHE) > 8:
+        del _CACHE[0]
+    return d
+
+
+_ZT_OFF = (1.0 + TENDON_C) / TENDON_S
+_KTS = TENDON_K * TENDON_S
+_INV_YS = 1.0 / Y_S
+_INV_D1 = 1.0 / FV_D1
+_INV_D2 = 1.0 / FV_D2
+_PE_SHIFT = -_PE_A  # exp(A (l~ - 1)) = exp(A l~ + shift)
+_COMP_SHIFT = COMP_K * COMP_L
+
+
+def _evaluate(d: _Derived, lm, a, lmt, want_jacobian: bool):
+    """Core of (M1)-(M3); returns the output pieces and, if asked, J and df/dlmt."""
+    ln = lm * d.inv_lopt
+    ca = np.sqrt(1.0 - d.h2 / (lm * lm))  # cos(alpha)
+    zt = (lmt - lm * ca) * d.zt_scale - _ZT_OFF  # (strain - cT) / sT
+    ft = _KTS * np.logaddexp(0.0, zt)
+    r = (ln - _FL_B2) / (_FL_B3 + _FL_B4 * ln)
+    fl = FL_B1 @ np.exp(-0.5 * r * r)
+    g = np.exp(_PE_A * ln + _PE_SHIFT) * _PE_C - _PE_C
+    root = np.sqrt(g * g + PE_DELTA**2)
+    comp = COMP_C * np.exp(_COMP_SHIFT - COMP_K * ln)
+    fp = 0.5 * (g + root) - comp
+    denom = a * fl + EPS_ACT
+    y = (ft / ca - fp) / denom
+    ys = y + Y_S * (np.logaddexp(0.0, (Y_LO - y) * _INV_YS) - np.logaddexp(0.0, (y - Y_HI) * _INV_YS))
+    w = (ys - FV_D4) * _INV_D1
+    vn = (np.sinh(w) - FV_D3) * _INV_D2 + KAPPA * (y - ys)
+    if not want_jacobian:
+        return ft, fl, fp, ca, y, ys, vn, None, None
+    # dys/dy = 1 - sigmoid((y-yhi)/sy) - sigmoid((ylo-y)/sy), sigmoid(z) = (1 + tanh(z/2))/2
+    dys = 0.5 * (np.tanh((Y_HI - y) * (0.5 * _INV_YS)) + np.tanh((y - Y_LO) * (0.5 * _INV_YS)))
+    dvdy = ((_DV_DY * np.cosh(w) - KAPPA) * dys + KAPPA) * d.vmax / denom  # dv/d(ft/ca - fp), m/s
+    dft = d.dft_scale * (1.0 + np.tanh(0.5 * zt)) / ca  # d ft / d lt / cos(alpha), 1/m
+    # d fp / d l~ without the smooth-max factor (an over-estimate below l~ = 1 of at most
+    # A C = 0.12; a larger |J| only damps the step, the method stays consistent).
+    dfp = _PE_A * (g + _PE_C) + COMP_K * comp
+    jac = -dvdy * (dft / ca + dfp * d.inv_lopt)  # d v / d lm, 1/s (stiff part)
+    return ft, fl, fp, ca, y, ys, vn, jac, dvdy * dft  # last: d v / d lmt, 1/s
+
+
+def _output(d: _Derived, lm, a, ft, fl, fp, ca, y, ys, vn) -> MuscleOutput:
+    return MuscleOutput(
+        tendon_force=ft * d.fmax,
+        fiber_length=lm,
+        fiber_velocity=vn * d.vmax,
+        active_fiber_force=(a * fl * ys) * d.fmax,
+        # everything but a fl fv: elastic + compressive, floor fibre eps fv, excess (y - ys) denom
+        passive_fiber_force=(fp + EPS_ACT * ys + (y - ys) * (a * fl + EPS_ACT)) * d.fmax,
+        pennation=np.arccos(ca),
+        fl=fl,
+        fv=ys,
+    )
+
+
+def muscle_output(table, lm: np.ndarray, a: np.ndarray, lmt: np.ndarray) -> MuscleOutput:
+    """Forces and fibre velocity for the current state.
+
+    Args:
+        table: MuscleTable-like (fmax, lopt, lts, alpha0, vmax; each (n,)).
+        lm: fibre lengths, (n,), m, > lopt sin(alpha0).
+        a: activations, (n,), in [0, 1].
+        lmt: musculotendon lengths, (n,), m.
+    """
+    d = _derived(table)
+    ft, fl, fp, ca, y, ys, vn, _, _ = _evaluate(d, lm, a, lmt, False)
+    return _output(d, lm, a, ft, fl, fp, ca, y, ys, vn)
+
+
+def muscle_step(table, lm: np.ndarray, a: np.ndarray, lmt: np.ndarray, vmt: np.ndarray,
+                dt: float) -> tuple[np.ndarray, MuscleOutput]:
+    """One linearly implicit Euler step of the fibre lengths (module docstring).
+
+    Args:
+        table: MuscleTable-like, fields (n,).
+        lm: fibre lengths at the start of the step, (n,), m.
+        a: activations over the step, (n,), in [0, 1].
+        lmt: musculotendon lengths at the start, (n,), m.
+        vmt: musculotendon lengthening rates over the step, (n,), m/s.
+        dt: step, s.
+
+    Returns:
+        (lm at the end of the step, MuscleOutput at the START of the step).
+    """
+    d = _derived(table)
+    ft, fl, fp, ca, y, ys, vn, jac, dv_dlmt = _evaluate(d, lm, a, lmt, True)
+    lm_next = lm + dt * (vn * d.vmax + dt * dv_dlmt * vmt) / (1.0 - dt * jac)
+    return lm_next, _output(d, lm, a, ft, fl, fp, ca, y, ys, vn)
+
+
+def _balance(d: _Derived, x, a, lmt):
+    """Static balance residual (ys = 1, i.e. zero velocity) at projected fibre length x."""
+    lm = np.sqrt(x * x + d.h * d.h)
+    ft, fl, fp, ca, _, _, _, _, _ = _evaluate(d, lm, a, lmt, False)
+    return ft / ca - fp - (a * fl + EPS_ACT)
+
+
+def equilibrium_fiber_length(table, a: np.ndarray, lmt: np.ndarray, iterations: int = 80) -> np.ndarray:
+    """Fibre length (n,) m at which the muscle is in static balance at zero fibre velocity.
+
+    Vectorised bisection on the projected fibre length x = lm cos(alpha) between ~0.3 lopt
+    (the compressive element holds the fibre above that) and the length at which the tendon is 5 %
+    slack. Used once for the initial state; not fast. Where the residual has no sign change
+    (musculotendon too short for any taut state), returns the short end.
+    """
+    d = _derived(table)
+    a = np.broadcast_to(np.asarray(a, float), d.fmax.shape)
+    lmt = np.broadcast_to(np.asarray(lmt, float), d.fmax.shape)
+    lopt = 1.0 / d.inv_lopt
+    x_lo = np.sqrt(np.maximum((0.3 * lopt) ** 2 - d.h**2, (0.02 * lopt) ** 2))
+    x_hi = np.maximum(lmt - 0.95 / d.inv_lts, x_lo * 1.001)
+    r_lo = _balance(d, x_lo, a, lmt)
+    lo, hi = x_lo.copy(), x_hi.copy()
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        r = _balance(d, mid, a, lmt)
+        same = np.sign(r) == np.sign(r_lo)
+        lo = np.where(same, mid, lo)
+        hi = np.where(same, hi, mid)
+    x = np.where(r_lo > 0, 0.5 * (lo + hi), x_lo)
+    return np.sqrt(x * x + d.h * d.h)
