@@ -1,0 +1,348 @@
+"""Checkpoints of the optimizer state and the journal of accepted results (no pickle).
+
+Checkpoint file ``<run_dir>/checkpoints/ckpt-<iteration:06d>-<batch_seq:06d>.bin``:
+
+    offset 0   8 bytes   magic b"GAITCKPT"
+    offset 8   8 bytes   header length H, unsigned little-endian
+    offset 16  H bytes   header: UTF-8 JSON {format, version, fields: {name: scalar or
+                         {"array": i}}, arrays: [{name, dtype, shape, offset, nbytes}],
+                         payload_bytes, payload_sha256, extra}
+    16 + H     P bytes   payload: the arrays' raw little-endian bytes, 8-byte aligned
+    end - 32   32 bytes  sha256 of everything before it
+
+Floats in the header are written with ``float.hex`` and the config with Python's shortest
+round-trip repr, so decoding gives back the state bit for bit. Writes are atomic and durable
+(temp file in the same directory, fsync, os.replace, fsync of the directory); the last ``keep``
+checkpoints are kept.
+
+Journal ``<run_dir>/journal.jsonl``: one JSON line per accepted result of the current batch,
+flushed and fsynced per record, each with a sha256 of its own content so a torn last line is
+recognised and ignored. Floats travel as hex (cost) or base64 of little-endian bytes (arrays).
+The first line names the batch (``Batch.key()``); results of another batch never apply.
+"""
+from __future__ import annotations
+
+import base64
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import struct
+import typing
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from model.configtools import ConfigError, from_mapping, to_mapping
+
+from .optimizer import EvalResult, OptConfig, OptState, batch_key
+
+MAGIC = b"GAITCKPT"
+FORMAT = "gaitopt-optstate"
+FORMAT_VERSION = 1
+DEFAULT_KEEP = 3
+_NAME = re.compile(r"^ckpt-(\d{6,})-(\d{6,})\.bin$")
+_DTYPES = {"float64": "<f8", "int64": "<i8", "bool": "|b1"}
+
+__all__ = ["CheckpointError", "LoadedCheckpoint", "Journal", "encode_state", "decode_state",
+           "save_checkpoint", "load_latest", "list_checkpoints", "state_digest", "batch_key"]
+
+
+class CheckpointError(Exception):
+    """A checkpoint file is corrupt or incompatible; the message names the file and the check.
+    ``skipped`` (from load_latest) lists (path, reason) of every file that was rejected."""
+
+    def __init__(self, message: str, skipped: list[tuple[Path, str]] | None = None):
+        super().__init__(message)
+        self.skipped = list(skipped or [])
+
+
+class LoadedCheckpoint(NamedTuple):
+    state: OptState
+    extra: dict
+    path: Path
+    skipped: list[tuple[Path, str]]  # newer files that failed a check, with the reason
+
+
+def _field_kinds() -> dict[str, Any]:
+    return typing.get_type_hints(OptState)
+
+
+# ----------------------------------------------------------------------------- encoding
+def _pack(header: dict, payload: bytes) -> bytes:
+    hb = json.dumps(header, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    body = MAGIC + struct.pack("<Q", len(hb)) + hb + payload
+    return body + hashlib.sha256(body).digest()
+
+
+def encode_state(state: OptState, extra: Mapping[str, Any] | None = None) -> bytes:
+    """The checkpoint bytes of ``state`` (plus the JSON-able ``extra``)."""
+    fields: dict[str, Any] = {}
+    arrays: list[dict] = []
+    chunks: list[bytes] = []
+    offset = 0
+    for f in dataclasses.fields(OptState):
+        v = getattr(state, f.name)
+        if isinstance(v, np.ndarray):
+            dt = _DTYPES.get(v.dtype.name)
+            if dt is None:
+                raise TypeError(f"encode_state: field {f.name} has unsupported dtype {v.dtype}")
+            raw = np.ascontiguousarray(v, dtype=dt).tobytes()
+            arrays.append({"name": f.name, "dtype": v.dtype.name, "shape": list(v.shape),
+                           "offset": offset, "nbytes": len(raw)})
+            fields[f.name] = {"array": len(arrays) - 1}
+            pad = (-len(raw)) % 8
+            chunks.append(raw + b"\0" * pad)
+            offset += len(raw) + pad
+        elif isinstance(v, OptConfig):
+            fields[f.name] = {"config": to_mapping(v)}
+        elif isinstance(v, bool) or isinstance(v, (int, str)):
+            fields[f.name] = v
+        elif isinstance(v, float):
+            fields[f.name] = {"float": v.hex()}
+        else:
+            raise TypeError(f"encode_state: field {f.name} has unsupported type {type(v).__name__}")
+    payload = b"".join(chunks)
+    header = {"format": FORMAT, "version": FORMAT_VERSION, "fields": fields, "arrays": arrays,
+              "payload_bytes": len(payload), "payload_sha256": hashlib.sha256(payload).hexdigest(),
+              "extra": dict(extra or {})}
+    return _pack(header, payload)
+
+
+def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
+    """Inverse of ``encode_state``; CheckpointError naming ``name`` and the failed check."""
+    def bad(check: str) -> CheckpointError:
+        return CheckpointError(f"checkpoint {name}: {check}")
+
+    if len(data) < len(MAGIC) + 8 + 32:
+        raise bad(f"truncated: {len(data)} bytes, smaller than the fixed parts")
+    if data[:8] != MAGIC:
+        raise bad(f"bad magic {data[:8]!r}, expected {MAGIC!r}: not a gaitopt checkpoint")
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    if 16 + hlen + 32 > len(data):
+        raise bad(f"truncated: header length {hlen} does not fit in {len(data)} bytes")
+    if hashlib.sha256(data[:-32]).digest() != data[-32:]:
+        raise bad("checksum mismatch: sha256 of the file content differs from the stored one "
+                  "(corrupt or truncated)")
+    try:
+        header = json.loads(data[16:16 + hlen].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise bad(f"header is not valid JSON: {exc}") from None
+    if header.get("format") != FORMAT:
+        raise bad(f"format {header.get('format')!r}, expected {FORMAT!r}")
+    if header.get("version") != FORMAT_VERSION:
+        raise bad(f"unsupported version {header.get('version')!r} (this program reads version "
+                  f"{FORMAT_VERSION})")
+    payload = data[16 + hlen:-32]
+    if len(payload) != header.get("payload_bytes") or \
+            hashlib.sha256(payload).hexdigest() != header.get("payload_sha256"):
+        raise bad("payload sha256 or size mismatch")
+    kinds = _field_kinds()
+    stored = header.get("fields", {})
+    want = [f.name for f in dataclasses.fields(OptState)]
+    if sorted(stored) != sorted(want):
+        missing = sorted(set(want) - set(stored))
+        unknown = sorted(set(stored) - set(want))
+        raise bad(f"incompatible state fields (missing {missing}, unknown {unknown})")
+    kw: dict[str, Any] = {}
+    try:
+        for fname in want:
+            v = stored[fname]
+            tp = kinds[fname]
+            if isinstance(v, dict) and "array" in v:
+                a = header["arrays"][v["array"]]
+                dt = np.dtype(_DTYPES[a["dtype"]])
+                count = int(np.prod(a["shape"], dtype=np.int64))
+                if a["nbytes"] != count * dt.itemsize or a["offset"] + a["nbytes"] > len(payload):
+                    raise bad(f"array {fname}: size/offset inconsistent with shape {a['shape']}")
+                arr = np.frombuffer(payload, dtype=dt, count=count, offset=a["offset"])
+                arr = arr.reshape(a["shape"]).astype(a["dtype"], copy=True)
+                arr.setflags(write=False)
+                kw[fname] = arr
+            elif isinstance(v, dict) and "config" in v:
+                kw[fname] = from_mapping(OptConfig, v["config"], f"checkpoint {name} [optimizer]")
+            elif isinstance(v, dict) and "float" in v:
+                kw[fname] = float.fromhex(v["float"])
+            elif tp is bool and isinstance(v, bool) or tp is int and isinstance(v, int) \
+                    and not isinstance(v, bool) or tp is str and isinstance(v, str):
+                kw[fname] = v
+            else:
+                raise bad(f"field {fname}: value {v!r} does not match type {tp}")
+    except (KeyError, TypeError, ValueError, ConfigError) as exc:
+        if isinstance(exc, CheckpointError):
+            raise
+        raise bad(f"malformed header: {type(exc).__name__}: {exc}") from None
+    extra = header.get("extra", {})
+    return OptState(**kw), extra if isinstance(extra, dict) else {}
+
+
+def state_digest(state: OptState) -> str:
+    """sha256 hex of the encoded state (without extra): equal digests mean identical states."""
+    return hashlib.sha256(encode_state(state)).hexdigest()
+
+
+# ------------------------------------------------------------------------------- files
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves either the old or the new file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Checkpoint files of a run, newest first (by iteration, then batch sequence)."""
+    d = Path(run_dir) / "checkpoints"
+    if not d.is_dir():
+        return []
+    found = []
+    for p in d.iterdir():
+        m = _NAME.match(p.name)
+        if m:
+            found.append(((int(m.group(1)), int(m.group(2))), p))
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def save_checkpoint(run_dir: str | Path, state: OptState, extra: Mapping[str, Any] | None = None,
+                    keep: int = DEFAULT_KEEP) -> Path:
+    """Write the checkpoint of ``state`` atomically; delete all but the newest ``keep``."""
+    if keep < 1:
+        raise ValueError(f"save_checkpoint: keep must be >= 1, got {keep}")
+    d = Path(run_dir) / "checkpoints"
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / f"ckpt-{state.iteration:06d}-{state.batch_seq:06d}.bin"
+    atomic_write(path, encode_state(state, extra))
+    old = list_checkpoints(run_dir)[keep:]
+    for p in old:
+        p.unlink(missing_ok=True)
+    if old:
+        _fsync_dir(d)
+    return path
+
+
+def load_latest(run_dir: str | Path) -> LoadedCheckpoint:
+    """The newest checkpoint that passes every check; older ones are tried when newer ones are
+    corrupt or incompatible (listed in ``skipped``). CheckpointError if none is usable."""
+    skipped: list[tuple[Path, str]] = []
+    for p in list_checkpoints(run_dir):
+        try:
+            state, extra = decode_state(p.read_bytes(), str(p))
+        except (CheckpointError, OSError) as exc:
+            skipped.append((p, str(exc)))
+            continue
+        return LoadedCheckpoint(state, extra, p, skipped)
+    detail = "; ".join(f"{p.name}: {why}" for p, why in skipped)
+    raise CheckpointError(f"no usable checkpoint in {Path(run_dir) / 'checkpoints'}"
+                          + (f" (skipped: {detail})" if detail else ""), skipped)
+
+
+# ----------------------------------------------------------------------------- journal
+def _b64(a: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a, dtype="<f8").tobytes()).decode("ascii")
+
+
+def _unb64(s: str) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(s, validate=True), dtype="<f8").astype(np.float64)
+
+
+def _seal(rec: dict) -> bytes:
+    body = json.dumps(rec, sort_keys=True, separators=(",", ":"))
+    crc = hashlib.sha256(body.encode()).hexdigest()[:16]
+    return (json.dumps({"r": rec, "sha": crc}, sort_keys=True, separators=(",", ":")) + "\n").encode()
+
+
+def _unseal(line: bytes) -> dict | None:
+    try:
+        obj = json.loads(line.decode("utf-8"))
+        rec = obj["r"]
+        body = json.dumps(rec, sort_keys=True, separators=(",", ":"))
+        if hashlib.sha256(body.encode()).hexdigest()[:16] != obj["sha"]:
+            return None
+        return rec
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        return None
+
+
+class Journal:
+    """Accepted results of the current batch, durable per record (``<run_dir>/journal.jsonl``)."""
+
+    def __init__(self, run_dir: str | Path):
+        self.path = Path(run_dir) / "journal.jsonl"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = None
+        self._key: str | None = None
+        self.last_load_report = ""  # what load() skipped, for the service's log
+
+    def _current_key(self) -> str | None:
+        if self._key is None and self.path.exists():
+            with open(self.path, "rb") as fh:
+                rec = _unseal(fh.readline())
+            self._key = rec.get("batch") if isinstance(rec, dict) else None
+        return self._key
+
+    def reset(self, key: str) -> None:
+        """Start the journal of batch ``key`` (atomically replaces the previous batch's)."""
+        self.close()
+        atomic_write(self.path, _seal({"batch": key, "v": 1}))
+        self._key = key
+
+    def append(self, key: str, index: int, result: EvalResult) -> None:
+        """Record one accepted result (flush + fsync). A new ``key`` resets the journal first."""
+        if self._current_key() != key:
+            self.reset(key)
+        if self._fh is None:
+            self._fh = open(self.path, "ab")
+        rec = {"i": int(index), "cost": float(result.cost).hex(), "eq": _b64(result.eq),
+               "ineq": _b64(result.ineq), "ok": bool(result.ok), "reason": str(result.reason)}
+        self._fh.write(_seal(rec))
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def load(self, key: str) -> dict[int, EvalResult]:
+        """Results journalled for batch ``key`` ({} if the journal belongs to another batch).
+        A torn or corrupt record ends the read (it can only be the last one written)."""
+        self.last_load_report = ""
+        if not self.path.exists():
+            return {}
+        lines = self.path.read_bytes().split(b"\n")
+        head = _unseal(lines[0]) if lines else None
+        if not isinstance(head, dict) or head.get("batch") != key:
+            self.last_load_report = "journal belongs to another batch; ignored"
+            return {}
+        out: dict[int, EvalResult] = {}
+        body = lines[1:]
+        for k, line in enumerate(body):
+            if not line:
+                continue
+            rec = _unseal(line)
+            if rec is None:
+                rest = sum(1 for x in body[k:] if x)
+                self.last_load_report = f"{self.path}: ignored {rest} torn/corrupt record(s) at the end"
+                # Drop the torn tail so later appends start on a clean line.
+                self.close()
+                atomic_write(self.path, b"".join(x + b"\n" for x in lines[:k + 1] if x))
+                self._key = key
+                break
+            out.setdefault(int(rec["i"]), EvalResult(
+                cost=float.fromhex(rec["cost"]), eq=_unb64(rec["eq"]), ineq=_unb64(rec["ineq"]),
+                ok=bool(rec["ok"]), reason=rec["reason"]))
+        return out
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
