@@ -27,9 +27,24 @@ point masses change them by < 1e-5 kg m^2, < 0.03 %).
 
 Only our physics: no collision shapes at all (feet touch the ground through the contact model,
 applied as external forces), default velocity motors off (torque control), and Bullet's own
-linear/angular damping (default 0.04) and joint damping set to 0; no joint limits are created
-(createMultiBody sets none) and the joint velocity clamp (btMultiBody default 100 rad/s) is raised
-far above walking velocities. Gravity (0, -9.80665, 0) (gait2354, Y up).
+linear/angular damping (default 0.04 /s) and joint damping set to 0; createMultiBody makes no
+joint limits (getJointInfo: lower 1 > upper -1, i.e. none) and the joint velocity clamp
+(btMultiBody default 100 rad/s) is raised far above walking velocities. Gravity (0, -9.80665, 0)
+(gait2354, Y up). Determinism: fixed step, numSubSteps=0, deterministicOverlappingPairs; with no
+contacts or constraints the iterative solver has nothing to do, so a step is a pure function of
+the state and inputs (tests: save/restore and two bodies bitwise identical).
+
+PyBullet facts measured here (pybullet 3.2.7), beyond shared/design/notes-pybullet.md:
+- getLinkStates returns the COM pose (items 0, 1) and velocities in double precision but the
+  link-frame pose (items 4, 5) rounded to float32 (1.2e-8 m at 0.95 m); frames are therefore
+  rebuilt here from the COM pose.
+- Without computeForwardKinematics=1 the link frames lag ONE STEP behind after stepSimulation
+  (the cache holds the pre-integration pose), and applyExternalForce takes its lever arm from
+  that cache; step() therefore always refreshes it (through contact_kinematics) before applying
+  forces.
+- changeDynamics(link, mass=..., localInertiaDiagonal=..., linearDamping=...) in ONE call also
+  writes the link's mass and inertia into the (fixed, mass 0) base, which then floats (the body
+  fell with joint readings frozen); damping is therefore set on the base only, in its own call.
 """
 from __future__ import annotations
 
@@ -162,7 +177,7 @@ _BODY_NAMES = K.body_names()
 _BODY_LINKS = [BODY_LINK[n] for n in _BODY_NAMES]
 _FOOT_LINKS = [BODY_LINK[n] for n in ("calcn_r", "toes_r", "calcn_l", "toes_l")]
 # contact point i lives on foot link _CP_FOOT[i] (index into _FOOT_LINKS)
-_CP_FOOT = np.array([[0, 0, 0, 0, 1, 2, 2, 2, 2, 3][i] for i in range(10)])
+_CP_FOOT = np.array([0, 0, 0, 0, 1, 2, 2, 2, 2, 3])
 _CP_LINK = [_FOOT_LINKS[k] for k in _CP_FOOT]  # PyBullet link of each contact point
 _CP_LOCAL = np.array([pt for _, pt in CONTACT_POINTS], float)  # (10, 3)
 _BODY_MASS = np.array([b["mass"] for b in bodies_json()["bodies"]], float)  # JSON order
