@@ -234,8 +234,8 @@ class MuscleGeometry:
     var: np.ndarray  # (nb, nv) int: coordinate index of each block variable (pad: 0)
     center: np.ndarray  # (nb, nv) rad
     inv_half: np.ndarray  # (nb, nv) 1/rad (pad: 0, so padded u = 0)
-    pow_exp: np.ndarray  # (d+1,) float exponents 0..d
-    factors: np.ndarray  # (nf, nb, nk) int: flat index into the (nb, nv, d+1) power table
+    degree: int  # highest total degree d
+    factors: np.ndarray  # (nf, nb, nk) int: flat index into the (d+1, nb, nv) power table
     W: np.ndarray  # (nb, nr, nk) rows: lengths [m] and moment arms [m/rad] per monomial
     len_idx: np.ndarray  # (54,) flat index into Y (nb, nr) of each muscle's length
     arm_src: np.ndarray  # (n_arm,) flat index into Y of each nonzero moment arm
@@ -286,10 +286,10 @@ class MuscleGeometry:
             var[b, : len(c)] = c
             center[b, : len(c)] = 0.5 * (lower[c] + upper[c])
             inv_half[b, : len(c)] = 2.0 / (upper[c] - lower[c])
-            factors[:, b, :] = (b * nv) * (deg + 1)
+            factors[:, b, :] = b * nv  # u_(b,0)^0 = 1
             for k, e in enumerate(mons[b]):
                 for i, v in enumerate(v for v in range(nv) if e[v] > 0):
-                    factors[i, b, k] = (b * nv + v) * (deg + 1) + e[v]
+                    factors[i, b, k] = e[v] * (nb * nv) + b * nv + v
         rows = [[] for _ in range(nb)]  # per block: list of (muscle, coordinate or -1)
         for mi, (f, b) in enumerate(zip(fits, block_of)):
             rows[b] += [(mi, -1)] + [(mi, c) for c in f["coords"]]
@@ -314,7 +314,7 @@ class MuscleGeometry:
                         lowered[v] -= 1
                         W[b, row, index[b][tuple(lowered)]] += -w * e[j] * inv_half[b, v]
         return cls(var=var, center=center, inv_half=inv_half,
-                   pow_exp=np.arange(deg + 1, dtype=np.float64), factors=factors, W=W,
+                   degree=int(deg), factors=factors, W=W,
                    len_idx=len_idx, arm_src=np.array(src, dtype=np.intp),
                    arm_dst=np.array(dst, dtype=np.intp), lower=lower, upper=upper,
                    summary=d.get("summary", {}))
@@ -329,7 +329,10 @@ class MuscleGeometry:
         if q.shape != (N_DOF,):
             raise ValueError(f"q must have shape ({N_DOF},), got {q.shape}")
         u = (q[self.var] - self.center) * self.inv_half  # (nb, nv)
-        pw = (u[..., None] ** self.pow_exp).ravel()  # (nb * nv * (d+1),)
+        pw = np.empty((self.degree + 1,) + u.shape)  # pw[p] = u**p by repeated products
+        pw[0] = 1.0
+        pw[1:] = u
+        np.multiply.accumulate(pw, axis=0, out=pw)
         mon = np.take(pw, self.factors).prod(axis=0)  # (nb, nk)
         Y = np.matmul(self.W, mon[..., None]).ravel()  # (nb * nr,)
         r = np.zeros(N_MUSCLES * N_DOF)

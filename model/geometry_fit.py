@@ -51,6 +51,10 @@ DEGREE_TARGET = 0.1e-3
 #: numbers exclude (5 deg).
 SWITCH_ZONE = np.deg2rad(5.0)
 OUTPUT = Path(__file__).resolve().parent / "data" / geometry.GEOMETRY_FILE
+#: Knee of the exact reference paths: "hinge" = the simulated body (model/kinematics.py). The
+#: sliding gait2354 knee gives up to ~40% larger quadriceps moment arms in flexion
+#: (``knee_model_comparison``); set "sliding" to fit OpenSim's muscle geometry instead.
+KNEE = "hinge"
 
 
 def fit_box() -> tuple[np.ndarray, np.ndarray]:
@@ -83,7 +87,7 @@ def sample_postures(n: int, seed: int) -> np.ndarray:
 
 def exact_lengths(Q: np.ndarray) -> np.ndarray:
     """(n, 54) m: exact lengths at each posture row of Q (n, 23)."""
-    return np.array([geometry.path_length(q) for q in Q])
+    return np.array([geometry.path_length(q, KNEE) for q in Q])
 
 
 def exponents(nv: int, degree: int) -> list[tuple[int, ...]]:
@@ -133,7 +137,7 @@ def settings() -> dict:
             "val_seed": VAL_SEED, "n_val": N_VAL, "holdout_fraction": HOLDOUT_FRACTION,
             "min_degree": MIN_DEGREE, "max_degree": {str(k): v for k, v in MAX_DEGREE.items()},
             "degree_target_m": DEGREE_TARGET, "switch_zone_rad": float(SWITCH_ZONE),
-            "knee": "hinge", "knee_ref_angle": kinematics.KNEE_REF_ANGLE,
+            "knee": KNEE, "knee_ref_angle": kinematics.KNEE_REF_ANGLE,
             "knee_offset": [float(x) for x in kinematics.knee_offset()]}
 
 
@@ -174,8 +178,8 @@ def validate(model: geometry.MuscleGeometry) -> dict:
     zone = np.zeros((N_VAL, N_MUSCLES), dtype=bool)
     for n, q in enumerate(Q):
         lf, rf = model.evaluate(q)
-        dl[n] = np.abs(lf - geometry.path_length(q))
-        dr[n] = np.abs(rf - geometry.moment_arms_numeric(q, coords=used)).max(axis=1)
+        dl[n] = np.abs(lf - geometry.path_length(q, KNEE))
+        dr[n] = np.abs(rf - geometry.moment_arms_numeric(q, coords=used, knee=KNEE)).max(axis=1)
         zone[n] = geometry.switching_distance(q) < SWITCH_ZONE
     smooth = np.where(zone, 0.0, 1.0)
     out = {}
@@ -207,8 +211,24 @@ def switch_jumps(n: int = 40) -> dict[str, float]:
             for q in Q:
                 a, b = q.copy(), q.copy()
                 a[c], b[c] = s - 2e-5, s + 2e-5
-                jumps.append(abs(geometry.path_length(a)[mi] - geometry.path_length(b)[mi]))
+                jumps.append(abs(geometry.path_length(a, KNEE)[mi] - geometry.path_length(b, KNEE)[mi]))
             out[MUSCLES[mi]] = max(out.get(MUSCLES[mi], 0.0), 1e3 * max(jumps))
+    return out
+
+
+def knee_model_comparison(angles=(0.0, -0.35, -1.05)) -> dict[str, list]:
+    """Knee moment arms [mm] of the right knee muscles, hinge vs sliding (OpenSim) knee, at the
+    given knee angles [rad], other coordinates 0: {muscle: [[angle, hinge, sliding], ...]}."""
+    k = COORD_INDEX["knee_angle_r"]
+    out: dict[str, list] = {}
+    for a in angles:
+        q = np.zeros(N_DOF)
+        q[k] = a
+        rh = geometry.moment_arms_numeric(q, coords=[k], knee="hinge")[:, k]
+        rs = geometry.moment_arms_numeric(q, coords=[k], knee="sliding")[:, k]
+        for mi in range(N_MUSCLES):
+            if MUSCLES[mi].endswith("_r") and k in geometry.muscle_coordinates()[mi]:
+                out.setdefault(MUSCLES[mi], []).append([a, round(1e3 * rh[mi], 2), round(1e3 * rs[mi], 2)])
     return out
 
 
@@ -230,6 +250,7 @@ def build() -> dict:
         "worst_moment_arm_mm_smooth": worst("moment_arm_mm_smooth"),
         "n_monomials": sum(len(f["exponents"]) for f in d["fits"])}
     d["validation"] = val
+    d["knee_moment_arms_hinge_vs_sliding_mm"] = knee_model_comparison()
     return d
 
 
