@@ -27,19 +27,25 @@ lt = lmt - x, strain e = lt/lts - 1.
 Fibre velocity (well-posed inverse of the force balance ft = (a fl fv + fp) cos(alpha)):
     y   = (ft / cos(alpha) - fp) / (a fl + eps)                           (M1)
     ys  = y - sy log(1+exp((y - yhi)/sy)) + sy log(1+exp((ylo - y)/sy))    (M2, smooth clip)
-    v~  = fv^-1(ys) = (sinh((ys - d4)/d1) - d3) / d2                        (M3)
+    v~  = fv^-1(ys) + kappa (y - ys),  fv^-1(ys) = (sinh((ys - d4)/d1) - d3) / d2   (M3)
 eps = 0.01 is an activation floor inside the inverse (like OpenSim's minimum activation 0.01):
-it makes (M1) finite at a = 0 and acts like a always-on fibre of strength eps Fmax obeying fv
-(it adds eps fv Fmax to the fibre force; reported in ``passive_fiber_force``). The smooth clip
-(M2) bounds |v~| (v~ in about [-1.9, 2]) when the fibre cannot hold the tendon force (a ~ 0,
-eccentric overload): there the fibre yields at bounded speed and the balance (M1) is not met
-exactly until the tendon force has relaxed; inside [ylo, yhi] the clip changes y by < 1e-3.
+it keeps (M1) finite at a = 0 and acts as an always-on fibre of strength eps Fmax obeying fv
+(it adds eps fv Fmax to the fibre force even at a = 0, i.e. about 1 % Fmax isometric). The
+smooth clip (M2) keeps sinh's argument bounded ([ylo, yhi] = [-0.2, 2.0] is v~ in [-1.9, 2.0];
+inside it the clip moves y by < 1e-3). Beyond it the fibre behaves as a linear damper,
+kappa (y - ys) with kappa = 6 ~ the slope of fv^-1 at the bounds: the excess force
+(y - ys)(a fl + eps) Fmax is carried by a damper of coefficient (a fl + eps) Fmax / (kappa vmax).
+So v~ is a smooth, strictly increasing function of y and the balance ft = fibre force x
+cos(alpha) holds exactly at every state (the damper part is reported in passive_fiber_force).
 
 Time stepping (muscle_step): linearly implicit (Rosenbrock-) Euler on dl/dt = f(l, lmt(t)),
     l' = l + dt (f + dt (df/dlmt) vmt) / (1 - dt J),  J ~ df/dl <= 0,
-with J from the stiff part of (M1)-(M3) (tendon and passive stiffness; the fl and pennation
-derivatives are left out, which keeps the method consistent (a W-method) and A-stable for the
-stiff tendon mode). 1 - dt J >= 1, so the step is bounded for any activation and any dt.
+with J from the stiff part of (M1)-(M3) (tendon and passive stiffness through dv/dy; the fl
+and pennation derivatives are left out: a W-method, still consistent, and A-stable for the stiff
+tendon mode whose time constant is ~35 us for a ~ 0 in the short-tendon trunk muscles).
+J <= 0, so 1 - dt J >= 1 and the step is bounded for any activation and any dt. Accuracy:
+first order; at dt = 1 ms the tendon force differs from a dt = 1e-5 explicit reference by
+< 0.5 % Fmax on a 2 Hz +-0.3 lopt length oscillation (tests/test_muscle.py).
 
 Symbols
 -------
