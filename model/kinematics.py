@@ -169,8 +169,93 @@ def joint_transform(body_name: str, q, knee: str = "hinge") -> tuple[np.ndarray,
     return _transform(_body_index(body_name), _check_q(q), knee)
 
 
+@lru_cache(maxsize=None)
+def _tables() -> dict:
+    """Vectorised form of _joints() for forward_kinematics_arrays (built once from the JSON).
+
+    Every joint gets 3 rotation slots (unused: angle 0) with angle = ra * q[rc] + rb, and up to 3
+    translation slots with value ta * q[tc] + tb (knee splines excluded: hinge offset in loc).
+    """
+    js = bodies_json()["bodies"]
+    n = len(js)
+    ra, rb, rc = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3), dtype=np.intp)
+    tax, ta, tb, tc = np.zeros((n, 3, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3), dtype=np.intp)
+    axes = np.tile(np.eye(3)[0], (n, 3, 1))  # padding slots: any unit axis, angle 0
+    loc = np.zeros((n, 3))
+    for k, b in enumerate(js):
+        j = b["joint"]
+        loc[k] = j["parent_frame"]["location_in_parent"]
+        r = t = 0
+        for x in j["spatial_transform"]:
+            f = x["function"]
+            if f["type"] == "Constant" and float(f["value"]) == 0.0:
+                continue
+            if x["kind"] == "rotation":
+                if f["type"] != "LinearFunction":
+                    raise ValueError(f"{j['name']}.{x['name']}: only linear rotations are supported")
+                axes[k, r] = _unit(x["axis"])
+                ra[k, r], rb[k, r] = f["coefficients"]
+                rc[k, r] = COORD_INDEX[x["coordinates"][0]]
+                r += 1
+            elif b["name"] in _KNEES:
+                continue  # hinge: constant offset added below; sliding handled separately
+            elif f["type"] == "LinearFunction":
+                tax[k, t] = _unit(x["axis"])
+                ta[k, t], tb[k, t] = f["coefficients"]
+                tc[k, t] = COORD_INDEX[x["coordinates"][0]]
+                t += 1
+            else:
+                raise ValueError(f"{j['name']}.{x['name']}: unsupported translation {f['type']}")
+        if b["name"] in _KNEES:
+            loc[k] += knee_offset()
+    names = [b["name"] for b in js]
+    parent = np.array([-1 if b["parent_body"] == "ground" else names.index(b["parent_body"]) for b in js])
+    depth = np.zeros(n, dtype=int)
+    for k in range(n):  # parents precede children in the JSON order
+        depth[k] = 0 if parent[k] < 0 else depth[parent[k]] + 1
+    levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
+    cross = np.zeros((n, 3, 3, 3))  # [a]x per slot
+    cross[..., 0, 1], cross[..., 0, 2], cross[..., 1, 2] = -axes[..., 2], axes[..., 1], -axes[..., 0]
+    cross[..., 1, 0], cross[..., 2, 0], cross[..., 2, 1] = axes[..., 2], -axes[..., 1], axes[..., 0]
+    outer = axes[..., :, None] * axes[..., None, :]
+    return dict(ra=ra, rb=rb, rc=rc, tax=tax, ta=ta, tb=tb, tc=tc, loc=loc, cross=cross, outer=outer,
+                roots=np.flatnonzero(depth == 0), levels=[(lv, parent[lv]) for lv in levels],
+                knees=[names.index(nm) for nm in _KNEES])
+
+
+def forward_kinematics_arrays(q, knee: str = "hinge") -> tuple[np.ndarray, np.ndarray]:
+    """World rotations R (12,3,3) and origins p (12,3) [m] of the body frames, body_names() order.
+
+    Same kinematics as joint_transform composed along the tree, batched over bodies (about 4x
+    faster than a per-joint loop; the hot path for muscle paths).
+    """
+    _check_knee(knee)
+    q = _check_q(q)
+    T = _tables()
+    ang = T["ra"] * q[T["rc"]] + T["rb"]  # (12,3)
+    c, s = np.cos(ang)[..., None, None], np.sin(ang)[..., None, None]
+    Rs = c * np.eye(3) + s * T["cross"] + (1.0 - c) * T["outer"]  # Rodrigues, (12,3,3,3)
+    Rj = Rs[:, 0] @ Rs[:, 1] @ Rs[:, 2]
+    pj = T["loc"] + np.einsum("kij,ki->kj", T["tax"], T["ta"] * q[T["tc"]] + T["tb"])
+    if knee == "sliding":
+        for k in T["knees"]:
+            pj[k] = T["loc"][k] - knee_offset() + knee_translation(q[T["rc"][k, 0]])
+    Rw, pw = Rj.copy(), pj.copy()  # roots (the pelvis) hang from ground = world
+    for idx, par in T["levels"]:
+        Rp = Rw[par]
+        Rw[idx] = Rp @ Rj[idx]
+        pw[idx] = (Rp @ pj[idx][..., None])[..., 0] + pw[par]
+    return Rw, pw
+
+
 def forward_kinematics(q, knee: str = "hinge") -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """World pose (R (3,3), p (3,) m) of each of the 12 body frames, keyed by body name."""
+    Rw, pw = forward_kinematics_arrays(q, knee)
+    return {n: (Rw[k], pw[k]) for k, n in enumerate(body_names())}
+
+
+def _forward_kinematics_loop(q, knee: str = "hinge") -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Reference: joint_transform composed body by body (tests compare it with the batch form)."""
     _check_knee(knee)
     q = _check_q(q)
     poses: list[tuple[np.ndarray, np.ndarray]] = []

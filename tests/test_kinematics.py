@@ -125,3 +125,21 @@ def test_bad_input_is_named():
         K.forward_kinematics(np.zeros(23), knee="slide")
     with pytest.raises(KeyError, match="femur_x"):
         K.joint_transform("femur_x", np.zeros(23))
+
+
+def test_batched_forward_kinematics_equals_joint_by_joint():
+    rng = np.random.default_rng(7)
+    for knee in ("hinge", "sliding"):
+        for _ in range(4):
+            q = rng.uniform(-1.5, 1.5, 23)
+            a, b = K.forward_kinematics(q, knee), K._forward_kinematics_loop(q, knee)
+            for n in K.body_names():
+                assert np.allclose(a[n][0], b[n][0], atol=1e-14) and np.allclose(a[n][1], b[n][1], atol=1e-14)
+            # and the composition really is joint_transform along the chain
+            Rp, pp = a["talus_r"]
+            Rj, pj = K.joint_transform("calcn_r", q, knee)
+            assert np.allclose(a["calcn_r"][1], Rp @ pj + pp, atol=1e-14)
+    # sliding and hinge differ below the knee by the knee centre error
+    q = np.zeros(23)
+    d = K.forward_kinematics(q, "sliding")["talus_r"][1] - K.forward_kinematics(q)["talus_r"][1]
+    assert np.linalg.norm(d) == pytest.approx(K.knee_hinge_error(0.0), abs=1e-15)
