@@ -273,8 +273,8 @@ class Body:
         if bid < 0:
             raise RuntimeError("Body: createMultiBody failed")
         # Bullet's linear/angular damping is one per-multibody setting, set through the base.
-        # (Measured pitfall, pybullet 3.2.7: passing linearDamping together with mass to a LINK
-        # also writes that link's mass and inertia into the base, which then floats.)
+        # (Measured pitfall, pybullet 3.2.7: passing linearDamping together with mass/inertia to a
+        # LINK also writes that link's mass and inertia into the base, which then floats.)
         p.changeDynamics(bid, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
         for i, lk in enumerate(L):
             p.changeDynamics(bid, i, mass=lk["mass"], localInertiaDiagonal=lk["inertia"].tolist(),
@@ -291,7 +291,7 @@ class Body:
         self._link_inertia = np.array([d[2] for d in info])
         #: kg, total simulated mass (all links, as PyBullet holds it)
         self.mass = float(self._link_mass.sum())
-        self._cp_cache = None  # contact point world positions (10,3) valid for the current state
+        self._cp_cache = None  # contact point world positions (10 x 3 list) of the current state
         self._T = np.zeros((4, 6, 4))  # scratch for contact_kinematics
 
     # ---- state ------------------------------------------------------------------------------
@@ -313,8 +313,10 @@ class Body:
 
     # ---- kinematics ---------------------------------------------------------------------------
     def _link_states(self, links):
-        # computeForwardKinematics=1 is required: after restoreState/resetJointState the cached
-        # link frames are stale otherwise (shared/design/notes-pybullet.md).
+        # computeForwardKinematics=1 is required: the cached link frames are stale otherwise (one
+        # step behind after stepSimulation, measured; after restoreState per
+        # shared/design/notes-pybullet.md), and it also refreshes the cache that
+        # applyExternalForce takes its lever arms from.
         return p.getLinkStates(self._bid, links, computeLinkVelocity=1, computeForwardKinematics=1,
                                physicsClientId=self._cid)
 
@@ -334,7 +336,7 @@ class Body:
         T[:, 3:6, 3] = a[:, 7:10]
         out = (T @ _FOOT_OFFSETS_H).transpose(0, 2, 1).reshape(16, 6)[_CP_SLOT]  # (10,6)
         pos = out[:, 0:3]
-        self._cp_cache = pos
+        self._cp_cache = pos.tolist()  # a copy: callers may modify what they get back
         return pos, out[:, 3:6]
 
     def com(self) -> tuple[np.ndarray, np.ndarray]:
@@ -388,7 +390,9 @@ class Body:
         for i, fi in enumerate(f.tolist()):
             if fi[0] or fi[1] or fi[2]:  # zero rows are skipped (adding 0 changes nothing)
                 if pos is None:
-                    pos = (self._cp_cache if self._cp_cache is not None else self.contact_kinematics()[0]).tolist()
+                    if self._cp_cache is None:
+                        self.contact_kinematics()
+                    pos = self._cp_cache
                 p.applyExternalForce(bid, _CP_LINK[i], fi, pos[i], p.WORLD_FRAME, physicsClientId=cid)
         p.stepSimulation(physicsClientId=cid)
         self._cp_cache = None
