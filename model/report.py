@@ -296,7 +296,7 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
             ax.set_ylabel(f"{label}\n{name} [deg]", fontsize=8)
             ax.set_xlim(0, 100)
             _events(ax, cyc.events)
-        axes[0].legend(fontsize=6, loc="best")
+            ax.legend(fontsize=6, loc="best")
         fig.suptitle(title, fontsize=10)
         _finish(fig, axes[-1], os.path.join(outdir, fname))
         files.append(os.path.join(outdir, fname))
