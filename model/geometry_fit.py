@@ -40,6 +40,14 @@ FIT_RANGE_DEG = {
     "lumbar_bending": (-25.0, 25.0),
     "lumbar_rotation": (-25.0, 25.0),
 }
+#: A typical walking range [deg] (Winter 1991 sagittal angles with margin; small out-of-plane
+#: angles): the third validation sample, uniform in this box.
+WALKING_RANGE_DEG = {
+    "hip_flexion": (-20.0, 35.0), "hip_adduction": (-10.0, 10.0), "hip_rotation": (-10.0, 10.0),
+    "knee_angle": (-70.0, 0.0), "ankle_angle": (-25.0, 20.0), "subtalar_angle": (-10.0, 10.0),
+    "lumbar_extension": (-10.0, 10.0), "lumbar_bending": (-10.0, 10.0), "lumbar_rotation": (-10.0, 10.0),
+}
+WALK_SEED, N_WALK = 1999, 200
 FIT_SEED, N_FIT = 2354, 3000  # fitting sample (last HOLDOUT_FRACTION used to choose the degree)
 VAL_SEED, N_VAL = 2001, 600  # independent validation sample
 HOLDOUT_FRACTION = 0.2
@@ -57,28 +65,32 @@ OUTPUT = Path(__file__).resolve().parent / "data" / geometry.GEOMETRY_FILE
 KNEE = "hinge"
 
 
-def fit_box() -> tuple[np.ndarray, np.ndarray]:
-    """lower, upper (23,) rad of the fitted range; nan for coordinates no muscle crosses."""
+def fit_box(ranges_deg=None) -> tuple[np.ndarray, np.ndarray]:
+    """lower, upper (23,) rad of the fitted range (or of ``ranges_deg``, same keys as
+    FIT_RANGE_DEG); nan for coordinates no muscle crosses."""
+    ranges_deg = FIT_RANGE_DEG if ranges_deg is None else ranges_deg
     lo, hi = np.full(N_DOF, np.nan), np.full(N_DOF, np.nan)
     for name, i in COORD_INDEX.items():
         base = name[:-2] if name.endswith(("_r", "_l")) else name
-        if base in FIT_RANGE_DEG:
-            lo[i], hi[i] = np.deg2rad(FIT_RANGE_DEG[base])
+        if base in ranges_deg:
+            lo[i], hi[i] = np.deg2rad(ranges_deg[base])
     used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
     if np.isnan(lo[used]).any():
         raise ValueError("a coordinate crossed by a muscle has no FIT_RANGE_DEG entry")
     return lo, hi
 
 
-def sample_postures(n: int, seed: int) -> np.ndarray:
-    """(n, 23) postures: first half uniform in the box, second half arcsine-distributed (denser
-    near the box edges, where least-squares polynomial errors peak). Other coordinates 0,
-    pelvis_ty at its default 0.95 m (lengths do not depend on them)."""
-    lo, hi = fit_box()
+def sample_postures(n: int, seed: int, ranges_deg=None, arcsine: bool = True) -> np.ndarray:
+    """(n, 23) postures in the fitted box (or ``ranges_deg``): first half uniform, second half
+    arcsine-distributed (denser near the box edges, where least-squares polynomial errors
+    peak; ``arcsine=False``: all uniform). Other coordinates 0, pelvis_ty at its default
+    0.95 m (lengths do not depend on them)."""
+    lo, hi = fit_box(ranges_deg)
     m = np.isfinite(lo)
     v = np.random.default_rng(seed).random((n, int(m.sum())))
     u = 2.0 * v - 1.0
-    u[n // 2:] = np.sin(np.pi * (v[n // 2:] - 0.5))
+    if arcsine:
+        u[n // 2:] = np.sin(np.pi * (v[n // 2:] - 0.5))
     Q = np.zeros((n, N_DOF))
     Q[:, COORD_INDEX["pelvis_ty"]] = 0.95
     Q[:, m] = 0.5 * (lo[m] + hi[m]) + 0.5 * (hi[m] - lo[m]) * u
@@ -134,7 +146,8 @@ def choose_degree(mi: int, Q: np.ndarray, L: np.ndarray) -> int:
 
 def settings() -> dict:
     return {"fit_range_deg": FIT_RANGE_DEG, "fit_seed": FIT_SEED, "n_fit": N_FIT,
-            "val_seed": VAL_SEED, "n_val": N_VAL, "holdout_fraction": HOLDOUT_FRACTION,
+            "val_seed": VAL_SEED, "n_val": N_VAL, "walking_range_deg": WALKING_RANGE_DEG,
+            "walk_seed": WALK_SEED, "n_walk": N_WALK, "holdout_fraction": HOLDOUT_FRACTION,
             "min_degree": MIN_DEGREE, "max_degree": {str(k): v for k, v in MAX_DEGREE.items()},
             "degree_target_m": DEGREE_TARGET, "switch_zone_rad": float(SWITCH_ZONE),
             "knee": KNEE, "knee_ref_angle": kinematics.KNEE_REF_ANGLE,
@@ -169,28 +182,37 @@ def fit_all(muscles=None) -> list[dict]:
 
 
 def validate(model: geometry.MuscleGeometry) -> dict:
-    """Per-muscle worst errors [mm] of fitted vs exact over N_VAL fresh postures, all and
-    excluding the switching zones; also the largest exact length jump at each switch [mm]."""
-    Q = sample_postures(N_VAL, VAL_SEED)
-    used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
-    dl = np.zeros((N_VAL, N_MUSCLES))
-    dr = np.zeros((N_VAL, N_MUSCLES))
-    zone = np.zeros((N_VAL, N_MUSCLES), dtype=bool)
-    for n, q in enumerate(Q):
-        lf, rf = model.evaluate(q)
-        dl[n] = np.abs(lf - geometry.path_length(q, KNEE))
-        dr[n] = np.abs(rf - geometry.moment_arms_numeric(q, coords=used, knee=KNEE)).max(axis=1)
-        zone[n] = geometry.switching_distance(q) < SWITCH_ZONE
+    """Per-muscle worst errors [mm] of fitted vs exact: over N_VAL fresh postures in the fitted
+    box, all and excluding the switching zones, and over N_WALK postures in WALKING_RANGE_DEG;
+    also the largest exact length jump at each switch [mm]."""
+    dl, dr, zone = _errors(model, sample_postures(N_VAL, VAL_SEED))
+    wl, wr, _ = _errors(model, sample_postures(N_WALK, WALK_SEED, WALKING_RANGE_DEG, arcsine=False))
     smooth = np.where(zone, 0.0, 1.0)
     out = {}
     for mi, name in enumerate(MUSCLES):
         out[name] = {"length_mm": 1e3 * dl[:, mi].max(), "moment_arm_mm": 1e3 * dr[:, mi].max(),
                      "length_mm_smooth": 1e3 * (dl[:, mi] * smooth[:, mi]).max(),
                      "moment_arm_mm_smooth": 1e3 * (dr[:, mi] * smooth[:, mi]).max(),
-                     "length_rms_mm": 1e3 * float(np.sqrt(np.mean(dl[:, mi] ** 2)))}
+                     "length_rms_mm": 1e3 * float(np.sqrt(np.mean(dl[:, mi] ** 2))),
+                     "length_mm_walking": 1e3 * wl[:, mi].max(),
+                     "moment_arm_mm_walking": 1e3 * wr[:, mi].max()}
     for name, jump in switch_jumps().items():
         out[name]["switch_jump_mm"] = jump
     return {k: {kk: round(float(vv), 4) for kk, vv in v.items()} for k, v in out.items()}
+
+
+def _errors(model: geometry.MuscleGeometry, Q: np.ndarray):
+    """|fitted - exact| lengths (n, 54) m, worst moment arm per muscle (n, 54) m, and whether
+    each posture is within SWITCH_ZONE of a switch of that muscle (n, 54)."""
+    used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
+    dl, dr = np.zeros((len(Q), N_MUSCLES)), np.zeros((len(Q), N_MUSCLES))
+    zone = np.zeros((len(Q), N_MUSCLES), dtype=bool)
+    for n, q in enumerate(Q):
+        lf, rf = model.evaluate(q)
+        dl[n] = np.abs(lf - geometry.path_length(q, KNEE))
+        dr[n] = np.abs(rf - geometry.moment_arms_numeric(q, coords=used, knee=KNEE)).max(axis=1)
+        zone[n] = geometry.switching_distance(q) < SWITCH_ZONE
+    return dl, dr, zone
 
 
 def switch_jumps(n: int = 40) -> dict[str, float]:
@@ -248,6 +270,8 @@ def build() -> dict:
         "worst_length_mm": worst("length_mm"), "worst_moment_arm_mm": worst("moment_arm_mm"),
         "worst_length_mm_smooth": worst("length_mm_smooth"),
         "worst_moment_arm_mm_smooth": worst("moment_arm_mm_smooth"),
+        "worst_length_mm_walking": worst("length_mm_walking"),
+        "worst_moment_arm_mm_walking": worst("moment_arm_mm_walking"),
         "n_monomials": sum(len(f["exponents"]) for f in d["fits"])}
     d["validation"] = val
     d["knee_moment_arms_hinge_vs_sliding_mm"] = knee_model_comparison()
@@ -255,12 +279,13 @@ def build() -> dict:
 
 
 def report(d: dict) -> str:
-    lines = [f"{'muscle':13s} deg  L_max  L_rms  r_max | smooth: L_max r_max | jump  [mm]"]
+    lines = [f"{'muscle':13s} deg  L_max  L_rms  r_max | smooth: L_max r_max | walking: L_max r_max | jump [mm]"]
     for f in d["fits"]:
         v = d["validation"][f["name"]]
         lines.append(f"{f['name']:13s} {f['degree']:3d} {v['length_mm']:6.2f} {v['length_rms_mm']:6.3f} "
                      f"{v['moment_arm_mm']:6.2f} |        {v['length_mm_smooth']:6.2f} "
-                     f"{v['moment_arm_mm_smooth']:5.2f} | {v.get('switch_jump_mm', 0.0):5.2f}")
+                     f"{v['moment_arm_mm_smooth']:5.2f} |          {v['length_mm_walking']:5.2f} "
+                     f"{v['moment_arm_mm_walking']:5.2f} | {v.get('switch_jump_mm', 0.0):5.2f}")
     lines.append(json.dumps(d["summary"]))
     return "\n".join(lines)
 

@@ -169,6 +169,22 @@ def test_fit_outside_switching_zones_is_tight_for_kinked_muscles(fitted, fresh):
                 assert abs(lf[M[name]] - l[M[name]]) < 0.6e-3, name
 
 
+def test_fit_is_tighter_over_the_walking_range(fitted):
+    # validation report, walking box: worst L 0.27 mm, worst r 4.0 mm (iliacus); muscles without
+    # a conditional point <= 0.2 mm, so 1 mm default
+    Q = geometry_fit.sample_postures(15, 4242, geometry_fit.WALKING_RANGE_DEG, arcsine=False)
+    used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
+    arm_tol = {"iliacus": 6e-3, "psoas": 2.5e-3, "rect_fem": 3.5e-3, "vas_int": 3e-3, "grac": 2.5e-3,
+               "med_gas": 2.5e-3}
+    for q in Q:
+        lf, rf = fitted.evaluate(q)
+        err_l = np.abs(lf - geometry.path_length(q))
+        err_r = np.abs(rf - geometry.moment_arms_numeric(q, coords=used)).max(axis=1)
+        for mi, name in enumerate(MUSCLES):
+            assert err_l[mi] < 0.4e-3, name
+            assert err_r[mi] < arm_tol.get(name[:-2], 1.0e-3), name
+
+
 def test_fitted_moment_arms_are_minus_derivative_of_fitted_length(fitted):
     q = geometry_fit.sample_postures(1, 99)[0]
     _, r = fitted.evaluate(q)
