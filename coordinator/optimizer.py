@@ -674,7 +674,7 @@ def summary(state: OptState) -> dict:
         "reason": state.reason, "message": state.message,
         "cost": _num(state.f) if have else None,
         "max_violation": _num(_max_violation(state.c, state.g)) if have else None,
-        "step": state.last_step_norm, "alpha": state.last_alpha,
+        "step": state.last_step_norm, "step_norm": state.last_step_norm, "alpha": state.last_alpha,
         "best_cost": _num(state.best_cost), "best_violation": _num(state.best_violation),
         "kkt_optimality": _num(state.kkt_optimality), "penalty": state.penalty,
         "evaluations": state.evaluations, "failed_evaluations": state.failed_evaluations,

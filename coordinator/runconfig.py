@@ -1,0 +1,200 @@
+"""The run config: one TOML file with the problem choice, optimizer and server settings and
+the problem sections.
+
+    problem = "hs071"          # a name from model.registry.PROBLEMS
+    seed = 0
+    [optimizer]                # coordinator.optimizer.OptConfig
+    [server]                   # ServerConfig below
+    [hs071]                    # passed to model.registry.make_problem("hs071", ...)
+    [gait]                     # passed to model.registry.make_problem("gait", ...)
+
+Problem sections are checked against their config dataclass when it can be imported (unknown
+keys and bad types name the file and the key) and stored with every default filled in, so the
+frozen copy of a run (``run_config_to_toml``) is explicit.
+
+Resume rule (``check_resume_compatible``): everything that changes the numbers of a run must be
+identical. Allowed to differ are only the keys of ``TIMING_ONLY`` (they change when and where
+things run, never the bits of x): every [server] key and [hs071] eval_delay_s.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Mapping
+
+from model.configtools import ConfigError, doc, dumps_toml, from_mapping, load_toml, to_mapping
+from model.registry import PROBLEMS
+
+from .optimizer import OptConfig
+
+TIMING_ONLY = ("server.*", "hs071.eval_delay_s")
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Job server settings (TOML section [server])."""
+
+    listen: tuple[str, ...] = field(default=("tcp/127.0.0.1:7447",), metadata=doc(
+        "Zenoh endpoints the coordinator listens on (default [\"tcp/127.0.0.1:7447\"])"))
+    connect: tuple[str, ...] = field(default=(), metadata=doc(
+        "Zenoh endpoints (routers/peers) the coordinator connects to (default [])"))
+    lease_timeout_s: float = field(default=60.0, metadata=doc(
+        "a leased job is handed to another worker after this long without a result, s (default 60)"))
+    batch_size: int = field(default=8, metadata=doc(
+        "most jobs handed out per lease request, count (default 8)"))
+    checkpoint_keep: int = field(default=3, metadata=doc(
+        "newest checkpoint files kept in <run_dir>/checkpoints, count (default 3)"))
+    status_interval_s: float = field(default=2.0, metadata=doc(
+        "period of the status/progress publication, s (default 2)"))
+
+    def validate(self) -> None:
+        if not self.lease_timeout_s > 0:
+            raise ConfigError(f"lease_timeout_s must be > 0 s, got {self.lease_timeout_s}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.checkpoint_keep < 1:
+            raise ConfigError(f"checkpoint_keep must be >= 1, got {self.checkpoint_keep}")
+        if not self.status_interval_s > 0:
+            raise ConfigError(f"status_interval_s must be > 0 s, got {self.status_interval_s}")
+        for e in self.listen + self.connect:
+            if "/" not in e:
+                raise ConfigError(f"endpoint {e!r} must look like proto/address, e.g. tcp/127.0.0.1:7447")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One run's settings. ``sections``: problem name -> its raw TOML table (defaults filled in
+    when the problem's config class is importable), read-only."""
+
+    problem: str = "hs071"
+    seed: int = 0
+    optimizer: OptConfig = OptConfig()
+    server: ServerConfig = ServerConfig()
+    sections: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: MappingProxyType({}))
+
+
+@dataclass(frozen=True)
+class _Top:
+    problem: str = "hs071"
+    seed: int = 0
+    optimizer: OptConfig = OptConfig()
+    server: ServerConfig = ServerConfig()
+
+
+def _section_class(name: str):
+    """The config dataclass of problem ``name`` or None when it cannot be imported (yet)."""
+    try:
+        if name == "hs071":
+            from model.hs071 import HS071Config
+            return HS071Config
+        if name == "gait":
+            from model.problem import GaitConfig
+            return GaitConfig
+    except ImportError:
+        return None
+    return None
+
+
+def _normalise_section(name: str, table: Mapping[str, Any], where: str) -> dict:
+    cls = _section_class(name)
+    if cls is None:
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{where} [{name}]: expected a table, got {table!r}")
+        return dict(table)
+    return to_mapping(from_mapping(cls, table, f"{where} [{name}]"))
+
+
+def run_config_from_mapping(data: Mapping[str, Any], where: str = "config") -> RunConfig:
+    """Build a RunConfig from a parsed TOML document; ConfigError names ``where`` and the key."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a table, got {data!r}")
+    top = {k: v for k, v in data.items() if k not in PROBLEMS}
+    base = from_mapping(_Top, top, where)
+    if base.problem not in PROBLEMS:
+        raise ConfigError(f"{where}: problem = {base.problem!r} is unknown; known: {', '.join(sorted(PROBLEMS))}")
+    sections = {name: MappingProxyType(_normalise_section(name, data[name], where))
+                for name in sorted(PROBLEMS) if name in data}
+    if base.problem not in sections:
+        sections[base.problem] = MappingProxyType(_normalise_section(base.problem, {}, where))
+    return RunConfig(problem=base.problem, seed=base.seed, optimizer=base.optimizer,
+                     server=base.server, sections=MappingProxyType(dict(sorted(sections.items()))))
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    """Read and check a run config file."""
+    p = Path(path)
+    return run_config_from_mapping(load_toml(p), str(p))
+
+
+def default_run_config(problem: str = "hs071") -> RunConfig:
+    """Every default, for problem ``problem``."""
+    return run_config_from_mapping({"problem": problem}, f"--problem {problem}")
+
+
+def problem_section(cfg: RunConfig) -> Mapping[str, Any]:
+    """The table passed to ``model.registry.make_problem(cfg.problem, ...)``."""
+    return cfg.sections.get(cfg.problem, MappingProxyType({}))
+
+
+def _plain(cfg: RunConfig) -> dict:
+    out = {"problem": cfg.problem, "seed": cfg.seed, "optimizer": to_mapping(cfg.optimizer),
+           "server": to_mapping(cfg.server)}
+    for name, table in cfg.sections.items():
+        out[name] = json.loads(json.dumps(dict(table)))  # deep plain copy
+    return out
+
+
+def run_config_to_toml(cfg: RunConfig) -> str:
+    """The config as TOML; ``load_run_config`` of it gives back an equal RunConfig."""
+    return dumps_toml(_plain(cfg))
+
+
+def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _timing_only(key: str) -> bool:
+    return any(key == t or (t.endswith(".*") and key.startswith(t[:-1])) for t in TIMING_ONLY)
+
+
+def digest(cfg: RunConfig) -> str:
+    """sha256 hex of everything that determines a run's numbers (all but TIMING_ONLY keys)."""
+    flat = {k: v for k, v in _flat(_plain(cfg)).items() if not _timing_only(k)}
+    return hashlib.sha256(json.dumps(flat, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def check_resume_compatible(frozen: RunConfig, requested: RunConfig) -> None:
+    """ConfigError listing every key (other than TIMING_ONLY) whose value differs."""
+    a, b = _flat(_plain(frozen)), _flat(_plain(requested))
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        if _timing_only(k):
+            continue
+        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
+        if va != vb:
+            diffs.append(f"{k}: run has {va!r}, requested {vb!r}")
+    if diffs:
+        raise ConfigError("--resume with a conflicting config; differing key(s): " + "; ".join(diffs))
+
+
+def merge_for_resume(frozen: RunConfig, requested: RunConfig) -> RunConfig:
+    """The frozen config with the requested TIMING_ONLY values ([server], hs071.eval_delay_s);
+    call ``check_resume_compatible`` first."""
+    sections = dict(frozen.sections)
+    if "hs071" in sections and "hs071" in requested.sections and \
+            "eval_delay_s" in requested.sections["hs071"]:
+        t = dict(sections["hs071"])
+        t["eval_delay_s"] = requested.sections["hs071"]["eval_delay_s"]
+        sections["hs071"] = MappingProxyType(t)
+    return dataclasses.replace(frozen, server=requested.server, sections=MappingProxyType(sections))
