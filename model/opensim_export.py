@@ -16,7 +16,11 @@ The full cycle (``full_cycle``) is the half cycle [t0, t0+T] followed by its mir
 translated forward by the half-cycle progression D = pelvis_tx(end) - pelvis_tx(start) and
 laterally so that the mirror plane is the walking line z_c = (tz(start) + tz(end)) / 2 (for a
 symmetric gait tz(t + T) = 2 z_c - tz(t), so this choice makes tz continuous at the junction).
-The half cycle is assumed to include both ends (t[-1] - t[0] = T); its last sample is dropped
+The half-cycle duration T comes from the metadata (``half_cycle_s``, ``duration_s``, or
+``duration_s`` inside the JSON ``config``); without it the samples are taken to be the
+rollout recorder's start-of-step samples t0, t0+dt, ..., t0+T-dt (T = span + dt). Values at
+t0 + T that were not recorded (tx, tz for D and z_c) are extrapolated from the last sample with
+its rate. When the half cycle does include its end (span = T), that last sample is dropped,
 because the mirror's first sample stands at the same time.
 
 Files (OpenSim Storage text format: name line, version=1, nRows, nColumns, inDegrees,
@@ -28,6 +32,7 @@ excitations.sto and activations.sto (one column per muscle).
 """
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import replace
 
@@ -100,15 +105,56 @@ def _concat(a: Trajectory, b: Trajectory) -> Trajectory:
     return replace(a, **arrays)
 
 
+def _find_key(obj, key: str):
+    if isinstance(obj, dict):
+        if key in obj and isinstance(obj[key], (int, float)):
+            return float(obj[key])
+        for v in obj.values():
+            found = _find_key(v, key)
+            if found is not None:
+                return found
+    return None
+
+
+def half_cycle_duration(traj: Trajectory) -> tuple[float, bool]:
+    """(T in s, whether the last sample stands at t0 + T); see the module doc."""
+    if len(traj) < 2:
+        raise ValueError("a half cycle needs at least 2 samples")
+    span = float(traj.t[-1] - traj.t[0])
+    dt = float(np.median(np.diff(traj.t)))
+    md = traj.metadata
+    T = None
+    for k in ("half_cycle_s", "duration_s"):
+        if k in md:
+            T = float(md[k])
+            break
+    if T is None and "config" in md:
+        try:
+            T = _find_key(json.loads(md["config"]), "duration_s")
+        except ValueError:
+            T = None
+    if T is None:
+        T = span + dt  # the rollout Recorder samples the start of every step
+    if T < span - 0.5 * dt:
+        raise ValueError(f"half-cycle duration {T} s is shorter than the recorded span {span} s")
+    return T, abs(span - T) <= 0.5 * dt
+
+
+def end_gap(traj: Trajectory) -> tuple[float, float, bool]:
+    """(T, gap, includes_end): gap = t0 + T - t[-1], the unrecorded stretch at the end."""
+    T, inc = half_cycle_duration(traj)
+    return T, 0.0 if inc else float(traj.t[0] + T - traj.t[-1]), inc
+
+
 def full_cycle(half: Trajectory) -> Trajectory:
-    """Half cycle + its mirror at t + T (see module doc): 2N - 1 samples over [t0, t0 + 2T]."""
-    if len(half) < 2:
-        raise ValueError("full_cycle needs a half cycle of at least 2 samples")
+    """Half cycle + its mirror at t + T (see module doc): 2N - 1 samples over [t0, t0 + 2T]
+    when the half cycle includes its end, else 2N samples over [t0, t0 + 2T)."""
     names = half.coordinate_names
     tx, tz = names.index("pelvis_tx"), names.index("pelvis_tz")
-    T = float(half.t[-1] - half.t[0])
-    D = float(half.q[-1, tx] - half.q[0, tx])
-    zc = 0.5 * float(half.q[0, tz] + half.q[-1, tz])
+    T, gap, inc = end_gap(half)
+    end = lambda j: float(half.q[-1, j] + half.qd[-1, j] * gap)
+    D = end(tx) - float(half.q[0, tx])
+    zc = 0.5 * (float(half.q[0, tz]) + end(tz))
     m = mirror_trajectory(half)
     shift = np.array([D, 0.0, 2.0 * zc])
     q = m.q.copy()
@@ -117,6 +163,8 @@ def full_cycle(half: Trajectory) -> Trajectory:
     second = replace(m, t=m.t + T, q=q, com=m.com + shift,
                      contact_position=m.contact_position + shift,
                      body_position=m.body_position + shift)
+    if not inc:
+        return _concat(half, second)
     first = replace(half, **{f: getattr(half, f)[:-1] for f in (
         "t", "q", "qd", "excitation", "activation", "fiber_length", "fiber_velocity",
         "muscle_force", "contact_position", "contact_force", "grf", "metabolic_rate", "com",

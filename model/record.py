@@ -356,6 +356,7 @@ def read_trajectory_mcap(path: str, allow_partial: bool = False) -> Trajectory:
 # ----------------------------------------------------------------------------- synthetic
 def synthetic_half_cycle(n: int = 57, duration: float = 0.56) -> Trajectory:
     """A smooth, deterministic stand-in half cycle for tests and demos (not a simulation).
+    Unlike the rollout recorder it includes the end sample (metadata half_cycle_s says T).
 
     q: the measured reference half cycle (data/reference_half_cycle.json) resampled to n
     samples over [0, duration] (both ends included); pelvis_tx advances at 1.36 m/s (paper
@@ -416,4 +417,5 @@ def synthetic_half_cycle(n: int = 57, duration: float = 0.56) -> Trajectory:
         contact_position=cpos, contact_force=cforce, grf=grf, metabolic_rate=met, com=com,
         com_velocity=np.gradient(com, t, axis=0), body_position=bpos, body_orientation=bori,
         ligament_torque=0.1 * np.sin(q[:, 6:]), coordinate_names=names,
-        muscle_names=gait2354.MUSCLES, body_names=bodies, metadata={"source": "synthetic"})
+        muscle_names=gait2354.MUSCLES, body_names=bodies,
+        metadata={"source": "synthetic", "half_cycle_s": repr(float(duration))})

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model import gait2354
-from model.opensim_export import coordinate_mirror, full_cycle
+from model.opensim_export import coordinate_mirror, end_gap, full_cycle, half_cycle_duration
 from model.record import G
 from model.trajectory import METABOLIC_TERMS, Trajectory
 
@@ -120,7 +120,7 @@ def cycle_of(half: Trajectory) -> Cycle:
     full = full_cycle(half)
     t = full.t
     t0 = float(half.t[0])
-    period = 2.0 * float(half.t[-1] - half.t[0])
+    period = 2.0 * half_cycle_duration(half)[0]
     thr = HS_THRESHOLD_BW * mass * G
     ths = _crossing_time(t, full.grf[:, 0, 1], thr)
     if ths is None:
@@ -201,12 +201,20 @@ class EnergyTable:
 
 
 def energy_table(half: Trajectory, mass_kg: float | None = None) -> EnergyTable:
-    """Integrate each metabolic rate over the half cycle (trapezoid) and double it; duration
-    and COM forward distance doubled likewise."""
-    e = 2.0 * np.trapezoid(half.metabolic_rate, half.t, axis=0)
+    """Integrate each metabolic rate over the half cycle and double it; duration and COM
+    forward distance doubled likewise.
+
+    Integration: each sample's rate holds until the next sample and the last one until
+    t0 + T (left rectangles), which is exactly how the rollout accumulates energy from its
+    start-of-step samples; a sample recorded at t0 + T itself gets no weight. The COM at
+    t0 + T, if not recorded, is the last sample extrapolated with its velocity.
+    """
+    T, gap, _ = end_gap(half)
+    widths = np.diff(np.append(half.t, half.t[0] + T))
+    e = 2.0 * (half.metabolic_rate * widths[:, None]).sum(axis=0)
     joules = np.append(e, e.sum())
-    duration = 2.0 * float(half.t[-1] - half.t[0])
-    distance = 2.0 * float(half.com[-1, 0] - half.com[0, 0])
+    duration = 2.0 * T
+    distance = 2.0 * float(half.com[-1, 0] + half.com_velocity[-1, 0] * gap - half.com[0, 0])
     return EnergyTable(joules, duration, distance,
                        body_mass(half) if mass_kg is None else float(mass_kg))
 

@@ -10,6 +10,7 @@ import pytest
 
 from model import gait2354, output_cli
 from model.opensim_export import (GRF_LABELS, coordinate_mirror, export_opensim, full_cycle,
+                                  half_cycle_duration,
                                   grf_table, mirror_trajectory, read_storage)
 from model.record import synthetic_half_cycle, write_trajectory_mcap
 
@@ -162,3 +163,28 @@ def test_export_command_from_run_dir(half, tmp_path, capsys):
     shutil.rmtree(tmp_path / "o")
     with pytest.raises(ValueError, match="partner"):
         mirror_trajectory(replace(half, muscle_names=("a_r",) + half.muscle_names[1:]))
+
+
+def _recorder_style(half):
+    """What the rollout Recorder gives: start-of-step samples, no end sample, no T stated."""
+    md = {k: v for k, v in half.metadata.items() if k != "half_cycle_s"}
+    return replace(half, metadata=md, **{f.name: getattr(half, f.name)[:-1]
+                                         for f in fields(half)
+                                         if isinstance(getattr(half, f.name), np.ndarray)})
+
+
+def test_start_of_step_samples_make_a_gapless_cycle(half):
+    rec = _recorder_style(half)
+    dt = half.t[1] - half.t[0]
+    assert half_cycle_duration(rec) == (pytest.approx(0.56), False)
+    full = full_cycle(rec)
+    assert len(full) == 2 * len(rec)
+    assert np.allclose(np.diff(full.t), dt)
+    tx = gait2354.COORD_INDEX["pelvis_tx"]
+    n = len(rec)
+    assert full.q[n, tx] == pytest.approx(rec.q[-1, tx] + rec.qd[-1, tx] * dt)
+    # T from the run config (what `gaitopt simulate --out` records), nested or not
+    cfg = replace(rec, metadata={"config": '{"problem": {"duration_s": 0.6}}'})
+    assert half_cycle_duration(cfg) == (pytest.approx(0.6), False)
+    with pytest.raises(ValueError, match="shorter"):
+        half_cycle_duration(replace(rec, metadata={"half_cycle_s": "0.3"}))

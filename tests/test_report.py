@@ -22,7 +22,7 @@ RATES = np.array([107.0, 70.0, 109.0, 38.0, 148.0])  # W, constant (paper Table 
 def half():
     h = synthetic_half_cycle(n=41)
     return replace(h, metabolic_rate=np.tile(RATES, (len(h), 1)),
-                   metadata={"body_mass_kg": "71.005"})
+                   metadata={**h.metadata, "body_mass_kg": "71.005"})
 
 
 def _cli(argv):
@@ -52,7 +52,7 @@ def test_report_command_writes_every_figure_and_table1(half, tmp_path, capsys):
     dist = 2 * (com[-1] - com[0])
     for r, rate in zip(rows, [*RATES, RATES.sum()]):
         J = float(r["J"])
-        assert J == pytest.approx(rate * dur, rel=1e-12)  # constant rate: trapezoid is exact
+        assert J == pytest.approx(rate * dur, rel=1e-12)  # constant rate: any rule is exact
         assert float(r["J_per_s"]) == pytest.approx(J / dur, rel=1e-12)
         assert float(r["J_per_m"]) == pytest.approx(J / dist, rel=1e-12)
         assert float(r["J_per_kg_m"]) == pytest.approx(J / (mass * dist), rel=1e-12)
@@ -118,3 +118,18 @@ def test_reference_cycle_is_mirrored():
     assert vals["hip_flexion_r"][j] == ref["coordinates"]["hip_flexion_l"][k]
     assert vals["pelvis_list"][j] == -ref["coordinates"]["pelvis_list"][k]
     assert pc.min() < 0 and pc.max() > 100  # padded cyclically so bands span 0..100 %
+
+
+def test_energy_of_start_of_step_samples(half):
+    """Recorder-style half cycle (no end sample): energy = sum(rate * dt) over [0, T), exactly
+    the rollout's own accounting, and the end COM is extrapolated."""
+    n = len(half) - 1
+    md = {k: v for k, v in half.metadata.items() if k != "half_cycle_s"}
+    rec = replace(half, t=half.t[:n], metabolic_rate=half.metabolic_rate[:n], com=half.com[:n],
+                  com_velocity=half.com_velocity[:n], metadata=md)
+    e = energy_table(rec)
+    assert e.duration_s == pytest.approx(1.12, rel=1e-12)
+    assert e.joules[:5] == pytest.approx(RATES * 1.12, rel=1e-12)
+    dt = half.t[1] - half.t[0]
+    want = 2 * (rec.com[-1, 0] + rec.com_velocity[-1, 0] * dt - rec.com[0, 0])
+    assert e.distance_m == pytest.approx(want, rel=1e-12)
