@@ -22,31 +22,30 @@ from pathlib import Path
 import numpy as np
 
 from model import geometry, kinematics
-from model.gait2354 import COORD_INDEX, MUSCLES, MUSCLE_MIRROR, N_DOF, N_MUSCLES, bodies_json, muscles_json
+from model.gait2354 import (COORD_INDEX, MUSCLE_MIRROR, MUSCLES, N_DOF, N_MUSCLES, bodies_json,
+                            muscles_json, reference_half_cycle_json)
 
 FORMAT = "gaitopt-muscle-geometry-1"
-#: Fitted range of motion [deg] per coordinate (both sides). Walking spans about hip flexion
-#: -20..+35, knee -65..0, ankle -20..+15, subtalar/hip add/rot within +-10 deg (Winter 1991,
-#: Anderson & Pandy 2001 Fig. 4); the box adds margin for the optimizer's excursions. Knee +5
-#: stays inside gait2354's range (max +10). Lumbar +-25 deg covers trunk sway with margin.
+#: Fitted range of motion [deg] per coordinate (both sides). In the paper's walking solution
+#: the knee flexes to 70 deg, hip ad/abduction and back angles stay within ~5 deg, subtalar
+#: -7..+15 deg (Anderson & Pandy 2001, Figs. 5-7); the measured half cycle shipped with gaitopt
+#: (data/reference_half_cycle.json) has hip flexion -22..+20, hip rotation -18..+1, knee
+#: -69..-1, ankle -6..+15, subtalar 5..15, lumbar extension -20..-18 deg. The box adds margin
+#: for the optimizer's excursions; knee +5 stays inside gait2354's range (max +10).
 FIT_RANGE_DEG = {
     "hip_flexion": (-30.0, 60.0),
     "hip_adduction": (-20.0, 20.0),
-    "hip_rotation": (-20.0, 20.0),
+    "hip_rotation": (-25.0, 20.0),
     "knee_angle": (-100.0, 5.0),
     "ankle_angle": (-40.0, 30.0),
     "subtalar_angle": (-20.0, 20.0),
-    "lumbar_extension": (-25.0, 25.0),
+    "lumbar_extension": (-35.0, 25.0),
     "lumbar_bending": (-25.0, 25.0),
     "lumbar_rotation": (-25.0, 25.0),
 }
-#: A typical walking range [deg] (Winter 1991 sagittal angles with margin; small out-of-plane
-#: angles): the third validation sample, uniform in this box.
-WALKING_RANGE_DEG = {
-    "hip_flexion": (-20.0, 35.0), "hip_adduction": (-10.0, 10.0), "hip_rotation": (-10.0, 10.0),
-    "knee_angle": (-70.0, 0.0), "ankle_angle": (-25.0, 20.0), "subtalar_angle": (-10.0, 10.0),
-    "lumbar_extension": (-10.0, 10.0), "lumbar_bending": (-10.0, 10.0), "lumbar_rotation": (-10.0, 10.0),
-}
+#: Walking validation box: per coordinate the measured half cycle's range (both sides pooled)
+#: widened by WALK_MARGIN_DEG, clipped to the fitted box (``walking_box``).
+WALK_MARGIN_DEG = 5.0
 WALK_SEED, N_WALK = 1999, 200
 FIT_SEED, N_FIT = 2354, 3000  # fitting sample (last HOLDOUT_FRACTION used to choose the degree)
 VAL_SEED, N_VAL = 2001, 600  # independent validation sample
@@ -65,27 +64,41 @@ OUTPUT = Path(__file__).resolve().parent / "data" / geometry.GEOMETRY_FILE
 KNEE = "hinge"
 
 
-def fit_box(ranges_deg=None) -> tuple[np.ndarray, np.ndarray]:
-    """lower, upper (23,) rad of the fitted range (or of ``ranges_deg``, same keys as
-    FIT_RANGE_DEG); nan for coordinates no muscle crosses."""
-    ranges_deg = FIT_RANGE_DEG if ranges_deg is None else ranges_deg
+def fit_box() -> tuple[np.ndarray, np.ndarray]:
+    """lower, upper (23,) rad of the fitted range; nan for coordinates no muscle crosses."""
     lo, hi = np.full(N_DOF, np.nan), np.full(N_DOF, np.nan)
     for name, i in COORD_INDEX.items():
         base = name[:-2] if name.endswith(("_r", "_l")) else name
-        if base in ranges_deg:
-            lo[i], hi[i] = np.deg2rad(ranges_deg[base])
+        if base in FIT_RANGE_DEG:
+            lo[i], hi[i] = np.deg2rad(FIT_RANGE_DEG[base])
     used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
     if np.isnan(lo[used]).any():
         raise ValueError("a coordinate crossed by a muscle has no FIT_RANGE_DEG entry")
     return lo, hi
 
 
-def sample_postures(n: int, seed: int, ranges_deg=None, arcsine: bool = True) -> np.ndarray:
-    """(n, 23) postures in the fitted box (or ``ranges_deg``): first half uniform, second half
-    arcsine-distributed (denser near the box edges, where least-squares polynomial errors
-    peak; ``arcsine=False``: all uniform). Other coordinates 0, pelvis_ty at its default
-    0.95 m (lengths do not depend on them)."""
-    lo, hi = fit_box(ranges_deg)
+def walking_box() -> tuple[np.ndarray, np.ndarray]:
+    """lower, upper (23,) rad: range of data/reference_half_cycle.json (left and right pooled)
+    widened by WALK_MARGIN_DEG and clipped to ``fit_box``; nan where the fit box is nan."""
+    ref = reference_half_cycle_json()["coordinates"]  # degrees
+    flo, fhi = fit_box()
+    lo, hi = flo.copy(), fhi.copy()
+    for name, i in COORD_INDEX.items():
+        if np.isnan(flo[i]):
+            continue
+        base = name[:-2] if name.endswith(("_r", "_l")) else name
+        vals = np.concatenate([ref[n] for n in (base + "_r", base + "_l", base) if n in ref])
+        lo[i] = max(flo[i], np.deg2rad(vals.min() - WALK_MARGIN_DEG))
+        hi[i] = min(fhi[i], np.deg2rad(vals.max() + WALK_MARGIN_DEG))
+    return lo, hi
+
+
+def sample_postures(n: int, seed: int, box=None, arcsine: bool = True) -> np.ndarray:
+    """(n, 23) postures in the fitted box (or ``box`` = (lower, upper) (23,) rad): first half
+    uniform, second half arcsine-distributed (denser near the box edges, where least-squares
+    polynomial errors peak; ``arcsine=False``: all uniform). Other coordinates 0, pelvis_ty at
+    its default 0.95 m (lengths do not depend on them)."""
+    lo, hi = fit_box() if box is None else box
     m = np.isfinite(lo)
     v = np.random.default_rng(seed).random((n, int(m.sum())))
     u = 2.0 * v - 1.0
@@ -146,7 +159,7 @@ def choose_degree(mi: int, Q: np.ndarray, L: np.ndarray) -> int:
 
 def settings() -> dict:
     return {"fit_range_deg": FIT_RANGE_DEG, "fit_seed": FIT_SEED, "n_fit": N_FIT,
-            "val_seed": VAL_SEED, "n_val": N_VAL, "walking_range_deg": WALKING_RANGE_DEG,
+            "val_seed": VAL_SEED, "n_val": N_VAL, "walk_margin_deg": WALK_MARGIN_DEG,
             "walk_seed": WALK_SEED, "n_walk": N_WALK, "holdout_fraction": HOLDOUT_FRACTION,
             "min_degree": MIN_DEGREE, "max_degree": {str(k): v for k, v in MAX_DEGREE.items()},
             "degree_target_m": DEGREE_TARGET, "switch_zone_rad": float(SWITCH_ZONE),
@@ -155,8 +168,8 @@ def settings() -> dict:
 
 
 def inputs_sha256() -> str:
-    """Hash of everything the fit depends on: both model JSONs and the fit settings."""
-    blob = json.dumps([muscles_json(), bodies_json(), settings()], sort_keys=True)
+    """Hash of everything the fit and its report depend on: model JSONs, settings, reference."""
+    blob = json.dumps([muscles_json(), bodies_json(), settings(), reference_half_cycle_json()], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -183,10 +196,10 @@ def fit_all(muscles=None) -> list[dict]:
 
 def validate(model: geometry.MuscleGeometry) -> dict:
     """Per-muscle worst errors [mm] of fitted vs exact: over N_VAL fresh postures in the fitted
-    box, all and excluding the switching zones, and over N_WALK postures in WALKING_RANGE_DEG;
+    box, all and excluding the switching zones, and over N_WALK postures in ``walking_box``;
     also the largest exact length jump at each switch [mm]."""
     dl, dr, zone = _errors(model, sample_postures(N_VAL, VAL_SEED))
-    wl, wr, _ = _errors(model, sample_postures(N_WALK, WALK_SEED, WALKING_RANGE_DEG, arcsine=False))
+    wl, wr, _ = _errors(model, sample_postures(N_WALK, WALK_SEED, walking_box(), arcsine=False))
     smooth = np.where(zone, 0.0, 1.0)
     out = {}
     for mi, name in enumerate(MUSCLES):

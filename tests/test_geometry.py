@@ -141,8 +141,12 @@ def test_moment_arm_magnitudes_at_neutral():
 
 
 #: Per-muscle tolerances [m] from the validation report (model/data/muscle_geometry.json,
-#: "validation"): worst over 600 validation postures, rounded up with ~1.5x margin.
-LENGTH_TOL, ARM_TOL = 0.5e-3, 3.0e-3
+#: "validation", 600 postures in the fitted box): muscles without a conditional point have
+#: worst length error <= 0.2 mm and worst moment-arm error <= 2.7 mm (quad_fem_r), so 0.5 mm
+#: and 4 mm. Exceptions = muscles whose exact length jumps at a conditional-point switch inside
+#: the box (jump: iliacus 5.8, psoas 3.9, rect_fem 1.1, vas_int 0.9, grac 0.4 mm): worst
+#: L/r 2.7/16.6, 2.0/13.5, 0.7/6.9, 0.6/6.3, 0.19/3.2 mm, tolerances ~1.5x that.
+LENGTH_TOL, ARM_TOL = 0.5e-3, 4.0e-3
 LENGTH_EXC = {"iliacus": 4e-3, "psoas": 3e-3, "rect_fem": 1.2e-3, "vas_int": 1.0e-3}
 ARM_EXC = {"iliacus": 25e-3, "psoas": 20e-3, "rect_fem": 11e-3, "vas_int": 10e-3, "grac": 5e-3}
 
@@ -172,7 +176,7 @@ def test_fit_outside_switching_zones_is_tight_for_kinked_muscles(fitted, fresh):
 def test_fit_is_tighter_over_the_walking_range(fitted):
     # validation report, walking box: worst L 0.27 mm, worst r 4.0 mm (iliacus); muscles without
     # a conditional point <= 0.2 mm, so 1 mm default
-    Q = geometry_fit.sample_postures(15, 4242, geometry_fit.WALKING_RANGE_DEG, arcsine=False)
+    Q = geometry_fit.sample_postures(15, 4242, geometry_fit.walking_box(), arcsine=False)
     used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
     arm_tol = {"iliacus": 6e-3, "psoas": 2.5e-3, "rect_fem": 3.5e-3, "vas_int": 3e-3, "grac": 2.5e-3,
                "med_gas": 2.5e-3}
