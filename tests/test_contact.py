@@ -1,0 +1,133 @@
+"""Foot-ground contact (model/contact.py): hand values, static load, friction, stability, smoothness."""
+import numpy as np
+import pytest
+
+from model.contact import (ContactParams, anchor_step, contact_forces, elastic_normal_force,
+                           initial_anchor)
+
+P = ContactParams()
+G = 9.80665
+FACTOR0 = 0.1 * np.log1p(np.exp(10.0))  # softplus factor of (C3) at zero velocity: 1.0000045
+
+
+def _one_point(h, x=0.0, v=(0.0, 0.0, 0.0)):
+    pos = np.zeros((10, 3))
+    pos[:, 1] = 1.0  # the other nine points well above ground
+    pos[0] = (x, h, 0.0)
+    vel = np.zeros((10, 3))
+    vel[0] = v
+    return pos, vel
+
+
+def test_vertical_force_vs_height_hand_values():
+    for h in (-0.012, -0.005, 0.003):
+        pos, vel = _one_point(h)
+        f = contact_forces(P, pos, vel, initial_anchor(pos))
+        hand = 75.1646 * G / 5 * np.exp(-(h + 0.010) / 0.004) * FACTOR0
+        assert abs(f[0, 1] - hand) < 1e-9 * hand
+        assert f[0, 0] == 0.0 and f[0, 2] == 0.0
+    assert abs(elastic_normal_force(P, np.array(-0.010)) - 147.42) < 0.01
+
+
+def test_force_negligible_well_above_ground():
+    pos, vel = _one_point(0.05, v=(1.0, -1.0, 0.5))
+    f = contact_forces(P, pos, vel, initial_anchor(pos) + 0.01)
+    assert np.max(np.abs(f)) < 1e-3
+
+
+def test_static_height_for_body_weight_on_five_points():
+    # 5 points share 75.1646 kg: Fe(h) FACTOR0 = m g / 5 -> h = h_ref + lam ln(F_ref FACTOR0 5 / (m g))
+    w = 75.1646 * G
+    h = -0.010 + 0.004 * np.log(P.f_ref * FACTOR0 * 5 / w)
+    assert -0.02 <= h <= -0.003
+    pos = np.zeros((10, 3))
+    pos[:, 1] = 1.0
+    pos[:5, 1] = h
+    f = contact_forces(P, pos, np.zeros((10, 3)), initial_anchor(pos))
+    assert abs(f[:, 1].sum() - w) < 1e-6 * w
+
+
+def test_horizontal_force_linear_in_displacement_for_loaded_point():
+    pos, vel = _one_point(-0.010)
+    anchor = initial_anchor(pos)
+    fx = []
+    for d in (0.001, 0.002, 0.003):
+        p = pos.copy()
+        p[0, 0] = d
+        fx.append(contact_forces(P, p, vel, anchor)[0, 0])
+    fe = elastic_normal_force(P, np.array(-0.010))
+    assert np.allclose(fx, -fe * np.array([0.001, 0.002, 0.003]) / 0.010, rtol=1e-12)
+    # damping adds -beta v with beta = b_max Fe / (Fe + F_b)
+    f = contact_forces(P, pos, _one_point(0, v=(0.1, 0, 0))[1], anchor)
+    assert abs(f[0, 0] + 400.0 * fe / (fe + 50.0) * 0.1) < 1e-9
+
+
+def test_ground_never_pulls():
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(-0.03, 0.05, (10, 3))
+    vel = rng.uniform(-5, 5, (10, 3))
+    f = contact_forces(P, pos, vel, initial_anchor(pos))
+    assert np.all(f[:, 1] >= 0.0)
+
+
+def test_anchor_follows_in_air_sticks_when_loaded_and_slips_beyond_friction():
+    pos, _ = _one_point(0.03)
+    anchor = initial_anchor(pos) + np.array([0.01, 0.0])
+    for _ in range(5):
+        anchor = anchor_step(P, pos, anchor, 1e-3)
+    assert abs(anchor[0, 0] - pos[0, 0]) < 1e-4  # followed within 5 ms
+    pos, _ = _one_point(-0.010)
+    stuck = initial_anchor(pos) + np.array([0.5 * 0.8 * 0.010, 0.0])  # half the friction limit
+    a = stuck.copy()
+    for _ in range(500):
+        a = anchor_step(P, pos, a, 1e-3)
+    assert np.allclose(a[0], stuck[0], atol=1e-5)  # moved < 0.3 % of the displacement in 0.5 s
+    over = initial_anchor(pos) + np.array([1.2 * 0.8 * 0.010, 0.0])
+    a = anchor_step(P, pos, over, 1e-3)
+    assert abs(a[0, 0]) < 0.01 * abs(over[0, 0])  # released within one step
+
+
+def _drop(m, h0, v0, t_end, push=(0.0, 0.0), dt=1e-3):
+    """Point mass on contact point 0, semi-implicit Euler (as PyBullet applies external forces)."""
+    pos, vel = _one_point(h0, v=v0)
+    anchor = initial_anchor(pos)
+    hs = []
+    for _ in range(int(round(t_end / dt))):
+        f = contact_forces(P, pos, vel, anchor)
+        anchor = anchor_step(P, pos, anchor, dt)
+        vel[0] += (f[0] + np.array([push[0], -m * G + push[1], 0.0])) / m * dt
+        pos[0] += vel[0] * dt
+        hs.append(pos[0, 1])
+    return pos[0].copy(), vel[0].copy(), np.array(hs)
+
+
+def test_touch_down_does_not_bounce_and_settles():
+    # A fifth of the body (15 kg) landing at 0.5 m/s (heel strike is ~0.3-0.5 m/s vertically):
+    # the point never leaves the ground again and settles at h_ref.
+    p, _, hs = _drop(15.0, 0.0, (0.0, -0.5, 0.0), 0.56)
+    assert np.max(hs[np.argmin(hs):]) < 0.0
+    assert abs(p[1] + 0.010) < 1e-4
+
+
+def test_light_toe_is_stable_at_1ms_under_push_off_load():
+    # toes segment (0.22 kg, effective ~0.26 kg) pressed by 600 N: converges, no oscillation
+    p, v, hs = _drop(0.26, 0.0, (0.0, 0.0, 0.0), 0.3, push=(0.0, -600.0 + 0.26 * G))
+    expected = -0.010 + 0.004 * np.log(P.f_ref * FACTOR0 / 600.0)
+    assert abs(p[1] - expected) < 1e-6 and np.std(hs[-100:]) < 1e-7
+
+
+def test_rollout_is_smooth_for_finite_differences():
+    # 15 kg point landing with forward speed (stick after slip), 0.56 s: d x_final / d v_x0.
+    def final(vx):
+        return _drop(15.0, 0.01, (vx, -0.3, 0.0), 0.56)[0][0]
+
+    grads = [(final(0.4 + h) - final(0.4 - h)) / (2 * h) for h in (1e-3, 1e-4, 1e-5)]
+    assert abs(grads[1]) > 1e-3
+    assert np.ptp(grads) < 0.01 * abs(grads[1])
+
+
+def test_shapes_and_params_are_checked():
+    with pytest.raises(ValueError, match="pos"):
+        initial_anchor(np.zeros((9, 3)))
+    with pytest.raises(ValueError, match="decay"):
+        ContactParams(decay=0.0)
