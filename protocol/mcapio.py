@@ -178,7 +178,7 @@ def _why(exc: Exception) -> str:
     import struct
 
     if isinstance(exc, (EndOfFile, struct.error)):
-        return "truncated: the file ends inside a record (no footer)"
+        return "truncated: the file ends without a footer (the writer did not finish)"
     return f"corrupt: {type(exc).__name__}: {exc}"
 
 

@@ -145,3 +145,21 @@ def test_foxglove_schema_layouts_match_published():
     line_types = titled["foxglove.LinePrimitive"]["properties"]["type"]["oneOf"]
     assert [(o["title"], o["const"]) for o in line_types] == [
         ("LINE_STRIP", 0), ("LINE_LOOP", 1), ("LINE_LIST", 2)]
+
+
+def test_unfinished_writer_after_flush_is_readable(tmp_path):
+    """A process killed after flush(): every flushed message is readable, file reported."""
+    p = tmp_path / "live.mcap"
+    w = mio.JsonMcapWriter(str(p), chunk_size=1 << 20)
+    w.metadata("run", {"seed": "1"})
+    c = w.channel("/x", "test.X", mio.numbers_schema("test.X", ["v"]))
+    for i in range(50):
+        w.write(c, i, {"v": float(i)}, sequence=i)
+    w.flush()
+    w.write(c, 99, {"v": 99.0}, sequence=99)  # still in the open chunk: lost on a crash
+    snapshot = p.read_bytes()
+    w.close()
+    (tmp_path / "dead.mcap").write_bytes(snapshot)
+    scan = mio.scan_mcap(str(tmp_path / "dead.mcap"))
+    assert not scan.complete and "footer" in scan.error
+    assert [json_v["v"] for json_v in scan.decoded("/x")] == [float(i) for i in range(50)]
