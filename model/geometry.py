@@ -94,6 +94,7 @@ class PathTables:
 
 @lru_cache(maxsize=None)
 def path_tables() -> PathTables:
+    """The 54 paths of gait2354_muscles.json flattened into point and segment tables."""
     names = kinematics.body_names()
     body, loc, cond, lo, hi, moving, pm = [], [], [], [], [], [], []
     segs = []  # (a, b, between, muscle)

@@ -233,6 +233,16 @@ def test_json_regenerates_from_its_inputs():
     assert again[0]["coefficients"] == regen[0]["coefficients"]  # in-process determinism
 
 
+def test_in_range_reports_the_fitted_box(fitted):
+    assert fitted.in_range(NEUTRAL)
+    q = NEUTRAL.copy()
+    q[C["knee_angle_l"]] = np.deg2rad(-110.0)
+    assert not fitted.in_range(q)
+    q = NEUTRAL.copy()
+    q[C["pelvis_tx"]] = 3.0  # no muscle crosses the pelvis coordinates
+    assert fitted.in_range(q)
+
+
 def test_bad_input_is_rejected(fitted):
     with pytest.raises(ValueError, match="shape"):
         fitted.evaluate(np.zeros(22))
