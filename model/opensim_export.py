@@ -146,6 +146,17 @@ def end_gap(traj: Trajectory) -> tuple[float, float, bool]:
     return T, 0.0 if inc else float(traj.t[0] + T - traj.t[-1]), inc
 
 
+def coverage_warning(traj: Trajectory) -> str:
+    """"" if the samples cover the half cycle, else a sentence saying how much is missing
+    (e.g. a recovered, truncated recording: its mirror and Table 1 are then extrapolations)."""
+    T, gap, _ = end_gap(traj)
+    dt = float(np.median(np.diff(traj.t)))
+    if gap > 1.5 * dt:
+        return (f"warning: the recording covers {traj.t[-1] - traj.t[0]:.4f} s of a "
+                f"{T:.4f} s half cycle; the full cycle and energies extrapolate the rest")
+    return ""
+
+
 def full_cycle(half: Trajectory) -> Trajectory:
     """Half cycle + its mirror at t + T (see module doc): 2N - 1 samples over [t0, t0 + 2T]
     when the half cycle includes its end, else 2N samples over [t0, t0 + 2T)."""

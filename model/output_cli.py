@@ -71,10 +71,14 @@ def _print_info(info: dict) -> None:
 
 
 def _load(src: str, cmd: str):
-    from model.opensim_export import load_trajectory
+    from model.opensim_export import coverage_warning, load_trajectory
 
     try:
-        return load_trajectory(src)
+        traj = load_trajectory(src)
+        warn = coverage_warning(traj)
+        if warn:
+            print(f"gaitopt {cmd}: {warn}", file=sys.stderr)
+        return traj
     except (OSError, ValueError, KeyError) as exc:
         hint = ""
         if "truncated" in str(exc):

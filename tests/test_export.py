@@ -188,3 +188,13 @@ def test_start_of_step_samples_make_a_gapless_cycle(half):
     assert half_cycle_duration(cfg) == (pytest.approx(0.6), False)
     with pytest.raises(ValueError, match="shorter"):
         half_cycle_duration(replace(rec, metadata={"half_cycle_s": "0.3"}))
+
+
+def test_coverage_warning(half):
+    from model.opensim_export import coverage_warning
+
+    assert coverage_warning(half) == ""
+    assert coverage_warning(_recorder_style(half)) == ""
+    short = replace(half, **{f.name: getattr(half, f.name)[:10] for f in fields(half)
+                             if isinstance(getattr(half, f.name), np.ndarray)})
+    assert "covers" in coverage_warning(short)
