@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, BinaryIO, Iterable, Mapping
 
 from mcap.exceptions import EndOfFile
@@ -152,7 +152,6 @@ class Scan:
     complete: bool
     error: str = ""
     chunks_lost: int = 0
-    extra: dict = field(default_factory=dict)
 
     def topic_of(self, msg: Message) -> str:
         return self.channels[msg.channel_id].topic
