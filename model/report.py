@@ -273,6 +273,17 @@ def _band(ax, comp, label: str) -> None:
                         zorder=1)
 
 
+def _line(ax, pc: np.ndarray, y: np.ndarray, **kw) -> None:
+    """Plot y(pc), broken where samples are missing (a gap > 3 median spacings), so a partial
+    recording is not drawn as straight lines across what was never simulated."""
+    d = np.diff(pc)
+    if len(d):
+        gaps = np.flatnonzero(d > 3.0 * np.median(d)) + 1
+        pc = np.insert(pc, gaps, np.nan)
+        y = np.insert(np.asarray(y, dtype=float), gaps, np.nan)
+    ax.plot(pc, y, **kw)
+
+
 def _finish(fig, ax_last, path: str) -> None:
     ax_last.set_xlabel("% of gait cycle (0 = right heel strike)")
     fig.tight_layout()
@@ -299,8 +310,8 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
             else:
                 _band(ax, (ref_pc, ref[name], np.full_like(ref[name], REFERENCE_SD_DEG)),
                       f"reference half cycle, mirrored (nominal SD {REFERENCE_SD_DEG:g} deg)")
-            ax.plot(pc, np.rad2deg(full.q[o, cidx[name]]), color="k", lw=1.2, label="model",
-                    zorder=2)
+            _line(ax, pc, np.rad2deg(full.q[o, cidx[name]]), color="k", lw=1.2, label="model",
+                  zorder=2)
             ax.set_ylabel(f"{label}\n{name} [deg]", fontsize=8)
             ax.set_xlim(0, 100)
             _events(ax, cyc.events)
@@ -314,7 +325,7 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
         if name in comp:
             p, m, sd = comp[name]
             _band(ax, (p, m / bw, None if sd is None else sd / bw), "comparison")
-        ax.plot(pc, full.grf[o, 0, k] / bw, color="k", lw=1.2, label="model (right foot)")
+        _line(ax, pc, full.grf[o, 0, k] / bw, color="k", lw=1.2, label="model (right foot)")
         ax.set_ylabel(f"{label}\n[body weights]", fontsize=8)
         ax.set_xlim(0, 100)
         _events(ax, cyc.events)
@@ -329,8 +340,8 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
             if mname in comp:
                 _band(ax, comp[mname], "comparison")
             if mname in midx:
-                ax.plot(pc, full.excitation[o, midx[mname]], color="k",
-                        ls=("-", "--")[k % 2], lw=1.0, label=mname)
+                _line(ax, pc, full.excitation[o, midx[mname]], color="k",
+                      ls=("-", "--")[k % 2], lw=1.0, label=mname)
         ax.set_title(f"{group}: {', '.join(m[:-2] for m in muscles)}", fontsize=7)
         ax.set_ylim(0, 1)
         ax.set_xlim(0, 100)
