@@ -18,8 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", type=Path, required=True, help="run directory (config.toml, "
                    "checkpoints, journal, iteration log, result.json)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (repeatable; default from the config's "
-                        "[server] listen, else tcp/0.0.0.0:7447)")
+                   help="zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 for other hosts "
+                        "(repeatable; default: the config's [server] listen, tcp/127.0.0.1:7447)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="zenoh router/peer endpoint to connect to as well (repeatable)")
     p.add_argument("--resume", action="store_true",
@@ -74,8 +74,6 @@ def _coordinator(args: argparse.Namespace) -> int:
     opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
                               listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
                               resume=args.resume, eval_delay_s=args.eval_delay)
-    if not opts.listen and not args.config and not args.resume:
-        opts = CoordinatorOptions(**{**opts.__dict__, "listen": ("tcp/0.0.0.0:7447",)})
     try:
         return run_coordinator(opts)
     except RunFailed as exc:

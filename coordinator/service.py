@@ -222,10 +222,12 @@ class JobServer:
         if err:
             return self._reject(inc, err)
         self.status.seen(req.worker_id, req.host)
+        now = time.monotonic()
+        if self.cur is not None:
+            self.cur.board.renew(req.worker_id, now)  # asking for work is a sign of life
         if self.cur is None:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
                                                    reason="between batches")))
-        now = time.monotonic()
         idx = self.cur.board.lease(req.worker_id, now, min(req.max_jobs, self.s.batch_size))
         if not idx:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S,
@@ -302,7 +304,7 @@ class CoordinatorOptions:
     run_dir: Path
     config: Path | None = None
     problem: str | None = None
-    listen: tuple[str, ...] = ("tcp/0.0.0.0:7447",)
+    listen: tuple[str, ...] = ()  # () = the config's [server] listen
     connect: tuple[str, ...] = ()
     resume: bool = False
     eval_delay_s: float | None = None
@@ -336,6 +338,7 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
         cfg = runconfig.load_run_config(frozen_path)
         if requested is not None:
             runconfig.check_resume_compatible(cfg, requested)
+            cfg = runconfig.merge_for_resume(cfg, requested)  # timing-only keys may change
     else:
         if requested is None:
             raise ConfigError("give --config FILE or --problem NAME (or --resume)")
@@ -419,9 +422,11 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         try:
             state, extra, path, skipped = _load_latest(checkpoint, run_dir)
         except checkpoint.CheckpointError as exc:
+            for p, why in getattr(exc, "skipped", []):
+                log(f"skipped checkpoint {p}: {why}")
             raise RunFailed(f"cannot resume from {run_dir}: {exc}") from None
         for why in skipped:
-            log(f"skipped checkpoint: {why}")
+            log(f"skipped checkpoint {why}; falling back to an older one")
         if state is None:
             log(f"no checkpoint in {run_dir}: starting from the beginning (journal kept)")
         else:
@@ -438,7 +443,10 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     listen = tuple(opts.listen) if opts.listen else tuple(getattr(server_cfg, "listen", ()) or ())
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
     journal = checkpoint.Journal(run_dir)
-    ilog = iterlog.IterationLog(run_dir / "iterations.mcap")
+    ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
+                                metadata={"run_id": run_id, "problem": cfg.problem,
+                                          "problem_digest": spec.digest},
+                                keep_through_iteration=state.iteration if opts.resume else None)
     rc = 1
     with open_session("peer", listen=listen, connect=connect) as session:
         srv = JobServer(served, session, stop, journal=journal, log=log)
@@ -446,24 +454,33 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         st.optimizer = opt.summary(state)
         log(f"run {run_id}: problem {cfg.problem}, listening on {', '.join(listen) or '-'}"
             + (f", connected to {', '.join(connect)}" if connect else ""))
+        first = True
         try:
             while True:
                 batch = opt.ask(state)
                 if batch is None:
                     break
                 done = journal.load(opt.batch_key(batch)) or {}
+                if first and opts.resume and getattr(journal, "last_load_report", ""):
+                    log(journal.last_load_report)
+                first = False
+                if done:
+                    log(f"batch {batch.seq}: {len(done)} of {len(batch.requests)} results "
+                        f"restored from the journal; leasing only the rest")
                 results = srv.serve_batch(batch, done)
                 if results is None:
                     break
                 state = opt.tell(state, results)
                 st.optimizer = opt.summary(state)
-                ck = checkpoint.save_checkpoint(run_dir, state, {"run_id": run_id})
+                ck = checkpoint.save_checkpoint(run_dir, state, {"run_id": run_id},
+                                                keep=int(getattr(server_cfg, "checkpoint_keep", 3)))
                 st.checkpoint = {"path": str(ck), "time": time.time()}
                 row = {"time": time.time(), "batch": batch.seq, "batch_key": opt.batch_key(batch),
                        "jobs": len(batch.requests), "evals_per_s": st.evals_per_s(),
                        "workers": len(st.live_workers()), "checkpoint": str(ck),
                        **opt.summary(state)}
                 ilog.write(row)
+                ilog.write_checkpoint(state.iteration, ck, hashlib.sha256(ck.read_bytes()).hexdigest())
                 if on_iteration is not None:
                     on_iteration(row)
             srv.cur = None
@@ -475,6 +492,9 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
             else:
                 res = opt.result(state)
                 doc = _result_doc(cfg.problem, res)
+                doc["server"] = {k: st.document()[k] for k in (
+                    "run_id", "rejected_messages", "duplicate_results", "late_results",
+                    "unknown_results", "expired_leases", "lost_workers")}
                 _write_atomic(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
                 on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
                 st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")
@@ -494,11 +514,8 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
 
 def _load_latest(checkpoint: Any, run_dir: Path):
     """(state, extra, path, skipped reasons) of the newest valid checkpoint; state None if
-    there is none at all."""
-    out = checkpoint.load_latest(run_dir)
-    if out is None:
+    the run has no checkpoint file at all (it crashed before its first batch ended)."""
+    if not checkpoint.list_checkpoints(run_dir):
         return None, {}, None, []
-    if len(out) == 4:
-        return out
-    state, extra, path = out
-    return state, extra, path, []
+    got = checkpoint.load_latest(run_dir)
+    return got.state, got.extra, got.path, [f"{p}: {why}" for p, why in got.skipped]

@@ -194,20 +194,6 @@ class Session:
             return Reply(None, "error reply: " + "; ".join(errors))
         return Reply(None, f"no reply on {key} (nothing answers, or it went away)")
 
-    def request_error_payload(self, key: str, payload: bytes = b"", timeout: float = 5.0
-                              ) -> tuple[bytes | None, bytes | None, str]:
-        """Like request, but also return the first ReplyError's payload: (ok, err, reason)."""
-        if self._closed:
-            return None, None, "session closed"
-        try:
-            for r in self._z.get(key, payload=payload, timeout=float(timeout)):
-                if r.ok is not None:
-                    return r.ok.payload.to_bytes(), None, ""
-                return None, r.err.payload.to_bytes(), "error reply"
-        except Exception as exc:
-            return None, None, f"query failed: {exc}"
-        return None, None, f"no reply on {key}"
-
     def token(self, key: str) -> Any:
         """Declare a liveliness token (undeclared on close, or by ``undeclare``)."""
         tok = self._z.liveliness().declare_token(key)

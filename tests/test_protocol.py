@@ -188,3 +188,52 @@ def test_keys():
     for bad in ("a/b", "*", "", "a b", "x" * 129, "a$b"):
         with pytest.raises(ValueError):
             keys.lease(bad)
+
+
+def test_coordinator_survives_garbage_and_counts_it(tmp_path):
+    """Garbage, truncated and ill-addressed messages on every coordinator key: each gets an
+    ErrorReply, rejected_messages counts them, the coordinator keeps serving."""
+    import signal
+    from helpers_proc import Procs, StatusClient, free_port, wait_for
+
+    procs = Procs(tmp_path / "logs")
+    client = None
+    try:
+        port = free_port()
+        procs.start("coord", "coordinator", "--problem", "hs071", "--run-dir", str(tmp_path / "run"),
+                    "--listen", f"tcp/127.0.0.1:{port}")
+        client = StatusClient(f"tcp/127.0.0.1:{port}")
+        doc = wait_for(lambda: client.status(), "coordinator status", procs=procs)
+        rid = doc["run_id"]
+        good = m.LeaseRequest(run_id=rid, worker_id="w", host="h", max_jobs=1)
+        res = SAMPLES[8]
+        attacks = [
+            (keys.lease(rid), b"garbage", "bad magic"),
+            (keys.lease(rid), codec.encode(good)[:-3], "truncated"),
+            (keys.lease(rid), codec.encode(dataclasses.replace(good, run_id="other")), "unknown run id"),
+            (keys.lease(rid), codec.encode(m.ErrorReply("x")), "expected LeaseRequest"),
+            (keys.result(rid), codec.encode(dataclasses.replace(res, run_id=rid, batch_id=99)),
+             "unknown batch 99"),
+            (keys.result(rid), codec.encode(dataclasses.replace(res, run_id=rid, batch_id=0,
+                                                                  eq=np.zeros(3))), "n_eq=1"),
+            (keys.result(rid), _patch_f64(codec.encode(dataclasses.replace(res, run_id=rid)),
+                                          17.0140173, float("nan")), "must be finite"),
+            (keys.RUN, b"\x00" * 3, "truncated"),
+            (keys.batch(rid, 0), codec.encode(m.BatchQuery(run_id=rid, batch_id=5, worker_id="w")),
+             "does not match key"),
+        ]
+        for key, payload, why in attacks:
+            rep = client.request(key, payload, 5.0)
+            assert rep is not None and rep.data is not None, (why, rep)
+            reply = codec.decode(rep.data)
+            assert isinstance(reply, m.ErrorReply) and why in reply.reason, (why, reply)
+        doc = client.status()
+        assert doc["rejected_messages"] == len(attacks)
+        assert doc["state"] == "waiting"  # still serving, nothing leased to garbage
+        assert procs.procs[0][1].poll() is None
+        procs.procs[0][1].send_signal(signal.SIGTERM)
+        assert procs.procs[0][1].wait(timeout=60) == 1  # stopped before the end: non-zero
+    finally:
+        if client is not None:
+            client.close()
+        procs.kill_all()

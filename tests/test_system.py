@@ -1,0 +1,284 @@
+"""System tests with real processes (`.venv/bin/gaitopt coordinator|worker|status`) talking
+Zenoh over 127.0.0.1 on free ports, on the hs071 problem (f* = 17.0140173, Hock &
+Schittkowski 1981, problem 71). Every wait is on a condition with a generous deadline;
+every process is killed in teardown.
+
+The reference result (1 coordinator + 2 workers) must be reproduced bit for bit (x_sha256)
+with 1 and 3 workers, after a worker is killed or frozen, after the coordinator is killed and
+resumed, and with a worker joining mid-run: evaluations are deterministic and results are
+reduced in index order, whoever computed them and whenever they arrived.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+
+import pytest
+
+from helpers_proc import (GAITOPT, Procs, StatusClient, free_port, read_result, wait_exit,
+                          wait_for, write_hs071_config)
+
+pytestmark = pytest.mark.slow
+
+F_STAR = 17.0140173  # Hock & Schittkowski (1981), problem 71
+REQUIRED = ("run_id", "problem", "state", "iteration", "cost", "max_violation", "step",
+            "best_cost", "jobs", "evals_per_s", "workers", "checkpoint", "eta_s",
+            "rejected_messages")
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path / "logs")
+    yield p
+    p.kill_all()
+
+
+def _coordinator(procs: Procs, name: str, run_dir, port: int, *extra: str):
+    return procs.start(name, "coordinator", "--run-dir", str(run_dir),
+                       "--listen", f"tcp/127.0.0.1:{port}", *extra)
+
+
+def _worker(procs: Procs, name: str, port: int, *extra: str):
+    return procs.start(name, "worker", "--connect", f"tcp/127.0.0.1:{port}", "--id", name, *extra)
+
+
+def _status_until(client: StatusClient, cond, what: str, procs: Procs, timeout: float = 120.0):
+    def check():
+        doc = client.status()
+        return doc if doc is not None and cond(doc) else None
+    return wait_for(check, what, timeout=timeout, procs=procs)
+
+
+def _config(tmp_path, name: str = "run.toml", **kw) -> tuple[str, str]:
+    """("--config", path) of an hs071 run config; one job per lease by default, so every
+    worker gets a share of hs071's 4-5 job batches."""
+    kw.setdefault("batch_size", 1)
+    return "--config", str(write_hs071_config(tmp_path / name, **kw))
+
+
+def _run(tmp_path, procs: Procs, n_workers: int, tag: str, config_args=()) -> dict:
+    port = free_port()
+    run_dir = tmp_path / f"run-{tag}"
+    coord = _coordinator(procs, f"coord-{tag}", run_dir, port, *config_args)
+    workers = [_worker(procs, f"w{tag}{i}", port) for i in range(n_workers)]
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    for w in workers:  # SIGTERM: a worker finishes or hands back its job and exits 0
+        w.send_signal(signal.SIGTERM)
+    for w in workers:
+        assert wait_exit(w, procs=procs) == 0, procs.logs()
+    return read_result(run_dir)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """1 coordinator + 2 workers, no delay: the result every other run must reproduce."""
+    tmp = tmp_path_factory.mktemp("reference")
+    procs = Procs(tmp / "logs")
+    try:
+        res = _run(tmp, procs, 2, "ref", _config(tmp))
+    finally:
+        procs.kill_all()
+    res["run_dir"] = str(tmp / "run-ref")
+    return res
+
+
+def test_two_workers_reach_the_optimum(reference):
+    assert reference["problem"] == "hs071"
+    assert reference["success"] is True
+    assert abs(reference["cost"] - F_STAR) < 1e-6
+    assert reference["max_violation"] < 1e-6
+    assert len(reference["x"]) == 4 and reference["iterations"] > 0
+    assert reference["evaluations"] >= 5 * reference["iterations"]
+    import hashlib
+    import numpy as np
+    assert reference["x_sha256"] == hashlib.sha256(
+        np.asarray(reference["x"], dtype="<f8").tobytes()).hexdigest()
+
+
+def test_same_result_with_one_and_three_workers(tmp_path, procs, reference):
+    one = _run(tmp_path, procs, 1, "one", ("--problem", "hs071"))  # default: 8 jobs per lease
+    three = _run(tmp_path, procs, 3, "three", _config(tmp_path))
+    assert one["x_sha256"] == reference["x_sha256"]
+    assert three["x_sha256"] == reference["x_sha256"]
+    assert one["evaluations"] == three["evaluations"] == reference["evaluations"]
+
+
+def test_status_over_zenoh_while_waiting_then_running(tmp_path, procs):
+    port = free_port()
+    run_dir = tmp_path / "run"
+    coord = _coordinator(procs, "coord", run_dir, port, "--problem", "hs071", "--eval-delay", "0.05")
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        doc = _status_until(client, lambda d: d["state"] == "waiting", "state waiting", procs)
+        for k in REQUIRED:
+            assert k in doc, k
+        assert doc["problem"] == "hs071" and doc["workers"] == []
+        assert doc["message"] == "waiting for workers"
+        assert set(doc["jobs"]) >= {"queued", "in_flight", "done"}
+        assert doc["jobs"]["queued"] == doc["jobs"]["total"] > 0
+        # the CLI: JSON and the readable table, and a clear failure when nothing answers
+        out = subprocess.run([str(GAITOPT), "status", "--connect", f"tcp/127.0.0.1:{port}", "--json"],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert json.loads(out.stdout)["run_id"] == doc["run_id"]
+        out = subprocess.run([str(GAITOPT), "status", "--connect", f"tcp/127.0.0.1:{port}"],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and "waiting for workers" in out.stdout, out
+        dead = free_port()
+        out = subprocess.run([str(GAITOPT), "status", "--connect", f"tcp/127.0.0.1:{dead}",
+                              "--timeout", "2"], capture_output=True, text=True, timeout=60)
+        assert out.returncode != 0 and f"127.0.0.1:{dead}" in out.stderr, out
+        _worker(procs, "wA", port)
+        doc = _status_until(client, lambda d: d["state"] == "running" and d["workers"]
+                            and d["workers"][0]["jobs_done"] > 0, "running with wA", procs)
+        w = doc["workers"][0]
+        assert w["id"] == "wA" and w["host"] and w["last_seen"] > 0
+        assert doc["evals_per_s"] >= 0 and doc["iteration"] >= 0
+        doc = _status_until(client, lambda d: d["checkpoint"]["path"], "a checkpoint", procs)
+        assert os.path.exists(doc["checkpoint"]["path"])
+    finally:
+        client.close()
+    assert wait_exit(coord, procs=procs) == 0
+
+
+def test_worker_killed_mid_iteration(tmp_path, procs, reference):
+    port = free_port()
+    run_dir = tmp_path / "run"
+    coord = _coordinator(procs, "coord", run_dir, port, *_config(tmp_path), "--eval-delay", "0.1")
+    victim = _worker(procs, "victim", port)
+    _worker(procs, "survivor", port)
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        _status_until(client, lambda d: d["iteration"] >= 2 and d["jobs"]["in_flight"] > 0
+                      and any(w["id"] == "victim" and w["jobs_done"] > 0 for w in d["workers"]),
+                      "iteration 2 with jobs in flight", procs)
+    finally:
+        client.close()
+    victim.send_signal(signal.SIGKILL)
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    res = read_result(run_dir)
+    assert res["x_sha256"] == reference["x_sha256"]
+    assert res["server"]["lost_workers"] >= 1
+
+
+def test_frozen_worker_loses_its_lease_and_its_late_results_are_ignored(tmp_path, procs, reference):
+    port = free_port()
+    run_dir = tmp_path / "run"
+    cfg = write_hs071_config(tmp_path / "run.toml", lease_timeout_s=2.0, batch_size=1)
+    coord = _coordinator(procs, "coord", run_dir, port, "--config", str(cfg), "--eval-delay", "0.3")
+    frozen = _worker(procs, "frozen", port)
+    _worker(procs, "steady", port)
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        _status_until(client, lambda d: d["iteration"] >= 1 and any(
+            w["id"] == "frozen" and w["jobs_done"] > 0 for w in d["workers"]),
+            "frozen worker at work", procs)
+        frozen.send_signal(signal.SIGSTOP)  # it is almost surely inside a 0.3 s evaluation
+        before = client.status()
+        _status_until(client, lambda d: d["expired_leases"] + d["lost_workers"] > 0
+                      and d["evaluations"] >= before["evaluations"] + 3,
+                      "the frozen worker's jobs reassigned", procs)
+        frozen.send_signal(signal.SIGCONT)
+        _status_until(client, lambda d: d["late_results"] + d["duplicate_results"]
+                      + d["unknown_results"] > 0 or d["state"] not in ("running", "waiting"),
+                      "the thawed worker's late result", procs)
+    finally:
+        client.close()
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    res = read_result(run_dir)
+    assert res["x_sha256"] == reference["x_sha256"]
+    srv = res["server"]
+    assert srv["late_results"] + srv["duplicate_results"] + srv["unknown_results"] > 0, procs.logs()
+    assert frozen.poll() is None  # the thawed worker carried on
+    frozen.send_signal(signal.SIGTERM)
+    assert wait_exit(frozen, procs=procs) == 0
+
+
+def test_coordinator_killed_and_resumed(tmp_path, procs, reference):
+    port = free_port()
+    run_dir = tmp_path / "run"
+    coord = _coordinator(procs, "coord", run_dir, port, *_config(tmp_path), "--eval-delay", "0.1")
+    workers = [_worker(procs, f"w{i}", port) for i in range(2)]
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        doc = _status_until(client, lambda d: d["iteration"] >= 3 and d["jobs"]["done"] > 0,
+                            "iteration 3 with results in the journal", procs)
+    finally:
+        client.close()
+    coord.send_signal(signal.SIGKILL)
+    wait_exit(coord, procs=procs)
+    assert not (run_dir / "result.json").exists()
+    again = _coordinator(procs, "coord-resumed", run_dir, port, "--resume", "--eval-delay", "0.1")
+    assert wait_exit(again, procs=procs) == 0, procs.logs()
+    res = read_result(run_dir)
+    assert res["x_sha256"] == reference["x_sha256"]
+    assert res["evaluations"] == reference["evaluations"]
+    assert res["server"]["run_id"] == doc["run_id"]  # the same run, carried on
+    log = procs.log_of(again)
+    assert "resuming from" in log, log
+    assert all(w.poll() is None for w in workers)  # the workers carried on without restart
+
+
+def test_worker_joining_mid_run_gets_work(tmp_path, procs, reference):
+    port = free_port()
+    run_dir = tmp_path / "run"
+    coord = _coordinator(procs, "coord", run_dir, port, *_config(tmp_path), "--eval-delay", "0.1")
+    _worker(procs, "early", port)
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        _status_until(client, lambda d: d["iteration"] >= 2, "iteration 2", procs)
+        _worker(procs, "joiner", port)
+        doc = _status_until(client, lambda d: any(w["id"] == "joiner" and w["jobs_done"] > 0
+                                                  for w in d["workers"]),
+                            "the joiner with jobs_done > 0", procs)
+        assert doc["state"] == "running"
+    finally:
+        client.close()
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
+
+
+def test_corrupt_checkpoint_on_resume(tmp_path, procs, reference):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference["run_dir"], run_dir)
+    (run_dir / "result.json").unlink()
+    ckpts = sorted((run_dir / "checkpoints").glob("ckpt-*.bin"))
+    assert len(ckpts) >= 2
+    newest = ckpts[-1]
+    data = bytearray(newest.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    newest.write_bytes(bytes(data))
+    port = free_port()
+    coord = _coordinator(procs, "coord", run_dir, port, "--resume")
+    _worker(procs, "w", port)  # the batch after the older checkpoint may need evaluating
+    rc = wait_exit(coord, procs=procs)
+    log = procs.log_of(coord)
+    assert newest.name in log, log  # the message names the corrupt file
+    assert rc == 0, log  # it fell back to the older checkpoint...
+    assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]  # ...and finished the same
+    # every checkpoint corrupt: refused, naming the files, non-zero exit
+    for p in (run_dir / "checkpoints").glob("ckpt-*.bin"):
+        p.write_bytes(b"garbage")
+    (run_dir / "result.json").unlink()
+    out = subprocess.run([str(GAITOPT), "coordinator", "--run-dir", str(run_dir), "--resume",
+                          "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    assert "ckpt-" in out.stderr and "no usable checkpoint" in out.stderr, out.stderr
+
+
+def test_resume_refuses_a_conflicting_problem(tmp_path, reference):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference["run_dir"], run_dir)
+    out = subprocess.run([str(GAITOPT), "coordinator", "--run-dir", str(run_dir), "--resume",
+                          "--problem", "gait", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out
+    assert "hs071" in out.stderr and "gait" in out.stderr, out.stderr
+    out = subprocess.run([str(GAITOPT), "coordinator", "--run-dir", str(run_dir),
+                          "--problem", "hs071", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--resume" in out.stderr, out
