@@ -220,6 +220,16 @@ def _blocks(groups: list[tuple[int, ...]]) -> list[tuple[int, ...]]:
     return sorted(tuple(sorted(c)) for c in comps)
 
 
+def _diff(poly: dict, v: int, scale: float) -> dict:
+    """d/dq_v of a polynomial {exponents: coefficient} in u, with du_v/dq_v = scale."""
+    out: dict = {}
+    for e, c in poly.items():
+        if e[v] > 0:
+            lowered = e[:v] + (e[v] - 1,) + e[v + 1:]
+            out[lowered] = out.get(lowered, 0.0) + c * e[v] * scale
+    return out
+
+
 @dataclass(frozen=True)
 class MuscleGeometry:
     """Fitted lengths/moment arms of all 54 muscles, evaluated in one vectorised pass.
@@ -230,17 +240,31 @@ class MuscleGeometry:
     multiple of a lower monomial of the same (total-degree, hence downward-closed) set, so the
     moment arms -dL/dq are also linear in the monomial values: one batched matvec
     Y = W @ mon gives, per block, each muscle's length and its nonzero moment arms (rows).
+
+    Outside the fitted box the length is continued linearly from the nearest box point c
+    (clamped coordinates): L = P(c) - sum_j r_j(c) dq_j with dq = q - c. Its exact gradient
+    needs the mixed second derivatives dr_j/dq_i (rows of W2, used only there), so the moment
+    arms stay exactly -dL/dq; L is C1 across the box surface.
     """
 
     var: np.ndarray  # (nb, nv) int: coordinate index of each block variable (pad: 0)
     center: np.ndarray  # (nb, nv) rad
     inv_half: np.ndarray  # (nb, nv) 1/rad (pad: 0, so padded u = 0)
+    lo: np.ndarray  # (nb, nv) rad: fitted box per block variable (pad: -inf)
+    hi: np.ndarray  # (nb, nv) rad (pad: +inf)
     degree: int  # highest total degree d
     factors: np.ndarray  # (nf, nb, nk) int: flat index into the (d+1, nb, nv) power table
     W: np.ndarray  # (nb, nr, nk) rows: lengths [m] and moment arms [m/rad] per monomial
     len_idx: np.ndarray  # (54,) flat index into Y (nb, nr) of each muscle's length
     arm_src: np.ndarray  # (n_arm,) flat index into Y of each nonzero moment arm
     arm_dst: np.ndarray  # (n_arm,) flat index into the (54, 23) moment-arm matrix
+    arm_var: np.ndarray  # (n_arm,) flat index into (nb, nv) of each moment arm's variable
+    arm_muscle: np.ndarray  # (n_arm,) muscle of each moment arm
+    W2: np.ndarray  # (nb, nh, nk) rows: dr_j/dq_i [m/rad^2] for the muscles' pairs i != j
+    hess_src: np.ndarray  # (n_h,) flat index into Y2 (nb, nh) of each dr_j/dq_i
+    hess_dst: np.ndarray  # (n_h,) flat index into (54, 23) of r_i
+    hess_j: np.ndarray  # (n_h,) flat index into (nb, nv) of q_j
+    hess_i: np.ndarray  # (n_h,) flat index into (nb, nv) of q_i
     lower: np.ndarray  # (23,) rad: fitted range (nan for coordinates no muscle crosses)
     upper: np.ndarray  # (23,)
     summary: dict
@@ -267,78 +291,115 @@ class MuscleGeometry:
         nb, nv = len(blocks), max(len(b) for b in blocks)
         deg = max(sum(e) for f in fits for e in f["exponents"])
         block_of = [next(b for b, blk in enumerate(blocks) if set(f["coords"]) <= set(blk)) for f in fits]
-
-        def full(f, b, e):  # exponents of muscle f's term e over block b's variables
-            out = [0] * nv
-            for c, p in zip(f["coords"], e):
-                out[blocks[b].index(c)] = p
-            return tuple(out)
-
-        mons = [sorted({full(f, b, e) for f, b in zip(fits, block_of) if b == bb for e in f["exponents"]})
-                for bb in range(nb)]
-        index = [{e: k for k, e in enumerate(m)} for m in mons]
-        nk = max(len(m) for m in mons)
-        nf = max(1, max(sum(p > 0 for p in e) for m in mons for e in m))
         var = np.zeros((nb, nv), dtype=np.intp)
         center, inv_half = np.zeros((nb, nv)), np.zeros((nb, nv))
-        factors = np.zeros((nf, nb, nk), dtype=np.intp)  # pad: u_0^0 = 1
+        lo, hi = np.full((nb, nv), -np.inf), np.full((nb, nv), np.inf)
         for b, blk in enumerate(blocks):
             c = list(blk)
             var[b, : len(c)] = c
+            lo[b, : len(c)], hi[b, : len(c)] = lower[c], upper[c]
             center[b, : len(c)] = 0.5 * (lower[c] + upper[c])
             inv_half[b, : len(c)] = 2.0 / (upper[c] - lower[c])
-            factors[:, b, :] = b * nv  # u_(b,0)^0 = 1
+        # Per muscle: polynomial over its block's variables, its moment arms, their derivatives.
+        rows = [[] for _ in range(nb)]  # (kind, muscle, coordinate, poly)
+        hrows = [[] for _ in range(nb)]  # (muscle, j, i, poly)
+        for mi, (f, b) in enumerate(zip(fits, block_of)):
+            poly: dict = {}
+            for e, w in zip(f["exponents"], f["coefficients"]):
+                full = [0] * nv
+                for c, p in zip(f["coords"], e):
+                    full[blocks[b].index(c)] = p
+                poly[tuple(full)] = poly.get(tuple(full), 0.0) + w
+            rows[b].append(("L", mi, -1, poly))
+            for cj in f["coords"]:
+                vj = blocks[b].index(cj)
+                arm = {e: -w for e, w in _diff(poly, vj, inv_half[b, vj]).items()}  # r = -dL/dq
+                rows[b].append(("r", mi, cj, arm))
+                for ci in f["coords"]:
+                    if ci != cj:
+                        vi = blocks[b].index(ci)
+                        hrows[b].append((mi, cj, ci, _diff(arm, vi, inv_half[b, vi])))
+        mons = [sorted({e for r in rows[b] for e in r[3]}) for b in range(nb)]
+        index = [{e: k for k, e in enumerate(m)} for m in mons]
+        nk = max(len(m) for m in mons)
+        nf = max(1, max(sum(p > 0 for p in e) for m in mons for e in m))
+        factors = np.zeros((nf, nb, nk), dtype=np.intp)
+        for b in range(nb):
+            factors[:, b, :] = b * nv  # padding factor u_(b,0)^0 = 1
             for k, e in enumerate(mons[b]):
                 for i, v in enumerate(v for v in range(nv) if e[v] > 0):
                     factors[i, b, k] = e[v] * (nb * nv) + b * nv + v
-        rows = [[] for _ in range(nb)]  # per block: list of (muscle, coordinate or -1)
-        for mi, (f, b) in enumerate(zip(fits, block_of)):
-            rows[b] += [(mi, -1)] + [(mi, c) for c in f["coords"]]
-        nr = max(len(r) for r in rows)
-        W = np.zeros((nb, nr, nk))
+        nr, nh = max(len(r) for r in rows), max(1, max(len(h) for h in hrows))
+        W, W2 = np.zeros((nb, nr, nk)), np.zeros((nb, nh, nk))
         len_idx = np.zeros(N_MUSCLES, dtype=np.intp)
-        src, dst = [], []
+        arm = {"src": [], "dst": [], "var": [], "muscle": []}
+        hess = {"src": [], "dst": [], "j": [], "i": []}
         for b in range(nb):
-            for row, (mi, c) in enumerate(rows[b]):
-                f = fits[mi]
-                if c < 0:
+            for row, (kind, mi, c, poly) in enumerate(rows[b]):
+                for e, w in poly.items():
+                    W[b, row, index[b][e]] = w
+                if kind == "L":
                     len_idx[mi] = b * nr + row
-                    for e, w in zip(f["exponents"], f["coefficients"]):
-                        W[b, row, index[b][full(f, b, e)]] += w
-                    continue
-                src.append(b * nr + row)
-                dst.append(mi * N_DOF + c)
-                v, j = blocks[b].index(c), f["coords"].index(c)
-                for e, w in zip(f["exponents"], f["coefficients"]):
-                    if e[j] > 0:  # -d/dq_c (w u^e) = -w e_j inv_half u^(e - unit_j)
-                        lowered = list(full(f, b, e))
-                        lowered[v] -= 1
-                        W[b, row, index[b][tuple(lowered)]] += -w * e[j] * inv_half[b, v]
-        return cls(var=var, center=center, inv_half=inv_half,
-                   degree=int(deg), factors=factors, W=W,
-                   len_idx=len_idx, arm_src=np.array(src, dtype=np.intp),
-                   arm_dst=np.array(dst, dtype=np.intp), lower=lower, upper=upper,
-                   summary=d.get("summary", {}))
+                else:
+                    arm["src"].append(b * nr + row)
+                    arm["dst"].append(mi * N_DOF + c)
+                    arm["var"].append(b * nv + blocks[b].index(c))
+                    arm["muscle"].append(mi)
+            for row, (mi, cj, ci, poly) in enumerate(hrows[b]):
+                for e, w in poly.items():
+                    W2[b, row, index[b][e]] = w
+                hess["src"].append(b * nh + row)
+                hess["dst"].append(mi * N_DOF + ci)
+                hess["j"].append(b * nv + blocks[b].index(cj))
+                hess["i"].append(b * nv + blocks[b].index(ci))
+        ix = lambda x: np.array(x, dtype=np.intp)  # noqa: E731
+        return cls(var=var, center=center, inv_half=inv_half, lo=lo, hi=hi, degree=int(deg),
+                   factors=factors, W=W, len_idx=len_idx, arm_src=ix(arm["src"]),
+                   arm_dst=ix(arm["dst"]), arm_var=ix(arm["var"]), arm_muscle=ix(arm["muscle"]),
+                   W2=W2, hess_src=ix(hess["src"]), hess_dst=ix(hess["dst"]), hess_j=ix(hess["j"]), hess_i=ix(hess["i"]),
+                   lower=lower, upper=upper, summary=d.get("summary", {}))
 
-    def evaluate(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """Lengths (54,) m and moment arms (54, 23) m/rad = -dL/dq at posture q (23,).
-
-        Outside [lower, upper] the polynomial is extrapolated (still smooth and consistent,
-        but no longer validated against the exact paths).
-        """
-        q = np.asarray(q, dtype=np.float64)
-        if q.shape != (N_DOF,):
-            raise ValueError(f"q must have shape ({N_DOF},), got {q.shape}")
-        u = (q[self.var] - self.center) * self.inv_half  # (nb, nv)
+    def _monomials(self, u: np.ndarray) -> np.ndarray:
         pw = np.empty((self.degree + 1,) + u.shape)  # pw[p] = u**p by repeated products
         pw[0] = 1.0
         pw[1:] = u
         np.multiply.accumulate(pw, axis=0, out=pw)
-        mon = np.take(pw, self.factors).prod(axis=0)  # (nb, nk)
-        Y = np.matmul(self.W, mon[..., None]).ravel()  # (nb * nr,)
+        return np.take(pw, self.factors).prod(axis=0)  # (nb, nk)
+
+    def evaluate(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Lengths (54,) m and moment arms (54, 23) m/rad = -dL/dq at posture q (23,).
+
+        Outside [lower, upper] the lengths continue linearly (class docstring): smooth (C1),
+        consistent, but no longer validated against the exact paths.
+        """
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (N_DOF,):
+            raise ValueError(f"q must have shape ({N_DOF},), got {q.shape}")
+        qv = q[self.var]
+        u = (qv - self.center) * self.inv_half  # (nb, nv)
+        if np.abs(u).max() > 1.0:
+            return self._evaluate_outside(qv)
+        Y = np.matmul(self.W, self._monomials(u)[..., None]).ravel()  # (nb * nr,)
         r = np.zeros(N_MUSCLES * N_DOF)
         r[self.arm_dst] = Y[self.arm_src]
         return Y[self.len_idx], r.reshape(N_MUSCLES, N_DOF)
+
+    def _evaluate_outside(self, qv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        qc = np.clip(qv, self.lo, self.hi)
+        dq = (qv - qc).ravel()  # nonzero only for coordinates outside the box
+        mon = self._monomials((qc - self.center) * self.inv_half)[..., None]
+        Y = np.matmul(self.W, mon).ravel()
+        Y2 = np.matmul(self.W2, mon).ravel()
+        arms = Y[self.arm_src]
+        lengths = Y[self.len_idx] - np.bincount(self.arm_muscle, arms * dq[self.arm_var], minlength=N_MUSCLES)
+        r = np.zeros(N_MUSCLES * N_DOF)
+        r[self.arm_dst] = arms
+        # r_i gains sum_j dr_j/dq_i dq_j where q_i is inside (where q_i is clamped, P(qc) and
+        # r_j(qc) do not depend on q_i, and dL/dq_i = -r_i(qc) exactly)
+        inside = dq[self.hess_i] == 0.0
+        r += np.bincount(self.hess_dst, np.where(inside, Y2[self.hess_src] * dq[self.hess_j], 0.0),
+                         minlength=N_MUSCLES * N_DOF)
+        return lengths, r.reshape(N_MUSCLES, N_DOF)
 
     def lengths(self, q) -> np.ndarray:
         """(54,) m: fitted musculotendon lengths at q (23,)."""

@@ -233,6 +233,39 @@ def test_json_regenerates_from_its_inputs():
     assert again[0]["coefficients"] == regen[0]["coefficients"]  # in-process determinism
 
 
+def test_outside_the_box_lengths_continue_linearly_and_consistently(fitted):
+    lo, hi = geometry_fit.fit_box()
+    q = geometry_fit.sample_postures(1, 31)[0]
+    j = C["hip_flexion_r"]
+    # continuity (C1) across the box surface
+    qa, qb = q.copy(), q.copy()
+    qa[j], qb[j] = hi[j] - 1e-9, hi[j] + 1e-9
+    (la, ra), (lb, rb) = fitted.evaluate(qa), fitted.evaluate(qb)
+    assert np.abs(la - lb).max() < 1e-8 and np.abs(ra - rb).max() < 1e-7
+    # beyond the box: the length is linear in the clamped coordinate, with slope -r(box point)
+    qc = q.copy()
+    qc[j] = hi[j] + 0.3
+    lc, rc = fitted.evaluate(qc)
+    np.testing.assert_allclose(lc, lb - rb[:, j] * (0.3 - 1e-9), atol=1e-9)
+    np.testing.assert_allclose(rc[:, j], rb[:, j], atol=1e-9)
+    # several coordinates outside at once: moment arms are still exactly -dL/dq
+    qo = q.copy()
+    qo[[C["hip_flexion_l"], C["knee_angle_l"], C["ankle_angle_r"], C["lumbar_bending"]]] = [1.3, -2.0, 0.7, 0.6]
+    _, r = fitted.evaluate(qo)
+    h = 1e-6
+    for k in range(N_DOF):
+        qp, qm = qo.copy(), qo.copy()
+        qp[k] += h
+        qm[k] -= h
+        np.testing.assert_allclose(r[:, k], -(fitted.lengths(qp) - fitted.lengths(qm)) / (2 * h), atol=1e-8)
+    # 10 deg beyond the box (every coordinate) the error stays a few mm (measured worst 4.8 mm)
+    e = np.deg2rad(10.0)
+    hi10 = hi + e
+    hi10[[C["knee_angle_r"], C["knee_angle_l"]]] = np.deg2rad(10.0)  # gait2354 knee limit
+    for qq in geometry_fit.sample_postures(6, 32, (lo - e, hi10)):
+        assert np.abs(fitted.lengths(qq) - geometry.path_length(qq)).max() < 8e-3
+
+
 def test_in_range_reports_the_fitted_box(fitted):
     assert fitted.in_range(NEUTRAL)
     q = NEUTRAL.copy()
