@@ -279,7 +279,12 @@ class JobServer:
             verdict = "late"
         else:
             res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason)
-            verdict = cur.board.complete(r.index, r.worker_id, res, time.monotonic())
+            now = time.monotonic()
+            verdict = cur.board.complete(r.index, r.worker_id, res, now)
+            if verdict in ("accepted", "duplicate", "late"):
+                # Progress is a sign of life: the deadlines of the worker's other leased jobs
+                # run from now (a lease of several long jobs must not expire while it works).
+                cur.board.renew(r.worker_id, now)
             if verdict == "accepted":
                 if self.journal is not None:
                     self.journal.append(cur.key, r.index, res)  # durable before the ack

@@ -59,11 +59,15 @@ def _config(tmp_path, name: str = "run.toml", **kw) -> tuple[str, str]:
     return "--config", str(write_hs071_config(tmp_path / name, **kw))
 
 
-def _run(tmp_path, procs: Procs, n_workers: int, tag: str, config_args=()) -> dict:
+def _run(tmp_path, procs: Procs, n_workers: int, tag: str, config_args=(), pool: bool = False) -> dict:
+    """A whole run; ``pool``: one `worker --processes N` instead of N worker commands."""
     port = free_port()
     run_dir = tmp_path / f"run-{tag}"
     coord = _coordinator(procs, f"coord-{tag}", run_dir, port, *config_args)
-    workers = [_worker(procs, f"w{tag}{i}", port) for i in range(n_workers)]
+    if pool:
+        workers = [_worker(procs, f"pool{tag}", port, "--processes", str(n_workers))]
+    else:
+        workers = [_worker(procs, f"w{tag}{i}", port) for i in range(n_workers)]
     assert wait_exit(coord, procs=procs) == 0, procs.logs()
     for w in workers:  # SIGTERM: a worker finishes or hands back its job and exits 0
         w.send_signal(signal.SIGTERM)
@@ -100,7 +104,7 @@ def test_two_workers_reach_the_optimum(reference):
 
 def test_same_result_with_one_and_three_workers(tmp_path, procs, reference):
     one = _run(tmp_path, procs, 1, "one", ("--problem", "hs071"))  # default: 8 jobs per lease
-    three = _run(tmp_path, procs, 3, "three", _config(tmp_path))
+    three = _run(tmp_path, procs, 3, "three", _config(tmp_path), pool=True)  # --processes 3
     assert one["x_sha256"] == reference["x_sha256"]
     assert three["x_sha256"] == reference["x_sha256"]
     assert one["evaluations"] == three["evaluations"] == reference["evaluations"]
@@ -167,7 +171,9 @@ def test_worker_killed_mid_iteration(tmp_path, procs, reference):
 def test_frozen_worker_loses_its_lease_and_its_late_results_are_ignored(tmp_path, procs, reference):
     port = free_port()
     run_dir = tmp_path / "run"
-    cfg = write_hs071_config(tmp_path / "run.toml", lease_timeout_s=2.0, batch_size=1)
+    # lease 0.5 s: the frozen worker's job expires well before its liveliness token (2 s link
+    # lease) is declared gone, so both mechanisms act
+    cfg = write_hs071_config(tmp_path / "run.toml", lease_timeout_s=0.5, batch_size=1)
     coord = _coordinator(procs, "coord", run_dir, port, "--config", str(cfg), "--eval-delay", "0.3")
     frozen = _worker(procs, "frozen", port)
     _worker(procs, "steady", port)
@@ -178,9 +184,10 @@ def test_frozen_worker_loses_its_lease_and_its_late_results_are_ignored(tmp_path
             "frozen worker at work", procs)
         frozen.send_signal(signal.SIGSTOP)  # it is almost surely inside a 0.3 s evaluation
         before = client.status()
-        _status_until(client, lambda d: d["expired_leases"] + d["lost_workers"] > 0
+        _status_until(client, lambda d: d["expired_leases"] > 0 and d["lost_workers"] > 0
                       and d["evaluations"] >= before["evaluations"] + 3,
-                      "the frozen worker's jobs reassigned", procs)
+                      "the frozen worker's lease expired, its token gone, its jobs reassigned",
+                      procs)
         frozen.send_signal(signal.SIGCONT)
         _status_until(client, lambda d: d["late_results"] + d["duplicate_results"]
                       + d["unknown_results"] > 0 or d["state"] not in ("running", "waiting"),
@@ -191,6 +198,7 @@ def test_frozen_worker_loses_its_lease_and_its_late_results_are_ignored(tmp_path
     res = read_result(run_dir)
     assert res["x_sha256"] == reference["x_sha256"]
     srv = res["server"]
+    assert srv["expired_leases"] >= 1 and srv["lost_workers"] >= 1, srv
     assert srv["late_results"] + srv["duplicate_results"] + srv["unknown_results"] > 0, procs.logs()
     assert frozen.poll() is None  # the thawed worker carried on
     frozen.send_signal(signal.SIGTERM)
@@ -282,3 +290,15 @@ def test_resume_refuses_a_conflicting_problem(tmp_path, reference):
                           "--problem", "hs071", "--listen", f"tcp/127.0.0.1:{free_port()}"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--resume" in out.stderr, out
+
+
+def test_solve_embedded(tmp_path, reference):
+    """`gaitopt solve`: embedded coordinator + 2 spawned workers, a progress line per batch."""
+    run_dir = tmp_path / "run"
+    out = subprocess.run([str(GAITOPT), "solve", "--config", _config(tmp_path)[1], "--workers", "2",
+                          "--run-dir", str(run_dir)], capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stdout + out.stderr
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("iter ")]
+    assert len(lines) >= read_result(run_dir)["iterations"] > 5  # one line per batch
+    assert "cost" in lines[-1] and "workers 2" in lines[-1]
+    assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
