@@ -127,11 +127,13 @@ def test_moment_arm_signs_at_neutral(fitted):
 
 
 def test_moment_arm_magnitudes_at_neutral():
-    # Published ballparks at neutral posture (tolerance +-1.5 cm spans the spread between
-    # studies and subjects): vasti/quadriceps knee extension 4-5 cm (Delp 1990 Fig.; Spoor &
-    # van Leeuwen 1992 patellar tendon ~4.5 cm); soleus plantarflexion ~4.5-5 cm (Spoor et al.
-    # 1990 triceps surae); tibialis anterior dorsiflexion ~3.5-4.5 cm (Maganaris 2000);
-    # hamstrings hip extension ~6 cm (Nemeth & Ohlsen 1985: 5-7 cm) and knee flexion ~3 cm.
+    # Ballpark values near the neutral posture, approximate readings of the literature (the
+    # tolerance +-1.5 cm covers the spread between studies, subjects and methods): quadriceps
+    # knee extension ~4-5 cm (Delp et al. 1990, IEEE TBME 37:757, the source of these paths);
+    # soleus/triceps surae plantarflexion ~4.5-5 cm (Spoor et al. 1990, J Biomech 23:1247);
+    # tibialis anterior dorsiflexion ~4 cm (Maganaris 2000, in vivo MRI); hamstrings hip
+    # extension ~6 cm (Nemeth & Ohlsen 1985, J Biomech 18:129) and knee flexion ~2-4 cm
+    # (Spoor & van Leeuwen 1992, J Biomech 25:201).
     r = geometry.moment_arms_numeric(NEUTRAL, coords=[C["hip_flexion_r"], C["knee_angle_r"], C["ankle_angle_r"]])
     checks = [("vas_int_r", "knee_angle_r", 0.045), ("rect_fem_r", "knee_angle_r", 0.045),
               ("soleus_r", "ankle_angle_r", -0.047), ("tib_ant_r", "ankle_angle_r", 0.04),
