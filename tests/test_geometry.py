@@ -98,10 +98,10 @@ def test_left_side_mirrors_right_side(fitted):
         qm[[C["lumbar_bending"], C["lumbar_rotation"]]] *= -1.0
         L, Lm = geometry.path_length(q), geometry.path_length(qm)
         np.testing.assert_allclose(Lm[MUSCLE_MIRROR], L, atol=1e-12)
+        # the two sides are fitted independently: they agree within both sides' fit errors
         F, Fm = fitted.lengths(q), fitted.lengths(qm)
-        np.testing.assert_allclose(Fm[MUSCLE_MIRROR], F, atol=4e-3)  # within 2x the fit error
-        for m in ("soleus", "vas_int", "glut_med1", "bifemlh"):
-            assert abs(F[M[m + "_r"]] - F[M[m + "_l"]]) < 0.3e-3
+        tol = np.array([2 * _tol(n, LENGTH_EXC, LENGTH_TOL) for n in MUSCLES])
+        assert np.all(np.abs(Fm[MUSCLE_MIRROR] - F) < tol)
 
 
 def test_moment_arm_signs_at_neutral(fitted):
