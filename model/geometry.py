@@ -11,7 +11,16 @@ Two implementations:
   ``model.geometry_fit`` and stored in data/muscle_geometry.json. Lengths and moment arms come
   from the same polynomial (moment arm = -dL/dq analytically), so muscle power
   F * v_mt = -F * r . qd equals the joint power r F . qd exactly (energy consistent). This is
-  the version used in the 1 ms simulation step.
+  the version used in the 1 ms simulation step (~12 us per ``evaluate``).
+
+Accuracy of the fit (validation report in the JSON, 600 fresh postures in the fitted box
+``geometry_fit.FIT_RANGE_DEG``): muscles without a conditional point <= 0.2 mm in length and
+<= 2.7 mm in moment arm. The exact length of iliacus, psoas, rect_fem, vas_int, grac and med_gas
+jumps by up to 5.8 / 3.9 / 1.1 / 0.9 / 0.4 / 0.5 mm where a conditional point switches; the
+smooth fit bridges the jump, with worst errors 2.7 / 2.0 / 0.7 / 0.6 / 0.2 / 0.2 mm (length) and
+16.6 / 13.5 / 6.9 / 6.3 / 3.2 / 1.8 mm (moment arm). Over the walking range (the measured half
+cycle +-5 deg) all muscles are within 0.33 mm and 2.7 mm. Outside the box the lengths continue
+linearly (C1, still r = -dL/dq exactly, ``MuscleGeometry``), unvalidated.
 
 Conventions: q (23,) in gait2354 ``COORDINATES`` order [rad, m]; muscles in ``MUSCLES`` order.
 Moment arm r[m, j] = -dL_m/dq_j [m/rad]: muscle m with tension F_m > 0 applies torque
