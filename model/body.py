@@ -61,6 +61,15 @@ GRAVITY = (0.0, -9.80665, 0.0)  # m/s^2, gait2354 file
 _TINY_MASS = 1e-4  # kg, intermediate links of 3-DOF chains
 _TINY_INERTIA = 1e-6  # kg m^2
 _MAX_JOINT_VELOCITY = 1.0e4  # rad/s or m/s; Bullet's default clamp of 100 is lifted
+# Numerical regularisation, measured: the toes (0.2166 kg, I = 1e-4..2e-4 kg m^2 about their COM,
+# ~3.7e-4 about the mtp axis) are so light that the foot springs and the mtp ligament make their
+# rotation stiffer than an explicit 1 ms step can follow; a swing toe touching down blew the
+# simulation up (mtp rate > 100 rad/s within 5 steps at t ~ 0.1 s) while 0.25 ms steps did not.
+# Raising the toes' principal inertias to 1e-3 kg m^2 (about 3x their inertia about the mtp axis)
+# keeps 1 ms stable; the toes' angular momentum is negligible for the whole body (their mass and
+# COM are unchanged), and a collapse run at 1 ms then tracks the 0.25 ms run (pelvis height at
+# 0.54 s: 0.169 vs 0.157 m with the default weak controls).
+TOE_INERTIA_FLOOR = 1.0e-3  # kg m^2
 
 # Pelvis chain: prismatic X, Y, Z then the CustomJoint's rotations (tilt Z, list X, rotation Y).
 _PELVIS_COORDS = ("pelvis_tx", "pelvis_ty", "pelvis_tz", "pelvis_tilt", "pelvis_list", "pelvis_rotation")
@@ -163,6 +172,8 @@ def _links() -> list[dict]:
         lk["mass"], lk["com"] = m_body, c * (m / m_body)
         it = b["inertia"]
         lk["inertia"] = np.array([it["Ixx"], it["Iyy"], it["Izz"]], float)
+        if name in ("toes_r", "toes_l"):
+            lk["inertia"] = np.maximum(lk["inertia"], TOE_INERTIA_FLOOR)
         if any(it[k] != 0.0 for k in ("Ixy", "Ixz", "Iyz")):
             raise ValueError(f"{name}: products of inertia are not supported")
     for i, lk in enumerate(links):
