@@ -127,9 +127,8 @@ def contact_forces(params: ContactParams, pos: np.ndarray, vel: np.ndarray,
     c = params.b_max / (fe + params.f_b)  # s/m, beta / Fe
     out = np.empty((N_POINTS, 3))
     out[:, 1] = (params.eps * fe) * np.logaddexp(0.0, (1.0 - c * vel[:, 1]) * (1.0 / params.eps))
-    beta = c * fe
-    out[:, 0] = -(fe * (pos[:, 0] - anchor[:, 0]) * (1.0 / params.slip_length) + beta * vel[:, 0])
-    out[:, 2] = -(fe * (pos[:, 2] - anchor[:, 1]) * (1.0 / params.slip_length) + beta * vel[:, 2])
+    fe2 = fe[:, None]
+    out[:, 0::2] = -(fe2 * ((pos[:, 0::2] - anchor) * (1.0 / params.slip_length) + c[:, None] * vel[:, 0::2]))
     return out
 
 
@@ -146,16 +145,11 @@ def anchor_step(params: ContactParams, pos: np.ndarray, anchor: np.ndarray, dt: 
         (10, 2) anchors at the end of the step.
     """
     pxz = pos[:, 0::2]
-    fe = params.f_ref * np.exp((params.h_ref - pos[:, 1]) * (1.0 / params.decay))
     d = anchor - pxz
-    u2 = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) * (1.0 / (params.mu * params.slip_length) ** 2)
-    u32 = u2 * u2  # u^4
-    u32 *= u32  # u^8
-    u32 *= u32  # u^16
-    u32 *= u32  # u^32
-    air = 1.0 / (1.0 + fe * (1.0 / params.f_air))
-    rate = params.k_air * (air * air * air) + params.k_slip * u32
-    return pxz + d * np.exp(-rate * dt)[:, None]
+    u2 = np.einsum("ij,ij->i", d, d) * (1.0 / (params.mu * params.slip_length) ** 2)
+    air = 1.0 + params.f_ref / params.f_air * np.exp((params.h_ref - pos[:, 1]) * (1.0 / params.decay))
+    rate = params.k_air / (air * air * air) + params.k_slip * u2**16
+    return pxz + d * np.exp(-dt * rate)[:, None]
 
 
 def initial_anchor(pos: np.ndarray) -> np.ndarray:

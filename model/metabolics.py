@@ -16,7 +16,7 @@ the defaults of OpenSim's Bhargava2004MuscleMetabolicsProbe:
 - Activation heat uses the excitation u, maintenance the activation a (Bhargava 2004).
   phi = 1 (the stimulation-decay factor off, as in OpenSim and PredSim).
 - L(l~): OpenSim's default piecewise-linear maintenance length dependence, points
-  (0, 0.5) (0.5, 0.5) (1, 1) (1.5, 0) (2, 0), with its corners rounded by softplus ramps of
+  (0, 0.5) (0.5, 0.5) (1, 1) (1.5, 0) (2, 0), with its corners rounded by smooth ramps of
   scale 0.02 (in l~); see ``maintenance_length_factor``.
 - Shortening heat (E3): Bhargava's force-dependent coefficient for shortening. g(v) is a smooth
   max(-v, 0) that is 0 with zero slope at v = 0 and never negative:
@@ -74,7 +74,7 @@ class MetabolicParams:
     shortening_iso: float = 0.16  # -, coefficient of F_iso in (E3)
     shortening_ce: float = 0.18  # -, coefficient of F_ce in (E3)
     velocity_smoothing: float = 0.01  # -, vs / vmax in g(v)
-    length_smoothing: float = 0.02  # -, softplus scale of the corners of L(l~)
+    length_smoothing: float = 0.02  # -, squareplus scale of the corners of L(l~)
     specific_tension: float = 0.25e6  # Pa, sigma
     density: float = 1059.7  # kg/m^3, rho
     basal_w_per_kg: float = 1.2  # W/kg
@@ -99,22 +99,24 @@ def basal_rate(body_mass_kg: float, params: MetabolicParams = MetabolicParams())
     return params.basal_w_per_kg * float(body_mass_kg)
 
 
-def _ramp(x, s):
-    return s * np.logaddexp(0.0, x * (1.0 / s))
+# Arguments of the four ramps of L: r(l~ - 0.5), r(l~ - 1), r(1.5 - l~), r(1 - l~).
+_L_SIGN = np.array([[1.0], [1.0], [-1.0], [-1.0]])
+_L_OFF = np.array([[-0.5], [-1.0], [1.5], [1.0]])
+_HALF_PI = 0.5 * np.pi
 
 
 def maintenance_length_factor(lm_norm: np.ndarray, params: MetabolicParams = MetabolicParams()) -> np.ndarray:
-    """L(l~): smoothed OpenSim default length dependence of the maintenance heat, >= 0.
+    """L(l~) (n,): smoothed OpenSim default length dependence of the maintenance heat, >= 0.
 
     L = 0.5 (1 + S1) (1 - S2) with smooth steps S1 (0 -> 1 over l~ in [0.5, 1]) and S2 (over
-    [1, 1.5]) built from softplus ramps r of scale s: S1 = (r(l~-0.5) - r(l~-1)) / 0.5 and
-    1 - S2 = (r(1.5-l~) - r(1-l~)) / 0.5. Written as differences of a monotone function, both
-    factors are >= 0 even in floating point, so L never dips below 0.
+    [1, 1.5]) built from smooth ramps r(x) = (x + sqrt(x^2 + s^2)) / 2 ("squareplus", scale s,
+    no overflow): S1 = (r(l~-0.5) - r(l~-1)) / 0.5 and 1 - S2 = (r(1.5-l~) - r(1-l~)) / 0.5. As
+    differences of a monotone function both factors are >= 0 even in floating point.
     """
     s = params.length_smoothing
-    s1 = (_ramp(lm_norm - 0.5, s) - _ramp(lm_norm - 1.0, s)) * 2.0
-    one_minus_s2 = (_ramp(1.5 - lm_norm, s) - _ramp(1.0 - lm_norm, s)) * 2.0
-    return 0.5 * (1.0 + s1) * one_minus_s2
+    x = np.asarray(lm_norm, dtype=float) * _L_SIGN + _L_OFF
+    rr = x + np.sqrt(x * x + s * s)  # 2 r(x)
+    return 0.5 * (1.0 + rr[0] - rr[1]) * (rr[2] - rr[3])
 
 
 def metabolic_rates(params: MetabolicParams, masses: np.ndarray, table, u: np.ndarray, a: np.ndarray,
@@ -136,17 +138,18 @@ def metabolic_rates(params: MetabolicParams, masses: np.ndarray, table, u: np.nd
     """
     fst = params.slow_twitch_fraction
     fft = 1.0 - fst
-    su, cu = np.sin(0.5 * np.pi * u), np.cos(0.5 * np.pi * u)
-    sa, ca = np.sin(0.5 * np.pi * a), np.cos(0.5 * np.pi * a)
-    act = masses * (params.decay_factor * (fst * params.activation_slow * su + fft * params.activation_fast * (1.0 - cu)))
-    lf = maintenance_length_factor(lm / table.lopt, params)
-    maint = masses * lf * (fst * params.maintenance_slow * sa + fft * params.maintenance_fast * (1.0 - ca))
+    hu = u * _HALF_PI
+    ha = a * _HALF_PI
+    c_as, c_af = params.decay_factor * fst * params.activation_slow, params.decay_factor * fft * params.activation_fast
+    act = masses * (c_as * np.sin(hu) + c_af * (1.0 - np.cos(hu)))
+    c_ms, c_mf = fst * params.maintenance_slow, fft * params.maintenance_fast
+    maint = (masses * maintenance_length_factor(lm / table.lopt, params)) * (
+        c_ms * np.sin(ha) + c_mf * (1.0 - np.cos(ha)))
     vs = params.velocity_smoothing * table.vmax
     q = np.sqrt(vm * vm + vs * vs)
-    g = 0.5 * (q - vm) * (1.0 - vs / q)
-    short = (params.shortening_iso * a * fl * table.fmax + params.shortening_ce * active_force) * g
-    work = -active_force * vm
-    return act, maint, short, work
+    short = ((params.shortening_iso * table.fmax) * (a * fl) + params.shortening_ce * active_force) * (
+        0.5 * (q - vm) * (1.0 - vs / q))
+    return act, maint, short, -active_force * vm
 
 
 def muscle_total_rate(act, maint, short, work, scale_w: float = 0.1) -> np.ndarray:

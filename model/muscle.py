@@ -26,13 +26,14 @@ lt = lmt - x, strain e = lt/lts - 1.
 
 Fibre velocity (well-posed inverse of the force balance ft = (a fl fv + fp) cos(alpha)):
     y   = (ft / cos(alpha) - fp) / (a fl + eps)                           (M1)
-    ys  = y - sy log(1+exp((y - yhi)/sy)) + sy log(1+exp((ylo - y)/sy))    (M2, smooth clip)
+    ys  = y - sq(y - yhi) + sq(ylo - y) + c0,  sq(x) = (x + sqrt(x^2 + sy^2))/2   (M2, clip)
     v~  = fv^-1(ys) + kappa (y - ys),  fv^-1(ys) = (sinh((ys - d4)/d1) - d3) / d2   (M3)
 eps = 0.01 is an activation floor inside the inverse (like OpenSim's minimum activation 0.01):
 it keeps (M1) finite at a = 0 and acts as an always-on fibre of strength eps Fmax obeying fv
 (it adds eps fv Fmax to the fibre force even at a = 0, i.e. about 1 % Fmax isometric). The
 smooth clip (M2) keeps sinh's argument bounded ([ylo, yhi] = [-0.2, 2.0] is v~ in [-1.9, 2.0];
-inside it the clip moves y by < 1e-3). Beyond it the fibre behaves as a linear damper,
+sq is an algebraic ("squareplus") smooth max with scale sy, free of overflow; c0 makes ys(1) = 1
+exactly; inside [0, 1.8] the clip moves y by < 5e-4). Beyond it the fibre behaves as a linear damper,
 kappa (y - ys) with kappa = 6 ~ the slope of fv^-1 at the bounds: the excess force
 (y - ys)(a fl + eps) Fmax is carried by a damper of coefficient (a fl + eps) Fmax / (kappa vmax).
 So v~ is a smooth, strictly increasing function of y and the balance ft = fibre force x
@@ -66,6 +67,7 @@ Symbols
 | sT      | tendon softplus smoothing scale, 0.003 (strain)      | -    |
 | dp      | passive smooth-max scale, 1e-3 (force / Fmax)        | -    |
 | sy      | clip smoothing scale in (M2), 0.02 (force / Fmax)    | -    |
+| kappa   | dv~/dy beyond the clip (damper continuation), 6      | -    |
 """
 from __future__ import annotations
 
@@ -207,7 +209,15 @@ def _derived(table) -> _Derived:
 
 _ZT_OFF = (1.0 + TENDON_C) / TENDON_S
 _KTS = TENDON_K * TENDON_S
-_INV_YS = 1.0 / Y_S
+_YS2 = Y_S * Y_S
+
+
+def _squareplus(x):
+    return 0.5 * (x + np.sqrt(x * x + _YS2))
+
+
+# shift so that ys(1) = 1 exactly: static balance is exactly zero fibre velocity
+_YS_SHIFT = _squareplus(1.0 - Y_HI) - _squareplus(Y_LO - 1.0)
 _INV_D1 = 1.0 / FV_D1
 _INV_D2 = 1.0 / FV_D2
 _PE_SHIFT = -_PE_A  # exp(A (l~ - 1)) = exp(A l~ + shift)
@@ -215,7 +225,7 @@ _COMP_SHIFT = COMP_K * COMP_L
 
 
 def _evaluate(d: _Derived, lm, a, lmt, want_jacobian: bool):
-    """Core of (M1)-(M3); returns the output pieces and, if asked, J and df/dlmt."""
+    """Core of (M1)-(M3): (ft, fl, a fl, ca, ft/ca, ys, v~, J, dv/dlmt); J = None unless asked."""
     ln = lm * d.inv_lopt
     ca = np.sqrt(1.0 - d.h2 / (lm * lm))  # cos(alpha)
     zt = (lmt - lm * ca) * d.zt_scale - _ZT_OFF  # (strain - cT) / sT
@@ -223,35 +233,40 @@ def _evaluate(d: _Derived, lm, a, lmt, want_jacobian: bool):
     r = (ln - _FL_B2) / (_FL_B3 + _FL_B4 * ln)
     fl = FL_B1 @ np.exp(-0.5 * r * r)
     g = np.exp(_PE_A * ln + _PE_SHIFT) * _PE_C - _PE_C
-    root = np.sqrt(g * g + PE_DELTA**2)
     comp = COMP_C * np.exp(_COMP_SHIFT - COMP_K * ln)
-    fp = 0.5 * (g + root) - comp
-    denom = a * fl + EPS_ACT
-    y = (ft / ca - fp) / denom
-    ys = y + Y_S * (np.logaddexp(0.0, (Y_LO - y) * _INV_YS) - np.logaddexp(0.0, (y - Y_HI) * _INV_YS))
+    ftca = ft / ca
+    afl = a * fl
+    denom = afl + EPS_ACT
+    y = (ftca - 0.5 * (g + np.sqrt(g * g + PE_DELTA**2)) + comp) / denom
+    hi = y - Y_HI
+    lo = Y_LO - y
+    ys = y + 0.5 * (lo + np.sqrt(lo * lo + _YS2) - hi - np.sqrt(hi * hi + _YS2)) + _YS_SHIFT
     w = (ys - FV_D4) * _INV_D1
     vn = (np.sinh(w) - FV_D3) * _INV_D2 + KAPPA * (y - ys)
     if not want_jacobian:
-        return ft, fl, fp, ca, y, ys, vn, None, None
-    # dys/dy = 1 - sigmoid((y-yhi)/sy) - sigmoid((ylo-y)/sy), sigmoid(z) = (1 + tanh(z/2))/2
-    dys = 0.5 * (np.tanh((Y_HI - y) * (0.5 * _INV_YS)) + np.tanh((y - Y_LO) * (0.5 * _INV_YS)))
-    dvdy = ((_DV_DY * np.cosh(w) - KAPPA) * dys + KAPPA) * d.vmax / denom  # dv/d(ft/ca - fp), m/s
-    dft = d.dft_scale * (1.0 + np.tanh(0.5 * zt)) / ca  # d ft / d lt / cos(alpha), 1/m
+        return ft, fl, afl, ca, ftca, ys, vn, None, None
+    # dv/dy: the interior slope cosh(w)/(d1 d2) at the clipped ys; at the clip bounds it is
+    # 5.8-6.4 ~ KAPPA, the true slope beyond them, so the clip's own slope can be left out
+    # (that also keeps J from vanishing when saturated: no overshoot of a tendon that turns
+    # from slack to taut within one step).
+    dvdy = d.dvdy_scale * np.cosh(w) / denom  # d v / d(ft/ca - fp), m/s
+    dft = d.dft_scale * (1.0 + np.tanh(0.5 * zt)) / (ca * ca)  # d(ft/ca)/d lm (stiff part), 1/m
     # d fp / d l~ without the smooth-max factor (an over-estimate below l~ = 1 of at most
     # A C = 0.12; a larger |J| only damps the step, the method stays consistent).
-    dfp = _PE_A * (g + _PE_C) + COMP_K * comp
-    jac = -dvdy * (dft / ca + dfp * d.inv_lopt)  # d v / d lm, 1/s (stiff part)
-    return ft, fl, fp, ca, y, ys, vn, jac, dvdy * dft  # last: d v / d lmt, 1/s
+    dfp = (_PE_A * (g + _PE_C) + COMP_K * comp) * d.inv_lopt
+    return ft, fl, afl, ca, ftca, ys, vn, -dvdy * (dft + dfp), dvdy * dft * ca
 
 
-def _output(d: _Derived, lm, a, ft, fl, fp, ca, y, ys, vn) -> MuscleOutput:
+def _output(d: _Derived, lm, ft, fl, afl, ca, ftca, ys, vn) -> MuscleOutput:
+    afv = afl * ys
     return MuscleOutput(
         tendon_force=ft * d.fmax,
         fiber_length=lm,
         fiber_velocity=vn * d.vmax,
-        active_fiber_force=(a * fl * ys) * d.fmax,
-        # everything but a fl fv: elastic + compressive, floor fibre eps fv, excess (y - ys) denom
-        passive_fiber_force=(fp + EPS_ACT * ys + (y - ys) * (a * fl + EPS_ACT)) * d.fmax,
+        active_fiber_force=afv * d.fmax,
+        # everything but a fl fv: elastic + compressive, floor fibre eps fv, damper beyond the
+        # clip; the balance ft = (active + passive) cos(alpha) holds exactly by (M1)-(M3).
+        passive_fiber_force=(ftca - afv) * d.fmax,
         pennation=np.arccos(ca),
         fl=fl,
         fv=ys,
@@ -268,8 +283,7 @@ def muscle_output(table, lm: np.ndarray, a: np.ndarray, lmt: np.ndarray) -> Musc
         lmt: musculotendon lengths, (n,), m.
     """
     d = _derived(table)
-    ft, fl, fp, ca, y, ys, vn, _, _ = _evaluate(d, lm, a, lmt, False)
-    return _output(d, lm, a, ft, fl, fp, ca, y, ys, vn)
+    return _output(d, lm, *_evaluate(d, lm, a, lmt, False)[:7])
 
 
 def muscle_step(table, lm: np.ndarray, a: np.ndarray, lmt: np.ndarray, vmt: np.ndarray,
@@ -288,16 +302,16 @@ def muscle_step(table, lm: np.ndarray, a: np.ndarray, lmt: np.ndarray, vmt: np.n
         (lm at the end of the step, MuscleOutput at the START of the step).
     """
     d = _derived(table)
-    ft, fl, fp, ca, y, ys, vn, jac, dv_dlmt = _evaluate(d, lm, a, lmt, True)
+    ft, fl, afl, ca, ftca, ys, vn, jac, dv_dlmt = _evaluate(d, lm, a, lmt, True)
     lm_next = lm + dt * (vn * d.vmax + dt * dv_dlmt * vmt) / (1.0 - dt * jac)
-    return lm_next, _output(d, lm, a, ft, fl, fp, ca, y, ys, vn)
+    return lm_next, _output(d, lm, ft, fl, afl, ca, ftca, ys, vn)
 
 
 def _balance(d: _Derived, x, a, lmt):
-    """Static balance residual (ys = 1, i.e. zero velocity) at projected fibre length x."""
+    """Fibre velocity v~ at projected fibre length x: a strictly increasing function of y that
+    is zero exactly at static balance y = fv(0) = 1 (ft/ca - fp = a fl + eps)."""
     lm = np.sqrt(x * x + d.h * d.h)
-    ft, fl, fp, ca, _, _, _, _, _ = _evaluate(d, lm, a, lmt, False)
-    return ft / ca - fp - (a * fl + EPS_ACT)
+    return _evaluate(d, lm, a, lmt, False)[6]
 
 
 def equilibrium_fiber_length(table, a: np.ndarray, lmt: np.ndarray, iterations: int = 80) -> np.ndarray:

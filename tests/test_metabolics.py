@@ -65,8 +65,9 @@ def test_hand_values_for_soleus():
     act, maint, short, work = metabolic_rates(P, MASS[sel], _Rep(sel), np.array([u]), np.array([a]),
                                               np.array([0.05]), np.array([v]), np.array([f]), np.array([fl]))
     a_hand = m * (0.5 * 40 * np.sin(np.pi / 4) + 0.5 * 133 * (1 - np.cos(np.pi / 4)))
-    # L(1) of the smoothed curve: S1 = 1 - S2 = 2 (r(0.5) - r(0)) = 1 - 0.04 ln 2 (r(0.5) ~ 0.5)
-    l1 = 0.5 * (2 - 0.04 * np.log(2)) * (1 - 0.04 * np.log(2))
+    # L(1) of the smoothed curve: S1 = 1 - S2 = 2 (r(0.5) - r(0)), r(x) = (x + sqrt(x^2 + 0.02^2))/2
+    step = 2 * (0.5 * (0.5 + np.sqrt(0.25 + 0.0004)) - 0.01)  # 0.9804
+    l1 = 0.5 * (1 + step) * step
     m_hand = m * l1 * (0.5 * 74 * np.sin(0.2 * np.pi) + 0.5 * 111 * (1 - np.cos(0.2 * np.pi)))
     vs = 0.01 * 0.5  # 0.01 vmax, vmax = 10 lopt/s = 0.5 m/s
     q = np.hypot(v, vs)
@@ -89,13 +90,13 @@ def test_shortening_heat_is_smooth_at_zero_velocity():
 def test_one_leg_at_twenty_percent_activation_isometric():
     # Right leg (first 24 muscles), u = a = 0.2, isometric at lopt, F = 0.2 fl Fmax.
     # Per kg: A = 20 sin(0.1 pi) + 66.5 (1 - cos(0.1 pi)) = 9.43 W/kg,
-    #         M = L(1) (37 sin(0.1 pi) + 55.5 (1 - cos(0.1 pi))) = 0.959 * 14.15 = 13.56 W/kg;
-    # x 13.3 kg of gait2354 right-leg muscle (its lumped Fmax make the leg heavy) = ~306 W.
+    #         M = L(1) (37 sin(0.1 pi) + 55.5 (1 - cos(0.1 pi))) = 0.971 * 14.15 = 13.74 W/kg;
+    # x 13.3 kg of gait2354 right-leg muscle (its lumped Fmax make the leg heavy) = ~308 W.
     a = np.full(54, 0.2)
     fl = M.force_length_active(np.ones(54))
     rates = metabolic_rates(P, MASS, T, a, a, T.lopt, np.zeros(54), a * fl * T.fmax, fl)
     leg = sum(r[:24].sum() for r in rates)
-    hand = MASS[:24].sum() * (9.435 + 13.56)
+    hand = MASS[:24].sum() * (9.435 + 13.74)
     assert abs(leg - hand) < 0.01 * hand
     assert 200.0 < leg < 400.0
 
