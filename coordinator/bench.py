@@ -83,9 +83,21 @@ def _gradient_batch(spec, seq: int, n_perturb: int, step: float) -> opt.Batch:
                      requests=tuple(reqs), seq=seq)
 
 
+_last_cpu = [0.0]  # workers' CPU s of the last batch served by _serve
+
+
+def _warmup(spec, workers: int) -> opt.Batch:
+    """Base evaluations, about two per worker, so every worker has built the problem (and
+    imported everything) before the timed batch."""
+    reqs = tuple(opt.Request(index=i, kind="base") for i in range(2 * workers))
+    return opt.Batch(iteration=0, phase="warmup", base_x=np.asarray(spec.x0, dtype=np.float64),
+                     requests=reqs, seq=0)
+
+
 def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers: int,
-           lease_timeout_s: float = 600.0) -> tuple[list[float], float]:
-    """Serve ``batches`` (after the workers are up); (wall s per batch, workers' CPU s)."""
+           lease_timeout_s: float = 600.0) -> tuple[list[float], float, list[str]]:
+    """Serve ``batches`` (after the workers are up); (wall s per batch, workers' CPU s,
+    reasons of the evaluations of the last batch that failed)."""
     from worker.service import stop_workers
     stop = StopFlag()
     try:
@@ -95,14 +107,15 @@ def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers:
             srv = JobServer(served, session, stop, journal=None, log=lambda t: None)
             _wait_workers(srv, n_workers)
             walls = []
+            failed: list[str] = []
             for b in batches:
                 t0 = time.perf_counter()
+                cpu0 = srv.cpu_s
                 res = srv.serve_batch(b)
                 walls.append(time.perf_counter() - t0)
-                bad = [r.reason for r in res if not r.ok]
-                if bad:
-                    raise RuntimeError(f"{len(bad)} evaluations failed, e.g. {bad[0]}")
-            return walls, srv.cpu_s
+                _last_cpu[0] = srv.cpu_s - cpu0
+                failed = [r.reason for r in res if not r.ok]  # of the last batch
+            return walls, srv.cpu_s, failed
     finally:
         stop_workers(pool.children)
 
@@ -113,7 +126,9 @@ def dispatch(workers: int, jobs: int = 2000, rounds: int = 3, batch_size: int = 
     pool = _start(workers, "d")
     batches = [_gradient_batch(spec, 0, 20, 1e-3)]  # warm-up: first lease, batch fetch
     batches += [_gradient_batch(spec, k + 1, jobs - 1, 1e-3) for k in range(rounds)]
-    walls, _ = _serve(pool, "null", spec, batches, batch_size, workers)
+    walls, _, failed = _serve(pool, "null", spec, batches, batch_size, workers)
+    if failed:
+        raise RuntimeError(f"null problem: {len(failed)} evaluations failed, e.g. {failed[0]}")
     best = min(walls[1:])
     return {"bench": "dispatch", "workers": workers, "jobs": jobs, "batch_size": batch_size,
             "rounds": rounds, "wall_s": round(best, 4), "jobs_per_s": round(jobs / best, 1),
@@ -129,13 +144,20 @@ def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1
     step = 1e-4
     out = {"bench": "gradient", "problem": "gait", "workers": workers, "evaluations": n + 1}
     pool = _start(workers, "g")
-    walls, cpu = _serve(pool, "gait", spec, [_gradient_batch(spec, 0, n, step)], batch_size, workers)
+    walls, cpu, failed = _serve(pool, "gait", spec, [_warmup(spec, workers),
+                                                     _gradient_batch(spec, 1, n, step)],
+                                batch_size, workers)
+    walls = walls[1:]
     out["wall_s"] = round(walls[0], 3)
-    out["cpu_fraction"] = round(cpu / (walls[0] * workers), 3)
+    out["cpu_fraction"] = round(_last_cpu[0] / (walls[0] * workers), 3)
+    out["failed_evaluations"] = len(failed)  # timed all the same; a diverged rollout is data
+    if failed:
+        out["failed_example"] = failed[0][:200]
     pool1 = _start(1, "g1")
-    walls1, _ = _serve(pool1, "gait", spec, [_gradient_batch(spec, 0, n, step)], batch_size, 1)
-    out["wall_s_one_worker"] = round(walls1[0], 3)
-    out["speedup"] = round(walls1[0] / walls[0], 3)
+    walls1, _, _ = _serve(pool1, "gait", spec, [_warmup(spec, 1), _gradient_batch(spec, 1, n, step)],
+                          batch_size, 1)
+    out["wall_s_one_worker"] = round(walls1[1], 3)
+    out["speedup"] = round(walls1[1] / walls[0], 3)
     return out
 
 
