@@ -27,7 +27,7 @@ no Coulomb switch. The anchor obeys a smooth ODE, integrated exactly over a step
 
 Off the ground (Fe << F_air) the anchor follows the point within 1 / k_air = 1 ms; loaded it
 sticks (rate 0.0024 1/s at the static load); when the elastic friction ratio |d| / l_h
-approaches mu the slip term releases it (rate 0.3 1/s at 0.7 mu, 34 1/s at 0.9 mu, 1000 1/s at
+approaches mu the slip term releases it (rate 0.01 1/s at 0.7 mu, 34 1/s at 0.9 mu, 1000 1/s at
 mu, 2e4 1/s at 1.1 mu): a smooth Coulomb limit (smoothing: the power 32, i.e. a transition
 width of ~10 % of mu).
 
