@@ -61,6 +61,8 @@ class OptConfig:
         "stop when the QP step max|d| <= tol_step (1 + max|x|), units of x (default 1e-12)"))
     active_bound_tol: float = field(default=1e-9, metadata=doc(
         "x_i within this of a bound counts as on it for the KKT test, units of x (default 1e-9)"))
+    max_step: float = field(default=0.0, metadata=doc(
+        "largest |d_i| of a QP step (a box trust region), units of x; 0 = no limit (default 0)"))
     line_search_alphas: tuple[float, ...] = field(default=(1.0, 0.5, 0.25, 0.125), metadata=doc(
         "step lengths tried in parallel in one batch, first acceptable wins (default 1, 0.5, 0.25, 0.125)"))
     line_search_rounds: int = field(default=2, metadata=doc(
@@ -88,8 +90,8 @@ class OptConfig:
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
                 raise ConfigError(f"{name} must be a positive finite number, got {v}")
-        if self.tol_step < 0 or self.active_bound_tol < 0:
-            raise ConfigError("tol_step and active_bound_tol must be >= 0")
+        if self.tol_step < 0 or self.active_bound_tol < 0 or self.max_step < 0:
+            raise ConfigError("tol_step, active_bound_tol and max_step must be >= 0")
         a = self.line_search_alphas
         if not a or any(not (0 < x <= 1) for x in a) or any(a[i] <= a[i + 1] for i in range(len(a) - 1)):
             raise ConfigError(f"line_search_alphas must be decreasing values in (0, 1], got {a}")
@@ -567,30 +569,42 @@ def _new_direction(st: OptState) -> OptState:
     C = np.zeros((mi, N))
     C[:, :n] = st.jac_ineq
     C[:, n + 2 * me:] = np.eye(mi)
-    lo = np.concatenate([st.lower - st.x, np.zeros(2 * me + mi)])
-    hi = np.concatenate([st.upper - st.x, np.full(2 * me + mi, np.inf)])
+    lo_d, hi_d = st.lower - st.x, st.upper - st.x
+    if cfg.max_step > 0:
+        lo_d, hi_d = np.maximum(lo_d, -cfg.max_step), np.minimum(hi_d, cfg.max_step)
+    lo = np.concatenate([lo_d, np.zeros(2 * me + mi)])
+    hi = np.concatenate([hi_d, np.full(2 * me + mi, np.inf)])
     nu = st.penalty
     v1 = _viol1(st.c, st.g)
     qp_its = st.qp_iterations
-    for attempt in range(cfg.penalty_max_increases + 1):
-        q = np.concatenate([st.grad, np.full(2 * me + mi, nu)])
-        r = solve_qp(H, q, A, -st.c, C, -st.g, lo, hi, tol=cfg.qp_tol, max_iter=cfg.qp_max_iterations)
-        qp_its += r.iterations
-        if not r.converged:
-            return _end(st, "failed", "qp_failed",
-                        f"iteration {st.iteration}: QP subproblem not solved: {r.message}",
-                        qp_iterations=qp_its)
-        elastic = float(np.sum(r.z[n:]))
-        if elastic <= 1e-8 * max(1.0, v1) or attempt == cfg.penalty_max_increases:
+
+    def solve(nu_):
+        q = np.concatenate([st.grad, np.full(2 * me + mi, nu_)])
+        r_ = solve_qp(H, q, A, -st.c, C, -st.g, lo, hi, tol=cfg.qp_tol, max_iter=cfg.qp_max_iterations)
+        d_ = np.clip(r_.z[:n], lo[:n], hi[:n])
+        return r_, d_, _viol1(st.c + st.jac_eq @ d_, st.g + st.jac_ineq @ d_)
+
+    r, d, lin = solve(nu)
+    qp_its += r.iterations
+    if not r.converged:
+        return _end(st, "failed", "qp_failed",
+                    f"iteration {st.iteration}: QP subproblem not solved: {r.message}",
+                    qp_iterations=qp_its)
+    # Steering (after Byrd, Nocedal & Waltz 2008, Math. Program. 112:159): raise nu x10 only
+    # while that makes the linearised constraints markedly more feasible; when they cannot be
+    # met (e.g. saturated constraints) nu stays, instead of growing without bound.
+    for _ in range(cfg.penalty_max_increases):
+        if lin <= 1e-8 * max(1.0, v1):
             break
-        nu *= 10.0
-    d = np.clip(r.z[:n], lo[:n], hi[:n])
+        r2, d2, lin2 = solve(10.0 * nu)
+        qp_its += r2.iterations
+        if not r2.converged or not lin2 < 0.9 * lin:
+            break
+        nu, r, d, lin = 10.0 * nu, r2, d2, lin2
     lam_eq, lam_ineq = r.y, r.lam
-    # Exactness of the L1 merit needs nu > |multipliers| (N&W theorem 17.3).
-    nu = max(nu, 1.1 * max(float(np.max(np.abs(lam_eq), initial=0.0)),
-                           float(np.max(lam_ineq, initial=0.0))))
-    lin_viol = _viol1(st.c + st.jac_eq @ d, st.g + st.jac_ineq @ d)
-    dmerit = float(st.grad @ d) - nu * (v1 - lin_viol)
+    # The elastic QP's multipliers are bounded by nu, and its step is a descent direction of
+    # the L1 merit with the same nu (Fletcher 1985, S-l1-QP), so the merit uses this nu.
+    dmerit = float(st.grad @ d) - nu * (v1 - lin)
     # KKT at x with the QP's multipliers; bound multipliers implied by the projection.
     rl = st.grad - st.jac_eq.T @ lam_eq - st.jac_ineq.T @ lam_ineq
     tol_b = cfg.active_bound_tol

@@ -83,8 +83,12 @@ def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
     z = np.zeros(N)
     z = np.where(hasL, np.maximum(z, loF + off), z)
     z = np.where(hasU, np.minimum(z, hiF - off), z)
-    zl = np.where(hasL, 1.0, 0.0)
-    zu = np.where(hasU, 1.0, 0.0)
+    # Bound multipliers that cancel the initial dual residual H z + q where they can (a
+    # variable with cost nu on a lone lower bound starts with zl = nu), at least 1: starting
+    # with zl = 1 against large costs made the complementarity explode before converging.
+    r0 = H @ z + q
+    zl = np.where(hasL, np.maximum(r0, 0.0) + 1.0, 0.0)
+    zu = np.where(hasU, np.maximum(-r0, 0.0) + 1.0, 0.0)
     y = np.zeros(me)
     lam = np.ones(mi)
     s = np.maximum(C @ z - d, 1.0)
