@@ -398,8 +398,9 @@ def _usable(r: EvalResult, me: int, mi: int, where: str) -> tuple[bool, str]:
     if not r.ok:
         return False, r.reason or "failed"
     if r.eq.shape != (me,) or r.ineq.shape != (mi,):
-        raise ValueError(f"{where}: result shapes eq{r.eq.shape} ineq{r.ineq.shape} do not match "
-                         f"the problem (n_eq={me}, n_ineq={mi})")
+        # A worker that evaluated another problem: its numbers are unusable, not a crash.
+        return False, (f"shape mismatch: eq{r.eq.shape} ineq{r.ineq.shape}, problem has "
+                       f"n_eq={me}, n_ineq={mi}")
     if not (math.isfinite(r.cost) and np.all(np.isfinite(r.eq)) and np.all(np.isfinite(r.ineq))):
         return False, "non-finite value in an ok result"
     return True, ""

@@ -181,6 +181,9 @@ def test_failed_base_point_and_failed_trial_points_are_data():
     res[0] = opt.EvalResult(float("nan"), res[0].eq, res[0].ineq)
     st1 = opt.tell(st0, res)
     assert st1.status == "failed" and "non-finite" in st1.message
+    res[0] = opt.EvalResult(1.0, np.zeros(3), res[0].ineq)  # a result of another problem
+    st2 = opt.tell(st0, res)
+    assert st2.status == "failed" and "shape mismatch" in st2.message
 
 
 def test_max_iterations_stops():
