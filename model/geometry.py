@@ -3,8 +3,8 @@
 Two implementations:
 
 * exact (``path_length``, ``moment_arms_numeric``): straight segments through the active path
-  points in the world frame, using ``model.kinematics.forward_kinematics`` (hinge knee, the body
-  that is simulated). gait2354 has no wrapping surfaces (data/GAIT2354_SUMMARY.md, "Path
+  points in the world frame, using ``model.kinematics.forward_kinematics`` with gait2354's sliding
+  knee (``MUSCLE_KNEE``; the skeleton itself is simulated with a hinge knee). gait2354 has no wrapping surfaces (data/GAIT2354_SUMMARY.md, "Path
   details"); curvature comes from conditional points (active only while their coordinate is in
   range) and moving points (x/y/z SimmSplines of the knee angle, on the tibia).
 * fitted (``MuscleGeometry``): per muscle a polynomial in the coordinates it crosses, fitted by
@@ -162,7 +162,15 @@ def _check_q(q) -> np.ndarray:
     return q
 
 
-def path_points_world(q, knee: str = "hinge") -> tuple[np.ndarray, np.ndarray]:
+#: Knee used for the MUSCLE PATHS: gait2354's sliding knee, so the muscles keep the moment arms
+#: of the published model (the hinge of the simulated skeleton, model/kinematics.py, would cut
+#: the vasti knee moment arm at 60 deg flexion from 37 to 23 mm). Lengths and moment arms stay
+#: one smooth function L(q) with r = -dL/dq, so muscle and joint power agree exactly; the tibia
+#: attachment points differ from the simulated tibia by at most the hinge error (<= 12 mm).
+MUSCLE_KNEE = "sliding"
+
+
+def path_points_world(q, knee: str = MUSCLE_KNEE) -> tuple[np.ndarray, np.ndarray]:
     """World positions (P, 3) m of all path points and their activity (P,) bool at posture q."""
     q = _check_q(q)
     t = path_tables()
@@ -179,7 +187,7 @@ def path_points_world(q, knee: str = "hinge") -> tuple[np.ndarray, np.ndarray]:
     return world, active
 
 
-def path_length(q, knee: str = "hinge") -> np.ndarray:
+def path_length(q, knee: str = MUSCLE_KNEE) -> np.ndarray:
     """(54,) m: exact musculotendon lengths at posture q (23,) [rad, m]."""
     world, active = path_points_world(q, knee)
     t = path_tables()
@@ -189,7 +197,7 @@ def path_length(q, knee: str = "hinge") -> np.ndarray:
     return np.bincount(t.seg_muscle, weights=np.where(used, seg, 0.0), minlength=N_MUSCLES)
 
 
-def moment_arms_numeric(q, coords=None, knee: str = "hinge", step: float = FD_STEP) -> np.ndarray:
+def moment_arms_numeric(q, coords=None, knee: str = MUSCLE_KNEE, step: float = FD_STEP) -> np.ndarray:
     """(54, 23) m/rad: r = -dL/dq by central differences of ``path_length`` (reference).
 
     coords: coordinate indices to differentiate (default all 23); other columns are 0.

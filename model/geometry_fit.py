@@ -61,7 +61,7 @@ OUTPUT = Path(__file__).resolve().parent / "data" / geometry.GEOMETRY_FILE
 #: Knee of the exact reference paths: "hinge" = the simulated body (model/kinematics.py). The
 #: sliding gait2354 knee gives up to ~40% larger quadriceps moment arms in flexion
 #: (``knee_model_comparison``); set "sliding" to fit OpenSim's muscle geometry instead.
-KNEE = "hinge"
+KNEE = geometry.MUSCLE_KNEE
 
 
 def fit_box() -> tuple[np.ndarray, np.ndarray]:
@@ -187,11 +187,36 @@ def fit_all(muscles=None) -> list[dict]:
     fits = []
     for mi in idx:
         coords = geometry.muscle_coordinates()[mi]
-        d = degree[min(mi, int(MUSCLE_MIRROR[mi]))]
+        key = min(mi, int(MUSCLE_MIRROR[mi]))
+        d = degree[key]
+        E = exponents(len(coords), d)
+        w = fit_muscle(key, Q, L, d)
+        if key != mi:
+            w = mirrored_coefficients(key, mi, E, w)
         fits.append({"name": MUSCLES[mi], "coords": list(coords), "degree": d,
-                     "exponents": [list(e) for e in exponents(len(coords), d)],
-                     "coefficients": fit_muscle(mi, Q, L, d)})
+                     "exponents": [list(e) for e in E], "coefficients": w})
     return fits
+
+
+def mirrored_coefficients(key: int, mi: int, E, w) -> list[float]:
+    """Coefficients of muscle mi as the exact mirror image of muscle ``key``'s fit.
+
+    By the model's bilateral symmetry L_mi(q) = L_key(M q) (M: model.symmetry mirror). The fit
+    box is symmetric about 0 in every coordinate whose mirror sign is -1 (lumbar bending and
+    rotation), so in normalised coordinates a sign flip of q flips u, and a monomial's
+    coefficient picks up prod(sign_k ** e_k). The left and right muscles are then mirror images
+    bit for bit (fitting them separately left asymmetries of ~0.1 mm that a mirrored-controls
+    rollout amplified to 1e-3 rad in 0.15 s)."""
+    from .symmetry import COORD_MIRROR_INDEX, COORD_MIRROR_SIGN
+    ck, cm = geometry.muscle_coordinates()[key], geometry.muscle_coordinates()[mi]
+    if [int(COORD_MIRROR_INDEX[c]) for c in cm] != list(ck):
+        raise ValueError(f"{MUSCLES[mi]} does not cross the mirror coordinates of {MUSCLES[key]}")
+    lo, hi = fit_box()
+    sign = COORD_MIRROR_SIGN[list(cm)]
+    for c, sg in zip(cm, sign):
+        if sg < 0 and abs(lo[c] + hi[c]) > 1e-15:
+            raise ValueError(f"fit box of {c} must be symmetric about 0 to mirror {MUSCLES[key]}")
+    return [float(wi * np.prod(sign ** np.array(e))) for wi, e in zip(w, E)]
 
 
 def validate(model: geometry.MuscleGeometry) -> dict:

@@ -42,7 +42,7 @@ def _world(fk, body, loc):
 def _hand_length(q, name):
     """Independent length: walk the JSON path points one by one with kinematics.point_in_world."""
     m = next(m for m in muscles_json()["muscles"] if m["name"] == name)
-    fk = kinematics.forward_kinematics(q)
+    fk = kinematics.forward_kinematics(q, geometry.MUSCLE_KNEE)
     pts = []
     for p in m["path_points"]:
         if p["type"] == "ConditionalPathPoint":
@@ -176,8 +176,9 @@ def test_fit_outside_switching_zones_is_tight_for_kinked_muscles(fitted, fresh):
 
 
 def test_fit_is_tighter_over_the_walking_range(fitted):
-    # validation report, walking box: worst L 0.27 mm, worst r 4.0 mm (iliacus); muscles without
-    # a conditional point <= 0.2 mm, so 1 mm default
+    # validation report, walking box: worst L 0.31 mm, worst r 2.7 mm; muscles without a
+    # conditional point <= 0.2 mm in length and <= 1.13 mm in moment arm (bifemsh, tfl: the
+    # sliding knee's translation splines make knee-crossing paths harder to fit), so 1.5 mm default
     Q = geometry_fit.sample_postures(15, 4242, geometry_fit.walking_box(), arcsine=False)
     used = sorted({c for cs in geometry.muscle_coordinates() for c in cs})
     arm_tol = {"iliacus": 6e-3, "psoas": 2.5e-3, "rect_fem": 3.5e-3, "vas_int": 3e-3, "grac": 2.5e-3,
@@ -188,7 +189,7 @@ def test_fit_is_tighter_over_the_walking_range(fitted):
         err_r = np.abs(rf - geometry.moment_arms_numeric(q, coords=used)).max(axis=1)
         for mi, name in enumerate(MUSCLES):
             assert err_l[mi] < 0.4e-3, name
-            assert err_r[mi] < arm_tol.get(name[:-2], 1.0e-3), name
+            assert err_r[mi] < arm_tol.get(name[:-2], 1.5e-3), name
 
 
 def test_fitted_moment_arms_are_minus_derivative_of_fitted_length(fitted):
