@@ -36,7 +36,7 @@ from model.configtools import ConfigError, doc
 
 from .qp import solve_qp
 
-FORMAT_PHASES = ("gradient", "line_search", "done")
+PHASES = ("gradient", "line_search", "soc", "done")
 STATUSES = ("running", "converged", "stopped", "failed")
 
 
@@ -67,6 +67,9 @@ class OptConfig:
         "step lengths tried in parallel in one batch, first acceptable wins (default 1, 0.5, 0.25, 0.125)"))
     line_search_rounds: int = field(default=2, metadata=doc(
         "batches per line search; each further round scales the alphas by alphas[-1]/2 (default 2)"))
+    second_order_correction: bool = field(default=True, metadata=doc(
+        "when the full step fails the merit test, try one second-order-corrected point first "
+        "(one extra evaluation; N&W algorithm 18.3) (default true)"))
     armijo: float = field(default=1e-4, metadata=doc(
         "sufficient-decrease fraction of the merit's directional derivative, 1 (default 1e-4)"))
     bfgs_damping: float = field(default=0.2, metadata=doc(
@@ -192,6 +195,8 @@ class OptState:
     fd_*: finite-difference bookkeeping of the gradient phase (per variable): done (bool),
     attempt (int64), hp/hm effective +/- steps, fp/cp/gp and fm/cm/gm values at the +/- points.
     d (n,): QP step; merit0, dmerit: merit and its directional derivative at x; ls_round.
+    soc_d (n,): second-order-corrected step (phase "soc"); fb_*: the first acceptable point of
+    the line-search round that preceded it (taken if the corrected point is not acceptable).
     history (k, 5): rows (iteration, cost, max_violation, step_norm, alpha) per accepted step.
     """
 
@@ -237,6 +242,15 @@ class OptState:
     fd_cm: np.ndarray
     fd_gm: np.ndarray
     d: np.ndarray
+    soc_d: np.ndarray
+    fb_have: bool
+    fb_alpha: float
+    fb_x: np.ndarray
+    fb_f: float
+    fb_c: np.ndarray
+    fb_g: np.ndarray
+    soc_tried: int
+    soc_accepted: int
     merit0: float
     dmerit: float
     ls_round: int
@@ -321,7 +335,8 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         lam_eq=_ro(z(me)), lam_ineq=_ro(z(mi)), penalty=float(config.penalty_initial),
         have_prev=False, s_prev=_ro(z(n)), lag_grad_prev=_ro(z(n)),
         **_fd_fresh(n, me, mi),
-        d=_ro(z(n)), merit0=0.0, dmerit=0.0, ls_round=0, evaluations=0, failed_evaluations=0,
+        d=_ro(z(n)), soc_d=_ro(z(n)), fb_have=False, fb_alpha=0.0, fb_x=_ro(x), fb_f=0.0,
+        fb_c=_ro(z(me)), fb_g=_ro(z(mi)), soc_tried=0, soc_accepted=0, merit0=0.0, dmerit=0.0, ls_round=0, evaluations=0, failed_evaluations=0,
         qp_iterations=0, kkt_optimality=math.inf, kkt_feasibility=math.inf, last_step_norm=0.0,
         last_alpha=0.0, have_best=False, best_x=_ro(x), best_cost=math.inf, best_violation=math.inf,
         history=_ro(z((0, 5))))
@@ -369,6 +384,10 @@ def _trial_point(st: OptState, alpha: float) -> np.ndarray:
     return np.clip(st.x + alpha * st.d, st.lower, st.upper)
 
 
+def _soc_point(st: OptState) -> np.ndarray:
+    return np.clip(st.x + st.soc_d, st.lower, st.upper)
+
+
 # ------------------------------------------------------------------------------------ ask
 def ask(state: OptState) -> Batch | None:
     """The evaluations needed next (None once the run has ended). Pure and deterministic."""
@@ -385,9 +404,12 @@ def ask(state: OptState) -> Batch | None:
     elif state.phase == "line_search":
         for a in _alphas(state.config, state.ls_round):
             reqs.append(Request(index=len(reqs), kind="point", x=_ro(_trial_point(state, a))))
+    elif state.phase == "soc":
+        reqs.append(Request(index=0, kind="point", x=_ro(_soc_point(state))))
     else:
         return None
-    return Batch(iteration=state.iteration, phase=state.phase, base_x=state.x,
+    phase = "gradient" if state.phase == "gradient" else "line_search"
+    return Batch(iteration=state.iteration, phase=phase, base_x=state.x,
                  requests=tuple(reqs), seq=state.batch_seq)
 
 
@@ -438,6 +460,8 @@ def tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
                   failed_evaluations=state.failed_evaluations + nfail)
     if state.phase == "gradient":
         return _tell_gradient(state, batch, results, usable, common)
+    if state.phase == "soc":
+        return _tell_soc(state, batch, results, usable, common)
     return _tell_line_search(state, batch, results, usable, common)
 
 
@@ -556,8 +580,8 @@ def _damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray, theta: float,
     return 0.5 * (B + B.T), True
 
 
-def _new_direction(st: OptState) -> OptState:
-    """Solve the elastic QP at x (raising nu as needed); set d, multipliers, merit, KKT figures."""
+def _qp_data(st: OptState) -> tuple:
+    """H, A, C, lo, hi of the elastic QP at x (variables d, v, w, t; see the module doc)."""
     cfg = st.config
     n, me, mi = st.n, st.n_eq, st.n_ineq
     N = n + 2 * me + mi
@@ -575,15 +599,30 @@ def _new_direction(st: OptState) -> OptState:
         lo_d, hi_d = np.maximum(lo_d, -cfg.max_step), np.minimum(hi_d, cfg.max_step)
     lo = np.concatenate([lo_d, np.zeros(2 * me + mi)])
     hi = np.concatenate([hi_d, np.full(2 * me + mi, np.inf)])
+    return H, A, C, lo, hi
+
+
+def _solve_elastic(st: OptState, data: tuple, nu: float, c: np.ndarray, g: np.ndarray):
+    """(QPResult, step d (n,), L1 violation of the linearisation c + Jc d, g + Jg d)."""
+    H, A, C, lo, hi = data
+    n, k = st.n, 2 * st.n_eq + st.n_ineq
+    q = np.concatenate([st.grad, np.full(k, nu)])
+    r = solve_qp(H, q, A, -c, C, -g, lo, hi, tol=st.config.qp_tol,
+                 max_iter=st.config.qp_max_iterations)
+    d = np.clip(r.z[:n], lo[:n], hi[:n])
+    return r, d, _viol1(c + st.jac_eq @ d, g + st.jac_ineq @ d)
+
+
+def _new_direction(st: OptState) -> OptState:
+    """Solve the elastic QP at x (raising nu as needed); set d, multipliers, merit, KKT figures."""
+    cfg = st.config
+    data = _qp_data(st)
     nu = st.penalty
     v1 = _viol1(st.c, st.g)
     qp_its = st.qp_iterations
 
     def solve(nu_):
-        q = np.concatenate([st.grad, np.full(2 * me + mi, nu_)])
-        r_ = solve_qp(H, q, A, -st.c, C, -st.g, lo, hi, tol=cfg.qp_tol, max_iter=cfg.qp_max_iterations)
-        d_ = np.clip(r_.z[:n], lo[:n], hi[:n])
-        return r_, d_, _viol1(st.c + st.jac_eq @ d_, st.g + st.jac_ineq @ d_)
+        return _solve_elastic(st, data, nu_, st.c, st.g)
 
     r, d, lin = solve(nu)
     qp_its += r.iterations
@@ -620,6 +659,30 @@ def _new_direction(st: OptState) -> OptState:
         qp_iterations=qp_its, kkt_optimality=opt, kkt_feasibility=_max_violation(st.c, st.g))
 
 
+def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g) -> OptState:
+    """Move to xn (values f, c, g known): BFGS data, history row, next gradient phase."""
+    cfg = st.config
+    step = xn - st.x
+    lag_prev = st.grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
+    sn = float(np.max(np.abs(step), initial=0.0))
+    it = st.iteration + 1
+    row = np.array([[it, f, _max_violation(c, g), sn, alpha]])
+    kw.update(x=_ro(xn), have_base=True, f=float(f), c=_ro(c), g=_ro(g),
+              have_prev=True, s_prev=_ro(step), lag_grad_prev=_ro(lag_prev), iteration=it,
+              phase="gradient", ls_round=0, last_step_norm=sn, last_alpha=float(alpha),
+              fb_have=False, history=_ro(np.vstack([st.history, row])),
+              **_fd_fresh(st.n, st.n_eq, st.n_ineq))
+    new = dataclasses.replace(st, **kw)
+    if it >= cfg.max_iterations:
+        return _end(new, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
+    return new
+
+
+def _acceptable(st: OptState, alpha: float, r: EvalResult) -> bool:
+    phi = _merit(r.cost, r.eq, r.ineq, st.penalty)
+    return phi <= st.merit0 + st.config.armijo * alpha * min(st.dmerit, 0.0)
+
+
 def _tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
     cfg = st.config
     alphas = _alphas(cfg, st.ls_round)
@@ -629,27 +692,52 @@ def _tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> 
             continue
         r = results[j]
         _update_best(kw, st, req.x, r.cost, r.eq, r.ineq)
-        phi = _merit(r.cost, r.eq, r.ineq, st.penalty)
-        if accepted is None and phi <= st.merit0 + cfg.armijo * a * min(st.dmerit, 0.0):
-            accepted = (a, req.x, r)
+        if accepted is None and _acceptable(st, a, r):
+            accepted = (j, a, req.x, r)
+    full_rejected = st.ls_round == 0 and usable[0][0] and (accepted is None or accepted[0] != 0)
+    if cfg.second_order_correction and full_rejected:
+        # Full step rejected although it could be evaluated (Maratos effect, or curvature of
+        # the constraints): re-solve the QP with the constraint values at the trial point,
+        # c~ = c(x + s) - Jc s (N&W eq. 18.51), and try that point before backtracking.
+        s1 = batch.requests[0].x - st.x
+        r1 = results[0]
+        q, d_soc, _ = _solve_elastic(st, _qp_data(st), st.penalty, r1.eq - st.jac_eq @ s1,
+                                     r1.ineq - st.jac_ineq @ s1)
+        kw["qp_iterations"] = st.qp_iterations + q.iterations
+        if q.converged:
+            fb = {}
+            if accepted is not None:
+                _, a, xa, ra = accepted
+                fb = dict(fb_have=True, fb_alpha=float(a), fb_x=_ro(xa), fb_f=ra.cost,
+                          fb_c=_ro(ra.eq), fb_g=_ro(ra.ineq))
+            else:
+                fb = dict(fb_have=False)
+            return dataclasses.replace(st, phase="soc", soc_d=_ro(d_soc),
+                                       soc_tried=st.soc_tried + 1, **fb, **kw)
     if accepted is not None:
-        a, xn, r = accepted
-        step = xn - st.x
-        lag_prev = st.grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
-        sn = float(np.max(np.abs(step), initial=0.0))
-        it = st.iteration + 1
-        row = np.array([[it, r.cost, _max_violation(r.eq, r.ineq), sn, a]])
-        kw.update(x=_ro(xn), have_base=True, f=r.cost, c=_ro(r.eq), g=_ro(r.ineq),
-                  have_prev=True, s_prev=_ro(step), lag_grad_prev=_ro(lag_prev), iteration=it,
-                  phase="gradient", ls_round=0, last_step_norm=sn, last_alpha=a,
-                  history=_ro(np.vstack([st.history, row])),
-                  **_fd_fresh(st.n, st.n_eq, st.n_ineq))
-        new = dataclasses.replace(st, **kw)
-        if it >= cfg.max_iterations:
-            return _end(new, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
-        return new
+        _, a, xn, r = accepted
+        return _accept(st, kw, a, xn, r.cost, r.eq, r.ineq)
+    return _line_search_failed(st, kw)
+
+
+def _tell_soc(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
+    xs = batch.requests[0].x
+    if usable[0][0]:
+        r = results[0]
+        _update_best(kw, st, xs, r.cost, r.eq, r.ineq)
+        if _acceptable(st, 1.0, r):
+            kw["soc_accepted"] = st.soc_accepted + 1
+            return _accept(st, kw, 1.0, xs, r.cost, r.eq, r.ineq)
+    if st.fb_have:
+        return _accept(st, kw, st.fb_alpha, st.fb_x, st.fb_f, st.fb_c, st.fb_g)
+    return _line_search_failed(dataclasses.replace(st, phase="line_search"), kw)
+
+
+def _line_search_failed(st: OptState, kw: dict) -> OptState:
+    """No acceptable point in this round: next round, else one restart with B reset, else stop."""
+    cfg = st.config
     if st.ls_round + 1 < cfg.line_search_rounds:
-        return dataclasses.replace(st, ls_round=st.ls_round + 1, **kw)
+        return dataclasses.replace(st, phase="line_search", ls_round=st.ls_round + 1, **kw)
     if not st.b_reset:
         # The quasi-Newton model may be poor: restart from B = hessian_initial * I once.
         fresh = dataclasses.replace(st, B=_ro(cfg.hessian_initial * np.eye(st.n)), b_reset=True,

@@ -239,3 +239,16 @@ def test_qp_solver_matches_scipy_on_random_qp():
     # KKT: stationarity with the returned multipliers
     np.testing.assert_allclose(H @ r.z + q - A.T @ r.y - C.T @ r.lam - r.zl + r.zu, 0, atol=1e-8)
     assert np.all(r.lam >= 0) and np.all(r.zl >= 0) and np.all(r.zu >= 0)
+
+
+def test_second_order_correction_saves_iterations_and_failures_fall_back():
+    with_soc = run(HS071())
+    plain = run(HS071(), opt.OptConfig(second_order_correction=False))
+    assert with_soc.status == plain.status == "converged"
+    assert with_soc.soc_accepted >= 1 and plain.soc_tried == 0
+    assert with_soc.iteration < plain.iteration  # 6 vs 11 on hs071 (Maratos effect avoided)
+    assert abs(plain.f - F_STAR) / F_STAR < 1e-6
+    # every corrected point fails: the line search falls back to its own acceptable alpha
+    st = run(HS071(), fail=lambda st, b, r: st.phase == "soc")
+    assert st.status == "converged" and st.soc_tried >= 1 and st.soc_accepted == 0
+    assert abs(st.f - F_STAR) / F_STAR < 1e-6
