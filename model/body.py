@@ -69,7 +69,13 @@ _MAX_JOINT_VELOCITY = 1.0e4  # rad/s or m/s; Bullet's default clamp of 100 is li
 # keeps 1 ms stable; the toes' angular momentum is negligible for the whole body (their mass and
 # COM are unchanged), and a collapse run at 1 ms then tracks the 0.25 ms run (pelvis height at
 # 0.54 s: 0.169 vs 0.157 m with the default weak controls).
+# The talus (0.1 kg, 1e-3 kg m^2) between the ankle and subtalar hinges has the same problem: a
+# held foot under load after a 5 cm drop grew a period-2 (step-to-step sign flip) ankle/subtalar
+# oscillation; 3e-3 kg m^2 removes it (tests/test_gait_problem.py::test_passive_drop_settles).
 TOE_INERTIA_FLOOR = 1.0e-3  # kg m^2
+TALUS_INERTIA_FLOOR = 3.0e-3  # kg m^2
+INERTIA_FLOOR = {"toes_r": TOE_INERTIA_FLOOR, "toes_l": TOE_INERTIA_FLOOR,
+                 "talus_r": TALUS_INERTIA_FLOOR, "talus_l": TALUS_INERTIA_FLOOR}
 
 # Pelvis chain: prismatic X, Y, Z then the CustomJoint's rotations (tilt Z, list X, rotation Y).
 _PELVIS_COORDS = ("pelvis_tx", "pelvis_ty", "pelvis_tz", "pelvis_tilt", "pelvis_list", "pelvis_rotation")
@@ -172,8 +178,8 @@ def _links() -> list[dict]:
         lk["mass"], lk["com"] = m_body, c * (m / m_body)
         it = b["inertia"]
         lk["inertia"] = np.array([it["Ixx"], it["Iyy"], it["Izz"]], float)
-        if name in ("toes_r", "toes_l"):
-            lk["inertia"] = np.maximum(lk["inertia"], TOE_INERTIA_FLOOR)
+        if name in INERTIA_FLOOR:
+            lk["inertia"] = np.maximum(lk["inertia"], INERTIA_FLOOR[name])
         if any(it[k] != 0.0 for k in ("Ixy", "Ixz", "Iyz")):
             raise ValueError(f"{name}: products of inertia are not supported")
     for i, lk in enumerate(links):
