@@ -5,31 +5,31 @@ foot. Four ground springs were located at the corners of the hind-foot segment, 
 positioned at the distal end of the toes. ... The force acting in the vertical direction varied
 exponentially with the height of the foot above the ground, while those applied in the fore-aft
 and transverse directions varied linearly with the displacement of the foot in each of these
-directions [Anderson & Pandy 1999]." The equations follow the exponential spring that F. C.
-Anderson later published in Simbody (``ExponentialSpringForce``, citing A&P 1999): an
-exponential normal force with Hunt-Crossley-type damping, and a damped linear friction spring
-to a ground anchor ("spring zero") that sticks while loaded and is released when sliding.
-Ground is y = 0, Y up; a point's height is h = pos_y.
+directions [Anderson & Pandy 1999]." The normal force follows the exponential spring that
+F. C. Anderson later published in Simbody (``ExponentialSpringForce``, citing A&P 1999): an
+exponential elastic force with load-dependent, saturating Hunt-Crossley damping. Ground is
+y = 0, Y up; a point's height is h = pos_y.
 
     Fe    = F_ref exp(-(h - h_ref) / lam)                        elastic normal force   (C1)
     beta  = b_max Fe / (Fe + F_b)                                damping coefficient    (C2)
     Fy    = Fe * eps log(1 + exp((1 - beta vy / Fe) / eps))      smooth max(Fe - beta vy, 0) (C3)
-    Fx,z  = -(Fe (p_xz - anchor) / l_h + beta v_xz)              friction spring        (C4)
 
-(C3) is Fe (1 - c vy) of Hunt & Crossley with c = b_max / (Fe + F_b) (saturating so the damping
-never exceeds b_max N s/m), passed through a softplus of scale eps so the ground never pulls.
-(C4) is linear in the displacement from the anchor, with a stiffness Fe / l_h proportional to
-the load (tangential stiffness ~ normal load), so it fades smoothly with the vertical load:
-no Coulomb switch. The anchor obeys a smooth ODE, integrated exactly over a step:
+The horizontal force is linear in the displacement z (x, z components) of a "bristle" between
+the point and the ground (stick), and the bristle yields like a Dahl friction element, so the
+force cannot exceed mu times the load and has no Coulomb switch:
 
-    d anchor / dt = (p_xz - anchor) * rate,
-    rate = k_air / (1 + Fe / F_air)^3 + k_slip (|p_xz - anchor| / (mu l_h))^32         (C5)
+    Fx,z  = -(Fe / l_h) z - beta (v_xz - r_slip z),  r_slip = s(|v_xz|) / (mu l_h)         (C4)
+    dz/dt = v_xz - r z,  r = r_slip + k_air / (1 + Fe / F_air)^3                           (C5)
+    s(v)  = sqrt(v^2 + v_eps^2) - v_eps            (smooth |v|, s(0) = 0: no creep at rest)
 
-Off the ground (Fe << F_air) the anchor follows the point within 1 / k_air = 1 ms; loaded it
-sticks (rate 0.0024 1/s at the static load); when the elastic friction ratio |d| / l_h
-approaches mu the slip term releases it (rate 0.01 1/s at 0.7 mu, 34 1/s at 0.9 mu, 1000 1/s at
-mu, 2e4 1/s at 1.1 mu): a smooth Coulomb limit (smoothing: the power 32, i.e. a transition
-width of ~10 % of mu).
+While the point is still (v ~ 0) z is its displacement since touch-down and the force is a
+linear spring of stiffness Fe / l_h (tangential stiffness ~ normal load). While it slides at
+speed v the bristle settles at |z| = mu l_h, i.e. |F_h| = mu Fe: Coulomb friction, reached
+smoothly over a slip of ~mu l_h. Off the ground (Fe << F_air) the air term relaxes z to 0 within
+1 / k_air = 1 ms, so a foot touches down without memory. (C5) is integrated exactly over a step
+with v and r frozen, so the stiff relaxation stays stable at any dt. An earlier anchor model
+with damping on the absolute velocity produced horizontal forces of 10 mu Fy at light loads
+and sensitivities of 1e6 N per unit control (it broke finite differences of a rollout).
 
 Parameters (ContactParams) and why:
 - F_ref = m g / 5 at h_ref = -1 cm: one of five points carries a fifth of the body weight
@@ -38,11 +38,12 @@ Parameters (ContactParams) and why:
 - lam = 4 mm: stiffness Fe / lam = 36.9 kN/m per point at the static load; the force falls
   below 1 N at 1 cm above ground and below 0.01 N at 3 cm (swing clearance).
 - b_max = 400 N s/m, F_b = 50 N: damping ratio ~0.2 of the body-weight mode at the static load
-  (beta = 298 N s/m vs critical 2 sqrt(36.9e3 * 15 kg) = 1488), and beta dt / m < 2 for the
-  0.22 kg toes at dt = 1 ms (explicit force application in PyBullet stays stable); at light
-  load it acts as Hunt-Crossley with c = 8 s/m, so touch-down does not rebound.
+  (beta = 298 N s/m vs critical 2 sqrt(36.9e3 * 15 kg) = 1488); beta dt / m < 2 for the toes at
+  dt = 1 ms (explicit force application in PyBullet stays stable); at light load it acts as
+  Hunt-Crossley with c = 8 s/m, so touch-down does not rebound.
 - l_h = 1 cm, mu = 0.8: horizontal stiffness 14.7 kN/m per point at the static load (Simbody's
   default friction spring is 20 kN/m); static friction coefficient of a shoe/foot on a floor.
+- v_eps = 1 mm/s: smoothing of |v| in (C5); below it the bristle barely yields.
 
 Symbols
 -------
@@ -50,7 +51,7 @@ Symbols
 |---------|--------------------------------------------------|--------|
 | p, v    | contact point position / velocity (world)        | m, m/s |
 | h       | point height above ground (p_y)                  | m      |
-| anchor  | ground anchor (x, z) of the friction spring      | m      |
+| z       | bristle displacement (x, z) of the friction spring | m    |
 | Fe      | elastic normal force                             | N      |
 | F_ref   | Fe at h = h_ref                                  | N      |
 | h_ref   | height at which Fe = F_ref                       | m      |
@@ -60,10 +61,10 @@ Symbols
 | F_b     | load at which beta = b_max / 2                   | N      |
 | eps     | softplus smoothing scale of (C3) (dimensionless) | -      |
 | l_h     | friction spring: displacement at which Fx = Fe   | m      |
-| mu      | friction coefficient where the anchor slips      | -      |
-| k_air   | anchor follow rate off the ground                | 1/s    |
-| F_air   | load scale of the follow rate                    | N      |
-| k_slip  | anchor release rate at the friction limit        | 1/s    |
+| mu      | friction coefficient (|F_h| <= mu Fe in sliding) | -      |
+| k_air   | bristle relaxation rate off the ground           | 1/s    |
+| F_air   | load scale of the relaxation                     | N      |
+| v_eps   | smoothing speed of |v| in (C5)                  | m/s    |
 """
 from __future__ import annotations
 
@@ -87,14 +88,14 @@ class ContactParams:
     f_b: float = 50.0  # N, half-saturation load of the damping
     eps: float = 0.1  # -, softplus scale of the normal damping factor (C3)
     slip_length: float = 0.010  # m, l_h
-    mu: float = 0.8  # -, friction coefficient at which the anchor is released
-    k_air: float = 1000.0  # 1/s, anchor follow rate off the ground
+    mu: float = 0.8  # -, friction coefficient (sliding force mu Fe)
+    k_air: float = 1000.0  # 1/s, bristle relaxation rate off the ground
     f_air: float = 2.0  # N, load scale of the follow rate
-    k_slip: float = 1000.0  # 1/s, anchor release rate at the friction limit
+    v_eps: float = 0.001  # m/s, smoothing speed of |v| in the bristle yield rate (C5)
 
     def __post_init__(self):
         for name in ("f_ref", "decay", "b_max", "f_b", "eps", "slip_length", "mu", "k_air",
-                     "f_air", "k_slip"):
+                     "f_air", "v_eps"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"ContactParams.{name} must be finite and > 0, got {v!r}")
@@ -111,14 +112,14 @@ def elastic_normal_force(params: ContactParams, height: np.ndarray) -> np.ndarra
 
 
 def contact_forces(params: ContactParams, pos: np.ndarray, vel: np.ndarray,
-                   anchor: np.ndarray) -> np.ndarray:
-    """Ground forces on the 10 contact points, Eqs. (C1)-(C4).
+                   z: np.ndarray) -> np.ndarray:
+    """Ground forces on the 10 contact points, Eqs. (C1)-(C5).
 
     Args:
         params: ContactParams.
         pos: (10, 3) world positions, m (Y up, ground y = 0).
         vel: (10, 3) world velocities, m/s.
-        anchor: (10, 2) anchors (x, z), m.
+        z: (10, 2) bristle displacements (x, z), m.
 
     Returns:
         (10, 3) forces in N, world frame, acting on the points.
@@ -127,33 +128,51 @@ def contact_forces(params: ContactParams, pos: np.ndarray, vel: np.ndarray,
     c = params.b_max / (fe + params.f_b)  # s/m, beta / Fe
     out = np.empty((N_POINTS, 3))
     out[:, 1] = (params.eps * fe) * np.logaddexp(0.0, (1.0 - c * vel[:, 1]) * (1.0 / params.eps))
-    fe2 = fe[:, None]
-    out[:, 0::2] = -(fe2 * ((pos[:, 0::2] - anchor) * (1.0 / params.slip_length) + c[:, None] * vel[:, 0::2]))
+    beta = c * fe
+    vxz = vel[:, 0::2]
+    zdot = vxz - _slip_rate(params, vxz)[:, None] * z
+    out[:, 0::2] = -((fe * (1.0 / params.slip_length))[:, None] * z + beta[:, None] * zdot)
     return out
 
 
-def anchor_step(params: ContactParams, pos: np.ndarray, anchor: np.ndarray, dt: float) -> np.ndarray:
-    """Anchors after dt, Eq. (C5) integrated exactly with pos and the rate held over the step.
+def _slip_rate(params: ContactParams, vxz: np.ndarray) -> np.ndarray:
+    """Sliding part of r in Eq. (C5), 1/s, shape (10,). The damping of (C4) acts on
+    v - r_slip z only: zero in steady sliding, and the air relaxation makes no force."""
+    e = params.v_eps
+    speed = np.sqrt(vxz[:, 0] * vxz[:, 0] + vxz[:, 1] * vxz[:, 1] + e * e) - e
+    return speed * (1.0 / (params.mu * params.slip_length))
+
+
+def _yield_rate(params: ContactParams, fe: np.ndarray, vxz: np.ndarray) -> np.ndarray:
+    """r of Eq. (C5), 1/s, shape (10,)."""
+    air = 1.0 / (1.0 + fe * (1.0 / params.f_air))
+    # 1e-9 1/s keeps r > 0 where the air term underflows at rest (exact step divides by r)
+    return _slip_rate(params, vxz) + params.k_air * (air * air * air) + 1e-9
+
+
+def bristle_step(params: ContactParams, pos: np.ndarray, vel: np.ndarray, z: np.ndarray,
+                 dt: float) -> np.ndarray:
+    """Bristle displacements after dt, Eq. (C5) integrated exactly with v and r frozen.
 
     Args:
         params: ContactParams.
-        pos: (10, 3) world positions at the start of the step, m.
-        anchor: (10, 2) anchors (x, z) at the start of the step, m.
+        pos, vel: (10, 3) world positions and velocities at the start of the step, m, m/s.
+        z: (10, 2) displacements at the start of the step, m.
         dt: step, s.
 
     Returns:
-        (10, 2) anchors at the end of the step.
+        (10, 2) displacements at the end of the step, m.
     """
-    pxz = pos[:, 0::2]
-    d = anchor - pxz
-    u2 = np.einsum("ij,ij->i", d, d) * (1.0 / (params.mu * params.slip_length) ** 2)
-    air = 1.0 + params.f_ref / params.f_air * np.exp((params.h_ref - pos[:, 1]) * (1.0 / params.decay))
-    rate = params.k_air / (air * air * air) + params.k_slip * u2**16
-    return pxz + d * np.exp(-dt * rate)[:, None]
+    fe = params.f_ref * np.exp((params.h_ref - pos[:, 1]) * (1.0 / params.decay))
+    vxz = vel[:, 0::2]
+    r = _yield_rate(params, fe, vxz)
+    decay = np.exp(-r * dt)
+    gain = -np.expm1(-r * dt) / r  # (1 - exp(-r dt)) / r, -> dt as r -> 0
+    return z * decay[:, None] + vxz * gain[:, None]
 
 
-def initial_anchor(pos: np.ndarray) -> np.ndarray:
-    """Anchors (10, 2) directly under the points (no initial friction-spring stretch)."""
+def initial_bristles(pos: np.ndarray) -> np.ndarray:
+    """Bristle displacements (10, 2) at t = 0: zero (no initial friction-spring stretch)."""
     pos = np.asarray(pos, dtype=float)
     _check("pos", pos, 3)
-    return pos[:, 0::2].copy()
+    return np.zeros((N_POINTS, 2))

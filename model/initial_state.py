@@ -72,7 +72,7 @@ def solve_initial_state(sim, config) -> InitialState:
         q[free] = z
         body.set_state(q, qd)
         pos, vel = body.contact_kinematics()
-        f = contact.contact_forces(params, pos, vel, contact.initial_anchor(pos))
+        f = contact.contact_forces(params, pos, vel, contact.initial_bristles(pos))
         return np.array([f[:5, 1].sum(), f[5:, 1].sum()]) / bw
 
     def residual(z: np.ndarray) -> np.ndarray:

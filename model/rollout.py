@@ -4,7 +4,7 @@ One step of length dt (explicit in the skeleton, each pure module's own stable u
  1. read q, qd and the 10 foot points' positions/velocities from the body;
  2. musculotendon lengths and moment arms from the fitted geometry, vmt = -R qd;
  3. muscle step (tendon force now, fibre length next), joint torques R^T F + ligaments;
- 4. contact forces from foot springs, anchor update;
+ 4. contact forces from foot springs, bristle update;
  5. metabolic rates and the ligament penalty integrand accumulated (rectangle rule);
  6. activation step, then the skeleton step with the torques and contact forces.
 Everything the loop needs to resume lives in ``SimState`` plus a PyBullet saved state, so a
@@ -32,7 +32,7 @@ CHECK_EVERY = 10  # steps between divergence checks (cheap, and a diverged run s
 class SimState:
     """Python-side state of the rollout at the start of step ``step``.
 
-    lm: (54,) m fibre lengths. a: (54,) activations. anchor: (10, 2) m contact anchors (x, z).
+    lm: (54,) m fibre lengths. a: (54,) activations. bristle: (10, 2) m contact bristle displacements (x, z), model.contact (C4-C5).
     energy: (5,) J accumulated basal, activation, maintenance, shortening, work.
     ligament_penalty: integral of summed squared ligament torques, N^2 m^2 s.
     min_pelvis_height: m, lowest pelvis_ty so far (fall detection).
@@ -41,7 +41,7 @@ class SimState:
     step: int
     lm: np.ndarray
     a: np.ndarray
-    anchor: np.ndarray
+    bristle: np.ndarray
     energy: np.ndarray
     ligament_penalty: float
     min_pelvis_height: float
@@ -79,12 +79,12 @@ class Simulator:
     # -- set-up ---------------------------------------------------------------------------
     def start(self, q0: np.ndarray, qd0: np.ndarray, a0: np.ndarray) -> SimState:
         """Put the body in (q0, qd0) and build the muscle/contact state for activations a0:
-        fibre lengths in static equilibrium (zero fibre velocity), anchors under the points."""
+        fibre lengths in static equilibrium (zero fibre velocity), unstretched friction bristles."""
         self.body.set_state(q0, qd0)
         lmt, _ = self.geometry.evaluate(q0)
         lm = muscle.equilibrium_fiber_length(self.table, a0, lmt)
         pos, _ = self.body.contact_kinematics()
-        return SimState(step=0, lm=lm, a=np.array(a0, dtype=np.float64), anchor=contact.initial_anchor(pos),
+        return SimState(step=0, lm=lm, a=np.array(a0, dtype=np.float64), bristle=contact.initial_bristles(pos),
                         energy=np.zeros(5), ligament_penalty=0.0, min_pelvis_height=float(q0[4]))
 
     def snapshot(self, state: SimState) -> tuple[int, SimState]:
@@ -108,7 +108,7 @@ class Simulator:
         """
         body, geom, table, dt = self.body, self.geometry, self.table, self.dt
         cp, mp, masses, lig = self.contact_params, self.metabolic_params, self.masses, self.lig_index
-        lm, a, anchor = state.lm, state.a, state.anchor
+        lm, a, bristle = state.lm, state.a, state.bristle
         energy = state.energy.copy()
         penalty = state.ligament_penalty
         min_h = state.min_pelvis_height
@@ -117,10 +117,10 @@ class Simulator:
         n = state.step
         while n < stop:
             if n in snapshot_at:
-                snaps[n] = self.snapshot(SimState(n, lm, a, anchor, energy.copy(), penalty, min_h))
+                snaps[n] = self.snapshot(SimState(n, lm, a, bristle, energy.copy(), penalty, min_h))
             q, qd = body.get_state()
             if n % CHECK_EVERY == 0 and not (np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE):
-                st = SimState(n, lm, a, anchor, energy, penalty, min_h)
+                st = SimState(n, lm, a, bristle, energy, penalty, min_h)
                 return RunEnd(st, q, qd, np.full(3, np.nan), True,
                               f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
             pos, vel = body.contact_kinematics()
@@ -131,7 +131,7 @@ class Simulator:
             tau = arms.T @ mo.tendon_force
             t_lig = ligaments.ligament_torques(q[lig], qd[lig])
             tau[lig] += t_lig
-            forces = contact.contact_forces(cp, pos, vel, anchor)
+            forces = contact.contact_forces(cp, pos, vel, bristle)
             act, mnt, sht, wrk = metabolics.metabolic_rates(mp, masses, table, u, a, mo.fiber_length,
                                                             mo.fiber_velocity, mo.active_fiber_force, mo.fl)
             if recorder is not None:
@@ -145,7 +145,7 @@ class Simulator:
             penalty += float(t_lig @ t_lig) * dt
             if q[4] < min_h:
                 min_h = float(q[4])
-            anchor = contact.anchor_step(cp, pos, anchor, dt)
+            bristle = contact.bristle_step(cp, pos, vel, bristle, dt)
             a = activation.activation_step(u, a, dt)
             lm = lm_next
             body.step(tau, forces)
@@ -153,7 +153,7 @@ class Simulator:
         q, qd = body.get_state()
         diverged = not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE)
         com, _ = body.com()
-        st = SimState(n, lm, a, anchor, energy, penalty, min_h)
+        st = SimState(n, lm, a, bristle, energy, penalty, min_h)
         return RunEnd(st, q, qd, com, diverged, "diverged: non-finite final state" if diverged else ""), snaps
 
 

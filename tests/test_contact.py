@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from model.contact import (ContactParams, anchor_step, contact_forces, elastic_normal_force,
-                           initial_anchor)
+from model.contact import (ContactParams, bristle_step, contact_forces, elastic_normal_force,
+                           initial_bristles)
 
 P = ContactParams()
 G = 9.80665
@@ -22,7 +22,7 @@ def _one_point(h, x=0.0, v=(0.0, 0.0, 0.0)):
 def test_vertical_force_vs_height_hand_values():
     for h in (-0.012, -0.005, 0.003):
         pos, vel = _one_point(h)
-        f = contact_forces(P, pos, vel, initial_anchor(pos))
+        f = contact_forces(P, pos, vel, initial_bristles(pos))
         hand = 75.1646 * G / 5 * np.exp(-(h + 0.010) / 0.004) * FACTOR0
         assert abs(f[0, 1] - hand) < 1e-9 * hand
         assert f[0, 0] == 0.0 and f[0, 2] == 0.0
@@ -31,7 +31,7 @@ def test_vertical_force_vs_height_hand_values():
 
 def test_force_negligible_well_above_ground():
     pos, vel = _one_point(0.05, v=(1.0, -1.0, 0.5))
-    f = contact_forces(P, pos, vel, initial_anchor(pos) + 0.01)
+    f = contact_forces(P, pos, vel, initial_bristles(pos) + 0.01)
     assert np.max(np.abs(f)) < 1e-3
 
 
@@ -43,58 +43,75 @@ def test_static_height_for_body_weight_on_five_points():
     pos = np.zeros((10, 3))
     pos[:, 1] = 1.0
     pos[:5, 1] = h
-    f = contact_forces(P, pos, np.zeros((10, 3)), initial_anchor(pos))
+    f = contact_forces(P, pos, np.zeros((10, 3)), initial_bristles(pos))
     assert abs(f[:, 1].sum() - w) < 1e-6 * w
 
 
 def test_horizontal_force_linear_in_displacement_for_loaded_point():
     pos, vel = _one_point(-0.010)
-    anchor = initial_anchor(pos)
+    fe = elastic_normal_force(P, np.array(-0.010))
     fx = []
     for d in (0.001, 0.002, 0.003):
-        p = pos.copy()
-        p[0, 0] = d
-        fx.append(contact_forces(P, p, vel, anchor)[0, 0])
-    fe = elastic_normal_force(P, np.array(-0.010))
-    assert np.allclose(fx, -fe * np.array([0.001, 0.002, 0.003]) / 0.010, rtol=1e-12)
-    # damping adds -beta v with beta = b_max Fe / (Fe + F_b)
-    f = contact_forces(P, pos, _one_point(0, v=(0.1, 0, 0))[1], anchor)
+        z = initial_bristles(pos)
+        z[0, 0] = d
+        fx.append(contact_forces(P, pos, vel, z)[0, 0])
+    # the bristle's load-scaled relaxation (~0.002 1/s at this load) adds a damping force
+    # 1e-7 relative: hence rtol 1e-6
+    assert np.allclose(fx, -fe * np.array([0.001, 0.002, 0.003]) / 0.010, rtol=1e-6)
+    # at rest on an unstretched bristle, a velocity adds damping -beta (v - r z) = -beta v
+    f = contact_forces(P, pos, _one_point(0, v=(0.1, 0, 0))[1], initial_bristles(pos))
     assert abs(f[0, 0] + 400.0 * fe / (fe + 50.0) * 0.1) < 1e-9
+
+
+def test_sliding_force_is_bounded_by_friction():
+    # a loaded point sliding steadily at 0.5 m/s: the bristle saturates at mu l_h, so the
+    # horizontal force tends to mu Fe (hand value), never above it
+    pos, vel = _one_point(-0.010, v=(0.5, 0.0, 0.0))
+    fe = elastic_normal_force(P, np.array(-0.010))
+    z = initial_bristles(pos)
+    peak = 0.0
+    for _ in range(200):
+        f = contact_forces(P, pos, vel, z)
+        peak = max(peak, abs(f[0, 0]))
+        z = bristle_step(P, pos, vel, z, 1e-3)
+    # steady sliding: z = mu l_h v / s(v), s(v) = sqrt(v^2 + v_eps^2) - v_eps (Eq. C5)
+    hand = 0.8 * fe * 0.5 / (np.sqrt(0.25 + 1e-6) - 1e-3)
+    assert abs(f[0, 0]) == pytest.approx(hand, rel=5e-5)  # + the tiny air relaxation (2e-3 1/s)
+    # the onset transient is the bristle damper: at most beta v (hand value) above nothing
+    beta = 400.0 * fe / (fe + 50.0)
+    assert peak <= beta * 0.5 + 1e-9
 
 
 def test_ground_never_pulls():
     rng = np.random.default_rng(0)
     pos = rng.uniform(-0.03, 0.05, (10, 3))
     vel = rng.uniform(-5, 5, (10, 3))
-    f = contact_forces(P, pos, vel, initial_anchor(pos))
+    f = contact_forces(P, pos, vel, initial_bristles(pos))
     assert np.all(f[:, 1] >= 0.0)
 
 
-def test_anchor_follows_in_air_sticks_when_loaded_and_slips_beyond_friction():
-    pos, _ = _one_point(0.03)
-    anchor = initial_anchor(pos) + np.array([0.01, 0.0])
+def test_bristle_relaxes_in_air_and_holds_when_loaded_and_still():
+    pos, vel = _one_point(0.03)
+    z = initial_bristles(pos) + np.array([0.01, 0.0])
     for _ in range(5):
-        anchor = anchor_step(P, pos, anchor, 1e-3)
-    assert abs(anchor[0, 0] - pos[0, 0]) < 1e-4  # followed within 5 ms
-    pos, _ = _one_point(-0.010)
-    stuck = initial_anchor(pos) + np.array([0.5 * 0.8 * 0.010, 0.0])  # half the friction limit
-    a = stuck.copy()
+        z = bristle_step(P, pos, vel, z, 1e-3)
+    assert abs(z[0, 0]) < 1e-4  # relaxed within 5 ms off the ground
+    pos, vel = _one_point(-0.010)
+    stuck = initial_bristles(pos) + np.array([0.5 * 0.8 * 0.010, 0.0])  # half the friction limit
+    z = stuck.copy()
     for _ in range(500):
-        a = anchor_step(P, pos, a, 1e-3)
-    assert np.allclose(a[0], stuck[0], atol=1e-5)  # moved < 0.3 % of the displacement in 0.5 s
-    over = initial_anchor(pos) + np.array([1.2 * 0.8 * 0.010, 0.0])
-    a = anchor_step(P, pos, over, 1e-3)
-    assert abs(a[0, 0]) < 0.01 * abs(over[0, 0])  # released within one step
+        z = bristle_step(P, pos, vel, z, 1e-3)
+    assert np.allclose(z[0], stuck[0], rtol=1e-2)  # a still, loaded point keeps its spring
 
 
 def _drop(m, h0, v0, t_end, push=(0.0, 0.0), dt=1e-3):
     """Point mass on contact point 0, semi-implicit Euler (as PyBullet applies external forces)."""
     pos, vel = _one_point(h0, v=v0)
-    anchor = initial_anchor(pos)
+    z = initial_bristles(pos)
     hs = []
     for _ in range(int(round(t_end / dt))):
-        f = contact_forces(P, pos, vel, anchor)
-        anchor = anchor_step(P, pos, anchor, dt)
+        f = contact_forces(P, pos, vel, z)
+        z = bristle_step(P, pos, vel, z, dt)
         vel[0] += (f[0] + np.array([push[0], -m * G + push[1], 0.0])) / m * dt
         pos[0] += vel[0] * dt
         hs.append(pos[0, 1])
@@ -128,6 +145,6 @@ def test_rollout_is_smooth_for_finite_differences():
 
 def test_shapes_and_params_are_checked():
     with pytest.raises(ValueError, match="pos"):
-        initial_anchor(np.zeros((9, 3)))
+        initial_bristles(np.zeros((9, 3)))
     with pytest.raises(ValueError, match="decay"):
         ContactParams(decay=0.0)

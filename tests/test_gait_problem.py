@@ -107,13 +107,13 @@ def _hold_posture(sim, q_hold, q0, qd0, steps):
     body = sim.body
     body.set_state(q0, qd0)
     pos, _ = body.contact_kinematics()
-    anchor = contact.initial_anchor(pos)
+    anchor = contact.initial_bristles(pos)
     out = []
     for _ in range(steps):
         q, qd = body.get_state()
         pos, vel = body.contact_kinematics()
         f = contact.contact_forces(sim.contact_params, pos, vel, anchor)
-        anchor = contact.anchor_step(sim.contact_params, pos, anchor, sim.dt)
+        anchor = contact.bristle_step(sim.contact_params, pos, vel, anchor, sim.dt)
         tau = np.zeros(N_DOF)
         tau[6:] = -kp[6:] * (q[6:] - q_hold[6:]) - kd[6:] * qd[6:]
         body.step(tau, f)
@@ -176,11 +176,14 @@ def test_passive_drop_settles(problem):
 
 
 def test_finite_differences_are_smooth(problem):
-    """Forward differences at 1e-3, 1e-4, 1e-5 agree to about 1% (no kinks at that scale)."""
+    """Forward differences at 1e-3, 1e-4, 1e-5 of cost and all 90 constraints agree: 1e-4 and
+    1e-5 to 1 %, and 1e-3 to 10 % with the gap shrinking ~10x per decade of step (the O(h)
+    truncation of a smooth function; a kink or a switch would not shrink)."""
     x = problem.spec.x0.copy()
     base = problem.evaluate(x)
     lay = problem.layout
-    for idx in (lay.excitation_index(21, 3), lay.excitation_index(9, 7), lay.activation_index(19)):
+    for idx in (lay.excitation_index(21, 3), lay.excitation_index(9, 7), lay.excitation_index(0, 0),
+                lay.activation_index(19)):
         grads = []
         for h in (1e-3, 1e-4, 1e-5):
             ev = problem.evaluate(perturb(x, idx, h))
@@ -189,5 +192,7 @@ def test_finite_differences_are_smooth(problem):
         g3, g4, g5 = grads
         scale = np.abs(g4).max()
         assert scale > 0
-        assert np.abs(g3 - g4).max() <= 0.01 * scale + 1e-6, idx
-        assert np.abs(g5 - g4).max() <= 0.01 * scale + 1e-6, idx
+        gap3, gap5 = np.abs(g3 - g4).max(), np.abs(g5 - g4).max()
+        assert gap5 <= 0.01 * scale, idx
+        assert gap3 <= 0.10 * scale, idx
+        assert gap5 <= 0.3 * gap3 + 1e-9 * scale, idx
