@@ -14,7 +14,10 @@ Method (Nocedal & Wright, Numerical Optimization 2006, chapter 18, "line-search 
 * L1 merit phi = f + nu (||c||_1 + ||max(0, -g)||_1) with an Armijo test
   phi(x + alpha d) <= phi(x) + armijo * alpha * D, D = grad^T d - nu (viol_1(x) - viol_1 of the
   linearisation at d) (N&W eq. 18.29); trial points for all alphas of a round are requested in
-  ONE batch, the first acceptable one in the configured order wins;
+  ONE batch, the first acceptable one in the configured order wins; when the full step is
+  rejected, one second-order-corrected point (N&W algorithm 18.3) is requested first (state
+  phase "soc", a one-point batch of phase "line_search"), which avoids the Maratos effect;
+* optional box trust region ``max_step`` on |d_i| (0 = off);
 * gradients by forward (optionally central) differences, one request per variable, each point
   built by ``model.api.perturb`` so the worker computes the very same bits.
 
@@ -133,7 +136,9 @@ class Request:
 
 @dataclass(frozen=True, eq=False)
 class Batch:
-    """Evaluations the optimizer needs before it can move on; ``seq`` counts batches in the run."""
+    """Evaluations the optimizer needs before it can move on. phase: "gradient" (one "base"
+    request when f(x) is not known yet, then "perturb" requests) or "line_search" ("point"
+    requests); ``seq`` counts batches in the run (unique per batch)."""
 
     iteration: int
     phase: str
