@@ -37,7 +37,7 @@ import numpy as np
 from model.api import Evaluation, ProblemSpec, perturb
 from model.configtools import ConfigError, doc
 
-from .qp import solve_qp
+from .qp import blas_single_thread, solve_qp
 
 PHASES = ("gradient", "line_search", "soc", "done")
 STATUSES = ("running", "converged", "stopped", "failed")
@@ -451,7 +451,14 @@ def _update_best(kw: dict, st: OptState, x, f: float, c, g) -> None:
 
 
 def tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
-    """The state after the results of ``ask(state)`` (in request-index order) are known."""
+    """The state after the results of ``ask(state)`` (in request-index order) are known.
+    Linear algebra runs on one BLAS thread (``qp.blas_single_thread``) so the bits do not
+    depend on the machine's core count."""
+    with blas_single_thread():
+        return _tell(state, results)
+
+
+def _tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
     batch = ask(state)
     if batch is None:
         raise ValueError(f"tell: the run has ended (status {state.status}); nothing was asked")

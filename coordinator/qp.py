@@ -21,10 +21,68 @@ inputs give the same bits.
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
+
+_BLAS_LOCK = threading.RLock()
+_BLAS_CONTROLS: list | None = None
+
+
+def _blas_controls() -> list:
+    """(get, set) thread-count functions of every OpenBLAS loaded in this process (numpy's and
+    scipy's wheels each bundle one); [] where they cannot be found (non-Linux, other BLAS)."""
+    global _BLAS_CONTROLS
+    if _BLAS_CONTROLS is None:
+        found = []
+        try:
+            with open("/proc/self/maps") as fh:
+                paths = sorted({ln.split()[-1] for ln in fh
+                                if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
+        except OSError:
+            paths = []
+        for path in paths:
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:
+                continue
+            for pattern in ("scipy_openblas_{}_num_threads64_", "scipy_openblas_{}_num_threads",
+                            "openblas_{}_num_threads64_", "openblas_{}_num_threads"):
+                try:
+                    get, put = getattr(lib, pattern.format("get")), getattr(lib, pattern.format("set"))
+                except AttributeError:
+                    continue
+                get.restype, get.argtypes = ctypes.c_int, []
+                put.restype, put.argtypes = None, [ctypes.c_int]
+                found.append((get, put))
+                break
+        _BLAS_CONTROLS = found
+    return _BLAS_CONTROLS
+
+
+@contextlib.contextmanager
+def blas_single_thread():
+    """Run the block with one OpenBLAS thread, then restore the previous counts.
+
+    Why: multi-threaded OpenBLAS (dgemm/dpotrf at n ~ 1000) gives results whose last bits
+    depend on the thread count (measured here: 810 variables, 1 vs 2 threads, different x after
+    3 SQP iterations), and on a loaded 2-core machine it ran 20x slower than one thread. The
+    optimizer's bits must not depend on how many cores the coordinator happens to have.
+    """
+    with _BLAS_LOCK:
+        ctl = _blas_controls()
+        old = [get() for get, _ in ctl]
+        for _, put in ctl:
+            put(1)
+        try:
+            yield
+        finally:
+            for (_, put), n in zip(ctl, old):
+                put(n)
 
 
 @dataclass(frozen=True, eq=False)

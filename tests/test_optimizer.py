@@ -252,3 +252,45 @@ def test_second_order_correction_saves_iterations_and_failures_fall_back():
     st = run(HS071(), fail=lambda st, b, r: st.phase == "soc")
     assert st.status == "converged" and st.soc_tried >= 1 and st.soc_accepted == 0
     assert abs(st.f - F_STAR) / F_STAR < 1e-6
+
+
+THREADS_SCRIPT = """
+import hashlib, sys
+import numpy as np
+sys.path.insert(0, {root!r})
+from coordinator import optimizer as opt
+from model.api import Evaluation, ProblemSpec
+n, me = 810, 90
+rng = np.random.default_rng(5)
+W = rng.standard_normal((me, n)) / np.sqrt(n)
+t = rng.uniform(0, 1, n)
+spec = ProblemSpec(name="nl", n=n, n_eq=me, n_ineq=0, lower=np.zeros(n), upper=np.ones(n),
+                   x0=np.full(n, 0.5), digest="nl")
+st = opt.init(spec, opt.OptConfig(max_iterations=2, max_step=0.05))
+while (b := opt.ask(st)) is not None:
+    res = []
+    for r in b.requests:
+        x = r.point(b.base_x)
+        res.append(opt.EvalResult(float(np.sum((x - t) ** 2) + np.sum(np.sin(3 * x))),
+                                  np.tanh(W @ x) - 0.05, np.zeros(0)))
+    st = opt.tell(st, res)
+print(hashlib.sha256(st.x.tobytes() + st.B.tobytes()).hexdigest())
+"""
+
+
+def test_bits_do_not_depend_on_the_blas_thread_count():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from coordinator.qp import _blas_controls
+    assert _blas_controls(), "no OpenBLAS thread control found (numpy/scipy wheels bundle OpenBLAS)"
+    code = THREADS_SCRIPT.format(root=str(Path(__file__).resolve().parents[1]))
+    out = []
+    for threads in ("1", "2"):
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)
+        p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        out.append(p.stdout.strip())
+    assert out[0] == out[1] and len(out[0]) == 64
