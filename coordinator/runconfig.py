@@ -168,15 +168,23 @@ def _timing_only(key: str) -> bool:
     return any(key == t or (t.endswith(".*") and key.startswith(t[:-1])) for t in TIMING_ONLY)
 
 
+def _relevant(cfg: RunConfig) -> dict:
+    """What a run uses: top-level keys, [optimizer], [server] and the chosen problem's section
+    (the sections of other problems are carried along but never read)."""
+    plain = _plain(cfg)
+    return {k: v for k, v in plain.items() if k not in PROBLEMS or k == cfg.problem}
+
+
 def digest(cfg: RunConfig) -> str:
     """sha256 hex of everything that determines a run's numbers (all but TIMING_ONLY keys)."""
-    flat = {k: v for k, v in _flat(_plain(cfg)).items() if not _timing_only(k)}
+    flat = {k: v for k, v in _flat(_relevant(cfg)).items() if not _timing_only(k)}
     return hashlib.sha256(json.dumps(flat, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def check_resume_compatible(frozen: RunConfig, requested: RunConfig) -> None:
-    """ConfigError listing every key (other than TIMING_ONLY) whose value differs."""
-    a, b = _flat(_plain(frozen)), _flat(_plain(requested))
+    """ConfigError listing every used key (not TIMING_ONLY, not another problem's section)
+    whose value differs."""
+    a, b = _flat(_relevant(frozen)), _flat(_relevant(requested))
     diffs = []
     for k in sorted(set(a) | set(b)):
         if _timing_only(k):

@@ -90,5 +90,9 @@ def test_resume_conflicts_list_every_differing_key(tmp_path):
     assert "seed: run has 4, requested 5" in msg and "optimizer.max_iterations: run has 7, requested 8" in msg
     assert "batch_size" not in msg
     assert rc.digest(other) != rc.digest(frozen)
+    # another problem's section is never used: it may differ
+    with_gait = rc.load_run_config(write(tmp_path, FULL + "\n[gait]\nnodes = 15\n", "g.toml"))
+    rc.check_resume_compatible(frozen, with_gait)
+    assert rc.digest(with_gait) == rc.digest(frozen)
     with pytest.raises(ConfigError, match="problem: run has 'hs071', requested 'gait'"):
         rc.check_resume_compatible(frozen, rc.RunConfig(problem="gait", sections={"gait": {}}))
