@@ -29,6 +29,7 @@ import json
 import os
 import re
 import struct
+import threading
 import typing
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
@@ -278,11 +279,13 @@ def _unseal(line: bytes) -> dict | None:
 
 
 class Journal:
-    """Accepted results of the current batch, durable per record (``<run_dir>/journal.jsonl``)."""
+    """Accepted results of the current batch, durable per record (``<run_dir>/journal.jsonl``).
+    Safe to call from several threads (one lock around every file operation)."""
 
     def __init__(self, run_dir: str | Path):
         self.path = Path(run_dir) / "journal.jsonl"
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.RLock()
         self._fh = None
         self._key: str | None = None
         self.last_load_report = ""  # what load() skipped, for the service's log
@@ -296,14 +299,22 @@ class Journal:
 
     def reset(self, key: str) -> None:
         """Start the journal of batch ``key`` (atomically replaces the previous batch's)."""
-        self.close()
+        with self._lock:
+            self._reset(key)
+
+    def _reset(self, key: str) -> None:
+        self._close()
         atomic_write(self.path, _seal({"batch": key, "v": 1}))
         self._key = key
 
     def append(self, key: str, index: int, result: EvalResult) -> None:
         """Record one accepted result (flush + fsync). A new ``key`` resets the journal first."""
+        with self._lock:
+            self._append(key, index, result)
+
+    def _append(self, key: str, index: int, result: EvalResult) -> None:
         if self._current_key() != key:
-            self.reset(key)
+            self._reset(key)
         if self._fh is None:
             self._fh = open(self.path, "ab")
         rec = {"i": int(index), "cost": float(result.cost).hex(), "eq": _b64(result.eq),
@@ -315,6 +326,10 @@ class Journal:
     def load(self, key: str) -> dict[int, EvalResult]:
         """Results journalled for batch ``key`` ({} if the journal belongs to another batch).
         A torn or corrupt record ends the read (it can only be the last one written)."""
+        with self._lock:
+            return self._load(key)
+
+    def _load(self, key: str) -> dict[int, EvalResult]:
         self.last_load_report = ""
         if not self.path.exists():
             return {}
@@ -333,7 +348,7 @@ class Journal:
                 rest = sum(1 for x in body[k:] if x)
                 self.last_load_report = f"{self.path}: ignored {rest} torn/corrupt record(s) at the end"
                 # Drop the torn tail so later appends start on a clean line.
-                self.close()
+                self._close()
                 atomic_write(self.path, b"".join(x + b"\n" for x in lines[:k + 1] if x))
                 self._key = key
                 break
@@ -343,6 +358,10 @@ class Journal:
         return out
 
     def close(self) -> None:
+        with self._lock:
+            self._close()
+
+    def _close(self) -> None:
         if self._fh is not None:
             self._fh.close()
             self._fh = None
