@@ -168,6 +168,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--out", help="write the trajectory as MCAP here")
     sim.add_argument("--json", action="store_true")
     sim.set_defaults(func=cmd_simulate)
+    rec = sub.add_parser("record", help="simulate a finished run's x and write RUN_DIR/best.mcap")
+    rec.add_argument("run_dir")
+    rec.set_defaults(func=cmd_record)
+
+
+def cmd_record(args) -> int:
+    from .record_run import record_run
+    out = record_run(args.run_dir, _git_commit())
+    if out is None:
+        print(f"gaitopt record: {args.run_dir}: problem has no trajectory to record")
+        return 0
+    print(f"wrote {out}")
+    return 0
 
 
 def register_bench(bench_sub: argparse._SubParsersAction) -> None:

@@ -204,7 +204,10 @@ class GaitProblem:
         x = self._check_x(x)
         rec = Recorder(self.sim)
         end, _, a0 = self._run(x, recorder=rec)
-        return self._finish(end, a0), rec.trajectory(metadata)
+        meta = {"half_cycle_s": repr(self.config.duration_s), "body_mass_kg": repr(self.sim.body.mass),
+                "dt_s": repr(self.config.dt_s)}
+        meta.update(metadata or {})
+        return self._finish(end, a0), rec.trajectory(meta)
 
 
 def coordinate_index(name: str) -> int:

@@ -1,0 +1,57 @@
+"""Record a finished run's result as ``RUN_DIR/best.mcap``: the trajectory of the final x.
+
+The coordinator never simulates (it only knows problem metadata); this runs in the process
+that asked for it: `gaitopt solve` after its run, or `gaitopt record RUN_DIR` by hand.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .configtools import ConfigError, load_toml
+from .gait2354 import MODEL_VERSION
+from .registry import make_problem
+
+
+def record_run(run_dir: str | Path, git_commit: str = "unknown") -> Path | None:
+    """Simulate result.json's x with the run's frozen config and write best.mcap atomically.
+
+    Returns the path, or None for problems without a trajectory (hs071). Raises ConfigError
+    naming the file when result.json or config.toml is missing or malformed.
+    """
+    run_dir = Path(run_dir)
+    res_path, cfg_path = run_dir / "result.json", run_dir / "config.toml"
+    try:
+        result = json.loads(res_path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{res_path}: no result (has the run finished?)") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{res_path}: not valid JSON: {exc}") from None
+    cfg = load_toml(cfg_path)
+    if result.get("problem") != "gait":
+        return None
+    x = np.asarray(result.get("x", []), dtype=np.float64)
+    problem = make_problem("gait", cfg.get("gait", {}), str(cfg_path))
+    try:
+        if x.shape != (problem.spec.n,):
+            raise ConfigError(f"{res_path}: x has {x.size} values, the gait problem has {problem.spec.n}")
+        ev, traj = problem.simulate(x)
+    finally:
+        problem.close()
+    meta = {
+        "config": cfg_path.read_text(), "model_version": MODEL_VERSION, "git_commit": git_commit,
+        "cost": repr(ev.cost), "constraint_violation": repr(float(np.max(np.abs(ev.eq)))),
+        "iterations": str(result.get("iterations", "")), "x_sha256": str(result.get("x_sha256", "")),
+        "source": "result.json of the run",
+    }
+    out = run_dir / "best.mcap"
+    tmp = run_dir / "best.mcap.tmp"
+    from .record import write_trajectory_mcap
+    write_trajectory_mcap(str(tmp), traj, meta)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, out)
+    return out
