@@ -62,7 +62,9 @@ class RunEnd:
 class Simulator:
     """Owns one PyBullet body and the model's parameters; runs stretches of simulation."""
 
-    def __init__(self, dt: float):
+    def __init__(self, dt: float, fused: bool = True):
+        """fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (same
+        equations, ~1e-15 relative agreement); False runs the numpy modules (the reference)."""
         self.dt = dt
         self.body = Body(dt=dt)
         self.geometry = MuscleGeometry.load()
@@ -72,6 +74,11 @@ class Simulator:
         self.masses = metabolics.muscle_masses(self.table)
         self.basal_w = float(metabolics.basal_rate(self.body.mass))
         self.lig_index = np.asarray(ligaments.LIGAMENT_COORDS)
+        self.fused = None
+        if fused:
+            from .fused import FusedStep
+            self.fused = FusedStep(dt, self.table, self.contact_params, self.metabolic_params, self.masses,
+                                   self.basal_w, self.geometry)
 
     def close(self) -> None:
         self.body.close()
@@ -106,6 +113,8 @@ class Simulator:
         u_hist: (n_steps, 54) excitations per step. snapshot_at: steps at whose start a
         snapshot is taken (returned as {step: snapshot}). recorder: optional, gets every step.
         """
+        if self.fused is not None:
+            return self._run_fused(state, u_hist, stop, snapshot_at, recorder)
         body, geom, table, dt = self.body, self.geometry, self.table, self.dt
         cp, mp, masses, lig = self.contact_params, self.metabolic_params, self.masses, self.lig_index
         lm, a, bristle = state.lm, state.a, state.bristle
@@ -155,6 +164,46 @@ class Simulator:
         com, _ = body.com()
         st = SimState(n, lm, a, bristle, energy, penalty, min_h)
         return RunEnd(st, q, qd, com, diverged, "diverged: non-finite final state" if diverged else ""), snaps
+
+    def _run_fused(self, state: SimState, u_hist: np.ndarray, stop: int, snapshot_at: frozenset,
+                   recorder: "Recorder | None") -> tuple[RunEnd, dict]:
+        """``run`` with steps 2-6 in one compiled call (model.fused). The kernel writes into
+        reused buffers: state arrays are double-buffered (swapped after each step) and copied
+        into every SimState handed out, so snapshots never alias the buffers."""
+        body, dt, fs = self.body, self.dt, self.fused
+        u_hist = np.ascontiguousarray(u_hist, dtype=np.float64)
+        lm, a, bristle = (np.array(x, dtype=np.float64) for x in (state.lm, state.a, state.bristle))
+        lm_next, a_next, z_next = np.empty_like(lm), np.empty_like(a), np.empty_like(bristle)
+        acc = fs.acc  # energy (5), ligament penalty, min pelvis height: accumulated by the kernel
+        acc[0:5] = state.energy
+        acc[5], acc[6] = state.ligament_penalty, state.min_pelvis_height
+
+        def sim_state(k: int) -> SimState:
+            return SimState(k, lm.copy(), a.copy(), bristle.copy(), acc[0:5].copy(), float(acc[5]), float(acc[6]))
+
+        tau, forces = fs.tau, fs.forces
+        snaps: dict = {}
+        n = state.step
+        while n < stop:
+            if n in snapshot_at:
+                snaps[n] = self.snapshot(sim_state(n))
+            q, qd = body.get_state()
+            if n % CHECK_EVERY == 0 and not (np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE):
+                return RunEnd(sim_state(n), q, qd, np.full(3, np.nan), True,
+                              f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
+            pos, vel = body.contact_kinematics()
+            fs(q, qd, pos, vel, u_hist[n], lm, a, bristle, lm_next, a_next, z_next)
+            if recorder is not None:
+                recorder.add(n * dt, q, qd, u_hist[n], a, fs.muscle_output, pos, forces, fs.rates, fs.t_lig)
+            lm, lm_next = lm_next, lm
+            a, a_next = a_next, a
+            bristle, z_next = z_next, bristle
+            body.step(tau, forces)
+            n += 1
+        q, qd = body.get_state()
+        diverged = not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE)
+        com, _ = body.com()
+        return RunEnd(sim_state(n), q, qd, com, diverged, "diverged: non-finite final state" if diverged else ""), snaps
 
 
 class Recorder:
