@@ -37,6 +37,7 @@ from . import optimizer as opt
 from .status import Status
 
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
+MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, Dask: 3)
 
 
 class RunFailed(RuntimeError):
@@ -73,6 +74,7 @@ class _Current:
     board: Any  # jobboard.JobBoard
     key: str  # batch key for the journal
     announce: bytes  # encoded BatchAnnounce
+    losses: dict = field(default_factory=dict)  # index -> workers lost while holding it
 
 
 class JobServer:
@@ -106,6 +108,11 @@ class JobServer:
 
         n = len(batch.requests)
         board = JobBoard(self.s.run_id, batch.iteration, batch.seq, n, self.s.lease_timeout_s)
+        bad = invalid_requests(batch, self.s.spec)
+        if bad:
+            self.log(f"batch {batch.seq}: {len(bad)} request(s) cannot be sent (e.g. job "
+                     f"{min(bad)}: {bad[min(bad)].reason}); answered as failed evaluations")
+        done_results = {**bad, **(done_results or {})}
         if done_results:
             board.restore_results(done_results)
         ann = m.BatchAnnounce(
@@ -155,6 +162,25 @@ class JobServer:
             st.state = "running" if st.live_workers() else "waiting"
             st.message = "" if st.state == "running" else "waiting for workers"
 
+    def _count_loss(self, index: int, worker_id: str) -> None:
+        """A job whose workers keep vanishing (a crash in its evaluation, say) is answered as
+        a failed evaluation after MAX_LOSSES, journaled like any result, so the run goes on
+        (and a resumed run sees the same answer)."""
+        from .optimizer import EvalResult
+
+        cur = self.cur
+        cur.losses[index] = cur.losses.get(index, 0) + 1
+        if cur.losses[index] < MAX_LOSSES:
+            return
+        spec = self.s.spec
+        res = EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
+                         reason=f"poisoned: {MAX_LOSSES} workers were lost while evaluating it "
+                                f"(last {worker_id})")
+        cur.board.restore_results({index: res})
+        if self.journal is not None:
+            self.journal.append(cur.key, index, res)
+        self.log(f"batch {cur.batch.seq} job {index}: {res.reason}; answered as failed")
+
     def _pump(self, timeout: float) -> None:
         try:
             item = self.inbox.get(timeout=max(timeout, 0.0))
@@ -181,9 +207,10 @@ class JobServer:
             self.status.token(wid, item.alive)
             self._update_jobs()
             if not item.alive:
-                if self.cur is not None:
-                    self.cur.board.worker_lost(wid)
-                self.log(f"worker {wid} left (liveliness token gone); its jobs are requeued")
+                lost = self.cur.board.worker_lost(wid) if self.cur is not None else []
+                self.log(f"worker {wid} left (liveliness token gone); its jobs {list(lost)[:10]} are requeued")
+                for i in lost:
+                    self._count_loss(int(i), wid)
             return
         inc: Incoming = item
         try:
@@ -299,6 +326,33 @@ class JobServer:
         self._update_jobs()
         inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
                                      status=verdict)))
+
+
+def invalid_requests(batch: Any, spec: Any) -> dict:
+    """{index: failed EvalResult} for requests no worker can evaluate (non-finite or
+    wrongly sized points, variables out of range): they are answered here as failed
+    evaluations, which the optimizer handles, instead of being leased forever."""
+    from .optimizer import EvalResult
+
+    def failed(reason: str):
+        return EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq),
+                          ok=False, reason=reason)
+
+    base = np.asarray(batch.base_x, dtype=np.float64)
+    base_ok = base.shape == (spec.n,) and bool(np.all(np.isfinite(base)))
+    out = {}
+    for r in batch.requests:
+        if r.kind in ("base", "perturb") and not base_ok:
+            out[r.index] = failed("invalid request: base_x non-finite or of the wrong size")
+        elif r.kind == "perturb" and not (0 <= r.var < spec.n and math.isfinite(r.step)):
+            out[r.index] = failed(f"invalid request: perturb var {r.var}, step {r.step}")
+        elif r.kind == "point":
+            x = None if r.x is None else np.asarray(r.x, dtype=np.float64)
+            if x is None or x.shape != (spec.n,) or not np.all(np.isfinite(x)):
+                out[r.index] = failed("invalid request: point x missing, non-finite or of the wrong size")
+        elif r.kind not in ("base", "perturb", "point"):
+            out[r.index] = failed(f"invalid request: unknown kind {r.kind!r}")
+    return out
 
 
 # ---------------------------------------------------------------------------------- runs

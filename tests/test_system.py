@@ -302,3 +302,49 @@ def test_solve_embedded(tmp_path, reference):
     assert len(lines) >= read_result(run_dir)["iterations"] > 5  # one line per batch
     assert "cost" in lines[-1] and "workers 2" in lines[-1]
     assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
+
+
+def test_a_job_that_loses_three_workers_is_answered_as_failed(tmp_path, procs):
+    """Workers that vanish holding job 0 (liveliness token gone) get it requeued; after the
+    third loss it is answered as a failed evaluation and the batch goes on (Ray/Dask: 3)."""
+    from protocol import codec, keys
+    from protocol import messages as m
+    port = free_port()
+    coord = _coordinator(procs, "coord", tmp_path / "run", port, *_config(tmp_path))
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        rid = _status_until(client, lambda d: d["state"] == "waiting", "waiting", procs)["run_id"]
+        for k in range(3):
+            wid = f"fake{k}"
+            tok = client.session.token(keys.worker_token(rid, wid))
+            _status_until(client, lambda d: any(w["id"] == wid and w["alive"] for w in d["workers"]),
+                          f"{wid} seen", procs)
+            rep = client.request(keys.lease(rid), codec.encode(m.LeaseRequest(
+                run_id=rid, worker_id=wid, host="test", max_jobs=1)))
+            lease = codec.decode(rep.data, m.Lease)
+            assert [j.index for j in lease.jobs] == [0]  # the lowest queued job, again
+            client.session.undeclare(tok)
+            _status_until(client, lambda d: d["lost_workers"] == k + 1, f"{wid} lost", procs)
+        doc = _status_until(client, lambda d: d["jobs"]["done"] == 1, "job 0 answered", procs)
+        assert doc["jobs"]["in_flight"] == 0
+        assert "poisoned" in procs.log_of(coord)
+    finally:
+        client.close()
+
+
+def test_unsendable_requests_become_failed_evaluations():
+    import numpy as np
+    from coordinator import optimizer as o
+    from coordinator.service import invalid_requests
+    from model.registry import make_problem
+    spec = make_problem("hs071").spec
+    b = o.Batch(iteration=0, phase="line_search", base_x=np.ones(4), seq=0, requests=(
+        o.Request(0, "point", x=np.array([1, np.nan, 1, 1.0])), o.Request(1, "point", x=np.ones(4)),
+        o.Request(2, "perturb", var=7, step=1e-3), o.Request(3, "point", x=np.ones(3)),
+        o.Request(4, "perturb", var=1, step=float("inf")), o.Request(5, "base")))
+    bad = invalid_requests(b, spec)
+    assert sorted(bad) == [0, 2, 3, 4]
+    assert all(not r.ok and r.eq.shape == (1,) and r.ineq.shape == (1,) for r in bad.values())
+    b2 = o.Batch(iteration=0, phase="gradient", base_x=np.array([1, 2, np.inf, 4.0]), seq=0,
+                 requests=(o.Request(0, "base"), o.Request(1, "perturb", var=0, step=1e-6)))
+    assert sorted(invalid_requests(b2, spec)) == [0, 1]
