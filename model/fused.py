@@ -11,7 +11,9 @@ The numpy modules stay the readable reference: every constant is read from them 
 typed twice; each function below names the numpy function and equations it mirrors, in the same
 order of floating-point operations where that is cheap. The results are NOT bitwise equal to the
 numpy path (libm vs numpy's exp/sinh/..., and summation order of the geometry matvec and the
-metabolic sums), but agree to ~1e-15 relative per step (tests/test_fused.py). Deterministic:
+metabolic sums), but agree to ~1e-15 relative per function and ~1e-13 for a whole step (a 1e-16
+difference in a musculotendon length moves the tendon strain of a short stiff tendon by ~1e-13
+relative), and to ~1e-14 in a 0.56 s rollout's cost (tests/test_fused.py). Deterministic:
 no fastmath, no parallelism, fixed loop order; same inputs give the same bits.
 
 Entry point: ``FusedStep`` (parameters packed once from a Simulator's table, contact and
@@ -116,39 +118,50 @@ def _ligament_rows() -> np.ndarray:
 
 
 # ---- geometry (model.geometry.MuscleGeometry.evaluate) ---------------------------------------
-def _row_groups(Wflat: np.ndarray, rows: np.ndarray, nr: int, nk: int):
-    """Rows of W (nb * nr, nk) grouped by their sparsity pattern (a muscle's length and its
-    moment arms use the monomials of its coordinates: 33 patterns for 212 rows). Per group:
-    the flat monomial indices it uses, the output slots, and its dense weights stored
-    column-major (n_cols, n_rows), so the matvec's inner loop runs over contiguous rows."""
+def _row_chunks(Wflat: np.ndarray, rows: np.ndarray, nr: int, nk: int):
+    """The used rows of W (nb * nr, nk) as chunks of 4 rows with one sparsity pattern.
+
+    A muscle's length and its moment arms use the monomials of its coordinates (33 patterns
+    for the 212 rows); rows of one pattern are cut into chunks of 4 (the last one padded with
+    zero rows, slot -1). Per chunk: the flat monomial indices it uses (cols, between
+    col_ptr[c] and col_ptr[c + 1]), the output slots (4 per chunk) and the weights as
+    (n_cols, 4) row-major blocks, w[4 col_ptr[c]:4 col_ptr[c + 1]].
+    """
     groups: dict = {}
     for slot, r in enumerate(rows):
         nz = np.flatnonzero(Wflat[r])
         groups.setdefault((r // nr, tuple(nz)), []).append(slot)
-    col_ptr, cols, row_ptr, slots, w_ptr, w = [0], [], [0], [], [0], []
+    col_ptr, cols, slots, w = [0], [], [], []
     for (b, nz), members in groups.items():
         nz = np.array(nz, dtype=np.int64)
-        cols.extend(b * nk + nz)
-        slots.extend(members)
-        w.extend(Wflat[rows[members]][:, nz].T.ravel())  # (n_cols, n_rows) column-major
-        col_ptr.append(len(cols))
-        row_ptr.append(len(slots))
-        w_ptr.append(len(w))
+        for i in range(0, len(members), 4):
+            chunk = members[i:i + 4]
+            block = np.zeros((len(nz), 4))
+            block[:, :len(chunk)] = Wflat[rows[chunk]][:, nz].T
+            cols.extend(b * nk + nz)
+            col_ptr.append(len(cols))
+            slots.extend(chunk + [-1] * (4 - len(chunk)))
+            w.extend(block.ravel())
     i64 = lambda x: np.array(x, dtype=np.int64)  # noqa: E731
-    return i64(col_ptr), i64(cols), i64(row_ptr), i64(slots), i64(w_ptr), np.array(w, dtype=np.float64)
+    return i64(col_ptr), i64(cols), i64(slots), np.array(w, dtype=np.float64)
 
 
 def pack_geometry(geom) -> tuple:
-    """MuscleGeometry -> the tuple of arrays ``geometry_kernel`` reads.
+    """MuscleGeometry -> the tuple ``geometry_kernel`` reads, in this order (flat (nb * nv,)
+    block variables, see MuscleGeometry's docstring):
 
-    Only the rows of Y = W mon that are used (54 lengths, then the n_arm moment arms) are kept,
-    grouped by sparsity pattern (``_row_groups``); the rows of Y2 = W2 mon (second derivatives,
-    used outside the fitted box only) likewise.
+    var (int), center, inv_half, lo, hi: the block variables' coordinate, centre, 1/half-width
+        and box; degree: int; factors (nf, nb * nk) int: flat index into the power table;
+    chunks: ``_row_chunks`` of the used rows of Y = W mon (54 lengths, then n_arm moment arms);
+    arm_muscle, arm_coord, arm_var (n_arm,) int: each moment arm's muscle, coordinate, variable;
+    chunks2: the rows of Y2 = W2 mon (second derivatives; used outside the box only);
+    hess_arm, hess_j, hess_i (n_h,) int: the moment arm each second derivative adds to, and
+        the variables j (of dq_j) and i (that must be inside the box); n_rows, n_h: ints.
     """
     nb, nr, nk = geom.W.shape
     rows = np.concatenate([geom.len_idx, geom.arm_src])
-    g1 = _row_groups(geom.W.reshape(-1, nk), rows, nr, nk)
-    g2 = _row_groups(geom.W2.reshape(-1, nk), np.asarray(geom.hess_src), geom.W2.shape[1], nk)
+    g1 = _row_chunks(geom.W.reshape(-1, nk), rows, nr, nk)
+    g2 = _row_chunks(geom.W2.reshape(-1, nk), np.asarray(geom.hess_src), geom.W2.shape[1], nk)
     dst_to_arm = {int(d): k for k, d in enumerate(geom.arm_dst)}
     if len(dst_to_arm) != len(geom.arm_dst) or not all(int(d) in dst_to_arm for d in geom.hess_dst):
         raise ValueError("MuscleGeometry: second-derivative rows must target moment arms of the same muscle")
@@ -166,43 +179,40 @@ GEO_ARM_MUSCLE, GEO_ARM_COORD = 8, 9
 
 
 def geometry_scratch(geo: tuple) -> tuple:
-    """Work arrays for ``geometry_kernel`` (allocated once, reused every step)."""
-    nbv, deg, nbk = geo[0].shape[0], geo[5], geo[6].shape[1]
-    n_rows, n_h = geo[15], geo[16]
-    n_tmp = max(int(np.diff(g[2]).max()) for g in (geo[7], geo[11]))
+    """Work arrays for ``geometry_kernel`` (allocated once, reused every step): qv, dq (nb nv,),
+    power table ((degree + 1) nb nv,), monomials (nb nk,), Y (n_rows,), Y2 (n_h,), per-muscle
+    and per-moment-arm accumulators."""
+    var, _, _, _, _, deg, factors, _, arm_muscle, _, _, _, _, _, _, n_rows, n_h = geo
+    nbv, nbk = var.shape[0], factors.shape[1]
     return (np.zeros(nbv), np.zeros(nbv), np.zeros((deg + 1) * nbv), np.zeros(nbk), np.zeros(n_rows),
-            np.zeros(n_h), np.zeros(N_MUSCLES), np.zeros(geo[GEO_ARM_MUSCLE].shape[0]), np.zeros(n_tmp))
+            np.zeros(n_h), np.zeros(N_MUSCLES), np.zeros(arm_muscle.shape[0]))
 
 
 @numba.njit(**_JIT)
-def _grouped_matvec(groups, x, y, tmp):
-    """y[slot] = sum_c W[slot, c] x[c] for the row groups of ``_row_groups``. Each y is summed
-    in a fixed order (over its pattern's columns, four at a time), so the result is
-    deterministic. The inner loop over a group's rows is contiguous (the compiler vectorises
-    it); taking four columns per pass cuts the serial chain of updates of tmp fourfold (the
-    loop is latency-bound otherwise: 6 us instead of ~2 us for the 10k terms)."""
-    col_ptr, cols, row_ptr, slots, w_ptr, w = groups
-    for gi in range(col_ptr.shape[0] - 1):
-        r0, nrow = row_ptr[gi], row_ptr[gi + 1] - row_ptr[gi]
-        for i in range(nrow):
-            tmp[i] = 0.0
-        o = w_ptr[gi]
-        c, c1 = col_ptr[gi], col_ptr[gi + 1]
-        while c + 4 <= c1:
-            x0, x1, x2, x3 = x[cols[c]], x[cols[c + 1]], x[cols[c + 2]], x[cols[c + 3]]
-            o1, o2, o3 = o + nrow, o + 2 * nrow, o + 3 * nrow
-            for i in range(nrow):
-                tmp[i] += (w[o + i] * x0 + w[o1 + i] * x1) + (w[o2 + i] * x2 + w[o3 + i] * x3)
-            o += 4 * nrow
-            c += 4
-        while c < c1:
+def _chunked_matvec(chunks, x, y):
+    """y[slot] = sum_c W[slot, c] x[c] over the row chunks of ``_row_chunks``. Each y is
+    summed over its pattern's columns in order (deterministic). Four rows at a time with four
+    independent sums: a single sum per row is add-latency-bound (5 us instead of 2.7 us for
+    the 10k terms)."""
+    col_ptr, cols, slots, w = chunks
+    for ch in range(col_ptr.shape[0] - 1):
+        s0 = s1 = s2 = s3 = 0.0
+        o = 4 * col_ptr[ch]
+        for c in range(col_ptr[ch], col_ptr[ch + 1]):
             xc = x[cols[c]]
-            for i in range(nrow):
-                tmp[i] += w[o + i] * xc
-            o += nrow
-            c += 1
-        for i in range(nrow):
-            y[slots[r0 + i]] = tmp[i]
+            s0 += w[o] * xc
+            s1 += w[o + 1] * xc
+            s2 += w[o + 2] * xc
+            s3 += w[o + 3] * xc
+            o += 4
+        b = 4 * ch
+        y[slots[b]] = s0
+        if slots[b + 1] >= 0:
+            y[slots[b + 1]] = s1
+        if slots[b + 2] >= 0:
+            y[slots[b + 2]] = s2
+        if slots[b + 3] >= 0:
+            y[slots[b + 3]] = s3
 
 
 @numba.njit(**_JIT)
@@ -210,9 +220,9 @@ def geometry_kernel(q, geo, scratch, lmt, arm):
     """Fitted lengths lmt (54,) m and the nonzero moment arms arm (n_arm,) m/rad at q (23,),
     written in place; arm[k] is r[arm_muscle[k], arm_coord[k]]. MuscleGeometry.evaluate with
     its linear continuation outside the fitted box (_evaluate_outside)."""
-    (var, center, inv_half, lo, hi, deg, factors, groups, arm_muscle, arm_coord, arm_var,
-     groups2, hess_arm, hess_j, hess_i, _, n_h) = geo
-    qv, dq, pw, mon, Y, Y2, acc, acc_arm, tmp = scratch
+    (var, center, inv_half, lo, hi, deg, factors, chunks, arm_muscle, arm_coord, arm_var,
+     chunks2, hess_arm, hess_j, hess_i, _, n_h) = geo
+    qv, dq, pw, mon, Y, Y2, acc, acc_arm = scratch
     nbv = var.shape[0]
     outside = False
     for i in range(nbv):
@@ -236,7 +246,7 @@ def geometry_kernel(q, geo, scratch, lmt, arm):
             m *= pw[factors[f, k]]
         mon[k] = m
     n_m = lmt.shape[0]
-    _grouped_matvec(groups, mon, Y, tmp)
+    _chunked_matvec(chunks, mon, Y)
     n_arm = arm.shape[0]
     for k in range(n_arm):
         arm[k] = Y[n_m + k]
@@ -251,7 +261,7 @@ def geometry_kernel(q, geo, scratch, lmt, arm):
     for i in range(n_m):
         lmt[i] = Y[i] - acc[i]
     # r_i gains sum_j dr_j/dq_i dq_j where q_i itself is inside the box
-    _grouped_matvec(groups2, mon, Y2, tmp)
+    _chunked_matvec(chunks2, mon, Y2)
     for k in range(n_arm):
         acc_arm[k] = 0.0
     for h in range(n_h):
