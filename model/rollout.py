@@ -63,8 +63,9 @@ class Simulator:
     """Owns one PyBullet body and the model's parameters; runs stretches of simulation."""
 
     def __init__(self, dt: float, fused: bool = True):
-        """fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (same
-        equations, ~1e-15 relative agreement); False runs the numpy modules (the reference)."""
+        """fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (the same
+        equations; a rollout's cost agrees with the numpy path to ~1e-14, not bitwise, and is
+        itself bitwise deterministic); False runs the numpy modules (the reference)."""
         self.dt = dt
         self.body = Body(dt=dt)
         self.geometry = MuscleGeometry.load()
