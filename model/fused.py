@@ -65,6 +65,9 @@ N_ACC = 7
 # muscle outputs mo (8, 54): the MuscleOutput fields in their dataclass order
 MO_FIELDS = tuple(MuscleOutput.__dataclass_fields__)
 (MO_FT, MO_LM, MO_VM, MO_ACTIVE, MO_PASSIVE, MO_PENN, MO_FL, MO_FV) = range(8)
+if MO_FIELDS != ("tendon_force", "fiber_length", "fiber_velocity", "active_fiber_force",
+                 "passive_fiber_force", "pennation", "fl", "fv"):
+    raise ImportError(f"model.fused: MuscleOutput fields changed to {MO_FIELDS}; update the MO_* rows")
 
 
 def _muscle_constants() -> np.ndarray:
