@@ -153,7 +153,10 @@ class JobServer:
         st = self.status
         if self.cur is None:
             st.jobs = {"total": 0, "queued": 0, "in_flight": 0, "done": 0}
+            st.in_flight_by_worker = {}
         else:
+            st.in_flight_by_worker = {w: s.in_flight for w, s in self.cur.board.stats.items()
+                                      if s.in_flight > 0}
             c = self.cur.board.counts()
             st.jobs = {"total": len(self.cur.batch.requests), "queued": int(c.get("queued", 0)),
                        "in_flight": int(c.get("in_flight", c.get("leased", 0))),
@@ -265,9 +268,21 @@ class JobServer:
                            x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
                      for i in idx)
         self._update_jobs()
-        inc.reply(codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
-                                       iteration=self.cur.batch.iteration,
-                                       deadline_s=self.s.lease_timeout_s, jobs=jobs)))
+        try:
+            data = codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
+                                        iteration=self.cur.batch.iteration,
+                                        deadline_s=self.s.lease_timeout_s, jobs=jobs))
+        except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
+            from .optimizer import EvalResult
+            spec = self.s.spec
+            self.cur.board.restore_results({int(i): EvalResult(
+                cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
+                reason=f"invalid request: {exc}") for i in idx})
+            self.log(f"batch {self.cur.batch.seq}: jobs {list(idx)} cannot be encoded ({exc}); "
+                     f"answered as failed evaluations")
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0,
+                                                   reason="try again")))
+        inc.reply(data)
 
     def _on_batch(self, inc: Incoming, q: m.BatchQuery) -> None:
         err = self._check_run_worker(q.run_id, q.worker_id)
@@ -404,9 +419,7 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
         if frozen_path.exists():
             raise ConfigError(f"{run_dir} already holds a run ({frozen_path}); use --resume "
                               f"or another --run-dir")
-        cfg = requested
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _write_atomic(frozen_path, runconfig.run_config_to_toml(cfg).encode())
+        cfg = requested  # frozen into config.toml by run_coordinator once the session is up
     section = _problem_section(cfg)
     if opts.eval_delay_s is not None:
         # Timing only, not numbers: a runtime override, never frozen into config.toml.
@@ -466,6 +479,8 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     from . import checkpoint, iterlog
     from model.registry import make_problem
 
+    from . import runconfig
+
     def log(text: str) -> None:
         print(f"[coordinator] {text}", file=sys.stderr, flush=True)
 
@@ -474,7 +489,6 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     run_dir = opts.run_dir
     factory = problem_factory or make_problem
     spec = factory(cfg.problem, section, f"{run_dir / 'config.toml'}").spec
-    run_id = _run_id(run_dir)
     extra: dict = {}
     state = None
     if opts.resume:
@@ -496,18 +510,27 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     if state is None:
         state = opt.init(spec, cfg.optimizer)
     server_cfg = cfg.server
-    served = Served(run_id=run_id, problem=cfg.problem, problem_toml=dumps_toml(section),
-                    spec=spec, lease_timeout_s=float(server_cfg.lease_timeout_s),
-                    batch_size=int(server_cfg.batch_size))
     listen = tuple(opts.listen) if opts.listen else tuple(getattr(server_cfg, "listen", ()) or ())
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
-    journal = checkpoint.Journal(run_dir)
-    ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
-                                metadata={"run_id": run_id, "problem": cfg.problem,
-                                          "problem_digest": spec.digest},
-                                keep_through_iteration=state.iteration if opts.resume else None)
+    try:
+        session = open_session("peer", listen=listen, connect=connect)
+    except Exception as exc:  # e.g. the port is taken
+        raise RunFailed(f"cannot open the zenoh session (listen {', '.join(listen) or '-'}, "
+                        f"connect {', '.join(connect) or '-'}): {exc}") from None
     rc = 1
-    with open_session("peer", listen=listen, connect=connect) as session:
+    with session:
+        if not opts.resume:  # freeze the run only once it can actually start
+            run_dir.mkdir(parents=True, exist_ok=True)
+            _write_atomic(run_dir / "config.toml", runconfig.run_config_to_toml(cfg).encode())
+        run_id = _run_id(run_dir)
+        served = Served(run_id=run_id, problem=cfg.problem, problem_toml=dumps_toml(section),
+                        spec=spec, lease_timeout_s=float(server_cfg.lease_timeout_s),
+                        batch_size=int(server_cfg.batch_size))
+        journal = checkpoint.Journal(run_dir)
+        ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
+                                    metadata={"run_id": run_id, "problem": cfg.problem,
+                                              "problem_digest": spec.digest},
+                                    keep_through_iteration=state.iteration if opts.resume else None)
         srv = JobServer(served, session, stop, journal=journal, log=log)
         st = srv.status
         st.optimizer = opt.summary(state)

@@ -58,6 +58,7 @@ class Status:
     expired_leases: int = 0
     lost_workers: int = 0
     evaluations: int = 0
+    in_flight_by_worker: dict = field(default_factory=dict)  # worker id -> jobs it holds now
     started: float = field(default_factory=time.time)
     _accepts: collections.deque = field(default_factory=collections.deque)
 
@@ -125,6 +126,7 @@ class Status:
             "eta_s": None if eta is None else round(eta, 2),
             "workers": [
                 {"id": w.id, "host": w.host, "jobs_done": w.jobs_done,
+                 "in_flight": int(self.in_flight_by_worker.get(w.id, 0)),
                  "last_seen": round(w.last_seen, 3), "alive": w.alive}
                 for w in sorted(self.workers.values(), key=lambda w: w.id)
             ],
@@ -171,9 +173,10 @@ def format_table(doc: dict) -> str:
     workers = doc.get("workers") or []
     if workers:
         now = doc.get("time") or time.time()
-        lines.append(f"  {'id':<32} {'host':<20} {'jobs_done':>9} {'last_seen':>10} alive")
+        lines.append(f"  {'id':<32} {'host':<20} {'jobs_done':>9} {'leased':>6} {'last_seen':>10} alive")
         for w in workers:
             ago = now - w["last_seen"] if w.get("last_seen") else None
             lines.append(f"  {w['id']:<32} {w.get('host', ''):<20} {w['jobs_done']:>9} "
+                         f"{w.get('in_flight', 0):>6} "
                          f"{_fmt(ago, '.1f') + ' s ago':>10} {'yes' if w.get('alive') else 'no'}")
     return "\n".join(lines)

@@ -179,19 +179,31 @@ def test_frozen_worker_loses_its_lease_and_its_late_results_are_ignored(tmp_path
     _worker(procs, "steady", port)
     client = StatusClient(f"tcp/127.0.0.1:{port}")
     try:
-        _status_until(client, lambda d: d["iteration"] >= 1 and any(
-            w["id"] == "frozen" and w["jobs_done"] > 0 for w in d["workers"]),
-            "frozen worker at work", procs)
-        frozen.send_signal(signal.SIGSTOP)  # it is almost surely inside a 0.3 s evaluation
-        before = client.status()
-        _status_until(client, lambda d: d["expired_leases"] > 0 and d["lost_workers"] > 0
+        def frozen_holds_a_job(d):
+            return d["iteration"] >= 1 and any(w["id"] == "frozen" and w["jobs_done"] > 0
+                                               and w["in_flight"] > 0 for w in d["workers"])
+        # Freeze it while it holds a lease (it is almost surely inside a 0.3 s evaluation);
+        # if it slipped out of its job just then, thaw it and try again.
+        for attempt in range(10):
+            _status_until(client, frozen_holds_a_job, "frozen worker holding a job", procs)
+            before = client.status()
+            frozen.send_signal(signal.SIGSTOP)
+            try:
+                _status_until(client, lambda d: d["expired_leases"] > before["expired_leases"]
+                              and all(w["in_flight"] == 0 for w in d["workers"] if w["id"] == "frozen"),
+                              "the frozen worker's lease to expire", procs, timeout=10.0)
+                break
+            except AssertionError:
+                frozen.send_signal(signal.SIGCONT)
+        else:
+            raise AssertionError("never caught the worker holding a lease\n" + procs.logs())
+        _status_until(client, lambda d: d["lost_workers"] > 0
                       and d["evaluations"] >= before["evaluations"] + 3,
-                      "the frozen worker's lease expired, its token gone, its jobs reassigned",
-                      procs)
+                      "its token gone and its jobs reassigned", procs)
         frozen.send_signal(signal.SIGCONT)
-        _status_until(client, lambda d: d["late_results"] + d["duplicate_results"]
-                      + d["unknown_results"] > 0 or d["state"] not in ("running", "waiting"),
-                      "the thawed worker's late result", procs)
+        wait_for(lambda: coord.poll() is not None or (lambda d: d is not None and (
+            d["late_results"] + d["duplicate_results"] + d["unknown_results"] > 0))(client.status()),
+            "the thawed worker's late result (or the end of the run)", procs=procs)
     finally:
         client.close()
     assert wait_exit(coord, procs=procs) == 0, procs.logs()
