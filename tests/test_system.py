@@ -245,11 +245,12 @@ def test_coordinator_killed_and_resumed(tmp_path, procs, reference):
 def test_worker_joining_mid_run_gets_work(tmp_path, procs, reference):
     port = free_port()
     run_dir = tmp_path / "run"
-    coord = _coordinator(procs, "coord", run_dir, port, *_config(tmp_path), "--eval-delay", "0.1")
+    coord = _coordinator(procs, "coord", run_dir, port, *_config(tmp_path), "--eval-delay", "0.2")
     _worker(procs, "early", port)
     client = StatusClient(f"tcp/127.0.0.1:{port}")
     try:
-        _status_until(client, lambda d: d["iteration"] >= 2, "iteration 2", procs)
+        # 0.2 s per evaluation: ~15 s of run left for the joiner to start and get work
+        _status_until(client, lambda d: d["iteration"] >= 1, "iteration 1", procs)
         _worker(procs, "joiner", port)
         doc = _status_until(client, lambda d: any(w["id"] == "joiner" and w["jobs_done"] > 0
                                                   for w in d["workers"]),
