@@ -264,5 +264,7 @@ class Session:
 def open_session(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
                  lease_ms: int = DEFAULT_LEASE_MS) -> Session:
     """Open a zenoh session (see make_config); use as ``with open_session(...) as s:``."""
-    zenoh.init_log_from_env_or("error")
+    # zenoh's own log goes to stdout, which must stay clean for --json output; our code
+    # reports every failure itself. RUST_LOG=error (or info, debug) turns it back on.
+    zenoh.init_log_from_env_or("off")
     return Session(zenoh.open(make_config(mode, listen, connect, lease_ms)))
