@@ -51,6 +51,7 @@ from __future__ import annotations
 import operator
 import time
 
+import numba
 import numpy as np
 import pybullet as p
 
@@ -252,6 +253,126 @@ for _i, (_k, _pt) in enumerate(zip(_CP_FOOT, _CP_LOCAL)):
     _used[_k] += 1
 _FOOT_OFFSETS_H = np.concatenate((_FOOT_OFFSETS, np.ones((4, 1, 4))), axis=1)  # homogeneous
 
+# ---- own kinematics of the joint chain (hot path) -------------------------------------------
+# The link tree as arrays for the compiled kernels below: parent link (-1 base), prismatic flag,
+# joint pivot in the parent link frame (m) and unit joint axis (in the parent frame, which is
+# also the link's own frame: every offset frame is identity-oriented at q = 0).
+_PARENT = np.array([lk["parent"] for lk in _LINKS], dtype=np.intp)
+_PRISMATIC = np.array([lk["type"] == p.JOINT_PRISMATIC for lk in _LINKS], dtype=np.bool_)
+_PIVOT = np.array([lk["pos"] for lk in _LINKS], dtype=np.float64)  # (23, 3)
+_AXIS = np.array([lk["axis"] for lk in _LINKS], dtype=np.float64)  # (23, 3)
+_CP_LINK_ARR = np.array(_CP_LINK, dtype=np.intp)  # (10,)
+_PB_JOINT_ARR = np.array(PB_JOINT, dtype=np.intp)  # (23,)
+_PB_JOINT_LIST = list(PB_JOINT)
+if not all(_PARENT[i] < i for i in range(len(_LINKS))):
+    raise AssertionError("body: links must come after their parents (the kernels rely on it)")
+_JIT = dict(cache=True, nogil=False, fastmath=False, error_model="numpy")
+
+
+@numba.njit(**_JIT)
+def chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
+                     origin, rot, axis_w, pos, vel):
+    """Forward kinematics of the link tree and the contact points' world kinematics.
+
+    q, qd (23,) gait2354 order; PyBullet joint pb_joint[i] holds coordinate i. Writes: origin
+    (23, 3) m link frame origins (= joint pivots), rot (23, 3, 3) link orientations, axis_w
+    (23, 3) world joint axes, pos / vel (10, 3) m, m/s of the points cp_local (10, 3) m on links
+    cp_link (10,). Same kinematics as PyBullet's btMultiBody (pivot offset in the parent frame,
+    then the joint's translation along / rotation about its axis), evaluated as rotation matrices
+    (Rodrigues) instead of quaternions: agreement to rounding (tests/test_body.py). Point
+    velocity v = sum over the point's ancestor joints j of qd_j a_j (prismatic) or
+    qd_j a_j x (p - o_j) (revolute).
+    """
+    n = parent.shape[0]
+    qj = np.empty(n)
+    qdj = np.empty(n)
+    for i in range(n):
+        qj[pb_joint[i]] = q[i]
+        qdj[pb_joint[i]] = qd[i]
+    Rp = np.empty((3, 3))
+    op = np.empty(3)
+    for i in range(n):
+        par = parent[i]
+        if par < 0:
+            for r in range(3):
+                op[r] = 0.0
+                for c in range(3):
+                    Rp[r, c] = 1.0 if r == c else 0.0
+        else:
+            for r in range(3):
+                op[r] = origin[par, r]
+                for c in range(3):
+                    Rp[r, c] = rot[par, r, c]
+        x, y, z = axis[i, 0], axis[i, 1], axis[i, 2]
+        for r in range(3):
+            axis_w[i, r] = Rp[r, 0] * x + Rp[r, 1] * y + Rp[r, 2] * z
+            origin[i, r] = op[r] + (Rp[r, 0] * pivot[i, 0] + Rp[r, 1] * pivot[i, 1] + Rp[r, 2] * pivot[i, 2])
+        if prismatic[i]:
+            for r in range(3):
+                origin[i, r] += axis_w[i, r] * qj[i]
+                for c in range(3):
+                    rot[i, r, c] = Rp[r, c]
+        else:
+            # Rodrigues, as model.kinematics.rot
+            cs, sn = np.cos(qj[i]), np.sin(qj[i])
+            v = 1.0 - cs
+            J00, J01, J02 = cs + x * x * v, x * y * v - z * sn, x * z * v + y * sn
+            J10, J11, J12 = y * x * v + z * sn, cs + y * y * v, y * z * v - x * sn
+            J20, J21, J22 = z * x * v - y * sn, z * y * v + x * sn, cs + z * z * v
+            for r in range(3):
+                a0, a1, a2 = Rp[r, 0], Rp[r, 1], Rp[r, 2]
+                rot[i, r, 0] = a0 * J00 + a1 * J10 + a2 * J20
+                rot[i, r, 1] = a0 * J01 + a1 * J11 + a2 * J21
+                rot[i, r, 2] = a0 * J02 + a1 * J12 + a2 * J22
+    for k in range(cp_link.shape[0]):
+        L = cp_link[k]
+        for r in range(3):
+            pos[k, r] = origin[L, r] + (rot[L, r, 0] * cp_local[k, 0] + rot[L, r, 1] * cp_local[k, 1]
+                                        + rot[L, r, 2] * cp_local[k, 2])
+            vel[k, r] = 0.0
+        j = L
+        while j >= 0:
+            w = qdj[j]
+            a0, a1, a2 = axis_w[j, 0], axis_w[j, 1], axis_w[j, 2]
+            if prismatic[j]:
+                vel[k, 0] += w * a0
+                vel[k, 1] += w * a1
+                vel[k, 2] += w * a2
+            else:
+                d0, d1, d2 = pos[k, 0] - origin[j, 0], pos[k, 1] - origin[j, 1], pos[k, 2] - origin[j, 2]
+                vel[k, 0] += w * (a1 * d2 - a2 * d1)
+                vel[k, 1] += w * (a2 * d0 - a0 * d2)
+                vel[k, 2] += w * (a0 * d1 - a1 * d0)
+            j = parent[j]
+
+
+@numba.njit(**_JIT)
+def joint_forces(tau, forces, pos, origin, axis_w, pb_joint, parent, prismatic, cp_link, out):
+    """out (23,) [N m, N], gait2354 order = tau (23,) + J^T F: the generalized forces of the
+    contact forces (10, 3) N acting at the points pos (10, 3) m, i.e. for every ancestor joint j
+    of a point's link a_j . F (prismatic) or a_j . ((p - o_j) x F) (revolute).
+
+    Why it is the same physics as PyBullet's applyExternalForce: the equations of motion of a
+    tree, M qdd + C = tau + sum_k J_k^T F_k, take an external force only through J_k^T F_k
+    (virtual work); Featherstone's articulated-body algorithm (Bullet) evaluates the same term
+    by propagating the link's spatial force down the chain. Results agree to rounding
+    (tests/test_body.py: one step, momentum, a rollout's cost)."""
+    n = parent.shape[0]
+    gen = np.zeros(n)
+    for k in range(cp_link.shape[0]):
+        f0, f1, f2 = forces[k, 0], forces[k, 1], forces[k, 2]
+        j = cp_link[k]
+        while j >= 0:
+            a0, a1, a2 = axis_w[j, 0], axis_w[j, 1], axis_w[j, 2]
+            if prismatic[j]:
+                gen[j] += a0 * f0 + a1 * f1 + a2 * f2
+            else:
+                d0, d1, d2 = pos[k, 0] - origin[j, 0], pos[k, 1] - origin[j, 1], pos[k, 2] - origin[j, 2]
+                gen[j] += a0 * (d1 * f2 - d2 * f1) + a1 * (d2 * f0 - d0 * f2) + a2 * (d0 * f1 - d1 * f0)
+            j = parent[j]
+    for i in range(n):
+        out[i] = tau[i] + gen[pb_joint[i]]
+
 
 class Body:
     """One gait2354 multibody in its own PyBullet DIRECT client.
@@ -262,9 +383,19 @@ class Body:
 
     n_dof = N_DOF
 
-    def __init__(self, dt: float = 0.001):
+    def __init__(self, dt: float = 0.001, contact_path: str = "joint_torques"):
+        """dt: fixed step, s. contact_path: how contact points are measured and their forces
+        applied. "joint_torques" (default, fast): the points' kinematics from the joint state
+        with this module's compiled forward kinematics, and the forces as their generalized
+        forces J^T F added to the joint torques (one setJointMotorControlArray). "external_forces"
+        (the reference, ~25 us/step slower): the points from getLinkStates and one
+        applyExternalForce per point. The two are the same physics and agree to rounding
+        (tests/test_body.py)."""
         if not (dt > 0.0):
             raise ValueError(f"Body: dt must be > 0 s, got {dt!r}")
+        if contact_path not in ("joint_torques", "external_forces"):
+            raise ValueError(f"Body: contact_path must be 'joint_torques' or 'external_forces', got {contact_path!r}")
+        self.contact_path = contact_path
         self.dt = float(dt)
         self.body_names = _BODY_NAMES
         self._cid = cid = p.connect(p.DIRECT)
@@ -310,6 +441,16 @@ class Body:
         self.mass = float(self._link_mass.sum())
         self._cp_cache = None  # contact point world positions (10 x 3 list) of the current state
         self._T = np.zeros((4, 6, 4))  # scratch for contact_kinematics
+        # joint_torques path: the joint state last read (None: read again) and the kinematics
+        # of that state (valid while self._fk_valid); invalidated by everything that moves the body
+        self._q = self._qd = None
+        self._fk_valid = False
+        self._origin = np.zeros((n, 3))
+        self._rot = np.zeros((n, 3, 3))
+        self._axis_w = np.zeros((n, 3))
+        self._pos = np.zeros((10, 3))
+        self._vel = np.zeros((10, 3))
+        self._tau_total = np.zeros(N_DOF)
 
     # ---- state ------------------------------------------------------------------------------
     def set_state(self, q, qd) -> None:
@@ -321,12 +462,32 @@ class Body:
         bid, cid = self._bid, self._cid
         for i, j in enumerate(PB_JOINT):
             p.resetJointState(bid, j, float(q[i]), float(qd[i]), physicsClientId=cid)
+        self._invalidate()
+
+    def _invalidate(self) -> None:
+        """Forget everything derived from the current state (it changed)."""
         self._cp_cache = None
+        self._q = self._qd = None
+        self._fk_valid = False
 
     def get_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """(q (23,), qd (23,)) in gait2354 order, from one getJointStates call."""
+        """(q (23,), qd (23,)) in gait2354 order, from one getJointStates call (kept until the
+        state changes, so contact_kinematics and step need no second read); fresh copies."""
+        if self._q is None:
+            self._read_state()
+        return self._q.copy(), self._qd.copy()
+
+    def _read_state(self) -> None:
         js = p.getJointStates(self._bid, PB_JOINT, physicsClientId=self._cid)
-        return np.fromiter(map(_G0, js), np.float64, N_DOF), np.fromiter(map(_G1, js), np.float64, N_DOF)
+        self._q = np.fromiter(map(_G0, js), np.float64, N_DOF)
+        self._qd = np.fromiter(map(_G1, js), np.float64, N_DOF)
+
+    def _chain_kinematics(self) -> None:
+        if self._q is None:
+            self._read_state()
+        chain_kinematics(self._q, self._qd, _PB_JOINT_ARR, _PARENT, _PRISMATIC, _PIVOT, _AXIS, _CP_LINK_ARR,
+                         _CP_LOCAL, self._origin, self._rot, self._axis_w, self._pos, self._vel)
+        self._fk_valid = True
 
     # ---- kinematics ---------------------------------------------------------------------------
     def _link_states(self, links):
@@ -338,7 +499,18 @@ class Body:
                                physicsClientId=self._cid)
 
     def contact_kinematics(self) -> tuple[np.ndarray, np.ndarray]:
-        """World position (10,3) [m] and velocity (10,3) [m/s] of the CONTACT_POINTS."""
+        """World position (10,3) [m] and velocity (10,3) [m/s] of the CONTACT_POINTS (fresh
+        arrays). joint_torques path: from the joint state through chain_kinematics;
+        external_forces path: from PyBullet's link states (contact_kinematics_pybullet)."""
+        if self.contact_path == "external_forces":
+            return self.contact_kinematics_pybullet()
+        if not self._fk_valid:
+            self._chain_kinematics()
+        return self._pos.copy(), self._vel.copy()
+
+    def contact_kinematics_pybullet(self) -> tuple[np.ndarray, np.ndarray]:
+        """contact_kinematics from PyBullet's link states (the reference; also refreshes the
+        link-frame cache that applyExternalForce takes its lever arms from)."""
         ls = self._link_states(_FOOT_LINKS)
         # Only the COM pose (items 0, 1) and velocities (6, 7) are doubles; the link-frame pose
         # (items 4, 5) comes back rounded to float32 (measured: 1.2e-8 m at 0.95 m), so points
@@ -402,17 +574,28 @@ class Body:
         if any(tl[0:6]):
             raise ValueError(f"Body.step: tau[0:6] (pelvis) must be 0, got {tl[0:6]}")
         bid, cid = self._bid, self._cid
+        if self.contact_path == "joint_torques":
+            if not self._fk_valid:  # the contact points of the CURRENT state (not a stale cache)
+                self._chain_kinematics()
+            out = self._tau_total
+            joint_forces(tau, f, self._pos, self._origin, self._axis_w, _PB_JOINT_ARR, _PARENT, _PRISMATIC,
+                         _CP_LINK_ARR, out)
+            p.setJointMotorControlArray(bid, _PB_JOINT_LIST, p.TORQUE_CONTROL, forces=out.tolist(),
+                                        physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            self._invalidate()
+            return
         p.setJointMotorControlArray(bid, _TORQUE_JOINTS, p.TORQUE_CONTROL, forces=tl[6:], physicsClientId=cid)
         pos = None
         for i, fi in enumerate(f.tolist()):
             if fi[0] or fi[1] or fi[2]:  # zero rows are skipped (adding 0 changes nothing)
                 if pos is None:
                     if self._cp_cache is None:
-                        self.contact_kinematics()
+                        self.contact_kinematics_pybullet()
                     pos = self._cp_cache
                 p.applyExternalForce(bid, _CP_LINK[i], fi, pos[i], p.WORLD_FRAME, physicsClientId=cid)
         p.stepSimulation(physicsClientId=cid)
-        self._cp_cache = None
+        self._invalidate()
 
     # ---- snapshots ----------------------------------------------------------------------------
     def save(self) -> int:
@@ -421,7 +604,7 @@ class Body:
 
     def restore(self, state_id: int) -> None:
         p.restoreState(stateId=state_id, physicsClientId=self._cid)
-        self._cp_cache = None
+        self._invalidate()
 
     def remove(self, state_id: int) -> None:
         p.removeState(state_id, physicsClientId=self._cid)
