@@ -51,12 +51,14 @@ class Procs:
                          for n, p, log in self.procs)
 
     def kill_all(self) -> None:
+        """SIGKILL every started process and its process group (each was started as a
+        session leader, so spawned children such as `solve`'s or `--processes`' workers
+        go too)."""
         for _, p, _ in self.procs:
-            if p.poll() is None:
+            for sig in (signal.SIGCONT, signal.SIGKILL):
                 try:
-                    os.kill(p.pid, signal.SIGCONT)
-                    os.kill(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
+                    os.killpg(p.pid, sig)
+                except (ProcessLookupError, PermissionError):
                     pass
         for _, p, _ in self.procs:
             try:

@@ -305,13 +305,21 @@ def test_resume_refuses_a_conflicting_problem(tmp_path, reference):
     assert out.returncode == 2 and "--resume" in out.stderr, out
 
 
-def test_solve_embedded(tmp_path, reference):
+def test_solve_embedded(tmp_path, procs, reference):
     """`gaitopt solve`: embedded coordinator + 2 spawned workers, a progress line per batch."""
     run_dir = tmp_path / "run"
-    out = subprocess.run([str(GAITOPT), "solve", "--config", _config(tmp_path)[1], "--workers", "2",
-                          "--run-dir", str(run_dir)], capture_output=True, text=True, timeout=180)
-    assert out.returncode == 0, out.stdout + out.stderr
-    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("iter ")]
+    p = procs.start("solve", "solve", "--config", _config(tmp_path)[1], "--workers", "2",
+                    "--run-dir", str(run_dir))
+    assert wait_exit(p, procs=procs) == 0, procs.logs()
+
+    def group_gone() -> bool:  # solve stopped its spawned workers before exiting
+        try:
+            os.killpg(p.pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+    assert group_gone(), "solve left worker processes behind"
+    lines = [ln for ln in procs.log_of(p).splitlines() if ln.startswith("iter ")]
     assert len(lines) >= read_result(run_dir)["iterations"] > 5  # one line per batch
     assert "cost" in lines[-1] and "workers 2" in lines[-1]
     assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
