@@ -318,7 +318,8 @@ def test_solve_embedded(tmp_path, procs, reference):
         except ProcessLookupError:
             return True
         return False
-    assert group_gone(), "solve left worker processes behind"
+    # (multiprocessing's resource tracker leaves a moment after its parent)
+    wait_for(group_gone, "solve's worker processes to be gone", timeout=30, procs=procs)
     lines = [ln for ln in procs.log_of(p).splitlines() if ln.startswith("iter ")]
     assert len(lines) >= read_result(run_dir)["iterations"] > 5  # one line per batch
     assert "cost" in lines[-1] and "workers 2" in lines[-1]
