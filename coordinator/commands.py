@@ -36,6 +36,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--timeout", type=float, default=5.0, metavar="S", help="query timeout, s")
     s.set_defaults(func=_status)
 
+    r = sub.add_parser("router", help="a zenoh router in Python (when zenohd is not at hand)",
+                       description="Routes between coordinators and workers of several sites; "
+                                   "they --connect to it. Runs until SIGTERM/SIGINT (exit 0).")
+    r.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="other routers to connect to (repeatable)")
+    r.set_defaults(func=_router)
+
     pr = sub.add_parser("problems", help="list the problems a worker can evaluate")
     pr.set_defaults(func=_problems)
 
@@ -107,6 +116,22 @@ def _status(args: argparse.Namespace) -> int:
         print(f"gaitopt status: {why}", file=sys.stderr)
         return 1
     print(json.dumps(doc, indent=1) if args.json else format_table(doc))
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    from protocol.transport import StopFlag, open_session
+    stop = StopFlag()
+    listen = tuple(args.listen or ("tcp/0.0.0.0:7447",))
+    try:
+        session = open_session("router", listen=listen, connect=tuple(args.connect or ()))
+    except Exception as exc:
+        print(f"gaitopt router: cannot start on {', '.join(listen)}: {exc}", file=sys.stderr)
+        return 1
+    with session:
+        print(f"[router] routing on {', '.join(listen)} (zid {session.zid})", file=sys.stderr, flush=True)
+        while not stop.wait(1.0):
+            pass
     return 0
 
 

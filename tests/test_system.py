@@ -370,3 +370,20 @@ def test_unsendable_requests_become_failed_evaluations():
     b2 = o.Batch(iteration=0, phase="gradient", base_x=np.array([1, 2, np.inf, 4.0]), seq=0,
                  requests=(o.Request(0, "base"), o.Request(1, "perturb", var=0, step=1e-6)))
     assert sorted(invalid_requests(b2, spec)) == [0, 1]
+
+
+def test_through_a_router(tmp_path, procs, reference):
+    """Multi-site shape: coordinator and workers each connect to a router (here the Python
+    `gaitopt router`; zenohd works the same); the result is the same bits. The router's
+    SIGTERM exits 0."""
+    rport, cport = free_port(), free_port()
+    router = procs.start("router", "router", "--listen", f"tcp/127.0.0.1:{rport}")
+    coord = _coordinator(procs, "coord", tmp_path / "run", cport, *_config(tmp_path),
+                         "--connect", f"tcp/127.0.0.1:{rport}")
+    workers = [_worker(procs, f"w{i}", rport) for i in range(2)]
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    assert read_result(tmp_path / "run")["x_sha256"] == reference["x_sha256"]
+    for p in workers + [router]:
+        p.send_signal(signal.SIGTERM)
+    for p in workers + [router]:
+        assert wait_exit(p, procs=procs) == 0, procs.logs()
