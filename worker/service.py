@@ -150,13 +150,18 @@ class Worker:
     # ------------------------------------------------------------------ session and run
     def _open(self) -> bool:
         back = _Backoff(0.1, self.cfg.backoff_max_s)
+        attempts = 0
         while not self.stop.is_set():
             try:
                 self.session = open_session("client", connect=self.cfg.connect)
+                if attempts:
+                    self.log(f"connected to {', '.join(self.cfg.connect)}", always=attempts > 1)
                 return True
             except Exception as exc:  # endpoint not reachable yet
-                self.log(f"cannot connect to {', '.join(self.cfg.connect)}: {exc}; retrying",
-                         always=False)
+                attempts += 1
+                # Say it once (a wrong endpoint should not look like silence), then only verbose.
+                self.log(f"cannot connect to {', '.join(self.cfg.connect)} ({exc}); retrying",
+                         always=attempts == 2)
                 self.stop.wait(back.next())
         return False
 
