@@ -75,6 +75,10 @@ import numpy as np
 _G = 9.80665  # m/s^2, gait2354 gravity
 _BODY_MASS = 75.1646  # kg, gait2354 total (model/data/GAIT2354_SUMMARY.md)
 N_POINTS = 10
+#: 1/s, positive floor of the bristle yield rate r of (C5). A loaded point at rest has no slip
+#: term and a vanishing air term (k_air (F_air / Fe)^3: 8e-6 1/s at Fe = 1 kN, 0 as Fe -> inf),
+#: and the exact step divides by r; the floor changes z by r dt = 1e-12 relative per 1 ms step.
+YIELD_RATE_FLOOR = 1e-9
 
 
 @dataclass(frozen=True)
@@ -146,8 +150,8 @@ def _slip_rate(params: ContactParams, vxz: np.ndarray) -> np.ndarray:
 def _yield_rate(params: ContactParams, fe: np.ndarray, vxz: np.ndarray) -> np.ndarray:
     """r of Eq. (C5), 1/s, shape (10,)."""
     air = 1.0 / (1.0 + fe * (1.0 / params.f_air))
-    # 1e-9 1/s keeps r > 0 where the air term underflows at rest (exact step divides by r)
-    return _slip_rate(params, vxz) + params.k_air * (air * air * air) + 1e-9
+    # YIELD_RATE_FLOOR keeps r > 0 where the air term underflows at rest (exact step divides by r)
+    return _slip_rate(params, vxz) + params.k_air * (air * air * air) + YIELD_RATE_FLOOR
 
 
 def bristle_step(params: ContactParams, pos: np.ndarray, vel: np.ndarray, z: np.ndarray,

@@ -98,9 +98,7 @@ def _contact_constants(cp: contact.ContactParams) -> np.ndarray:
     c[CC_F_REF], c[CC_H_REF], c[CC_DECAY], c[CC_B_MAX], c[CC_F_B] = cp.f_ref, cp.h_ref, cp.decay, cp.b_max, cp.f_b
     c[CC_EPS], c[CC_SLIP], c[CC_MU], c[CC_K_AIR], c[CC_F_AIR], c[CC_V_EPS] = (
         cp.eps, cp.slip_length, cp.mu, cp.k_air, cp.f_air, cp.v_eps)
-    # The positive floor of the yield rate r (C5) is a literal inside contact._yield_rate; read it
-    # off the reference instead of retyping it: with an infinite load and no slip, r = floor.
-    c[CC_R_FLOOR] = float(contact._yield_rate(cp, np.array([np.inf]), np.zeros((1, 2)))[0])
+    c[CC_R_FLOOR] = contact.YIELD_RATE_FLOOR  # the positive floor of the yield rate r (C5)
     return c
 
 

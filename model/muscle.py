@@ -314,27 +314,59 @@ def _balance(d: _Derived, x, a, lmt):
     return _evaluate(d, lm, a, lmt, False)[6]
 
 
-def equilibrium_fiber_length(table, a: np.ndarray, lmt: np.ndarray, iterations: int = 80) -> np.ndarray:
+# Bracket and iteration count of equilibrium_fiber_length's bisection (numerical choices, not
+# physiology): the compressive element (COMP_*) holds a fibre above ~0.5 lopt, so 0.3 lopt is
+# safely short (never shorter than a 0.02 lopt projection, for strongly pennate fibres); the
+# long end leaves the tendon 5 % slack (strain -0.05), where it carries no force.
+EQ_SHORT_FRACTION = 0.3  # lopt, short end of the fibre-length bracket
+EQ_MIN_PROJECTION = 0.02  # lopt, floor of the projected fibre length x at the short end
+EQ_SLACK_TENDON = 0.95  # lts, tendon length at the long end of the bracket (5 % slack)
+EQ_MIN_WIDTH = 1.001  # x_hi >= EQ_MIN_WIDTH x_lo: a non-empty bracket even for a short lmt
+EQ_ITERATIONS = 80  # bisection halvings (an upper bound: it stops once nothing changes)
+_EQ_MEMO: list[tuple] = []  # (derived constants, input key, result) of the last calls, newest last
+_EQ_MEMO_SIZE = 8
+
+
+def equilibrium_fiber_length(table, a: np.ndarray, lmt: np.ndarray, iterations: int = EQ_ITERATIONS) -> np.ndarray:
     """Fibre length (n,) m at which the muscle is in static balance at zero fibre velocity.
 
-    Vectorised bisection on the projected fibre length x = lm cos(alpha) between ~0.3 lopt
-    (the compressive element holds the fibre above that) and the length at which the tendon is 5 %
-    slack. Used once for the initial state; not fast. Where the residual has no sign change
-    (musculotendon too short for any taut state), returns the short end.
+    Vectorised bisection on the projected fibre length x = lm cos(alpha) between
+    EQ_SHORT_FRACTION lopt and the length at which the tendon is EQ_SLACK_TENDON lts. Where the
+    residual has no sign change (musculotendon too short for any taut state), returns the short
+    end.
+
+    Cost (~2 ms per bisection of 80 halvings, ~28 us per residual evaluation): the bisection
+    stops at its fixed point, when a halving changes no bracket (from then on every further
+    halving would repeat it exactly: the step is a function of the bracket alone), which is
+    bitwise the result of all ``iterations`` halvings, after ~55 of them in double precision.
+    The last results are memoised by the table's identity and the exact bytes of (a, lmt,
+    iterations): a
+    finite-difference sweep starts most rollouts from the same initial state. Fresh arrays.
     """
     d = _derived(table)
     a = np.broadcast_to(np.asarray(a, float), d.fmax.shape)
     lmt = np.broadcast_to(np.asarray(lmt, float), d.fmax.shape)
+    key = (a.tobytes(), lmt.tobytes(), int(iterations))
+    for dk, k, lm in _EQ_MEMO:
+        if dk is d and k == key:  # the memo keeps d alive: identity cannot be reused
+            return lm.copy()
     lopt = 1.0 / d.inv_lopt
-    x_lo = np.sqrt(np.maximum((0.3 * lopt) ** 2 - d.h**2, (0.02 * lopt) ** 2))
-    x_hi = np.maximum(lmt - 0.95 / d.inv_lts, x_lo * 1.001)
+    x_lo = np.sqrt(np.maximum((EQ_SHORT_FRACTION * lopt) ** 2 - d.h**2, (EQ_MIN_PROJECTION * lopt) ** 2))
+    x_hi = np.maximum(lmt - EQ_SLACK_TENDON / d.inv_lts, x_lo * EQ_MIN_WIDTH)
     r_lo = _balance(d, x_lo, a, lmt)
     lo, hi = x_lo.copy(), x_hi.copy()
+    s_lo = np.sign(r_lo)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        r = _balance(d, mid, a, lmt)
-        same = np.sign(r) == np.sign(r_lo)
-        lo = np.where(same, mid, lo)
-        hi = np.where(same, hi, mid)
+        same = np.sign(_balance(d, mid, a, lmt)) == s_lo
+        lo_next = np.where(same, mid, lo)
+        hi_next = np.where(same, hi, mid)
+        if np.array_equal(lo_next, lo) and np.array_equal(hi_next, hi):
+            break  # fixed point: the remaining halvings would change nothing
+        lo, hi = lo_next, hi_next
     x = np.where(r_lo > 0, 0.5 * (lo + hi), x_lo)
-    return np.sqrt(x * x + d.h * d.h)
+    lm = np.sqrt(x * x + d.h * d.h)
+    _EQ_MEMO.append((d, key, lm.copy()))
+    if len(_EQ_MEMO) > _EQ_MEMO_SIZE:
+        del _EQ_MEMO[0]
+    return lm

@@ -27,6 +27,9 @@ def standing() -> np.ndarray:
     return q
 
 
+PATHS = ("joint_torques", "external_forces")
+
+
 @pytest.fixture(scope="module")
 def body():
     with B.Body() as b:
@@ -87,14 +90,15 @@ def test_kinematics_current_after_step(body):
     assert np.abs(pos - np.array([fk[n][1] for n in body.body_names])).max() < 1e-9
 
 
-def test_forces_use_current_frames_after_a_step():
+@pytest.mark.parametrize("path", PATHS)
+def test_forces_use_current_frames_after_a_step(path):
     """Forces applied right after a step (moving body) act where a fresh body in the same state
     would apply them."""
     rng = np.random.default_rng(6)
     q0, qd0 = random_posture(rng) * 0.5, rng.normal(0.0, 3.0, 23)
     F = rng.normal(0.0, 300.0, (10, 3))
     tau = np.zeros(23)
-    with B.Body() as a, B.Body() as c:
+    with B.Body(contact_path=path) as a, B.Body(contact_path=path) as c:
         a.set_state(q0, qd0)
         a.step(tau, np.zeros((10, 3)))
         q1, qd1 = a.get_state()
@@ -151,15 +155,17 @@ def test_free_drop_falls_at_g():
     assert np.abs(q1[6:] - q0[6:]).max() < 1e-9
 
 
-def test_contact_forces_act_at_the_points():
+@pytest.mark.parametrize("path", PATHS)
+def test_contact_forces_act_at_the_points(path):
     """After one step from rest, momentum = dt (sum F + M g) and angular momentum about the
     origin = dt (sum p_i x F_i + c x M g): the lever arms are the contact points (far from the
-    origin here, so stale link frames or a wrong point would show)."""
+    origin here, so stale link frames or a wrong point would show). For the joint_torques path
+    this is the physical check that J^T F in the joint torques IS the force at the point."""
     rng = np.random.default_rng(3)
     q = random_posture(rng) * 0.4
     q[[COORD_INDEX["pelvis_tx"], COORD_INDEX["pelvis_ty"], COORD_INDEX["pelvis_tz"]]] = (1.5, 1.0, -0.7)
     F = rng.normal(0.0, 300.0, (10, 3))
-    with B.Body() as b:
+    with B.Body(contact_path=path) as b:
         b.set_state(random_posture(rng), np.zeros(23))
         sid = b.save()
         b.set_state(q, np.zeros(23))
@@ -261,3 +267,179 @@ def test_bad_input_is_named(body):
 def test_benchmark_runs():
     r = B.benchmark_step(50)
     assert r["n"] == 50 and r["us_per_step"] > 0.0
+
+
+# ---- the joint_torques path (own chain kinematics, contact forces as J^T F) against the
+# ---- reference external_forces path (PyBullet link states, applyExternalForce per point)
+
+def test_chain_kinematics_matches_pybullet_link_states():
+    """Contact points and velocities from the compiled FK of the joint state equal PyBullet's
+    link-state path to rounding (positions ~1 m, velocities ~10 m/s here)."""
+    rng = np.random.default_rng(20)
+    with B.Body() as a, B.Body(contact_path="external_forces") as r:
+        for _ in range(8):
+            q, qd = random_posture(rng), rng.normal(0.0, 3.0, 23)
+            a.set_state(q, qd)
+            r.set_state(q, qd)
+            pa, va = a.contact_kinematics()
+            pr, vr = r.contact_kinematics()
+            assert np.abs(pa - pr).max() < 1e-14 * max(1.0, np.abs(pr).max()) * 10
+            assert np.abs(va - vr).max() < 1e-13 * max(1.0, np.abs(vr).max())
+            assert np.abs(vr).max() > 1.0  # the velocities are not trivially zero
+
+
+def _point_jacobians(q: np.ndarray) -> np.ndarray:
+    """(10, 3, 23) d p_k / d q by central differences of model.kinematics (independent FK)."""
+    h = 1e-6
+    J = np.zeros((10, 3, 23))
+    for i in range(23):
+        dq = np.zeros(23)
+        dq[i] = h
+        fp, fm = K.forward_kinematics(q + dq), K.forward_kinematics(q - dq)
+        J[:, :, i] = [(K.point_in_world(fp, n, pt) - K.point_in_world(fm, n, pt)) / (2 * h)
+                      for n, pt in B.CONTACT_POINTS]
+    return J
+
+
+def test_joint_forces_are_virtual_work_of_the_contact_forces():
+    """tau + J^T F from the kernel equals tau + sum_k (dp_k/dq)^T F_k with the Jacobian from
+    finite differences of the numpy kinematics (virtual work; F ~ 300 N, lever arms ~1 m)."""
+    rng = np.random.default_rng(21)
+    with B.Body() as b:
+        for _ in range(3):
+            q = random_posture(rng)
+            b.set_state(q, np.zeros(23))
+            pos, _ = b.contact_kinematics()
+            F = rng.normal(0.0, 300.0, (10, 3))
+            tau = np.zeros(23)
+            tau[6:] = rng.normal(0.0, 50.0, 17)
+            out = np.zeros(23)
+            B.joint_forces(tau, F, b._pos, b._origin, b._axis_w, B._PB_JOINT_ARR, B._PARENT, B._PRISMATIC,
+                           B._CP_LINK_ARR, out)
+            ref = tau + np.einsum("kci,kc->i", _point_jacobians(q), F)
+            assert np.abs(out - ref).max() < 1e-5 * np.abs(ref).max()
+            # exact parts: the pelvis translations get the summed force, the torso nothing
+            assert np.allclose(out[3:6], F.sum(axis=0), rtol=0, atol=1e-12)
+            assert np.array_equal(out[20:23], tau[20:23])
+
+
+def test_one_step_matches_external_forces_path():
+    """Same state, torques and contact forces: the state after one step agrees with the
+    applyExternalForce path to rounding (Featherstone's spatial-force propagation vs J^T F)."""
+    rng = np.random.default_rng(22)
+    with B.Body() as a, B.Body(contact_path="external_forces") as r:
+        for _ in range(6):
+            q, qd = random_posture(rng), rng.normal(0.0, 2.0, 23)
+            F = rng.normal(0.0, 300.0, (10, 3))
+            tau = np.zeros(23)
+            tau[6:] = rng.normal(0.0, 20.0, 17)
+            a.set_state(q, qd)
+            r.set_state(q, qd)
+            a.step(tau, F)
+            r.step(tau, F)
+            sa, sr = np.concatenate(a.get_state()), np.concatenate(r.get_state())
+            # ~1e-13 typically; up to ~2e-12 of the largest rate where 300 N acts on the light
+            # toes (1e-3 kg m^2: the mass matrix is ill-conditioned, ~1e4 rad/s^2 there)
+            assert np.abs(sa - sr).max() < 1e-11 * max(1.0, np.abs(sr).max())
+            assert np.abs(sr[23:] - qd).max() > 1e-3  # the forces did change the motion
+
+
+def test_rollout_cost_matches_external_forces_path():
+    """A whole 0.56 s rollout (initial state solve + walking half cycle) with the reference
+    body gives the same cost and constraints to 1e-9 relative."""
+    from model.problem import GaitConfig, GaitProblem
+    from model.rollout import Simulator
+
+    fast, ref = GaitProblem(GaitConfig()), GaitProblem(GaitConfig())
+    try:
+        sim = Simulator(ref.config.dt_s)
+        sim.body.close()
+        sim.body = B.Body(ref.config.dt_s, contact_path="external_forces")
+        ref.__dict__["sim"] = sim
+        x = np.clip(fast.spec.x0 + np.random.default_rng(23).normal(0, 0.02, fast.spec.n), 0, 1)
+        e, f = fast.evaluate(x), ref.evaluate(x)
+        assert e.ok and f.ok
+        assert e.cost == pytest.approx(f.cost, rel=1e-9)
+        assert np.abs(e.eq - f.eq).max() <= 1e-9 * max(1.0, np.abs(f.eq).max())
+        assert fast.sim.body.contact_path == "joint_torques"
+    finally:
+        fast.close()
+        ref.close()
+
+
+def test_state_reads_are_fresh_and_follow_the_state(body):
+    """get_state/contact_kinematics return copies (editing them changes nothing) and every
+    state change (set_state, step, restore) is seen by the next read."""
+    rng = np.random.default_rng(24)
+    q, qd = random_posture(rng) * 0.5, rng.normal(0.0, 1.0, 23)
+    body.set_state(q, qd)
+    sid = body.save()
+    q1, qd1 = body.get_state()
+    p1, v1 = body.contact_kinematics()
+    q1[:] = 0.0
+    p1[:] = 0.0
+    assert np.array_equal(body.get_state()[0], q)
+    fk = K.forward_kinematics(q)
+    ref = np.array([K.point_in_world(fk, n, pt) for n, pt in B.CONTACT_POINTS])
+    assert np.abs(body.contact_kinematics()[0] - ref).max() < 1e-9
+    body.step(np.zeros(23), np.zeros((10, 3)))
+    q2, _ = body.get_state()
+    assert not np.array_equal(q2, q)
+    fk = K.forward_kinematics(q2)
+    ref2 = np.array([K.point_in_world(fk, n, pt) for n, pt in B.CONTACT_POINTS])
+    assert np.abs(body.contact_kinematics()[0] - ref2).max() < 1e-9
+    body.restore(sid)
+    body.remove(sid)
+    assert np.array_equal(body.get_state()[0], q)
+    assert np.abs(body.contact_kinematics()[0] - ref).max() < 1e-9
+
+
+def test_bad_contact_path_is_named():
+    with pytest.raises(ValueError, match="contact_path"):
+        B.Body(contact_path="springs")
+
+
+# ---- constants and the equilibrium solver this task touched in model.muscle / model.contact
+
+def test_yield_rate_floor_is_the_named_constant():
+    from model import contact, fused
+
+    cp = contact.ContactParams()
+    # infinite load, no slip: r is the floor alone, in the reference and the compiled constants
+    assert contact._yield_rate(cp, np.array([np.inf]), np.zeros((1, 2)))[0] == contact.YIELD_RATE_FLOOR
+    assert fused._contact_constants(cp)[fused.CC_R_FLOOR] == contact.YIELD_RATE_FLOOR
+
+
+def test_equilibrium_fiber_length_equals_full_bisection():
+    """The early stop at the bisection's fixed point and the memo give bitwise the result of all
+    EQ_ITERATIONS halvings (reference bisection written out here), and the muscles balance."""
+    from model import muscle as M
+    from model.gait2354 import muscle_table
+
+    T = muscle_table()
+    d = M._derived(T)
+    rng = np.random.default_rng(25)
+    for k in range(3):
+        a = rng.uniform(0.0, 1.0, 54) if k else np.zeros(54)
+        lmt = (T.lopt + T.lts) * rng.uniform(0.85, 1.1, 54)
+        lopt = T.lopt
+        x_lo = np.sqrt(np.maximum((M.EQ_SHORT_FRACTION * lopt) ** 2 - d.h ** 2, (M.EQ_MIN_PROJECTION * lopt) ** 2))
+        x_hi = np.maximum(lmt - M.EQ_SLACK_TENDON * T.lts, x_lo * M.EQ_MIN_WIDTH)
+        r_lo = M._balance(d, x_lo, a, lmt)
+        lo, hi = x_lo.copy(), x_hi.copy()
+        for _ in range(M.EQ_ITERATIONS):
+            mid = 0.5 * (lo + hi)
+            same = np.sign(M._balance(d, mid, a, lmt)) == np.sign(r_lo)
+            lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+        x = np.where(r_lo > 0, 0.5 * (lo + hi), x_lo)
+        ref = np.sqrt(x * x + d.h ** 2)
+        M._EQ_MEMO.clear()
+        got = M.equilibrium_fiber_length(T, a, lmt)
+        assert got.tobytes() == ref.tobytes()
+        got[:] = 0.0  # the memo hands out copies
+        again = M.equilibrium_fiber_length(T, a, lmt)
+        assert again.tobytes() == ref.tobytes()
+        taut = (r_lo > 0) & (M._balance(d, x_hi, a, lmt) < 0)  # a root inside the bracket
+        assert taut.sum() > 40  # most muscles are taut in these lengths
+        v = M.muscle_output(T, ref, a, lmt).fiber_velocity
+        assert np.abs(v[taut]).max() < 1e-9  # static balance: zero fibre velocity
