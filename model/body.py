@@ -26,7 +26,7 @@ the pelvis), so the total is the JSON 75.1646 kg. Rotational inertias are the JS
 point masses change them by < 1e-5 kg m^2, < 0.03 %).
 
 Only our physics: no collision shapes at all (feet touch the ground through the contact model,
-applied as external forces), default velocity motors off (torque control), and Bullet's own
+whose forces are applied as their generalized forces, see below), default velocity motors off (torque control), and Bullet's own
 linear/angular damping (default 0.04 /s) and joint damping set to 0; createMultiBody makes no
 joint limits (getJointInfo: lower 1 > upper -1, i.e. none) and the joint velocity clamp
 (btMultiBody default 100 rad/s) is raised far above walking velocities. Gravity (0, -9.80665, 0)
@@ -40,11 +40,26 @@ PyBullet facts measured here (pybullet 3.2.7), beyond shared/design/notes-pybull
   rebuilt here from the COM pose.
 - Without computeForwardKinematics=1 the link frames lag ONE STEP behind after stepSimulation
   (the cache holds the pre-integration pose), and applyExternalForce takes its lever arm from
-  that cache; step() therefore always refreshes it (through contact_kinematics) before applying
-  forces.
+  that cache; the reference path's step() therefore always refreshes it (through
+  contact_kinematics_pybullet) before applying forces.
 - changeDynamics(link, mass=..., localInertiaDiagonal=..., linearDamping=...) in ONE call also
   writes the link's mass and inertia into the (fixed, mass 0) base, which then floats (the body
   fell with joint readings frozen); damping is therefore set on the base only, in its own call.
+- Per-call costs (2-core machine, us): stepSimulation ~13, getJointStates ~5, getLinkStates of 4
+  links with velocities ~3.6, setJointMotorControlArray ~1.6-1.9 (17 or 23 joints),
+  applyExternalForce ~0.4 and applyExternalTorque ~0.36 each; numSolverIterations and the other
+  engine parameters do not change the cost of a step here.
+
+Hot path (contact_path="joint_torques", the default): one getJointStates per state (kept until
+the state changes); the 10 contact points' positions and velocities from the compiled forward
+kinematics of the link tree (chain_kinematics: the same pivots and axes PyBullet was given, so
+the same kinematics to rounding, ~1e-16 m); the contact forces enter the step as generalized
+forces J^T F added to the joint torques (joint_forces), all 23 joints in one
+setJointMotorControlArray (pelvis joints included: they receive only contact terms). That is
+exactly what an external force does in the equations of motion M qdd + C = tau + J^T F, with no
+dependence on Bullet's link-frame cache; it agrees with the applyExternalForce path (kept as
+contact_path="external_forces", the reference) to ~1e-13 per step and ~1e-14 in a rollout's cost
+(tests/test_body.py). Per step: ~29 us for get_state + contact_kinematics + step (was ~45).
 """
 from __future__ import annotations
 
@@ -350,7 +365,8 @@ def chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, c
 def joint_forces(tau, forces, pos, origin, axis_w, pb_joint, parent, prismatic, cp_link, out):
     """out (23,) [N m, N], gait2354 order = tau (23,) + J^T F: the generalized forces of the
     contact forces (10, 3) N acting at the points pos (10, 3) m, i.e. for every ancestor joint j
-    of a point's link a_j . F (prismatic) or a_j . ((p - o_j) x F) (revolute).
+    of a point's link a_j . F (prismatic) or a_j . ((p - o_j) x F) (revolute). Returns True if
+    any of tau[0:6] (the unactuated pelvis) is nonzero or NaN: the caller refuses the step.
 
     Why it is the same physics as PyBullet's applyExternalForce: the equations of motion of a
     tree, M qdd + C = tau + sum_k J_k^T F_k, take an external force only through J_k^T F_k
@@ -372,6 +388,11 @@ def joint_forces(tau, forces, pos, origin, axis_w, pb_joint, parent, prismatic, 
             j = parent[j]
     for i in range(n):
         out[i] = tau[i] + gen[pb_joint[i]]
+    bad = False
+    for i in range(6):
+        if tau[i] != 0.0:  # also True for NaN
+            bad = True
+    return bad
 
 
 class Body:
@@ -570,21 +591,26 @@ class Body:
         f = np.asarray(contact_forces, dtype=np.float64)
         if tau.shape != (N_DOF,) or f.shape != (10, 3):
             raise ValueError(f"Body.step: tau must be ({N_DOF},), contact_forces (10, 3); got {tau.shape}, {f.shape}")
+        if self.contact_path == "external_forces":
+            return self._step_external_forces(tau, f)
+        if not self._fk_valid:  # the contact points of the CURRENT state (not a stale cache)
+            self._chain_kinematics()
+        out = self._tau_total
+        if joint_forces(tau, f, self._pos, self._origin, self._axis_w, _PB_JOINT_ARR, _PARENT, _PRISMATIC,
+                        _CP_LINK_ARR, out):  # the kernel tests tau[0:6] (nothing is applied yet)
+            raise ValueError(f"Body.step: tau[0:6] (pelvis) must be 0, got {tau[0:6].tolist()}")
+        cid = self._cid
+        p.setJointMotorControlArray(self._bid, _PB_JOINT_LIST, p.TORQUE_CONTROL, forces=out.tolist(),
+                                    physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        self._invalidate()
+
+    def _step_external_forces(self, tau: np.ndarray, f: np.ndarray) -> None:
+        """step() of the reference path: one applyExternalForce per nonzero contact force."""
         tl = tau.tolist()  # python floats: cheaper to test and pass than numpy scalars
         if any(tl[0:6]):
             raise ValueError(f"Body.step: tau[0:6] (pelvis) must be 0, got {tl[0:6]}")
         bid, cid = self._bid, self._cid
-        if self.contact_path == "joint_torques":
-            if not self._fk_valid:  # the contact points of the CURRENT state (not a stale cache)
-                self._chain_kinematics()
-            out = self._tau_total
-            joint_forces(tau, f, self._pos, self._origin, self._axis_w, _PB_JOINT_ARR, _PARENT, _PRISMATIC,
-                         _CP_LINK_ARR, out)
-            p.setJointMotorControlArray(bid, _PB_JOINT_LIST, p.TORQUE_CONTROL, forces=out.tolist(),
-                                        physicsClientId=cid)
-            p.stepSimulation(physicsClientId=cid)
-            self._invalidate()
-            return
         p.setJointMotorControlArray(bid, _TORQUE_JOINTS, p.TORQUE_CONTROL, forces=tl[6:], physicsClientId=cid)
         pos = None
         for i, fi in enumerate(f.tolist()):

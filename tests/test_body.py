@@ -443,3 +443,20 @@ def test_equilibrium_fiber_length_equals_full_bisection():
         assert taut.sum() > 40  # most muscles are taut in these lengths
         v = M.muscle_output(T, ref, a, lmt).fiber_velocity
         assert np.abs(v[taut]).max() < 1e-9  # static balance: zero fibre velocity
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_pelvis_torque_is_refused_before_anything_moves(path):
+    with B.Body(contact_path=path) as b:
+        q = standing()
+        b.set_state(q, np.zeros(23))
+        for bad in (1.0, np.nan):
+            tau = np.zeros(23)
+            tau[2] = bad
+            with pytest.raises(ValueError, match="pelvis"):
+                b.step(tau, np.ones((10, 3)))
+        b.step(np.zeros(23), np.zeros((10, 3)))  # a plain free-fall step from rest
+        q1, qd1 = b.get_state()
+    # only gravity acted: pelvis_ty fell by g dt^2 (semi-implicit Euler), nothing else moved
+    assert q1[COORD_INDEX["pelvis_ty"]] - q[COORD_INDEX["pelvis_ty"]] == pytest.approx(-9.80665e-6, rel=1e-9)
+    assert qd1[COORD_INDEX["pelvis_ty"]] == pytest.approx(-9.80665e-3, rel=1e-9)
