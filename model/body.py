@@ -657,6 +657,9 @@ def benchmark_step(n: int = 1000) -> dict:
         tau = np.zeros(N_DOF)
         f = np.zeros((10, 3))
         f[[0, 1, 5, 6], 1] = b.mass * 9.80665 / 4
+        b.get_state()  # warm-up, untimed: the first calls load the compiled kernels (numba cache)
+        b.contact_kinematics()
+        b.step(tau, f)
         t_get = t_ck = t_step = 0.0
         for _ in range(n):
             t0 = time.perf_counter()
