@@ -33,7 +33,12 @@ from protocol import codec, keys
 from protocol import messages as m
 from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag, open_session
 
+from model.registry import make_problem
+
+from . import checkpoint, iterlog, runconfig
 from . import optimizer as opt
+from .jobboard import JobBoard
+from .optimizer import EvalResult
 from .status import Status
 
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
@@ -104,8 +109,6 @@ class JobServer:
     def serve_batch(self, batch: Any, done_results: dict | None = None) -> list | None:
         """Lease the jobs of ``batch`` until all are done; their results in index order
         (None if stopped first). ``done_results``: {index: EvalResult} already known."""
-        from .jobboard import JobBoard
-
         n = len(batch.requests)
         board = JobBoard(self.s.run_id, batch.iteration, batch.seq, n, self.s.lease_timeout_s)
         bad = invalid_requests(batch, self.s.spec)
@@ -169,8 +172,6 @@ class JobServer:
         """A job whose workers keep vanishing (a crash in its evaluation, say) is answered as
         a failed evaluation after MAX_LOSSES, journaled like any result, so the run goes on
         (and a resumed run sees the same answer)."""
-        from .optimizer import EvalResult
-
         cur = self.cur
         cur.losses[index] = cur.losses.get(index, 0) + 1
         if cur.losses[index] < MAX_LOSSES:
@@ -273,7 +274,6 @@ class JobServer:
                                         iteration=self.cur.batch.iteration,
                                         deadline_s=self.s.lease_timeout_s, jobs=jobs))
         except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
-            from .optimizer import EvalResult
             spec = self.s.spec
             self.cur.board.restore_results({int(i): EvalResult(
                 cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
@@ -297,8 +297,6 @@ class JobServer:
         inc.reply(self.cur.announce)
 
     def _on_result(self, inc: Incoming, r: m.ResultMsg) -> None:
-        from .optimizer import EvalResult
-
         err = self._check_run_worker(r.run_id, r.worker_id)
         spec = self.s.spec
         if not err:
@@ -347,8 +345,6 @@ def invalid_requests(batch: Any, spec: Any) -> dict:
     """{index: failed EvalResult} for requests no worker can evaluate (non-finite or
     wrongly sized points, variables out of range): they are answered here as failed
     evaluations, which the optimizer handles, instead of being leased forever."""
-    from .optimizer import EvalResult
-
     def failed(reason: str):
         return EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq),
                           ok=False, reason=reason)
@@ -387,15 +383,12 @@ class CoordinatorOptions:
 
 def _problem_section(cfg: Any) -> dict:
     """The problem's config table of a RunConfig, as a plain dict."""
-    from . import runconfig
     return dict(runconfig.problem_section(cfg))
 
 
 def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
     """The run config to use (fresh: --config/--problem, frozen into config.toml; resume:
     the frozen one, checked against any --config/--problem) and its problem section."""
-    from . import runconfig
-
     run_dir = opts.run_dir
     frozen_path = run_dir / "config.toml"
     requested = None
@@ -476,10 +469,6 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     problem_factory: Callable | None = None) -> int:
     """Run (or resume) one optimization to its end; the exit code (0 = run ended normally,
     result.json written; 1 = failed or stopped, with the reason printed)."""
-    from . import checkpoint, iterlog
-    from model.registry import make_problem
-
-    from . import runconfig
 
     def log(text: str) -> None:
         print(f"[coordinator] {text}", file=sys.stderr, flush=True)
