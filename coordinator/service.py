@@ -21,6 +21,7 @@ import os
 import queue
 import secrets
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ from .jobboard import JobBoard
 from .optimizer import EvalResult
 from .status import Status
 
+STATUS_REFRESH_S = 0.02  # the status snapshot is at most this old while serving
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
 MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, Dask: 3)
 
@@ -98,12 +100,37 @@ class JobServer:
         self.cpu_s = 0.0  # workers' CPU time of accepted results, s
         rid = served.run_id
         session.serve(keys.RUN, "run", self.inbox)
-        session.serve(keys.STATUS_ANY, "status", self.inbox)
-        session.serve(keys.status(rid), "status", self.inbox)
+        # Status is answered by its own thread from a snapshot, so it answers even while
+        # the main thread is busy in optimizer.tell or writing a checkpoint.
+        self.status_inbox: queue.Queue = queue.Queue()
+        self._snapshot = b"{}"
+        self._snap_at = 0.0
+        self._closed = threading.Event()
+        self.refresh_status()
+        session.serve(keys.STATUS_ANY, "status", self.status_inbox)
+        session.serve(keys.status(rid), "status", self.status_inbox)
+        threading.Thread(target=self._status_loop, name="status", daemon=True).start()
         session.serve(keys.lease(rid), "lease", self.inbox)
         session.serve(keys.result(rid), "result", self.inbox)
         session.serve(keys.batch_all(rid), "batch", self.inbox)
         session.watch_liveliness(keys.workers_all(rid), "live", self.inbox)
+
+    # ------------------------------------------------------------------ status
+    def refresh_status(self) -> None:
+        """Publish the current status document to the status thread (one atomic swap)."""
+        self._snapshot = json.dumps(self.status.document()).encode()
+        self._snap_at = time.monotonic()
+
+    def _status_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                inc = self.status_inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            inc.reply(self._snapshot)
+
+    def close(self) -> None:
+        self._closed.set()
 
     # ------------------------------------------------------------------ serving one batch
     def serve_batch(self, batch: Any, done_results: dict | None = None) -> list | None:
@@ -189,18 +216,23 @@ class JobServer:
         try:
             item = self.inbox.get(timeout=max(timeout, 0.0))
         except queue.Empty:
+            if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
+                self.refresh_status()
             return
         while True:
             self._handle(item)
             try:
                 item = self.inbox.get_nowait()
             except queue.Empty:
-                return
+                break
+        if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
+            self.refresh_status()
 
     # ------------------------------------------------------------------ messages
     def _reject(self, inc: Incoming, reason: str) -> None:
         self.status.rejected_messages += 1
         self.log(f"rejected message on {inc.key}: {reason}")
+        self.refresh_status()  # before the reply: whoever was refused sees it counted
         inc.reply(codec.encode(m.ErrorReply(reason=reason)))
 
     def _handle(self, item: Any) -> None:
@@ -218,9 +250,7 @@ class JobServer:
             return
         inc: Incoming = item
         try:
-            if inc.tag == "status":
-                inc.reply(json.dumps(self.status.document()).encode())
-            elif inc.tag == "run":
+            if inc.tag == "run":
                 codec.decode(inc.payload, m.RunQuery)
                 inc.reply(codec.encode(m.RunInfo(run_id=self.s.run_id, problem=self.s.problem,
                                                  state=self.status.state)))
@@ -523,6 +553,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         srv = JobServer(served, session, stop, journal=journal, log=log)
         st = srv.status
         st.optimizer = opt.summary(state)
+        srv.refresh_status()
         log(f"run {run_id}: problem {cfg.problem}, listening on {', '.join(listen) or '-'}"
             + (f", connected to {', '.join(connect)}" if connect else ""))
         first = True
@@ -541,11 +572,14 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                 results = srv.serve_batch(batch, done)
                 if results is None:
                     break
+                srv.refresh_status()  # answered while tell and the checkpoint run
                 state = opt.tell(state, results)
                 st.optimizer = opt.summary(state)
+                srv.refresh_status()
                 ck = checkpoint.save_checkpoint(run_dir, state, {"run_id": run_id},
                                                 keep=int(getattr(server_cfg, "checkpoint_keep", 3)))
                 st.checkpoint = {"path": str(ck), "time": time.time()}
+                srv.refresh_status()
                 row = {"time": time.time(), "batch": batch.seq, "batch_key": opt.batch_key(batch),
                        "jobs": len(batch.requests), "evals_per_s": st.evals_per_s(),
                        "workers": len(st.live_workers()), "checkpoint": str(ck),
@@ -559,6 +593,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
             if stop.is_set():
                 st.state, st.message = "stopped", f"stopped by {stop.signal_name or 'request'}"
                 log(f"{st.message}; resume with --resume --run-dir {run_dir}")
+                srv.refresh_status()
                 rc = 1
             else:
                 res = opt.result(state)
@@ -573,12 +608,15 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                 log(f"run ended ({res.status}): {res.message}; cost {res.cost:.10g}, "
                     f"max_violation {res.max_violation:.3g}, x_sha256 {doc['x_sha256'][:16]}")
                 rc = 0 if res.status != "failed" else 1
+                srv.refresh_status()
                 srv.idle(opts.linger_s)  # let the last acks and a final status query through
         except Exception as exc:
             st.state, st.message = "failed", f"{type(exc).__name__}: {exc}"
             log(f"run failed: {st.message}")
+            srv.refresh_status()
             raise
         finally:
+            srv.close()
             ilog.close()
     return rc
 
