@@ -56,6 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     so.add_argument("--run-dir", type=Path, help="run directory (default runs/<problem>-<time>)")
     so.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     so.add_argument("--eval-delay", type=float, metavar="S", help="hs071 only: delay per evaluation, s")
+    so.add_argument("--listen", metavar="ENDPOINT",
+                    help="coordinator endpoint (default: a free port on 127.0.0.1)")
     so.add_argument("--quiet", action="store_true", help="no progress lines")
     so.set_defaults(func=_solve)
 
@@ -157,7 +159,7 @@ def _solve(args: argparse.Namespace) -> int:
         run_dir = Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         return solve(args.config, args.problem, args.workers, run_dir, args.eval_delay,
-                     resume=args.resume, quiet=args.quiet)
+                     resume=args.resume, quiet=args.quiet, listen=args.listen)
     except RunFailed as exc:
         print(f"gaitopt solve: {exc}", file=sys.stderr)
         return 1

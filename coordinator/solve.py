@@ -38,13 +38,20 @@ def progress_line(row: dict) -> str:
 
 
 def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
-          eval_delay_s: float | None = None, resume: bool = False, quiet: bool = False) -> int:
-    """Run one optimization with ``workers`` local workers; the coordinator's exit code."""
+          eval_delay_s: float | None = None, resume: bool = False, quiet: bool = False,
+          listen: str | None = None) -> int:
+    """Run one optimization with ``workers`` local workers; the coordinator's exit code.
+    ``listen``: the coordinator's endpoint (default: a free loopback port, so several solves
+    can run side by side); the workers connect to it."""
     from worker.service import WorkerConfig, spawn_workers, stop_workers
 
     stop = StopFlag()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    wcfg = WorkerConfig(connect=(endpoint,), worker_id=f"solve{os.getpid()}",
+    endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
+    connect = endpoint.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+    if not quiet:
+        print(f"coordinator on {endpoint}; watch it with: gaitopt status --connect {connect}",
+              flush=True)
+    wcfg = WorkerConfig(connect=(connect,), worker_id=f"solve{os.getpid()}",
                         host=socket.gethostname())
     children = spawn_workers(wcfg, workers)
     t0 = time.monotonic()

@@ -308,9 +308,18 @@ def test_resume_refuses_a_conflicting_problem(tmp_path, reference):
 def test_solve_embedded(tmp_path, procs, reference):
     """`gaitopt solve`: embedded coordinator + 2 spawned workers, a progress line per batch."""
     run_dir = tmp_path / "run"
+    port = free_port()
     p = procs.start("solve", "solve", "--config", _config(tmp_path)[1], "--workers", "2",
-                    "--run-dir", str(run_dir))
+                    "--run-dir", str(run_dir), "--listen", f"tcp/127.0.0.1:{port}",
+                    "--eval-delay", "0.05")
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:  # the embedded coordinator answers status like a stand-alone one
+        _status_until(client, lambda d: d["state"] == "running" and d["live_workers"] == 2,
+                      "solve running with its 2 workers", procs)
+    finally:
+        client.close()
     assert wait_exit(p, procs=procs) == 0, procs.logs()
+    assert f"gaitopt status --connect tcp/127.0.0.1:{port}" in procs.log_of(p)
 
     def group_gone() -> bool:  # solve stopped its spawned workers before exiting
         try:
