@@ -285,7 +285,14 @@ class JobServer:
         self.status.seen(req.worker_id, req.host)
         now = time.monotonic()
         if self.cur is not None:
-            self.cur.board.renew(req.worker_id, now)  # asking for work is a sign of life
+            # A worker asks for work only when it holds none (it runs one lease at a time), so
+            # jobs still leased to it never reached it: a lease reply that arrived after its
+            # request had timed out (a busy coordinator), or a batch it could not fetch. Requeue
+            # them now; renewing them instead kept them in flight for ever (a run stalled so).
+            stale = self.cur.board.worker_lost(req.worker_id)
+            if stale:
+                self.log(f"worker {req.worker_id} asks for work while holding jobs {stale[:10]}: "
+                         "their lease never reached it; requeued")
         if self.cur is None:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
                                                    reason="between batches")))

@@ -262,6 +262,40 @@ def test_worker_joining_mid_run_gets_work(tmp_path, procs, reference):
     assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
 
 
+def test_lease_whose_reply_was_lost_is_requeued(tmp_path, procs, reference):
+    """A worker whose lease request timed out never sees the reply; when it asks again its
+    jobs must come back (they used to stay leased to it, renewed by every request: a stall)."""
+    from protocol import codec
+    from protocol import messages as m
+
+    port = free_port()
+    run_dir = tmp_path / "run"
+    coord = _coordinator(procs, "coord", run_dir, port, *_config(tmp_path, lease_timeout_s=5.0))
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        doc = _status_until(client, lambda d: d.get("run_id"), "a run id", procs)
+        ask = codec.encode(m.LeaseRequest(run_id=doc["run_id"], worker_id="ghost", host="test", max_jobs=1))
+        key = f"gaitopt/{doc['run_id']}/lease"
+
+        def lease():
+            rep = client.request(key, ask, timeout=5.0)
+            if rep is None or rep.data is None:
+                return None
+            msg = codec.decode(rep.data, (m.Lease, m.NoWork, m.ErrorReply))
+            return msg if isinstance(msg, m.Lease) else None
+
+        first = wait_for(lease, "a first lease", procs=procs)  # its reply is "lost": ignored
+        second = lease()
+        assert second is not None and [j.index for j in second.jobs] == [j.index for j in first.jobs]
+        # a real worker then finishes the run with the reference bits
+        _worker(procs, "real", port)
+        assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    finally:
+        client.close()
+    assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
+    assert "their lease never reached it; requeued" in procs.logs()
+
+
 def test_corrupt_checkpoint_on_resume(tmp_path, procs, reference):
     run_dir = tmp_path / "run"
     shutil.copytree(reference["run_dir"], run_dir)
