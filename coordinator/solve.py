@@ -70,6 +70,14 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
     if rc == 0 and not quiet:
         print(f"result: {run_dir / 'result.json'}  ({time.monotonic() - t0:.1f} s, "
               f"{workers} workers)", flush=True)
+    if rc == 0:
+        # The coordinator never simulates; solve (a local front for both services) records
+        # the result's trajectory for Foxglove, `gaitopt report` and `gaitopt export`.
+        from model.record_run import record_run
+        out = record_run(run_dir)
+        if out is not None and not quiet:
+            print(f"trajectory: {out}  (gaitopt report {run_dir}; gaitopt export {run_dir} "
+                  f"--format opensim OUT)", flush=True)
     elif rc != 0:
         print(f"gaitopt solve: coordinator exited with {rc}", file=sys.stderr)
     return rc

@@ -74,3 +74,23 @@ def test_pool_gradient_step_equals_serial(tmp_path):
     sha, n_serial = _serial(path)
     assert res["evaluations"] == n_serial
     assert res["x_sha256"] == sha
+
+
+def test_solve_writes_best_trajectory(tmp_path):
+    """`gaitopt solve` on the gait problem ends with RUN_DIR/best.mcap of the result's x."""
+    from helpers_proc import GAITOPT  # noqa: F401  (the same console script the services use)
+    from model.record import read_trajectory_mcap
+
+    path = tmp_path / "gait.toml"
+    path.write_text(CONFIG)
+    run_dir = tmp_path / "run"
+    procs = Procs(tmp_path / "logs")
+    try:
+        p = procs.start("solve", "solve", "--config", str(path), "--workers", "2", "--run-dir", str(run_dir))
+        assert wait_exit(p, timeout=600, procs=procs) == 0, procs.logs()
+    finally:
+        procs.kill_all()
+    res = read_result(run_dir)
+    traj = read_trajectory_mcap(str(run_dir / "best.mcap"))
+    assert traj.metadata["x_sha256"] == res["x_sha256"]
+    assert len(traj) == 120 and "trajectory:" in procs.logs()
