@@ -135,10 +135,24 @@ def dispatch(workers: int, jobs: int = 2000, rounds: int = 3, batch_size: int = 
             "wall_s_all": [round(w, 4) for w in walls[1:]]}
 
 
+def _full_rollout_cpu(problem, repeats: int = 5) -> float:
+    """Median CPU s of one full evaluation at x0 in this process (after a warm-up)."""
+    import statistics
+    problem.evaluate(problem.spec.x0)
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        problem.evaluate(problem.spec.x0)
+        times.append(time.process_time() - t0)
+    return statistics.median(times)
+
+
 def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1) -> dict:
     """One gait gradient (1 + n evaluations) with ``workers`` workers and with one."""
     problem = bench_problem("gait")
     spec = problem.spec
+    full_cpu_s = _full_rollout_cpu(problem)
+    problem.close()
     del problem
     n = spec.n if perturbations is None else int(perturbations)
     step = 1e-4
@@ -149,7 +163,11 @@ def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1
                                 batch_size, workers)
     walls = walls[1:]
     out["wall_s"] = round(walls[0], 3)
-    out["cpu_fraction"] = round(_last_cpu[0] / (walls[0] * workers), 3)
+    # the issue's measure: rollout CPU of the gradient over (n + 1) full rollouts' CPU (how
+    # much the snapshot-restart trick saves); and how busy the workers were
+    out["cpu_fraction"] = round(_last_cpu[0] / ((n + 1) * full_cpu_s), 3)
+    out["full_rollout_cpu_ms"] = round(1e3 * full_cpu_s, 2)
+    out["worker_utilization"] = round(_last_cpu[0] / (walls[0] * workers), 3)
     out["failed_evaluations"] = len(failed)  # timed all the same; a diverged rollout is data
     if failed:
         out["failed_example"] = failed[0][:200]
