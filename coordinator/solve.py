@@ -73,8 +73,9 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
     if rc == 0:
         # The coordinator never simulates; solve (a local front for both services) records
         # the result's trajectory for Foxglove, `gaitopt report` and `gaitopt export`.
+        from model.cli import _git_commit
         from model.record_run import record_run
-        out = record_run(run_dir)
+        out = record_run(run_dir, _git_commit())
         if out is not None and not quiet:
             print(f"trajectory: {out}  (gaitopt report {run_dir}; gaitopt export {run_dir} "
                   f"--format opensim OUT)", flush=True)

@@ -107,6 +107,7 @@ def _cfg_dict(cfg) -> dict:
 
 
 def _git_commit() -> str:
+    """HEAD of the checkout gaitopt runs from, or 'unknown' (not a git checkout)."""
     import subprocess
     try:
         here = Path(__file__).resolve().parent.parent
