@@ -37,6 +37,7 @@ from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag, ope
 from model.registry import make_problem
 
 from . import checkpoint, iterlog, runconfig
+from .checkpoint import atomic_write
 from . import optimizer as opt
 from .jobboard import JobBoard
 from .optimizer import EvalResult
@@ -459,20 +460,6 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
     return cfg, section
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _run_id(run_dir: Path) -> str:
     """The run's id, made once and kept in run_dir/run_id (a resumed run keeps it, so its
     workers carry on without noticing)."""
@@ -485,7 +472,7 @@ def _run_id(run_dir: Path) -> str:
             raise RunFailed(str(exc)) from None
     rid = f"{run_dir.name[:40]}-{secrets.token_hex(4)}"
     rid = "".join(ch if ch.isalnum() or ch in "_.-" else "_" for ch in rid)
-    _write_atomic(p, rid.encode())
+    atomic_write(p, rid.encode())
     return rid
 
 
@@ -547,7 +534,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     with session:
         if not opts.resume:  # freeze the run only once it can actually start
             run_dir.mkdir(parents=True, exist_ok=True)
-            _write_atomic(run_dir / "config.toml", runconfig.run_config_to_toml(cfg).encode())
+            atomic_write(run_dir / "config.toml", runconfig.run_config_to_toml(cfg).encode())
         run_id = _run_id(run_dir)
         served = Served(run_id=run_id, problem=cfg.problem, problem_toml=dumps_toml(section),
                         spec=spec, lease_timeout_s=float(server_cfg.lease_timeout_s),
@@ -608,7 +595,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                 doc["server"] = {k: st.document()[k] for k in (
                     "run_id", "rejected_messages", "duplicate_results", "late_results",
                     "unknown_results", "expired_leases", "lost_workers")}
-                _write_atomic(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
+                atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
                 on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
                 st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")
                 st.message = res.message

@@ -59,7 +59,8 @@ MUSCLE_INDEX = {n: i for i, n in enumerate(MUSCLES)}
 TOTAL_MASS = float(sum(b["mass"] for b in bodies_json()["bodies"]))  # 75.1646 kg
 
 
-def _mirror_name(name: str) -> str:
+def mirror_name(name: str) -> str:
+    """The left/right partner of a coordinate or muscle name (unchanged if unsided)."""
     if name.endswith("_r"):
         return name[:-2] + "_l"
     if name.endswith("_l"):
@@ -68,7 +69,7 @@ def _mirror_name(name: str) -> str:
 
 
 #: MUSCLE_MIRROR[i] = index of the left/right mirror of muscle i (all 54 are paired).
-MUSCLE_MIRROR = np.array([MUSCLE_INDEX[_mirror_name(n)] for n in MUSCLES])
+MUSCLE_MIRROR = np.array([MUSCLE_INDEX[mirror_name(n)] for n in MUSCLES])
 
 
 @dataclass(frozen=True)

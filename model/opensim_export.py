@@ -40,23 +40,17 @@ import numpy as np
 
 from model import gait2354
 from model.record import center_of_pressure, read_trajectory_mcap
+from model.gait2354 import mirror_name
+from model.symmetry import NEGATED_ON_MIRROR
 from model.trajectory import Trajectory
 
-_NEGATED = {"pelvis_list", "pelvis_rotation", "pelvis_tz", "lumbar_bending", "lumbar_rotation"}
-
-
-def _swap(name: str) -> str:
-    if name.endswith("_r"):
-        return name[:-2] + "_l"
-    if name.endswith("_l"):
-        return name[:-2] + "_r"
-    return name
+_NEGATED = NEGATED_ON_MIRROR
 
 
 def _perm(names) -> np.ndarray:
     idx = {n: i for i, n in enumerate(names)}
     try:
-        return np.array([idx[_swap(n)] for n in names], dtype=int)
+        return np.array([idx[mirror_name(n)] for n in names], dtype=int)
     except KeyError as exc:
         raise ValueError(f"cannot mirror: {exc.args[0]!r} has no left/right partner") from None
 

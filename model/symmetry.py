@@ -14,6 +14,10 @@ import numpy as np
 from .gait2354 import COORD_INDEX, COORDINATES, N_DOF
 
 
+#: Coordinates that change sign under the mirror (the paper's pelvis/HAT rule, plus pelvis_tz).
+NEGATED_ON_MIRROR = frozenset({"pelvis_list", "pelvis_rotation", "pelvis_tz", "lumbar_bending", "lumbar_rotation"})
+
+
 def _coordinate_mirror() -> tuple[np.ndarray, np.ndarray]:
     index = np.arange(N_DOF)
     sign = np.ones(N_DOF)
@@ -22,7 +26,7 @@ def _coordinate_mirror() -> tuple[np.ndarray, np.ndarray]:
             index[i] = COORD_INDEX[name[:-2] + "_l"]
         elif name.endswith("_l"):
             index[i] = COORD_INDEX[name[:-2] + "_r"]
-    for name in ("pelvis_list", "pelvis_rotation", "pelvis_tz", "lumbar_bending", "lumbar_rotation"):
+    for name in NEGATED_ON_MIRROR:
         sign[COORD_INDEX[name]] = -1.0
     return index, sign
 
