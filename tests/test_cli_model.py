@@ -1,0 +1,65 @@
+"""Black-box checks of the model's commands through the installed `gaitopt` console script."""
+import json
+import subprocess
+
+import numpy as np
+
+from helpers_proc import GAITOPT
+
+SHORT = '[gait]\nduration_s = 0.12\nnodes = 4\n'
+
+
+def _run(*args, timeout=300):
+    return subprocess.run([GAITOPT, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_model_info_json():
+    out = _run("model", "info", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert (d["dof"], d["muscles"], d["controls"], d["constraints"]) == (23, 54, 810, 90)
+    assert abs(d["mass_kg"] - 75.1646) < 1e-9
+    assert d["coordinates"][0] == "pelvis_tilt" and len(d["coordinates"]) == 23
+    assert d["muscle_names"][0] == "glut_med1_r" and len(d["muscle_names"]) == 54
+    assert len(d["control_names"]) == 810 and d["control_names"][-1] == "a0[extobl_l]"
+
+
+def test_simulate_json_fields_and_controls_file(tmp_path):
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT)
+    info = json.loads(_run("model", "info", "--config", str(cfg), "--json").stdout)
+    x = np.full(info["controls"], 0.1)
+    np.save(tmp_path / "x.npy", x)
+    out = _run("simulate", "--config", str(cfg), "--controls", str(tmp_path / "x.npy"), "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    for key in ("cost", "constraint_norm", "constraints", "metabolic", "distance_m", "speed_m_s", "fell", "reason"):
+        assert key in d, key
+    assert len(d["constraints"]) == 90
+    m = d["metabolic"]
+    parts = sum(m[k] for k in ("basal", "activation", "maintenance", "shortening", "work"))
+    assert abs(parts - m["total"]) < 1e-9 * abs(m["total"])
+    assert np.linalg.norm(d["constraints"]) == np.float64(d["constraint_norm"])
+    assert abs(d["speed_m_s"] - d["distance_m"] / 0.12) < 1e-12
+
+
+def test_simulate_rejects_bad_controls(tmp_path):
+    np.save(tmp_path / "short.npy", np.zeros(5))
+    out = _run("simulate", "--controls", str(tmp_path / "short.npy"), "--json")
+    assert out.returncode == 2
+    assert "short.npy" in out.stderr and "(810,)" in out.stderr
+    bad = np.full(810, 0.5)
+    bad[17] = 1.5
+    np.save(tmp_path / "range.npy", bad)
+    out = _run("simulate", "--controls", str(tmp_path / "range.npy"))
+    assert out.returncode == 2 and "index 17" in out.stderr
+
+
+def test_bench_rollout_json(tmp_path):
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT)
+    out = _run("bench", "rollout", "--config", str(cfg), "--repeats", "1", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["rollout_cpu_ms"] > 0 and d["restart_cpu_ms"] > 0 and d["realtime_factor"] > 0
+    assert d["steps"] == 120
