@@ -1,0 +1,378 @@
+"""The job server: one batch at a time, served to pulling workers over Zenoh.
+
+One thread owns all state. Zenoh queries (run discovery, leases, batch announcements,
+results, status) and liveliness changes arrive in one queue (protocol.transport pumps them
+there) and are answered from this thread, so no locks are needed and nothing runs inside a
+zenoh callback.
+
+Per batch: JobBoard -> leases to workers (``batch_size`` jobs each) -> results validated,
+journaled (fsync) before they are acknowledged -> expired leases and jobs of workers whose
+liveliness token vanished go back to the queue -> every job done: the results in INDEX order.
+The run loop around it (ask, tell, checkpoint, resume) is coordinator/service.py.
+"""
+from __future__ import annotations
+
+import json
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag
+
+from . import optimizer as opt
+from .jobboard import JobBoard
+from .optimizer import EvalResult
+from .status import Status
+
+STATUS_REFRESH_S = 0.02  # the status snapshot is at most this old while serving
+NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
+MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, Dask: 3)
+
+
+@dataclass(frozen=True)
+class Served:
+    """What the service serves: the run id, the problem (name, digest, config TOML text), its
+    spec (sizes for validation) and the job server settings."""
+
+    run_id: str
+    problem: str
+    problem_toml: str
+    spec: Any  # model.api.ProblemSpec
+    lease_timeout_s: float
+    batch_size: int
+
+
+@dataclass
+class _Current:
+    batch: Any  # optimizer.Batch
+    board: Any  # jobboard.JobBoard
+    key: str  # batch key for the journal
+    announce: bytes  # encoded BatchAnnounce
+    losses: dict = field(default_factory=dict)  # index -> workers lost while holding it
+
+
+class JobServer:
+    """Serves batches to workers over one zenoh session; owns the status counters."""
+
+    def __init__(self, served: Served, session: Session, stop: StopFlag, journal: Any = None,
+                 log: Callable[[str], None] | None = None):
+        self.s = served
+        self.session = session
+        self.stop = stop
+        self.journal = journal
+        self.log = log or (lambda text: print(f"[coordinator] {text}", file=sys.stderr, flush=True))
+        self.inbox: queue.Queue = queue.Queue()
+        self.status = Status(run_id=served.run_id, problem=served.problem)
+        self.cur: _Current | None = None
+        self.cpu_s = 0.0  # workers' CPU time of accepted results, s
+        rid = served.run_id
+        session.serve(keys.RUN, "run", self.inbox)
+        # Status is answered by its own thread from a snapshot, so it answers even while
+        # the main thread is busy in optimizer.tell or writing a checkpoint.
+        self.status_inbox: queue.Queue = queue.Queue()
+        self._snapshot = b"{}"
+        self._snap_at = 0.0
+        self._closed = threading.Event()
+        self.refresh_status()
+        session.serve(keys.STATUS_ANY, "status", self.status_inbox)
+        session.serve(keys.status(rid), "status", self.status_inbox)
+        threading.Thread(target=self._status_loop, name="status", daemon=True).start()
+        session.serve(keys.lease(rid), "lease", self.inbox)
+        session.serve(keys.result(rid), "result", self.inbox)
+        session.serve(keys.batch_all(rid), "batch", self.inbox)
+        session.watch_liveliness(keys.workers_all(rid), "live", self.inbox)
+
+    # ------------------------------------------------------------------ status
+    def refresh_status(self) -> None:
+        """Publish the current status document to the status thread (one atomic swap)."""
+        self._snapshot = json.dumps(self.status.document()).encode()
+        self._snap_at = time.monotonic()
+
+    def _status_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                inc = self.status_inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            inc.reply(self._snapshot)
+
+    def close(self) -> None:
+        self._closed.set()
+
+    # ------------------------------------------------------------------ serving one batch
+    def serve_batch(self, batch: Any, done_results: dict | None = None) -> list | None:
+        """Lease the jobs of ``batch`` until all are done; their results in index order
+        (None if stopped first). ``done_results``: {index: EvalResult} already known."""
+        n = len(batch.requests)
+        board = JobBoard(self.s.run_id, batch.iteration, batch.seq, n, self.s.lease_timeout_s)
+        bad = invalid_requests(batch, self.s.spec)
+        if bad:
+            self.log(f"batch {batch.seq}: {len(bad)} request(s) cannot be sent (e.g. job "
+                     f"{min(bad)}: {bad[min(bad)].reason}); answered as failed evaluations")
+        done_results = {**bad, **(done_results or {})}
+        if done_results:
+            board.restore_results(done_results)
+        ann = m.BatchAnnounce(
+            run_id=self.s.run_id, iteration=batch.iteration, batch_id=batch.seq, phase=batch.phase,
+            problem=self.s.problem, problem_digest=self.s.spec.digest,
+            problem_config_toml=self.s.problem_toml,
+            base_x=np.asarray(batch.base_x, dtype=np.float64), n_jobs=n)
+        self.cur = _Current(batch=batch, board=board, key=opt.batch_key(batch),
+                            announce=codec.encode(ann))
+        self.status.iteration, self.status.phase, self.status.batch_id = (
+            batch.iteration, batch.phase, batch.seq)
+        next_expire = 0.0
+        while not board.done():
+            if self.stop.is_set():
+                return None
+            self._update_jobs()
+            self._pump(0.05)
+            now = time.monotonic()
+            if now >= next_expire:
+                next_expire = now + 0.1
+                expired = board.expire(now)
+                if expired:
+                    self.status.expired_leases += len(expired)
+                    self.log(f"batch {batch.seq}: lease of job(s) {list(expired)[:10]} expired; requeued")
+        self._update_jobs()
+        res = board.results()
+        if isinstance(res, dict):
+            res = [res[i] for i in range(n)]
+        return list(res)
+
+    def idle(self, seconds: float) -> None:
+        """Answer queries for ``seconds`` without a batch (e.g. before exit)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and not self.stop.is_set():
+            self._pump(min(0.05, end - time.monotonic()))
+
+    def _update_jobs(self) -> None:
+        st = self.status
+        if self.cur is None:
+            st.jobs = {"total": 0, "queued": 0, "in_flight": 0, "done": 0}
+            st.in_flight_by_worker = {}
+        else:
+            st.in_flight_by_worker = {w: s.in_flight for w, s in self.cur.board.stats.items()
+                                      if s.in_flight > 0}
+            c = self.cur.board.counts()
+            st.jobs = {"total": len(self.cur.batch.requests), "queued": int(c.get("queued", 0)),
+                       "in_flight": int(c.get("in_flight", c.get("leased", 0))),
+                       "done": int(c.get("done", 0))}
+        if st.state in ("starting", "waiting", "running"):
+            st.state = "running" if st.live_workers() else "waiting"
+            st.message = "" if st.state == "running" else "waiting for workers"
+
+    def _count_loss(self, index: int, worker_id: str) -> None:
+        """A job whose workers keep vanishing (a crash in its evaluation, say) is answered as
+        a failed evaluation after MAX_LOSSES, journaled like any result, so the run goes on
+        (and a resumed run sees the same answer)."""
+        cur = self.cur
+        cur.losses[index] = cur.losses.get(index, 0) + 1
+        if cur.losses[index] < MAX_LOSSES:
+            return
+        spec = self.s.spec
+        res = EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
+                         reason=f"poisoned: {MAX_LOSSES} workers were lost while evaluating it "
+                                f"(last {worker_id})")
+        cur.board.restore_results({index: res})
+        if self.journal is not None:
+            self.journal.append(cur.key, index, res)
+        self.log(f"batch {cur.batch.seq} job {index}: {res.reason}; answered as failed")
+
+    def _pump(self, timeout: float) -> None:
+        try:
+            item = self.inbox.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
+                self.refresh_status()
+            return
+        while True:
+            self._handle(item)
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+        if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
+            self.refresh_status()
+
+    # ------------------------------------------------------------------ messages
+    def _reject(self, inc: Incoming, reason: str) -> None:
+        self.status.rejected_messages += 1
+        self.log(f"rejected message on {inc.key}: {reason}")
+        self.refresh_status()  # before the reply: whoever was refused sees it counted
+        inc.reply(codec.encode(m.ErrorReply(reason=reason)))
+
+    def _handle(self, item: Any) -> None:
+        if isinstance(item, LivelinessEvent):
+            wid = keys.worker_of_token(item.key)
+            if wid is None:
+                return
+            self.status.token(wid, item.alive)
+            self._update_jobs()
+            if not item.alive:
+                lost = self.cur.board.worker_lost(wid) if self.cur is not None else []
+                self.log(f"worker {wid} left (liveliness token gone); its jobs {list(lost)[:10]} are requeued")
+                for i in lost:
+                    self._count_loss(int(i), wid)
+            return
+        inc: Incoming = item
+        try:
+            if inc.tag == "run":
+                codec.decode(inc.payload, m.RunQuery)
+                inc.reply(codec.encode(m.RunInfo(run_id=self.s.run_id, problem=self.s.problem,
+                                                 state=self.status.state)))
+            elif inc.tag == "lease":
+                self._on_lease(inc, codec.decode(inc.payload, m.LeaseRequest))
+            elif inc.tag == "batch":
+                self._on_batch(inc, codec.decode(inc.payload, m.BatchQuery))
+            elif inc.tag == "result":
+                self._on_result(inc, codec.decode(inc.payload, m.ResultMsg))
+            else:
+                self._reject(inc, f"no handler for {inc.tag!r}")
+        except codec.ProtocolError as exc:
+            self._reject(inc, str(exc))
+        finally:
+            inc.drop()  # no-op once replied; a query must always be finalized
+
+    def _check_run_worker(self, run_id: str, worker_id: str) -> str:
+        if run_id != self.s.run_id:
+            return f"unknown run id {run_id!r} (this coordinator serves {self.s.run_id!r})"
+        try:
+            keys.check_id(worker_id, "worker id")
+        except ValueError as exc:
+            return str(exc)
+        return ""
+
+    def _on_lease(self, inc: Incoming, req: m.LeaseRequest) -> None:
+        err = self._check_run_worker(req.run_id, req.worker_id)
+        if not err and req.max_jobs < 1:
+            err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
+        if err:
+            return self._reject(inc, err)
+        self.status.seen(req.worker_id, req.host)
+        now = time.monotonic()
+        if self.cur is not None:
+            # A worker asks for work only when it holds none (it runs one lease at a time), so
+            # jobs still leased to it never reached it: a lease reply that arrived after its
+            # request had timed out (a busy coordinator), or a batch it could not fetch. Requeue
+            # them now; renewing them instead kept them in flight for ever (a run stalled so).
+            stale = self.cur.board.worker_lost(req.worker_id)
+            if stale:
+                self.log(f"worker {req.worker_id} asks for work while holding jobs {stale[:10]}: "
+                         "their lease never reached it; requeued")
+        if self.cur is None:
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
+                                                   reason="between batches")))
+        idx = self.cur.board.lease(req.worker_id, now, min(req.max_jobs, self.s.batch_size))
+        if not idx:
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S,
+                                                   reason="all jobs leased")))
+        reqs = self.cur.batch.requests
+        jobs = tuple(m.Job(index=int(i), kind=reqs[i].kind, var=int(reqs[i].var),
+                           step=float(reqs[i].step),
+                           x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
+                     for i in idx)
+        self._update_jobs()
+        try:
+            data = codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
+                                        iteration=self.cur.batch.iteration,
+                                        deadline_s=self.s.lease_timeout_s, jobs=jobs))
+        except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
+            spec = self.s.spec
+            self.cur.board.restore_results({int(i): EvalResult(
+                cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
+                reason=f"invalid request: {exc}") for i in idx})
+            self.log(f"batch {self.cur.batch.seq}: jobs {list(idx)} cannot be encoded ({exc}); "
+                     f"answered as failed evaluations")
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0,
+                                                   reason="try again")))
+        inc.reply(data)
+
+    def _on_batch(self, inc: Incoming, q: m.BatchQuery) -> None:
+        err = self._check_run_worker(q.run_id, q.worker_id)
+        if err:
+            return self._reject(inc, err)
+        if keys.batch_id_of(inc.key) != q.batch_id:
+            return self._reject(inc, f"BatchQuery.batch_id {q.batch_id} does not match key {inc.key}")
+        if self.cur is None or q.batch_id != self.cur.batch.seq:
+            cur = None if self.cur is None else self.cur.batch.seq
+            return inc.reply(codec.encode(m.ErrorReply(
+                reason=f"batch {q.batch_id} is not being served (current: {cur})")))
+        inc.reply(self.cur.announce)
+
+    def _on_result(self, inc: Incoming, r: m.ResultMsg) -> None:
+        err = self._check_run_worker(r.run_id, r.worker_id)
+        spec = self.s.spec
+        if not err:
+            if r.eq.shape != (spec.n_eq,):
+                err = f"ResultMsg.eq: {r.eq.size} values, problem {spec.name} has n_eq={spec.n_eq}"
+            elif r.ineq.shape != (spec.n_ineq,):
+                err = f"ResultMsg.ineq: {r.ineq.size} values, problem {spec.name} has n_ineq={spec.n_ineq}"
+            elif r.cpu_s < 0:
+                err = f"ResultMsg.cpu_s: must be >= 0, got {r.cpu_s}"
+        cur = self.cur
+        if not err and (r.batch_id < 0 or cur is None or r.batch_id > cur.batch.seq):
+            err = f"ResultMsg.batch_id: unknown batch {r.batch_id} (current: {None if cur is None else cur.batch.seq})"
+        if not err and r.batch_id == cur.batch.seq and not 0 <= r.index < len(cur.batch.requests):
+            err = f"ResultMsg.index: {r.index} not in [0, {len(cur.batch.requests)})"
+        if err:
+            return self._reject(inc, err)
+        self.status.seen(r.worker_id)
+        if r.batch_id < cur.batch.seq:  # an earlier batch, already told to the optimizer
+            self.status.late_results += 1
+            verdict = "late"
+        else:
+            res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason)
+            now = time.monotonic()
+            verdict = cur.board.complete(r.index, r.worker_id, res, now)
+            if verdict in ("accepted", "duplicate", "late"):
+                # Progress is a sign of life: the deadlines of the worker's other leased jobs
+                # run from now (a lease of several long jobs must not expire while it works).
+                cur.board.renew(r.worker_id, now)
+            if verdict == "accepted":
+                if self.journal is not None:
+                    self.journal.append(cur.key, r.index, res)  # durable before the ack
+                self.status.accepted(r.worker_id)
+                self.cpu_s += r.cpu_s
+            elif verdict == "duplicate":
+                self.status.duplicate_results += 1
+            elif verdict == "late":
+                self.status.late_results += 1
+            else:
+                self.status.unknown_results += 1
+        self._update_jobs()
+        inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
+                                     status=verdict)))
+
+
+def invalid_requests(batch: Any, spec: Any) -> dict:
+    """{index: failed EvalResult} for requests no worker can evaluate (non-finite or
+    wrongly sized points, variables out of range): they are answered here as failed
+    evaluations, which the optimizer handles, instead of being leased forever."""
+    def failed(reason: str):
+        return EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq),
+                          ok=False, reason=reason)
+
+    base = np.asarray(batch.base_x, dtype=np.float64)
+    base_ok = base.shape == (spec.n,) and bool(np.all(np.isfinite(base)))
+    out = {}
+    for r in batch.requests:
+        if r.kind in ("base", "perturb") and not base_ok:
+            out[r.index] = failed("invalid request: base_x non-finite or of the wrong size")
+        elif r.kind == "perturb" and not (0 <= r.var < spec.n and math.isfinite(r.step)):
+            out[r.index] = failed(f"invalid request: perturb var {r.var}, step {r.step}")
+        elif r.kind == "point":
+            x = None if r.x is None else np.asarray(r.x, dtype=np.float64)
+            if x is None or x.shape != (spec.n,) or not np.all(np.isfinite(x)):
+                out[r.index] = failed("invalid request: point x missing, non-finite or of the wrong size")
+        elif r.kind not in ("base", "perturb", "point"):
+            out[r.index] = failed(f"invalid request: unknown kind {r.kind!r}")
+    return out
