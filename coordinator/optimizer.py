@@ -21,12 +21,14 @@ Method (Nocedal & Wright, Numerical Optimization 2006, chapter 18, "line-search 
 * gradients by forward (optionally central) differences, one request per variable, each point
   built by ``model.api.perturb`` so the worker computes the very same bits.
 
+The phase handlers behind ``tell`` (gradient assembly, BFGS update, QP direction, line search
+and second-order correction) live in ``coordinator.sqp_step``.
+
 The state is a frozen dataclass of read-only float64/int64/bool arrays and scalars: ``ask`` and
 ``tell`` never modify it; ``tell`` returns a new one. No randomness is used anywhere.
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -37,7 +39,9 @@ import numpy as np
 from model.api import Evaluation, ProblemSpec, perturb
 from model.configtools import ConfigError, doc
 
-from .qp import blas_single_thread, solve_qp
+from .qp import blas_single_thread
+from .sqp_step import (_alphas, _fd_fresh, _gradient_plan, _max_violation, _ro, _tell_gradient,
+                       _tell_line_search, _tell_soc)
 
 PHASES = ("gradient", "line_search", "soc", "done")
 STATUSES = ("running", "converged", "stopped", "failed")
@@ -296,24 +300,6 @@ class OptResult:
     best_violation: float
 
 
-def _ro(a, dtype=np.float64) -> np.ndarray:
-    out = np.array(a, dtype=dtype, copy=True)
-    out.setflags(write=False)
-    return out
-
-
-def _max_violation(c: np.ndarray, g: np.ndarray) -> float:
-    return max(float(np.max(np.abs(c), initial=0.0)), float(np.max(-g, initial=0.0)), 0.0)
-
-
-def _viol1(c: np.ndarray, g: np.ndarray) -> float:
-    return float(np.sum(np.abs(c)) + np.sum(np.maximum(0.0, -g)))
-
-
-def _merit(f: float, c: np.ndarray, g: np.ndarray, nu: float) -> float:
-    return f + nu * _viol1(c, g)
-
-
 # ---------------------------------------------------------------------------------- init
 def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | None = None) -> OptState:
     """The state before any evaluation; x0 (default ``spec.x0``) is clipped into the bounds."""
@@ -345,44 +331,6 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         qp_iterations=0, kkt_optimality=math.inf, kkt_feasibility=math.inf, last_step_norm=0.0,
         last_alpha=0.0, have_best=False, best_x=_ro(x), best_cost=math.inf, best_violation=math.inf,
         history=_ro(z((0, 5))))
-
-
-def _fd_fresh(n: int, me: int, mi: int) -> dict:
-    z = np.zeros
-    return dict(fd_done=_ro(z(n, bool), bool), fd_attempt=_ro(z(n, np.int64), np.int64),
-                fd_hp=_ro(z(n)), fd_hm=_ro(z(n)), fd_fp=_ro(z(n)), fd_cp=_ro(z((n, me))),
-                fd_gp=_ro(z((n, mi))), fd_fm=_ro(z(n)), fd_cm=_ro(z((n, me))), fd_gm=_ro(z((n, mi))))
-
-
-# ------------------------------------------------------------------------ finite differences
-def _fd_plan(xi: float, li: float, ui: float, h: float, central: bool, attempt: int,
-             max_retries: int) -> tuple[float, float | None] | None:
-    """(plus step, minus step or None) of attempt ``attempt`` for one variable, or None when
-    the attempts are exhausted. Attempt 0: central (h, -h) if asked and both fit in the bounds,
-    else forward h (or -h when x + h > upper). Retries: forward -s0, s0/10, -s0/10 inside bounds."""
-    s0 = h if xi + h <= ui else -h
-    if attempt == 0:
-        if central and xi + h <= ui and xi - h >= li:
-            return (h, -h)
-        return (s0, None)
-    cands = [s for s in (-s0, 0.1 * s0, -0.1 * s0)[:max_retries] if li <= xi + s <= ui]
-    return (cands[attempt - 1], None) if attempt - 1 < len(cands) else None
-
-
-def _gradient_plan(st: OptState) -> list[tuple[int, float, float | None]]:
-    cfg = st.config
-    out = []
-    for i in np.flatnonzero(~st.fd_done).tolist():
-        plan = _fd_plan(float(st.x[i]), float(st.lower[i]), float(st.upper[i]), cfg.fd_step,
-                        cfg.central, int(st.fd_attempt[i]), cfg.fd_max_retries)
-        assert plan is not None  # exhausted variables end the run in tell
-        out.append((i, plan[0], plan[1]))
-    return out
-
-
-def _alphas(cfg: OptConfig, rnd: int) -> tuple[float, ...]:
-    factor = (cfg.line_search_alphas[-1] * 0.5) ** rnd
-    return tuple(a * factor for a in cfg.line_search_alphas)
 
 
 def _trial_point(st: OptState, alpha: float) -> np.ndarray:
@@ -433,22 +381,6 @@ def _usable(r: EvalResult, me: int, mi: int, where: str) -> tuple[bool, str]:
     return True, ""
 
 
-def _end(st: OptState, status: str, reason: str, message: str, **kw) -> OptState:
-    return dataclasses.replace(st, status=status, reason=reason, message=message, phase="done", **kw)
-
-
-def _update_best(kw: dict, st: OptState, x, f: float, c, g) -> None:
-    """Keep the best point seen: feasible (within tol_feasibility) with lowest cost, else least violation."""
-    tol = st.config.tol_feasibility
-    v = _max_violation(c, g)
-    have = kw.get("have_best", st.have_best)
-    bc, bv = kw.get("best_cost", st.best_cost), kw.get("best_violation", st.best_violation)
-    if have:
-        better = (v <= tol and f < bc) if bv <= tol else v < bv
-        if not better:
-            return
-    kw.update(have_best=True, best_x=_ro(x), best_cost=float(f), best_violation=v)
-
 
 def tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
     """The state after the results of ``ask(state)`` (in request-index order) are known.
@@ -475,294 +407,6 @@ def _tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
     if state.phase == "soc":
         return _tell_soc(state, batch, results, usable, common)
     return _tell_line_search(state, batch, results, usable, common)
-
-
-def _tell_gradient(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
-    k = 0
-    if not st.have_base:
-        ok, why = usable[0]
-        if not ok:
-            return _end(st, "failed", "base_failed",
-                        f"evaluation of x at iteration {st.iteration} failed: {why}", **kw)
-        r = results[0]
-        kw.update(have_base=True, f=r.cost, c=_ro(r.eq), g=_ro(r.ineq))
-        _update_best(kw, st, st.x, r.cost, r.eq, r.ineq)
-        k = 1
-    done = np.array(st.fd_done)
-    attempt = np.array(st.fd_attempt)
-    hp, hm, fp, fm = (np.array(a) for a in (st.fd_hp, st.fd_hm, st.fd_fp, st.fd_fm))
-    cp, cm, gp, gm = (np.array(a) for a in (st.fd_cp, st.fd_cm, st.fd_gp, st.fd_gm))
-    exhausted = []
-    for i, sp, sm in _gradient_plan(st):
-        idx = [k] if sm is None else [k, k + 1]
-        k += len(idx)
-        bad = [usable[j][1] for j in idx if not usable[j][0]]
-        if bad:
-            attempt[i] += 1
-            if _fd_plan(float(st.x[i]), float(st.lower[i]), float(st.upper[i]), st.config.fd_step,
-                        st.config.central, int(attempt[i]), st.config.fd_max_retries) is None:
-                exhausted.append((i, bad[-1]))
-            continue
-        rp = results[idx[0]]
-        hp[i] = perturb(st.x, i, sp)[i] - st.x[i]  # the step actually taken, exact in floats
-        fp[i], cp[i], gp[i] = rp.cost, rp.eq, rp.ineq
-        if sm is not None:
-            rm = results[idx[1]]
-            hm[i] = perturb(st.x, i, sm)[i] - st.x[i]
-            fm[i], cm[i], gm[i] = rm.cost, rm.eq, rm.ineq
-        else:
-            hm[i] = 0.0
-        done[i] = True
-    kw.update(fd_done=_ro(done, bool), fd_attempt=_ro(attempt, np.int64), fd_hp=_ro(hp),
-              fd_hm=_ro(hm), fd_fp=_ro(fp), fd_fm=_ro(fm), fd_cp=_ro(cp), fd_cm=_ro(cm),
-              fd_gp=_ro(gp), fd_gm=_ro(gm))
-    if exhausted:
-        names = ", ".join(f"x[{i}] ({why})" for i, why in exhausted[:5])
-        more = f" and {len(exhausted) - 5} more" if len(exhausted) > 5 else ""
-        return _end(st, "failed", "gradient_failed",
-                    f"iteration {st.iteration}: finite difference failed for every step tried "
-                    f"at {names}{more}", **kw)
-    st = dataclasses.replace(st, **kw)
-    if not np.all(done):
-        return st  # ask() now returns the retries
-    return _complete_gradient(st)
-
-
-def _complete_gradient(st: OptState) -> OptState:
-    """All perturbations are in: derivatives, BFGS update, QP step, KKT test."""
-    cfg = st.config
-    central = st.fd_hm != 0.0
-    den = np.where(central, st.fd_hp - st.fd_hm, st.fd_hp)
-    f0 = np.where(central, st.fd_fm, st.f)
-    grad = (st.fd_fp - f0) / den
-    c0 = np.where(central[:, None], st.fd_cm, st.c[None, :])
-    g0 = np.where(central[:, None], st.fd_gm, st.g[None, :])
-    jac_eq = ((st.fd_cp - c0) / den[:, None]).T.copy()
-    jac_ineq = ((st.fd_gp - g0) / den[:, None]).T.copy()
-    B = np.array(st.B)
-    updates = st.bfgs_updates
-    if st.have_prev:
-        y = grad - jac_eq.T @ st.lam_eq - jac_ineq.T @ st.lam_ineq - st.lag_grad_prev
-        B, did = _damped_bfgs(B, st.s_prev, y, cfg.bfgs_damping, first=(updates == 0))
-        updates += int(did)
-    st = dataclasses.replace(st, grad=_ro(grad), jac_eq=_ro(jac_eq), jac_ineq=_ro(jac_ineq),
-                             B=_ro(B), bfgs_updates=updates, b_reset=False)
-    st = _new_direction(st)
-    if st.status != "running":
-        return st
-    if st.kkt_feasibility <= cfg.tol_feasibility and st.kkt_optimality <= cfg.tol_optimality:
-        return _end(st, "converged", "kkt",
-                    f"KKT conditions met at iteration {st.iteration}: optimality "
-                    f"{st.kkt_optimality:.3g} <= {cfg.tol_optimality:g}, feasibility "
-                    f"{st.kkt_feasibility:.3g} <= {cfg.tol_feasibility:g}")
-    dn = float(np.max(np.abs(st.d), initial=0.0))
-    if dn <= cfg.tol_step * (1.0 + float(np.max(np.abs(st.x), initial=0.0))):
-        if st.kkt_feasibility <= cfg.tol_feasibility:
-            return _end(st, "converged", "small_step",
-                        f"QP step {dn:.3g} below tol_step at a feasible point (optimality "
-                        f"{st.kkt_optimality:.3g})")
-        return _end(st, "stopped", "small_step",
-                    f"QP step {dn:.3g} below tol_step but infeasible ({st.kkt_feasibility:.3g})")
-    if st.iteration >= cfg.max_iterations:
-        return _end(st, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
-    return st
-
-
-def _damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray, theta: float,
-                 first: bool) -> tuple[np.ndarray, bool]:
-    """Powell-damped BFGS update of B (n, n) with step s and Lagrangian gradient change y."""
-    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(y))) or not np.any(s):
-        return B, False
-    sy = float(s @ y)
-    if first and sy > 0:
-        B = (float(y @ y) / sy) * np.eye(B.shape[0])  # Shanno-Phua scaling of B0 (N&W eq. 6.20)
-    Bs = B @ s
-    sBs = float(s @ Bs)
-    if not sBs > 0:
-        return B, False
-    if sy >= theta * sBs:
-        r = y
-    else:
-        phi = (1.0 - theta) * sBs / (sBs - sy)
-        r = phi * y + (1.0 - phi) * Bs
-    sr = float(s @ r)
-    if not sr > 0:
-        return B, False
-    B = B - np.outer(Bs, Bs) / sBs + np.outer(r, r) / sr
-    return 0.5 * (B + B.T), True
-
-
-def _qp_data(st: OptState) -> tuple:
-    """H, A, C, lo, hi of the elastic QP at x (variables d, v, w, t; see the module doc)."""
-    cfg = st.config
-    n, me, mi = st.n, st.n_eq, st.n_ineq
-    N = n + 2 * me + mi
-    H = np.zeros((N, N))
-    H[:n, :n] = st.B
-    A = np.zeros((me, N))
-    A[:, :n] = st.jac_eq
-    A[:, n:n + me] = -np.eye(me)
-    A[:, n + me:n + 2 * me] = np.eye(me)
-    C = np.zeros((mi, N))
-    C[:, :n] = st.jac_ineq
-    C[:, n + 2 * me:] = np.eye(mi)
-    lo_d, hi_d = st.lower - st.x, st.upper - st.x
-    if cfg.max_step > 0:
-        lo_d, hi_d = np.maximum(lo_d, -cfg.max_step), np.minimum(hi_d, cfg.max_step)
-    lo = np.concatenate([lo_d, np.zeros(2 * me + mi)])
-    hi = np.concatenate([hi_d, np.full(2 * me + mi, np.inf)])
-    return H, A, C, lo, hi
-
-
-def _solve_elastic(st: OptState, data: tuple, nu: float, c: np.ndarray, g: np.ndarray):
-    """(QPResult, step d (n,), L1 violation of the linearisation c + Jc d, g + Jg d)."""
-    H, A, C, lo, hi = data
-    n, k = st.n, 2 * st.n_eq + st.n_ineq
-    q = np.concatenate([st.grad, np.full(k, nu)])
-    r = solve_qp(H, q, A, -c, C, -g, lo, hi, tol=st.config.qp_tol,
-                 max_iter=st.config.qp_max_iterations)
-    d = np.clip(r.z[:n], lo[:n], hi[:n])
-    return r, d, _viol1(c + st.jac_eq @ d, g + st.jac_ineq @ d)
-
-
-def _new_direction(st: OptState) -> OptState:
-    """Solve the elastic QP at x (raising nu as needed); set d, multipliers, merit, KKT figures."""
-    cfg = st.config
-    data = _qp_data(st)
-    nu = st.penalty
-    v1 = _viol1(st.c, st.g)
-    qp_its = st.qp_iterations
-
-    def solve(nu_):
-        return _solve_elastic(st, data, nu_, st.c, st.g)
-
-    r, d, lin = solve(nu)
-    qp_its += r.iterations
-    if not r.converged:
-        return _end(st, "failed", "qp_failed",
-                    f"iteration {st.iteration}: QP subproblem not solved: {r.message}",
-                    qp_iterations=qp_its)
-    # Steering (after Byrd, Nocedal & Waltz 2008, Math. Program. 112:159): raise nu x10 only
-    # while that makes the linearised constraints markedly more feasible; when they cannot be
-    # met (e.g. saturated constraints) nu stays, instead of growing without bound.
-    for _ in range(cfg.penalty_max_increases):
-        if lin <= 1e-8 * max(1.0, v1):
-            break
-        r2, d2, lin2 = solve(10.0 * nu)
-        qp_its += r2.iterations
-        if not r2.converged or not lin2 < 0.9 * lin:
-            break
-        nu, r, d, lin = 10.0 * nu, r2, d2, lin2
-    lam_eq, lam_ineq = r.y, r.lam
-    # The elastic QP's multipliers are bounded by nu, and its step is a descent direction of
-    # the L1 merit with the same nu (Fletcher 1985, S-l1-QP), so the merit uses this nu.
-    dmerit = float(st.grad @ d) - nu * (v1 - lin)
-    # KKT at x with the QP's multipliers; bound multipliers implied by the projection.
-    rl = st.grad - st.jac_eq.T @ lam_eq - st.jac_ineq.T @ lam_ineq
-    tol_b = cfg.active_bound_tol
-    at_lo = st.x - st.lower <= tol_b
-    at_hi = st.upper - st.x <= tol_b
-    res = np.where(at_lo, np.maximum(0.0, -rl), np.where(at_hi, np.maximum(0.0, rl), np.abs(rl)))
-    compl = float(np.max(np.abs(lam_ineq * st.g), initial=0.0))
-    opt = max(float(np.max(res, initial=0.0)), compl)
-    return dataclasses.replace(
-        st, d=_ro(d), lam_eq=_ro(lam_eq), lam_ineq=_ro(lam_ineq), penalty=float(nu),
-        merit0=_merit(st.f, st.c, st.g, nu), dmerit=dmerit, ls_round=0, phase="line_search",
-        qp_iterations=qp_its, kkt_optimality=opt, kkt_feasibility=_max_violation(st.c, st.g))
-
-
-def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g) -> OptState:
-    """Move to xn (values f, c, g known): BFGS data, history row, next gradient phase."""
-    cfg = st.config
-    step = xn - st.x
-    lag_prev = st.grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
-    sn = float(np.max(np.abs(step), initial=0.0))
-    it = st.iteration + 1
-    row = np.array([[it, f, _max_violation(c, g), sn, alpha]])
-    kw.update(x=_ro(xn), have_base=True, f=float(f), c=_ro(c), g=_ro(g),
-              have_prev=True, s_prev=_ro(step), lag_grad_prev=_ro(lag_prev), iteration=it,
-              phase="gradient", ls_round=0, last_step_norm=sn, last_alpha=float(alpha),
-              fb_have=False, history=_ro(np.vstack([st.history, row])),
-              **_fd_fresh(st.n, st.n_eq, st.n_ineq))
-    new = dataclasses.replace(st, **kw)
-    if it >= cfg.max_iterations:
-        return _end(new, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
-    return new
-
-
-def _acceptable(st: OptState, alpha: float, r: EvalResult) -> bool:
-    phi = _merit(r.cost, r.eq, r.ineq, st.penalty)
-    return phi <= st.merit0 + st.config.armijo * alpha * min(st.dmerit, 0.0)
-
-
-def _tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
-    cfg = st.config
-    alphas = _alphas(cfg, st.ls_round)
-    accepted = None
-    for j, (a, req) in enumerate(zip(alphas, batch.requests)):
-        if not usable[j][0]:
-            continue
-        r = results[j]
-        _update_best(kw, st, req.x, r.cost, r.eq, r.ineq)
-        if accepted is None and _acceptable(st, a, r):
-            accepted = (j, a, req.x, r)
-    full_rejected = st.ls_round == 0 and usable[0][0] and (accepted is None or accepted[0] != 0)
-    if cfg.second_order_correction and full_rejected:
-        # Full step rejected although it could be evaluated (Maratos effect, or curvature of
-        # the constraints): re-solve the QP with the constraint values at the trial point,
-        # c~ = c(x + s) - Jc s (N&W eq. 18.51), and try that point before backtracking.
-        s1 = batch.requests[0].x - st.x
-        r1 = results[0]
-        q, d_soc, _ = _solve_elastic(st, _qp_data(st), st.penalty, r1.eq - st.jac_eq @ s1,
-                                     r1.ineq - st.jac_ineq @ s1)
-        kw["qp_iterations"] = st.qp_iterations + q.iterations
-        if q.converged:
-            fb = {}
-            if accepted is not None:
-                _, a, xa, ra = accepted
-                fb = dict(fb_have=True, fb_alpha=float(a), fb_x=_ro(xa), fb_f=ra.cost,
-                          fb_c=_ro(ra.eq), fb_g=_ro(ra.ineq))
-            else:
-                fb = dict(fb_have=False)
-            return dataclasses.replace(st, phase="soc", soc_d=_ro(d_soc),
-                                       soc_tried=st.soc_tried + 1, **fb, **kw)
-    if accepted is not None:
-        _, a, xn, r = accepted
-        return _accept(st, kw, a, xn, r.cost, r.eq, r.ineq)
-    return _line_search_failed(st, kw)
-
-
-def _tell_soc(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
-    xs = batch.requests[0].x
-    if usable[0][0]:
-        r = results[0]
-        _update_best(kw, st, xs, r.cost, r.eq, r.ineq)
-        if _acceptable(st, 1.0, r):
-            kw["soc_accepted"] = st.soc_accepted + 1
-            return _accept(st, kw, 1.0, xs, r.cost, r.eq, r.ineq)
-    if st.fb_have:
-        return _accept(st, kw, st.fb_alpha, st.fb_x, st.fb_f, st.fb_c, st.fb_g)
-    return _line_search_failed(dataclasses.replace(st, phase="line_search"), kw)
-
-
-def _line_search_failed(st: OptState, kw: dict) -> OptState:
-    """No acceptable point in this round: next round, else one restart with B reset, else stop."""
-    cfg = st.config
-    if st.ls_round + 1 < cfg.line_search_rounds:
-        return dataclasses.replace(st, phase="line_search", ls_round=st.ls_round + 1, **kw)
-    if not st.b_reset:
-        # The quasi-Newton model may be poor: restart from B = hessian_initial * I once.
-        fresh = dataclasses.replace(st, B=_ro(cfg.hessian_initial * np.eye(st.n)), b_reset=True,
-                                    bfgs_updates=0, **kw)
-        fresh = _new_direction(fresh)
-        return dataclasses.replace(fresh, b_reset=True) if fresh.status == "running" else fresh
-    hint = ("; x is feasible, so this is likely the accuracy limit of the finite-difference "
-            "derivatives" if st.kkt_feasibility <= cfg.tol_feasibility else "")
-    return _end(st, "stopped", "line_search",
-                f"iteration {st.iteration}: line search found no acceptable point "
-                f"({cfg.line_search_rounds} rounds, also after resetting B); "
-                f"merit {st.merit0:.6g}, directional derivative {st.dmerit:.3g}, KKT optimality "
-                f"{st.kkt_optimality:.3g}{hint}", **kw)
 
 
 # -------------------------------------------------------------------------------- reports
