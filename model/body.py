@@ -66,12 +66,13 @@ from __future__ import annotations
 import operator
 import time
 
-import numba
 import numpy as np
 import pybullet as p
 
 from model import kinematics as K
 from model.gait2354 import COORD_INDEX, N_DOF, bodies_json
+# The pybullet-free kernels moved to body_kernels.py; these names stay importable from here.
+from model.body_kernels import _SKEW, _rotations, chain_kinematics, joint_forces, quat_to_matrix
 
 GRAVITY = (0.0, -9.80665, 0.0)  # m/s^2, gait2354 file
 _TINY_MASS = 1e-4  # kg, intermediate links of 3-DOF chains
@@ -220,43 +221,6 @@ _BODY_LINK_COM = np.array([_LINKS[i]["com"] for i in _BODY_LINKS])
 _CP_LINK_COM = np.array([_LINKS[_FOOT_LINKS[k]]["com"] for k in _CP_FOOT])
 
 
-def quat_to_matrix(qs: np.ndarray) -> np.ndarray:
-    """(n,3,3) rotation matrices from (n,4) unit quaternions (x, y, z, w)."""
-    x, y, z, w = qs[:, 0], qs[:, 1], qs[:, 2], qs[:, 3]
-    R = np.empty((len(qs), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-# quaternion (x, y, z, w) -> flattened R = C + (q q^T flattened) @ _QM, the standard formula
-_QM = np.zeros((16, 9))
-_QC = np.array([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0])
-for _e, _terms in enumerate([
-    [(1, 1, -2), (2, 2, -2)], [(0, 1, 2), (2, 3, -2)], [(0, 2, 2), (1, 3, 2)],
-    [(0, 1, 2), (2, 3, 2)], [(0, 0, -2), (2, 2, -2)], [(1, 2, 2), (0, 3, -2)],
-    [(0, 2, 2), (1, 3, -2)], [(1, 2, 2), (0, 3, 2)], [(0, 0, -2), (1, 1, -2)],
-]):
-    for _i, _j, _c in _terms:
-        _QM[4 * _i + _j, _e] += _c
-# w (3,) -> flattened skew matrix [w]x (9,)
-_SKEW = np.zeros((3, 9))
-_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3], _SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1, 1, 1, -1, -1, 1
-
-
-def _rotations(quats: np.ndarray) -> np.ndarray:
-    """(n,3,3) from (n,4) xyzw unit quaternions, in 2 numpy ops (hot path)."""
-    n = len(quats)
-    return (_QC + (quats[:, :, None] * quats[:, None, :]).reshape(n, 16) @ _QM).reshape(n, 3, 3)
-
-
 # Contact points grouped per foot link: (4 links, 3, 4 slots) offsets from the link COM in the
 # link frame, unused slots 0; _CP_SLOT[i] = 4 * foot link + slot of contact point i.
 _FOOT_OFFSETS = np.zeros((4, 3, 4))
@@ -269,9 +233,9 @@ for _i, (_k, _pt) in enumerate(zip(_CP_FOOT, _CP_LOCAL)):
 _FOOT_OFFSETS_H = np.concatenate((_FOOT_OFFSETS, np.ones((4, 1, 4))), axis=1)  # homogeneous
 
 # ---- own kinematics of the joint chain (hot path) -------------------------------------------
-# The link tree as arrays for the compiled kernels below: parent link (-1 base), prismatic flag,
-# joint pivot in the parent link frame (m) and unit joint axis (in the parent frame, which is
-# also the link's own frame: every offset frame is identity-oriented at q = 0).
+# The link tree as arrays for the compiled kernels (model/body_kernels.py): parent link (-1 base),
+# prismatic flag, joint pivot in the parent link frame (m) and unit joint axis (in the parent
+# frame, which is also the link's own frame: every offset frame is identity-oriented at q = 0).
 _PARENT = np.array([lk["parent"] for lk in _LINKS], dtype=np.intp)
 _PRISMATIC = np.array([lk["type"] == p.JOINT_PRISMATIC for lk in _LINKS], dtype=np.bool_)
 _PIVOT = np.array([lk["pos"] for lk in _LINKS], dtype=np.float64)  # (23, 3)
@@ -281,118 +245,6 @@ _PB_JOINT_ARR = np.array(PB_JOINT, dtype=np.intp)  # (23,)
 _PB_JOINT_LIST = list(PB_JOINT)
 if not all(_PARENT[i] < i for i in range(len(_LINKS))):
     raise AssertionError("body: links must come after their parents (the kernels rely on it)")
-_JIT = dict(cache=True, nogil=False, fastmath=False, error_model="numpy")
-
-
-@numba.njit(**_JIT)
-def chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
-                     origin, rot, axis_w, pos, vel):
-    """Forward kinematics of the link tree and the contact points' world kinematics.
-
-    q, qd (23,) gait2354 order; PyBullet joint pb_joint[i] holds coordinate i. Writes: origin
-    (23, 3) m link frame origins (= joint pivots), rot (23, 3, 3) link orientations, axis_w
-    (23, 3) world joint axes, pos / vel (10, 3) m, m/s of the points cp_local (10, 3) m on links
-    cp_link (10,). Same kinematics as PyBullet's btMultiBody (pivot offset in the parent frame,
-    then the joint's translation along / rotation about its axis), evaluated as rotation matrices
-    (Rodrigues) instead of quaternions: agreement to rounding (tests/test_body.py). Point
-    velocity v = sum over the point's ancestor joints j of qd_j a_j (prismatic) or
-    qd_j a_j x (p - o_j) (revolute).
-    """
-    n = parent.shape[0]
-    qj = np.empty(n)
-    qdj = np.empty(n)
-    for i in range(n):
-        qj[pb_joint[i]] = q[i]
-        qdj[pb_joint[i]] = qd[i]
-    Rp = np.empty((3, 3))
-    op = np.empty(3)
-    for i in range(n):
-        par = parent[i]
-        if par < 0:
-            for r in range(3):
-                op[r] = 0.0
-                for c in range(3):
-                    Rp[r, c] = 1.0 if r == c else 0.0
-        else:
-            for r in range(3):
-                op[r] = origin[par, r]
-                for c in range(3):
-                    Rp[r, c] = rot[par, r, c]
-        x, y, z = axis[i, 0], axis[i, 1], axis[i, 2]
-        for r in range(3):
-            axis_w[i, r] = Rp[r, 0] * x + Rp[r, 1] * y + Rp[r, 2] * z
-            origin[i, r] = op[r] + (Rp[r, 0] * pivot[i, 0] + Rp[r, 1] * pivot[i, 1] + Rp[r, 2] * pivot[i, 2])
-        if prismatic[i]:
-            for r in range(3):
-                origin[i, r] += axis_w[i, r] * qj[i]
-                for c in range(3):
-                    rot[i, r, c] = Rp[r, c]
-        else:
-            # Rodrigues, as model.kinematics.rot
-            cs, sn = np.cos(qj[i]), np.sin(qj[i])
-            v = 1.0 - cs
-            J00, J01, J02 = cs + x * x * v, x * y * v - z * sn, x * z * v + y * sn
-            J10, J11, J12 = y * x * v + z * sn, cs + y * y * v, y * z * v - x * sn
-            J20, J21, J22 = z * x * v - y * sn, z * y * v + x * sn, cs + z * z * v
-            for r in range(3):
-                a0, a1, a2 = Rp[r, 0], Rp[r, 1], Rp[r, 2]
-                rot[i, r, 0] = a0 * J00 + a1 * J10 + a2 * J20
-                rot[i, r, 1] = a0 * J01 + a1 * J11 + a2 * J21
-                rot[i, r, 2] = a0 * J02 + a1 * J12 + a2 * J22
-    for k in range(cp_link.shape[0]):
-        L = cp_link[k]
-        for r in range(3):
-            pos[k, r] = origin[L, r] + (rot[L, r, 0] * cp_local[k, 0] + rot[L, r, 1] * cp_local[k, 1]
-                                        + rot[L, r, 2] * cp_local[k, 2])
-            vel[k, r] = 0.0
-        j = L
-        while j >= 0:
-            w = qdj[j]
-            a0, a1, a2 = axis_w[j, 0], axis_w[j, 1], axis_w[j, 2]
-            if prismatic[j]:
-                vel[k, 0] += w * a0
-                vel[k, 1] += w * a1
-                vel[k, 2] += w * a2
-            else:
-                d0, d1, d2 = pos[k, 0] - origin[j, 0], pos[k, 1] - origin[j, 1], pos[k, 2] - origin[j, 2]
-                vel[k, 0] += w * (a1 * d2 - a2 * d1)
-                vel[k, 1] += w * (a2 * d0 - a0 * d2)
-                vel[k, 2] += w * (a0 * d1 - a1 * d0)
-            j = parent[j]
-
-
-@numba.njit(**_JIT)
-def joint_forces(tau, forces, pos, origin, axis_w, pb_joint, parent, prismatic, cp_link, out):
-    """out (23,) [N m, N], gait2354 order = tau (23,) + J^T F: the generalized forces of the
-    contact forces (10, 3) N acting at the points pos (10, 3) m, i.e. for every ancestor joint j
-    of a point's link a_j . F (prismatic) or a_j . ((p - o_j) x F) (revolute). Returns True if
-    any of tau[0:6] (the unactuated pelvis) is nonzero or NaN: the caller refuses the step.
-
-    Why it is the same physics as PyBullet's applyExternalForce: the equations of motion of a
-    tree, M qdd + C = tau + sum_k J_k^T F_k, take an external force only through J_k^T F_k
-    (virtual work); Featherstone's articulated-body algorithm (Bullet) evaluates the same term
-    by propagating the link's spatial force down the chain. Results agree to rounding
-    (tests/test_body.py: one step, momentum, a rollout's cost)."""
-    n = parent.shape[0]
-    gen = np.zeros(n)
-    for k in range(cp_link.shape[0]):
-        f0, f1, f2 = forces[k, 0], forces[k, 1], forces[k, 2]
-        j = cp_link[k]
-        while j >= 0:
-            a0, a1, a2 = axis_w[j, 0], axis_w[j, 1], axis_w[j, 2]
-            if prismatic[j]:
-                gen[j] += a0 * f0 + a1 * f1 + a2 * f2
-            else:
-                d0, d1, d2 = pos[k, 0] - origin[j, 0], pos[k, 1] - origin[j, 1], pos[k, 2] - origin[j, 2]
-                gen[j] += a0 * (d1 * f2 - d2 * f1) + a1 * (d2 * f0 - d0 * f2) + a2 * (d0 * f1 - d1 * f0)
-            j = parent[j]
-    for i in range(n):
-        out[i] = tau[i] + gen[pb_joint[i]]
-    bad = False
-    for i in range(6):
-        if tau[i] != 0.0:  # also True for NaN
-            bad = True
-    return bad
 
 
 class Body:
@@ -407,7 +259,7 @@ class Body:
     def __init__(self, dt: float = 0.001, contact_path: str = "joint_torques"):
         """dt: fixed step, s. contact_path: how contact points are measured and their forces
         applied. "joint_torques" (default, fast): the points' kinematics from the joint state
-        with this module's compiled forward kinematics, and the forces as their generalized
+        with the compiled forward kinematics (body_kernels.py), and the forces as their generalized
         forces J^T F added to the joint torques (one setJointMotorControlArray). "external_forces"
         (the reference, ~25 us/step slower): the points from getLinkStates and one
         applyExternalForce per point. The two are the same physics and agree to rounding
