@@ -42,7 +42,7 @@ from .optimizer import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: OptState.radius (adaptive box trust region)
 DEFAULT_KEEP = 3
 _NAME = re.compile(r"^ckpt-(\d{6,})-(\d{6,})\.bin$")
 _DTYPES = {"float64": "<f8", "int64": "<i8", "bool": "|b1"}

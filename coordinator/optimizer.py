@@ -17,7 +17,8 @@ Method (Nocedal & Wright, Numerical Optimization 2006, chapter 18, "line-search 
   ONE batch, the first acceptable one in the configured order wins; when the full step is
   rejected, one second-order-corrected point (N&W algorithm 18.3) is requested first (state
   phase "soc", a one-point batch of phase "line_search"), which avoids the Maratos effect;
-* optional box trust region ``max_step`` on |d_i| (0 = off);
+* optional box trust region on |d_i|, at most ``max_step`` (0 = off): quartered when a line
+  search fails even after a B reset (instead of stopping), doubled back after a full step;
 * gradients by forward (optionally central) differences, one request per variable, each point
   built by ``model.api.perturb`` so the worker computes the very same bits.
 
@@ -234,6 +235,7 @@ class OptState:
     B: np.ndarray
     bfgs_updates: int
     b_reset: bool
+    radius: float  # current box trust radius on |d_i| (max_step adapted; 0 = off)
     lam_eq: np.ndarray
     lam_ineq: np.ndarray
     penalty: float
@@ -323,7 +325,7 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         status="running", reason="", message="", x=_ro(x), have_base=False, f=0.0,
         c=_ro(z(me)), g=_ro(z(mi)), grad=_ro(z(n)), jac_eq=_ro(z((me, n))), jac_ineq=_ro(z((mi, n))),
         B=_ro(config.hessian_initial * np.eye(n)), bfgs_updates=0, b_reset=False,
-        lam_eq=_ro(z(me)), lam_ineq=_ro(z(mi)), penalty=float(config.penalty_initial),
+        radius=float(config.max_step), lam_eq=_ro(z(me)), lam_ineq=_ro(z(mi)), penalty=float(config.penalty_initial),
         have_prev=False, s_prev=_ro(z(n)), lag_grad_prev=_ro(z(n)),
         **_fd_fresh(n, me, mi),
         d=_ro(z(n)), soc_d=_ro(z(n)), fb_have=False, fb_alpha=0.0, fb_x=_ro(x), fb_f=0.0,

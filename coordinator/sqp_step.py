@@ -23,6 +23,15 @@ if TYPE_CHECKING:  # annotations only: coordinator.optimizer imports this module
 
 
 # ------------------------------------------------------------------------ state primitives
+#: Box trust radius adaptation (max_step > 0 only): quarter it when a line search fails even
+#: after a B reset, double it back (up to max_step) after a full step; give up below
+#: RADIUS_MIN_FRACTION * max_step. Conventional trust-region factors (Nocedal & Wright 2006,
+#: Algorithm 4.1 uses 1/4 and 2).
+RADIUS_SHRINK = 0.25
+RADIUS_GROW = 2.0
+RADIUS_MIN_FRACTION = 1e-3
+
+
 def _ro(a, dtype=np.float64) -> np.ndarray:
     out = np.array(a, dtype=dtype, copy=True)
     out.setflags(write=False)
@@ -228,8 +237,8 @@ def _qp_data(st: OptState) -> tuple:
     C[:, :n] = st.jac_ineq
     C[:, n + 2 * me:] = np.eye(mi)
     lo_d, hi_d = st.lower - st.x, st.upper - st.x
-    if cfg.max_step > 0:
-        lo_d, hi_d = np.maximum(lo_d, -cfg.max_step), np.minimum(hi_d, cfg.max_step)
+    if st.radius > 0:
+        lo_d, hi_d = np.maximum(lo_d, -st.radius), np.minimum(hi_d, st.radius)
     lo = np.concatenate([lo_d, np.zeros(2 * me + mi)])
     hi = np.concatenate([hi_d, np.full(2 * me + mi, np.inf)])
     return H, A, C, lo, hi
@@ -305,6 +314,8 @@ def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g
               phase="gradient", ls_round=0, last_step_norm=sn, last_alpha=float(alpha),
               fb_have=False, history=_ro(np.vstack([st.history, row])),
               **_fd_fresh(st.n, st.n_eq, st.n_ineq))
+    if alpha == 1.0 and 0 < st.radius < cfg.max_step:
+        kw["radius"] = min(cfg.max_step, st.radius * RADIUS_GROW)  # the model was trusted: widen
     new = dataclasses.replace(st, **kw)
     if it >= cfg.max_iterations:
         return _end(new, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
@@ -377,6 +388,11 @@ def _line_search_failed(st: OptState, kw: dict) -> OptState:
                                     bfgs_updates=0, **kw)
         fresh = _new_direction(fresh)
         return dataclasses.replace(fresh, b_reset=True) if fresh.status == "running" else fresh
+    if st.radius > RADIUS_MIN_FRACTION * cfg.max_step:
+        # A long solve should not end on one bad linearisation: shrink the box trust region
+        # and try again from the same point (the B reset is allowed once more per radius).
+        smaller = dataclasses.replace(st, radius=st.radius * RADIUS_SHRINK, b_reset=False, **kw)
+        return _new_direction(smaller)
     hint = ("; x is feasible, so this is likely the accuracy limit of the finite-difference "
             "derivatives" if st.kkt_feasibility <= cfg.tol_feasibility else "")
     return _end(st, "stopped", "line_search",

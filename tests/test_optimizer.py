@@ -294,3 +294,29 @@ def test_bits_do_not_depend_on_the_blas_thread_count():
         assert p.returncode == 0, p.stderr
         out.append(p.stdout.strip())
     assert out[0] == out[1] and len(out[0]) == 64
+
+
+def test_failed_line_search_shrinks_the_trust_box_instead_of_stopping():
+    """With max_step > 0, a line search whose every point fails (also after the B reset)
+    quarters the box trust radius and tries again from the same x; the run goes on, and the
+    radius grows back after a full step."""
+    prob = HS071()
+    cfg = opt.OptConfig(max_step=0.5, max_iterations=20)
+    st = opt.init(prob.spec, cfg)
+    assert st.radius == 0.5
+    failures_left = 4  # fail the first 4 line-search batches (2 rounds x (B, reset B))
+    shrunk = []
+    while (b := opt.ask(st)) is not None:
+        if b.phase == "line_search" and failures_left > 0:
+            failures_left -= 1
+            res = [opt.EvalResult(0.0, np.zeros(1), np.zeros(1), ok=False, reason="test: forced") for _ in b.requests]
+        else:
+            res = [opt.EvalResult.from_evaluation(prob.evaluate(r.point(b.base_x))) for r in b.requests]
+        before = st.radius
+        st = opt.tell(st, res)
+        if st.radius < before:
+            shrunk.append((before, st.radius))
+    r = opt.result(st)
+    assert shrunk and shrunk[0] == (0.5, 0.125)
+    assert r.status == "converged", r.message
+    assert abs(r.cost - F_STAR) < 1e-6 * F_STAR
