@@ -57,6 +57,7 @@ class _Current:
     key: str  # batch key for the journal
     announce: bytes  # encoded BatchAnnounce
     losses: dict = field(default_factory=dict)  # index -> workers lost while holding it
+    broken: set = field(default_factory=set)  # workers that reported a worker error on this batch
 
 
 class JobServer:
@@ -271,7 +272,14 @@ class JobServer:
         if self.cur is None:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
                                                    reason="between batches")))
-        idx = self.cur.board.lease(req.worker_id, now, min(req.max_jobs, self.s.batch_size))
+        if req.worker_id in self.cur.broken:
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
+                                                   reason="this worker failed on this batch")))
+        # Spread small batches (line search, SOC) over the live workers: no more than an even
+        # share of what is queued per lease (never less than one job).
+        live = max(1, len(self.status.live_workers()))
+        share = -(-self.cur.board.counts()["queued"] // live)
+        idx = self.cur.board.lease(req.worker_id, now, max(1, min(req.max_jobs, self.s.batch_size, share)))
         if not idx:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S,
                                                    reason="all jobs leased")))
@@ -296,6 +304,27 @@ class JobServer:
                                                    reason="try again")))
         inc.reply(data)
 
+    def _on_worker_error(self, inc: Incoming, r: m.ResultMsg) -> None:
+        """The worker could not evaluate (see protocol.messages.WORKER_ERROR): its jobs go back
+        to the queue for others, it gets no more of this batch, and the job counts a loss
+        (MAX_LOSSES distinct workers failing one job poison it as a failed evaluation)."""
+        cur = self.cur
+        if cur is None or r.batch_id != cur.batch.seq or not 0 <= r.index < len(cur.batch.requests):
+            return inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id,
+                                                index=r.index, status="unknown")))
+        self.status.seen(r.worker_id)
+        self.status.worker_errors += 1
+        first = r.worker_id not in cur.broken
+        cur.broken.add(r.worker_id)
+        cur.board.worker_lost(r.worker_id)
+        if first:
+            self.log(f"worker {r.worker_id} cannot evaluate batch {cur.batch.seq} (job {r.index}): "
+                     f"{r.reason[len(m.WORKER_ERROR):][:200]}; its jobs are requeued for others")
+            self._count_loss(int(r.index), r.worker_id)
+        self._update_jobs()
+        inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
+                                     status="requeued")))
+
     def _on_batch(self, inc: Incoming, q: m.BatchQuery) -> None:
         err = self._check_run_worker(q.run_id, q.worker_id)
         if err:
@@ -311,6 +340,8 @@ class JobServer:
     def _on_result(self, inc: Incoming, r: m.ResultMsg) -> None:
         err = self._check_run_worker(r.run_id, r.worker_id)
         spec = self.s.spec
+        if not err and m.is_worker_error(r.ok, r.reason):
+            return self._on_worker_error(inc, r)
         if not err:
             if r.eq.shape != (spec.n_eq,):
                 err = f"ResultMsg.eq: {r.eq.size} values, problem {spec.name} has n_eq={spec.n_eq}"

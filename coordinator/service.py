@@ -246,7 +246,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                 doc = _result_doc(cfg.problem, res)
                 doc["server"] = {k: st.document()[k] for k in (
                     "run_id", "rejected_messages", "duplicate_results", "late_results",
-                    "unknown_results", "expired_leases", "lost_workers")}
+                    "unknown_results", "expired_leases", "lost_workers", "worker_errors")}
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
                 on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
                 st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")

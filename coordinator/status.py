@@ -54,6 +54,7 @@ class Status:
     rejected_messages: int = 0
     duplicate_results: int = 0
     late_results: int = 0
+    worker_errors: int = 0  # results that reported a failure of the worker, not of the model
     unknown_results: int = 0
     expired_leases: int = 0
     lost_workers: int = 0
@@ -135,6 +136,7 @@ class Status:
             "rejected_messages": self.rejected_messages,
             "duplicate_results": self.duplicate_results,
             "late_results": self.late_results,
+            "worker_errors": self.worker_errors,
             "unknown_results": self.unknown_results,
             "expired_leases": self.expired_leases,
             "lost_workers": self.lost_workers,

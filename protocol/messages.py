@@ -144,9 +144,21 @@ class ResultMsg:
     VERSION: int = VERSION
 
 
+#: Reason prefix of a ResultMsg that reports a failure of the WORKER (the problem could not be
+#: built, an exception, a wrong-sized answer), not an outcome of the model at that x. The
+#: coordinator never accepts such a result as the job's answer: it requeues the job for
+#: another worker (counted towards poisoning) and gives this worker no more of the batch.
+WORKER_ERROR = "worker error: "
+
+
+def is_worker_error(ok: bool, reason: str) -> bool:
+    return (not ok) and reason.startswith(WORKER_ERROR)
+
+
 @dataclass(frozen=True)
 class Ack:
-    """The coordinator's verdict on a ResultMsg: accepted|duplicate|late|unknown."""
+    """The coordinator's verdict on a ResultMsg: accepted|duplicate|late|unknown|requeued
+    (requeued: a worker error, see WORKER_ERROR; the worker should stop this batch)."""
 
     run_id: str
     batch_id: int

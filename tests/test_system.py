@@ -296,6 +296,37 @@ def test_lease_whose_reply_was_lost_is_requeued(tmp_path, procs, reference):
     assert "their lease never reached it; requeued" in procs.logs()
 
 
+def test_worker_that_cannot_build_the_problem_neither_stalls_nor_changes_the_run(tmp_path, procs, reference):
+    """A broken worker reports worker errors: its jobs go to the healthy worker, it gets no
+    more of that batch (no spinning), and the result keeps the reference bits."""
+    import sys
+    from pathlib import Path
+
+    port = free_port()
+    run_dir = tmp_path / "run"
+    coord = _coordinator(procs, "coord", run_dir, port, *_config(tmp_path))
+    script = Path(__file__).with_name("broken_worker.py")
+    broken = subprocess.Popen([sys.executable, str(script), f"tcp/127.0.0.1:{port}", "broken"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        client = StatusClient(f"tcp/127.0.0.1:{port}")
+        try:
+            _status_until(client, lambda d: d.get("worker_errors", 0) >= 1, "a worker error", procs)
+        finally:
+            client.close()
+        _worker(procs, "healthy", port)
+        assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    finally:
+        broken.kill()
+        broken.wait(timeout=30)
+    res = read_result(run_dir)
+    assert res["x_sha256"] == reference["x_sha256"]
+    log = procs.logs()
+    assert "cannot evaluate batch" in log
+    assert res["server"]["rejected_messages"] == 0  # no spinning on refused results
+    assert res["server"]["worker_errors"] >= 1
+
+
 def test_corrupt_checkpoint_on_resume(tmp_path, procs, reference):
     run_dir = tmp_path / "run"
     shutil.copytree(reference["run_dir"], run_dir)

@@ -78,10 +78,12 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
     n_eq = spec.n_eq if spec is not None else 0
     n_ineq = spec.n_ineq if spec is not None else 0
 
-    def fail(reason: str) -> m.ResultMsg:
+    def fail(reason: str, worker_error: bool = True) -> m.ResultMsg:
+        # worker_error: a failure of this worker (not of the model at x): never the job's answer
+        text = (m.WORKER_ERROR + reason) if worker_error else reason
         return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
                            worker_id=worker_id, cost=0.0, eq=np.zeros(n_eq),
-                           ineq=np.zeros(n_ineq), ok=False, reason=reason[:500],
+                           ineq=np.zeros(n_ineq), ok=False, reason=text[:500],
                            cpu_s=max(0.0, time.process_time() - t0))
 
     if ctx.problem is None:
@@ -117,10 +119,10 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
     cost = float(ev.cost)
     if eq.shape != (n_eq,) or ineq.shape != (n_ineq,):
         return fail(f"evaluation gave eq {eq.shape}, ineq {ineq.shape}; expected ({n_eq},), ({n_ineq},)")
-    if not ev.ok:
-        return fail(ev.reason or "evaluation not ok")
+    if not ev.ok:  # an outcome of the model at x (diverged, ...): deterministic, the answer
+        return fail(ev.reason or "evaluation not ok", worker_error=False)
     if not (math.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(ineq))):
-        return fail("non-finite evaluation")
+        return fail("non-finite evaluation", worker_error=False)
     return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
                        worker_id=worker_id, cost=cost, eq=eq, ineq=ineq, ok=True,
                        reason=ev.reason or "", cpu_s=max(0.0, time.process_time() - t0))
@@ -142,6 +144,7 @@ class Worker:
         self.ctx: _BatchCtx | None = None
         self.problems: dict[tuple[str, str, str], Any] = {}
         self.jobs_done = 0
+        self._error_backoff = _Backoff(0.5, max(0.5, config.backoff_max_s))
 
     def log(self, text: str, always: bool = True) -> None:
         if always or self.cfg.verbose:
@@ -272,8 +275,12 @@ class Worker:
             status = self._send(res)
             if status in ("accepted", "duplicate", "late"):
                 self.jobs_done += status == "accepted"
-            else:  # unknown batch, refused, gone: the rest of this lease is moot
+            else:  # unknown batch, refused, requeued, gone: the rest of this lease is moot
+                if m.is_worker_error(res.ok, res.reason):
+                    self.log(f"cannot evaluate batch {lease.batch_id}: {res.reason}")
+                    self.stop.wait(self._error_backoff.next())  # do not spin on a broken batch
                 return
+        self._error_backoff.reset()
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
