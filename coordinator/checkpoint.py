@@ -43,6 +43,7 @@ from .optimizer import EvalResult, OptConfig, OptState, batch_key
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
 FORMAT_VERSION = 2  # 2: OptState.radius (adaptive box trust region)
+READABLE_VERSIONS = (1, 2)  # 1 is migrated on load (radius = max_step)
 DEFAULT_KEEP = 3
 _NAME = re.compile(r"^ckpt-(\d{6,})-(\d{6,})\.bin$")
 _DTYPES = {"float64": "<f8", "int64": "<i8", "bool": "|b1"}
@@ -133,15 +134,20 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         raise bad(f"header is not valid JSON: {exc}") from None
     if header.get("format") != FORMAT:
         raise bad(f"format {header.get('format')!r}, expected {FORMAT!r}")
-    if header.get("version") != FORMAT_VERSION:
-        raise bad(f"unsupported version {header.get('version')!r} (this program reads version "
-                  f"{FORMAT_VERSION})")
+    version = header.get("version")
+    if version not in READABLE_VERSIONS:
+        raise bad(f"unsupported version {version!r} (this program reads versions "
+                  f"{', '.join(map(str, READABLE_VERSIONS))})")
     payload = data[16 + hlen:-32]
     if len(payload) != header.get("payload_bytes") or \
             hashlib.sha256(payload).hexdigest() != header.get("payload_sha256"):
         raise bad("payload sha256 or size mismatch")
     kinds = _field_kinds()
-    stored = header.get("fields", {})
+    stored = dict(header.get("fields", {}))
+    if version == 1 and "radius" not in stored and isinstance(stored.get("config"), dict):
+        # v1 -> v2: the box trust radius did not adapt; it started (and stayed) at max_step
+        max_step = stored["config"].get("config", {}).get("max_step", 0.0)
+        stored["radius"] = {"float": float(max_step).hex()}
     want = [f.name for f in dataclasses.fields(OptState)]
     if sorted(stored) != sorted(want):
         missing = sorted(set(want) - set(stored))

@@ -193,3 +193,29 @@ def test_resume_from_checkpoint_and_journal_is_bitwise_identical(tmp_path, tells
     h = lambda s: hashlib.sha256(s.x.tobytes()).hexdigest()
     assert h(st) == h(ref)
     assert ck.state_digest(st) == ck.state_digest(ref)
+
+
+def test_version_1_checkpoint_is_migrated():
+    """A checkpoint written before the adaptive trust radius (format 1, no ``radius``) loads
+    with radius = max_step, which is what that code used throughout."""
+    import json
+    import struct
+
+    from coordinator import checkpoint as ck
+    from coordinator import optimizer as opt
+    from model.hs071 import HS071
+
+    st = opt.init(HS071().spec, opt.OptConfig(max_step=0.3))
+    data = ck.encode_state(st)
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    header = json.loads(data[16:16 + hlen])
+    payload = data[16 + hlen:-32]
+    header["version"] = 1
+    del header["fields"]["radius"]
+    old = ck._pack(header, payload)
+    back, _ = ck.decode_state(old, "v1.bin")
+    assert back.radius == 0.3
+    assert ck.state_digest(back) == ck.state_digest(st)
+    header["version"] = 7
+    with pytest.raises(ck.CheckpointError, match="unsupported version 7"):
+        ck.decode_state(ck._pack(header, payload), "v7.bin")
