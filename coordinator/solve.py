@@ -43,7 +43,9 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
     """Run one optimization with ``workers`` local workers; the coordinator's exit code.
     ``listen``: the coordinator's endpoint (default: a free loopback port, so several solves
     can run side by side); the workers connect to it."""
-    from worker.service import WorkerConfig, spawn_workers, stop_workers
+    import threading
+
+    from worker.service import Supervisor, WorkerConfig
 
     stop = StopFlag()
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
@@ -53,7 +55,15 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
               flush=True)
     wcfg = WorkerConfig(connect=(connect,), worker_id=f"solve{os.getpid()}",
                         host=socket.gethostname())
-    children = spawn_workers(wcfg, workers)
+    sup = Supervisor(wcfg, workers)
+    done = threading.Event()
+
+    def supervise() -> None:  # a worker killed or crashed is replaced (within a budget)
+        while not done.wait(0.5):
+            sup.check()
+
+    watcher = threading.Thread(target=supervise, name="supervise-workers", daemon=True)
+    watcher.start()
     t0 = time.monotonic()
 
     def show(row: dict) -> None:
@@ -66,7 +76,9 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
                                                 eval_delay_s=eval_delay_s),
                              stop=stop, on_iteration=show)
     finally:
-        stop_workers(children)
+        done.set()
+        watcher.join(timeout=5)
+        sup.stop()
     if rc == 0 and not quiet:
         print(f"result: {run_dir / 'result.json'}  ({time.monotonic() - t0:.1f} s, "
               f"{workers} workers)", flush=True)

@@ -327,6 +327,47 @@ def test_worker_that_cannot_build_the_problem_neither_stalls_nor_changes_the_run
     assert res["server"]["worker_errors"] >= 1
 
 
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-ww", "-o", "pid=,args=", "--ppid", str(pid)], capture_output=True, text=True)
+    return [int(line.split()[0]) for line in out.stdout.splitlines() if "spawn_main" in line]
+
+
+def test_solve_replaces_a_killed_worker_and_kill_of_solve_leaves_no_orphans(tmp_path, procs, reference):
+    """kill -9 of solve's only worker: a new one is started and the run ends with the
+    reference bits. Then kill -9 of a second solve: its workers exit with it."""
+    run_dir = tmp_path / "run"
+    port = free_port()
+    p = procs.start("solve", "solve", "--config", _config(tmp_path)[1], "--workers", "1",
+                    "--run-dir", str(run_dir), "--listen", f"tcp/127.0.0.1:{port}", "--eval-delay", "0.3")
+    victims = wait_for(lambda: _children(p.pid) or None, "solve's worker process", procs=procs)
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:  # 0.3 s per evaluation: ~17 s of run, the kill lands mid-run
+        _status_until(client, lambda d: d["jobs"]["done"] > 0 or d["iteration"] > 0, "a first result", procs)
+    finally:
+        client.close()
+    os.kill(victims[0], signal.SIGKILL)
+    assert wait_exit(p, procs=procs) == 0, procs.logs()
+    assert "[supervisor] worker" in procs.log_of(p)
+    assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
+
+    q = procs.start("solve2", "solve", "--config", _config(tmp_path, name="r2.toml")[1], "--workers", "2",
+                    "--run-dir", str(tmp_path / "run2"), "--eval-delay", "0.5")
+    kids = wait_for(lambda: (lambda k: k if len(k) == 2 else None)(_children(q.pid)), "2 workers", procs=procs)
+    q.send_signal(signal.SIGKILL)
+    wait_exit(q, procs=procs)
+
+    def orphans_gone():
+        alive = []
+        for k in kids:
+            try:
+                os.kill(k, 0)
+                alive.append(k)
+            except ProcessLookupError:
+                pass
+        return not alive
+    wait_for(orphans_gone, "the killed solve's workers to exit", timeout=60, procs=procs)
+
+
 def test_corrupt_checkpoint_on_resume(tmp_path, procs, reference):
     run_dir = tmp_path / "run"
     shutil.copytree(reference["run_dir"], run_dir)
