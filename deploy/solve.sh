@@ -4,4 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./deploy/setup.sh
-exec .venv/bin/gaitopt solve --config deploy/quick.toml --run-dir runs/quick "$@"
+# Each run gets its own directory (a finished run dir is never overwritten; resume one with
+# `.venv/bin/gaitopt solve --config deploy/quick.toml --run-dir DIR --resume`).
+run_dir="runs/quick-$(date -u +%Y%m%d-%H%M%S)"
+echo "run directory: $run_dir" >&2
+exec .venv/bin/gaitopt solve --config deploy/quick.toml --run-dir "$run_dir" "$@"

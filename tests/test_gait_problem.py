@@ -61,11 +61,13 @@ def test_determinism_same_process_and_new_instance(problem):
 
 
 def test_restart_from_snapshot_is_bitwise_full_resimulation(problem):
-    x = problem.spec.x0
+    # a non-uniform x, so a wrong restart step, node index or mirror tie would show
+    rng = np.random.default_rng(11)
+    x = np.clip(problem.spec.x0 + rng.uniform(0.0, 0.15, problem.spec.n), 0, 1)
     nom = problem.nominal(x)
     lay = problem.layout
     for idx in (lay.excitation_index(3, 5), lay.excitation_index(20, 13), lay.excitation_index(40, 1),
-                lay.activation_index(2)):
+                lay.excitation_index(27, 0), lay.excitation_index(52, 9), lay.activation_index(2)):
         for h in (1e-4, -1e-3):
             fast = problem.evaluate_perturbed(nom, idx, h)
             full = problem.evaluate(perturb(x, idx, h))
