@@ -67,14 +67,10 @@ def cmd_simulate(args) -> int:
     cfg = _gait_config(args.config)
     prob = GaitProblem(cfg)
     x = load_controls(args.controls, prob.spec.n) if args.controls else prob.spec.x0
-    try:
-        if args.out:
-            ev, traj = prob.simulate(x)
-        else:
-            ev = prob.evaluate(x)
-            traj = None
-    finally:
-        pass
+    if args.out:
+        ev, traj = prob.simulate(x)
+    else:
+        ev, traj = prob.evaluate(x), None
     terms = ("basal", "activation", "maintenance", "shortening", "work")
     metabolic = {t: ev.info.get(f"metabolic_{t}_J", float("nan")) for t in terms}
     metabolic["total"] = ev.info.get("metabolic_total_J", float("nan"))

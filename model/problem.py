@@ -21,7 +21,7 @@ import numpy as np
 from .api import Evaluation, ProblemSpec, failed, perturb
 from .configtools import ConfigError, doc, to_mapping
 from .controls import ControlLayout, excitation_history, interpolation_table
-from .gait2354 import COORD_INDEX, COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, N_MUSCLES
+from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, N_MUSCLES
 from .initial_state import InitialState, solve_initial_state
 from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
 
@@ -170,7 +170,7 @@ class GaitProblem:
         """Simulate base x once, keeping PyBullet snapshots at the node boundaries."""
         x = self._check_x(x)
         if self._nominal is not None:
-            if np.array_equal(self._nominal.x, x) and self._nominal.x.tobytes() == x.tobytes():
+            if self._nominal.x.tobytes() == x.tobytes():  # the same bits, not just equal values
                 return self._nominal
             for snap in self._nominal.snapshots.values():
                 self.sim.forget(snap)
@@ -208,10 +208,6 @@ class GaitProblem:
                 "dt_s": repr(self.config.dt_s)}
         meta.update(metadata or {})
         return self._finish(end, a0), rec.trajectory(meta)
-
-
-def coordinate_index(name: str) -> int:
-    return COORD_INDEX[name]
 
 
 __all__ = ["GaitConfig", "GaitProblem", "Nominal", "COORDINATES"]

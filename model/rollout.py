@@ -12,13 +12,13 @@ run restarted from a snapshot is bitwise identical to the uninterrupted one.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import activation, contact, ligaments, metabolics, muscle
 from .body import Body
-from .gait2354 import N_DOF, muscle_table
+from .gait2354 import muscle_table
 from .geometry import MuscleGeometry
 from .trajectory import Trajectory
 
@@ -237,4 +237,4 @@ class Recorder:
             body_names=tuple(self.sim.body.body_names), metadata=dict(metadata or {}))
 
 
-__all__ = ["Simulator", "SimState", "RunEnd", "Recorder", "N_DOF", "replace"]
+__all__ = ["Simulator", "SimState", "RunEnd", "Recorder"]
