@@ -259,15 +259,17 @@ def geometry_kernel(q, geo, scratch, lmt, arm):
         acc[i] = 0.0
     for k in range(n_arm):
         acc[arm_muscle[k]] += arm[k] * dq[arm_var[k]]
-    for i in range(n_m):
-        lmt[i] = Y[i] - acc[i]
-    # r_i gains sum_j dr_j/dq_i dq_j where q_i itself is inside the box
+    # r_i gains sum_{j != i} dr_j/dq_i dq_j for every i, and L the mixed second-order terms of
+    # pairs outside the box (MuscleGeometry._evaluate_outside: r continuous across faces)
     _chunked_matvec(chunks2, mon, Y2)
     for k in range(n_arm):
         acc_arm[k] = 0.0
     for h in range(n_h):
-        if dq[hess_i[h]] == 0.0:
-            acc_arm[hess_arm[h]] += Y2[h] * dq[hess_j[h]]
+        t = Y2[h] * dq[hess_j[h]]
+        acc_arm[hess_arm[h]] += t
+        acc[arm_muscle[hess_arm[h]]] += 0.5 * t * dq[hess_i[h]]
+    for i in range(n_m):
+        lmt[i] = Y[i] - acc[i]
     for k in range(n_arm):
         arm[k] += acc_arm[k]
 

@@ -409,13 +409,18 @@ class MuscleGeometry:
         Y2 = np.matmul(self.W2, mon).ravel()
         arms = Y[self.arm_src]
         lengths = Y[self.len_idx] - np.bincount(self.arm_muscle, arms * dq[self.arm_var], minlength=N_MUSCLES)
+        # second-order mixed terms of the pairs of coordinates that are both outside:
+        # L += sum_{j<i} d2L/dqj dqi dq_j dq_i = -1/2 sum_(j,i ordered) dr_j/dq_i dq_j dq_i
+        h2 = Y2[self.hess_src] * dq[self.hess_j]
+        lengths -= 0.5 * np.bincount(self.hess_dst // N_DOF, h2 * dq[self.hess_i], minlength=N_MUSCLES)
         r = np.zeros(N_MUSCLES * N_DOF)
         r[self.arm_dst] = arms
-        # r_i gains sum_j dr_j/dq_i dq_j where q_i is inside (where q_i is clamped, P(qc) and
-        # r_j(qc) do not depend on q_i, and dL/dq_i = -r_i(qc) exactly)
-        inside = dq[self.hess_i] == 0.0
-        r += np.bincount(self.hess_dst, np.where(inside, Y2[self.hess_src] * dq[self.hess_j], 0.0),
-                         minlength=N_MUSCLES * N_DOF)
+        # r_i gains sum_{j != i} dr_j/dq_i dq_j for EVERY i, inside the box or not: then r is
+        # continuous when q_i crosses a face while q_j is outside (keeping the term only for
+        # q_i inside made r jump there: 2.5 N m steps of the lumbar torque that broke finite
+        # differences of whole rollouts). r = -dL/dq exactly while at most one coordinate of a
+        # block is outside; with two or more, up to the third-order terms of L (not kept).
+        r += np.bincount(self.hess_dst, h2, minlength=N_MUSCLES * N_DOF)
         return lengths, r.reshape(N_MUSCLES, N_DOF)
 
     def lengths(self, q) -> np.ndarray:

@@ -251,16 +251,36 @@ def test_outside_the_box_lengths_continue_linearly_and_consistently(fitted):
     lc, rc = fitted.evaluate(qc)
     np.testing.assert_allclose(lc, lb - rb[:, j] * (0.3 - 1e-9), atol=1e-9)
     np.testing.assert_allclose(rc[:, j], rb[:, j], atol=1e-9)
-    # several coordinates outside at once: moment arms are still exactly -dL/dq
-    qo = q.copy()
-    qo[[C["hip_flexion_l"], C["knee_angle_l"], C["ankle_angle_r"], C["lumbar_bending"]]] = [1.3, -2.0, 0.7, 0.6]
-    _, r = fitted.evaluate(qo)
+    # one coordinate outside in each of several blocks: moment arms are exactly -dL/dq
     h = 1e-6
-    for k in range(N_DOF):
-        qp, qm = qo.copy(), qo.copy()
-        qp[k] += h
-        qm[k] -= h
-        np.testing.assert_allclose(r[:, k], -(fitted.lengths(qp) - fitted.lengths(qm)) / (2 * h), atol=1e-8)
+
+    def arm_error(qo):
+        _, r = fitted.evaluate(qo)
+        worst = 0.0
+        for k in range(N_DOF):
+            qp, qm = qo.copy(), qo.copy()
+            qp[k] += h
+            qm[k] -= h
+            worst = max(worst, np.abs(r[:, k] + (fitted.lengths(qp) - fitted.lengths(qm)) / (2 * h)).max())
+        return worst
+
+    qo = q.copy()
+    qo[[C["knee_angle_l"], C["ankle_angle_r"], C["lumbar_bending"]]] = [-2.0, 0.7, 0.6]
+    assert arm_error(qo) < 1e-8
+    # two outside in one block (left hip flexion and knee): exact up to L's third-order mixed
+    # terms, which are not kept (measured 0.14 mm of moment arm at 15 deg beyond both faces)
+    qo[C["hip_flexion_l"]] = 1.3
+    assert arm_error(qo) < 5e-4
+    # the moment arms stay continuous when a coordinate crosses a face while another one of its
+    # block is already outside (they used to jump by ~1 cm there: torque steps that broke
+    # finite differences of rollouts)
+    qa = q.copy()
+    qa[C["knee_angle_l"]] = -2.0
+    qb = qa.copy()
+    jl = C["hip_flexion_l"]
+    qa[jl], qb[jl] = hi[jl] - 1e-9, hi[jl] + 1e-9
+    (la, ra), (lb, rb) = fitted.evaluate(qa), fitted.evaluate(qb)
+    assert np.abs(la - lb).max() < 1e-8 and np.abs(ra - rb).max() < 1e-7
     # 10 deg beyond the box (every coordinate) the error stays a few mm (measured worst 4.8 mm)
     e = np.deg2rad(10.0)
     hi10 = hi + e
