@@ -83,9 +83,6 @@ def _gradient_batch(spec, seq: int, n_perturb: int, step: float) -> opt.Batch:
                      requests=tuple(reqs), seq=seq)
 
 
-_last_cpu = [0.0]  # workers' CPU s of the last batch served by _serve
-
-
 def _warmup(spec, workers: int) -> opt.Batch:
     """Base evaluations, about two per worker, so every worker has built the problem (and
     imported everything) before the timed batch."""
@@ -95,9 +92,9 @@ def _warmup(spec, workers: int) -> opt.Batch:
 
 
 def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers: int,
-           lease_timeout_s: float = 600.0) -> tuple[list[float], float, list[str]]:
-    """Serve ``batches`` (after the workers are up); (wall s per batch, workers' CPU s,
-    reasons of the evaluations of the last batch that failed)."""
+           lease_timeout_s: float = 600.0) -> tuple[list[float], list[float], list[str]]:
+    """Serve ``batches`` (after the workers are up); (wall s per batch, workers' CPU s per
+    batch, reasons of the evaluations of the last batch that failed)."""
     from worker.service import stop_workers
     stop = StopFlag()
     try:
@@ -106,16 +103,16 @@ def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers:
                             spec=spec, lease_timeout_s=lease_timeout_s, batch_size=batch_size)
             srv = JobServer(served, session, stop, journal=None, log=lambda t: None)
             _wait_workers(srv, n_workers)
-            walls = []
+            walls, cpus = [], []
             failed: list[str] = []
             for b in batches:
                 t0 = time.perf_counter()
                 cpu0 = srv.cpu_s
                 res = srv.serve_batch(b)
                 walls.append(time.perf_counter() - t0)
-                _last_cpu[0] = srv.cpu_s - cpu0
+                cpus.append(srv.cpu_s - cpu0)
                 failed = [r.reason for r in res if not r.ok]  # of the last batch
-            return walls, srv.cpu_s, failed
+            return walls, cpus, failed
     finally:
         stop_workers(pool.children)
 
@@ -158,16 +155,16 @@ def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1
     step = 1e-4
     out = {"bench": "gradient", "problem": "gait", "workers": workers, "evaluations": n + 1}
     pool = _start(workers, "g")
-    walls, cpu, failed = _serve(pool, "gait", spec, [_warmup(spec, workers),
+    walls, cpus, failed = _serve(pool, "gait", spec, [_warmup(spec, workers),
                                                      _gradient_batch(spec, 1, n, step)],
                                 batch_size, workers)
     walls = walls[1:]
     out["wall_s"] = round(walls[0], 3)
     # the issue's measure: rollout CPU of the gradient over (n + 1) full rollouts' CPU (how
     # much the snapshot-restart trick saves); and how busy the workers were
-    out["cpu_fraction"] = round(_last_cpu[0] / ((n + 1) * full_cpu_s), 3)
+    out["cpu_fraction"] = round(cpus[-1] / ((n + 1) * full_cpu_s), 3)
     out["full_rollout_cpu_ms"] = round(1e3 * full_cpu_s, 2)
-    out["worker_utilization"] = round(_last_cpu[0] / (walls[0] * workers), 3)
+    out["worker_utilization"] = round(cpus[-1] / (walls[0] * workers), 3)
     out["failed_evaluations"] = len(failed)  # timed all the same; a diverged rollout is data
     if failed:
         out["failed_example"] = failed[0][:200]

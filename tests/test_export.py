@@ -1,14 +1,14 @@
 """model/opensim_export: mirror rules (checked against joint geometry), full cycle, file formats."""
 from __future__ import annotations
 
-import argparse
 import shutil
 from dataclasses import fields, replace
 
 import numpy as np
 import pytest
 
-from model import gait2354, output_cli
+from coordinator.cli import main as gaitopt_main
+from model import gait2354
 from model.opensim_export import (GRF_LABELS, coordinate_mirror, export_opensim, full_cycle,
                                   half_cycle_duration,
                                   grf_table, mirror_trajectory, read_storage)
@@ -145,10 +145,7 @@ def test_files_headers_columns_values(half, tmp_path):
 
 
 def _cli(argv):
-    parser = argparse.ArgumentParser()
-    output_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    return gaitopt_main(argv)  # the real `gaitopt` front, with its exit-code mapping
 
 
 def test_export_command_from_run_dir(half, tmp_path, capsys):

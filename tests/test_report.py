@@ -1,14 +1,14 @@
 """model/report: figures exist, Table 1 numbers, heel-strike alignment, reference mirroring."""
 from __future__ import annotations
 
-import argparse
 import csv
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from model import gait2354, output_cli
+from coordinator.cli import main as gaitopt_main
+from model import gait2354
 from model.record import G, synthetic_half_cycle, write_trajectory_mcap
 from model.report import (FALLBACK_OTO_PERCENT, HS_THRESHOLD_BW, PAPER_TABLE1, TERMS,
                           cycle_of, energy_table, make_report, reference_cycle)
@@ -26,10 +26,7 @@ def half():
 
 
 def _cli(argv):
-    parser = argparse.ArgumentParser()
-    output_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    return gaitopt_main(argv)  # the real `gaitopt` front, with its exit-code mapping
 
 
 def test_report_command_writes_every_figure_and_table1(half, tmp_path, capsys):
