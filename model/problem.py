@@ -162,9 +162,10 @@ class GaitProblem:
         end, _, a0 = self._run(x)
         return self._finish(end, a0)
 
-    def node_steps(self) -> list[int]:
+    @cached_property
+    def node_steps(self) -> tuple[int, ...]:
         """Steps at which each node's hat function begins (snapshot points)."""
-        return [int(np.searchsorted(self._j, k)) for k in range(self.layout.free_nodes)]
+        return tuple(int(np.searchsorted(self._j, k)) for k in range(self.layout.free_nodes))
 
     def nominal(self, x: np.ndarray) -> Nominal:
         """Simulate base x once, keeping PyBullet snapshots at the node boundaries."""
@@ -175,7 +176,7 @@ class GaitProblem:
             for snap in self._nominal.snapshots.values():
                 self.sim.forget(snap)
             self._nominal = None
-        end, snaps, a0 = self._run(x, frozenset(self.node_steps()[1:]))
+        end, snaps, a0 = self._run(x, frozenset(self.node_steps[1:]))
         self._nominal = Nominal(x=x.copy(), evaluation=self._finish(end, a0), snapshots=snaps)
         return self._nominal
 
@@ -184,7 +185,7 @@ class GaitProblem:
         if self.layout.influence_start(index) == 0.0:
             return 0
         k = index % self.layout.free_nodes
-        return self.node_steps()[k - 1]
+        return self.node_steps[k - 1]
 
     def evaluate_perturbed(self, nominal: Nominal, index: int, step: float) -> Evaluation:
         """Evaluate perturb(nominal.x, index, step), re-simulating only from the step where
