@@ -87,13 +87,36 @@ def _load(src: str, cmd: str):
         return None
 
 
+def _terminal(traj, cmd: str):
+    """The terminal-constraint check of a recording, told on stderr when not met."""
+    from model.terminal import from_trajectory
+
+    try:
+        chk = from_trajectory(traj)
+    except (ValueError, KeyError, IndexError) as exc:
+        print(f"gaitopt {cmd}: cannot check the terminal constraints: {exc}", file=sys.stderr)
+        return None
+    if not chk.met:
+        print(f"gaitopt {cmd}: {chk.summary()}", file=sys.stderr)
+    return chk
+
+
 def _export(args: argparse.Namespace) -> int:
     from model.opensim_export import export_opensim
+    from model.terminal import write_check
 
     traj = _load(args.source, "export")
     if traj is None:
         return 2
-    for p in export_opensim(traj, args.outdir):
+    chk = _terminal(traj, "export")
+    if chk is not None and not chk.met and not args.half_cycle:
+        print("gaitopt export: the full cycle below is the half cycle plus its mirror, so it "
+              "jumps at the mid point; `gaitopt export --half-cycle` writes the simulated half "
+              "cycle alone", file=sys.stderr)
+    paths = export_opensim(traj, args.outdir, mirror_to_full_cycle=not args.half_cycle)
+    if chk is not None:
+        paths.append(write_check(chk, args.outdir))
+    for p in paths:
         print(p)
     return 0
 
@@ -117,6 +140,11 @@ def _report(args: argparse.Namespace) -> int:
         print(f"gaitopt report: {exc}", file=sys.stderr)
         return 2
     print(res["table_text"])
+    chk = res.get("terminal")
+    if chk is not None:
+        print(chk.summary())
+        if not chk.met:
+            print(f"gaitopt report: {chk.summary(top=3)}", file=sys.stderr)
     print(f"heel strike: {res['cycle'].method}; events (% cycle): "
           + ", ".join(f"{k} {v:.1f}" for k, v in res["cycle"].events.items()))
     for p in res["files"]:
@@ -140,6 +168,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("source", metavar="RUN_DIR_OR_MCAP",
                    help="a trajectory MCAP, or a run directory holding best.mcap")
     p.add_argument("--format", choices=("opensim",), default="opensim")
+    p.add_argument("--half-cycle", action="store_true",
+                   help="write the simulated half cycle alone (no mirrored second half)")
     p.add_argument("outdir", metavar="OUTDIR")
     p.set_defaults(func=_export)
 

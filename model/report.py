@@ -292,10 +292,18 @@ def _finish(fig, ax_last, path: str) -> None:
 
 
 def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -> dict:
-    """Write fig4..fig9 PNGs and table1.csv/md into outdir. Returns {"files", "table",
-    "table_text", "cycle"}."""
+    """Write fig4..fig9 PNGs, table1.csv/md and terminal_constraints.json into outdir. Returns
+    {"files", "table", "table_text", "cycle", "terminal"}. When the terminal constraints are
+    not met, every figure title and table1.md say so (the full cycle is then not a gait cycle)."""
+    from model.terminal import from_trajectory, write_check
+
     plt = _plt()
     os.makedirs(outdir, exist_ok=True)
+    chk = from_trajectory(half)
+    # A figure of a non-periodic half cycle looks like a gait cycle; its title must not let it.
+    warn = "" if chk.met else (f"\nNOT PERIODIC ({len(chk.violated())}/{len(chk.rows)} terminal "
+                               f"constraints unmet; worst {chk.rows[0].name} "
+                               f"{chk.rows[0].value:+.3g} {chk.rows[0].unit})")
     cyc = cycle_of(half)
     full, o, pc = cyc.full, cyc.order, cyc.percent
     comp = load_compare_csv(compare_csv) if compare_csv else {}
@@ -316,7 +324,7 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
             ax.set_xlim(0, 100)
             _events(ax, cyc.events)
             ax.legend(fontsize=6, loc="best")
-        fig.suptitle(title, fontsize=10)
+        fig.suptitle(title + warn, fontsize=10)
         _finish(fig, axes[-1], os.path.join(outdir, fname))
         files.append(os.path.join(outdir, fname))
     bw = cyc.mass_kg * G
@@ -330,7 +338,7 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
         ax.set_xlim(0, 100)
         _events(ax, cyc.events)
     axes[0].legend(fontsize=6)
-    fig.suptitle(f"Fig. 8 Ground reaction force, right foot (1 BW = {bw:.0f} N)", fontsize=10)
+    fig.suptitle(f"Fig. 8 Ground reaction force, right foot (1 BW = {bw:.0f} N)" + warn, fontsize=10)
     _finish(fig, axes[-1], os.path.join(outdir, "fig8_grf.png"))
     files.append(os.path.join(outdir, "fig8_grf.png"))
     midx = {n: i for i, n in enumerate(full.muscle_names)}
@@ -348,7 +356,7 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
         ax.tick_params(labelsize=6)
         _events(ax, cyc.events, top=False)
     fig.suptitle("Fig. 9 Muscle excitations, right side (0..1); no gait2354 muscle for "
-                 + ", ".join(FIG9_MISSING), fontsize=9)
+                 + ", ".join(FIG9_MISSING) + warn, fontsize=9)
     fig.supxlabel("% of gait cycle (0 = right heel strike)", fontsize=8)
     fig.tight_layout()
     path = os.path.join(outdir, "fig9_excitations.png")
@@ -357,5 +365,9 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
     files.append(path)
     table = energy_table(half, cyc.mass_kg)
     csv_path, md_path, text = write_table1(table, outdir)
-    files += [csv_path, md_path]
-    return {"files": files, "table": table, "table_text": text, "cycle": cyc}
+    if not chk.met:
+        text += "\n" + chk.summary() + "\n"
+        with open(md_path, "a") as f:
+            f.write("\n" + chk.summary() + "\n")
+    files += [csv_path, md_path, write_check(chk, outdir)]
+    return {"files": files, "table": table, "table_text": text, "cycle": cyc, "terminal": chk}

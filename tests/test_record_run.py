@@ -28,6 +28,11 @@ def test_record_run_writes_best_mcap(tmp_path):
     assert len(traj) == 120
     assert float(traj.metadata["cost"]) == ev.cost  # the recording is of exactly this x
     assert traj.metadata["half_cycle_s"] == "0.12"
+    # the exact terminal residuals travel with the recording, for export/report's check
+    assert json.loads(traj.metadata["terminal_eq"]) == [float(v) for v in ev.eq]
+    from model.terminal import from_trajectory
+    chk = from_trajectory(traj)
+    assert chk.source == "residuals recorded with the run" and not chk.met
     np.testing.assert_allclose(traj.excitation[0], prob.layout.split(x)[0][0])
 
 

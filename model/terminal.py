@@ -1,0 +1,132 @@
+"""Are the 90 terminal (periodicity) constraints of a half cycle met? In the tolerances' units.
+
+Tolerances (issue 8, "Converged and met"): 0.5 deg on the 18 joint/pelvis angles, 0.05 rad/s on
+their rates, 0.01 on the 54 activations. The gait problem's residuals are in rad, rad/s and 1
+(model/problem.py); here they are converted to deg, rad/s and 1 and divided by the tolerance,
+so ``ratio`` > 1 means "not met".
+
+Where the residuals come from, best first:
+1. the recording's metadata ``terminal_eq`` (JSON list, written by model/record_run.py from the
+   problem's own evaluation at the recorded x): exact;
+2. otherwise computed from the samples: the rollout recorder keeps start-of-step samples, so
+   the state at t0 + T is the last sample advanced by its rate over the missing step (angles;
+   rates and activations are taken from the last sample), which is an estimate and says so.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Tolerances of issue 8, by constraint kind: (unit, tolerance in that unit, factor from the
+#: problem's unit to it).
+TOLERANCES = {"q": ("deg", 0.5, 180.0 / math.pi), "qd": ("rad/s", 0.05, 1.0), "a": ("1", 0.01, 1.0)}
+
+
+@dataclass(frozen=True)
+class TerminalRow:
+    name: str  # e.g. "q[knee_angle_r]"
+    value: float  # residual in ``unit``
+    unit: str
+    tol: float
+    ratio: float  # |value| / tol
+
+
+@dataclass(frozen=True)
+class TerminalCheck:
+    """rows sorted by ratio, largest first; met = every ratio <= 1; source: how it was found."""
+
+    rows: tuple[TerminalRow, ...]
+    source: str
+
+    @property
+    def met(self) -> bool:
+        return all(r.ratio <= 1.0 for r in self.rows)
+
+    def violated(self) -> tuple[TerminalRow, ...]:
+        return tuple(r for r in self.rows if r.ratio > 1.0)
+
+    def worst_by_kind(self) -> dict[str, TerminalRow]:
+        out: dict[str, TerminalRow] = {}
+        for r in self.rows:
+            k = r.name.split("[", 1)[0]
+            if k not in out:
+                out[k] = r
+        return out
+
+    def summary(self, top: int = 5) -> str:
+        """One paragraph for people: met or not, how many, the largest violations."""
+        if self.met:
+            w = self.worst_by_kind()
+            return ("terminal constraints met (" + ", ".join(
+                f"largest {k}: {abs(r.value):.3g} {r.unit} <= {r.tol:g}" for k, r in w.items())
+                    + f"; {self.source})")
+        bad = self.violated()
+        worst = ", ".join(f"{r.name} {r.value:+.3g} {r.unit} ({r.ratio:.3g} x tol {r.tol:g})"
+                          for r in bad[:top])
+        kinds = ", ".join(f"{k} {abs(r.value):.3g} {r.unit}" for k, r in self.worst_by_kind().items())
+        return (f"NOT PERIODIC: {len(bad)} of {len(self.rows)} terminal constraints are not met "
+                f"(tolerances 0.5 deg, 0.05 rad/s, 0.01; {self.source}). Largest: {worst}. "
+                f"Largest per kind: {kinds}. The half cycle does not join its mirror: a full "
+                f"cycle built from it jumps at the mid point.")
+
+    def to_json(self) -> dict:
+        return {"met": self.met, "source": self.source, "violated": len(self.violated()),
+                "rows": [{"name": r.name, "value": r.value, "unit": r.unit, "tol": r.tol,
+                          "ratio": r.ratio} for r in self.rows]}
+
+
+def check(names, eq) -> TerminalCheck:
+    """TerminalCheck of residuals ``eq`` (problem units: rad, rad/s, 1) named ``names``
+    (model.symmetry.constraint_names() form: "q[..]", "qd[..]", "a[..]")."""
+    return _check(names, eq, "residuals of the problem's evaluation")
+
+
+def _check(names, eq, source: str) -> TerminalCheck:
+    eq = np.asarray(eq, dtype=np.float64).reshape(-1)
+    if len(names) != eq.size:
+        raise ValueError(f"terminal check: {len(names)} names but {eq.size} residuals")
+    rows = []
+    for name, v in zip(names, eq.tolist()):
+        kind = name.split("[", 1)[0]
+        if kind not in TOLERANCES:
+            raise ValueError(f"terminal check: unknown constraint kind in {name!r}")
+        unit, tol, f = TOLERANCES[kind]
+        rows.append(TerminalRow(name, v * f, unit, tol, abs(v * f) / tol))
+    rows.sort(key=lambda r: (-r.ratio, r.name))
+    return TerminalCheck(tuple(rows), source)
+
+
+def from_trajectory(traj) -> TerminalCheck:
+    """The check of a recorded half cycle (see the module doc for where the numbers come from)."""
+    from .gait2354 import MUSCLE_MIRROR
+    from .opensim_export import end_gap
+    from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
+
+    names = constraint_names()
+    md = traj.metadata
+    if "terminal_eq" in md:
+        eq = np.asarray(json.loads(md["terminal_eq"]), dtype=np.float64)
+        stored = json.loads(md.get("terminal_names", "null")) or names
+        return _check(stored, eq, "residuals recorded with the run")
+    _, gap, includes_end = end_gap(traj)
+    c = np.array(CONSTRAINED_COORDS)
+    q_end = traj.q[-1] + (0.0 if includes_end else gap) * traj.qd[-1]
+    eq = np.concatenate([q_end[c] - mirror_coordinates(traj.q[0])[c],
+                         traj.qd[-1][c] - mirror_coordinates(traj.qd[0])[c],
+                         traj.activation[-1] - traj.activation[0][MUSCLE_MIRROR]])
+    src = "the end state taken from the recording" if includes_end else \
+        f"estimated from the recording's last sample ({gap * 1e3:.3g} ms before the end)"
+    return _check(names, eq, src)
+
+
+def write_check(chk: TerminalCheck, outdir: str) -> str:
+    """terminal_constraints.json in outdir (every residual in the tolerances' units)."""
+    import os
+    path = os.path.join(outdir, "terminal_constraints.json")
+    with open(path, "w") as f:
+        json.dump(chk.to_json(), f, indent=1)
+        f.write("\n")
+    return path

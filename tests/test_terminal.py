@@ -1,0 +1,82 @@
+"""Honest outputs of unfinished runs: export and report say when the terminal constraints are
+not met (in deg, rad/s and 1), and `export --half-cycle` writes the half cycle alone."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from coordinator.cli import main as gaitopt_main
+from model.opensim_export import read_storage
+from model.record import synthetic_half_cycle, write_trajectory_mcap
+from model.symmetry import constraint_names
+from model.terminal import check, from_trajectory
+
+
+@pytest.fixture(scope="module")
+def half():
+    return synthetic_half_cycle(n=25)
+
+
+def test_units_and_tolerances():
+    names = constraint_names()
+    eq = np.zeros(len(names))
+    eq[0] = math.radians(0.4)  # within 0.5 deg
+    eq[18] = 0.049  # a rate, within 0.05 rad/s
+    eq[36] = 0.0099  # an activation, within 0.01
+    assert check(names, eq).met
+    eq[0] = math.radians(0.6)
+    chk = check(names, eq)
+    assert not chk.met and len(chk.violated()) == 1
+    r = chk.rows[0]
+    assert r.name == names[0] and r.unit == "deg" and r.value == pytest.approx(0.6)
+    assert r.ratio == pytest.approx(1.2)
+    eq[0], eq[18] = 0.0, -0.2
+    r = check(names, eq).rows[0]
+    assert (r.unit, r.value, r.ratio) == ("rad/s", -0.2, pytest.approx(4.0))
+    with pytest.raises(ValueError):
+        check(names[:3], eq)
+
+
+def test_recorded_residuals_win_over_the_estimate(half):
+    names = constraint_names()
+    exact = half.__class__(**{**half.__dict__, "metadata": {
+        **half.metadata, "terminal_eq": json.dumps([0.0] * len(names)),
+        "terminal_names": json.dumps(names)}})
+    assert from_trajectory(exact).met
+    est = from_trajectory(half)  # the synthetic half cycle is not periodic
+    assert not est.met and "recording" in est.source
+
+
+def test_export_and_report_say_so(half, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    write_trajectory_mcap(str(run / "best.mcap"), half, {"git_commit": "x"})
+    assert gaitopt_main(["export", str(run), str(tmp_path / "full")]) == 0
+    err = capsys.readouterr().err
+    assert "NOT PERIODIC" in err and "--half-cycle" in err and " deg" in err and "rad/s" in err
+    rep = json.loads((tmp_path / "full" / "terminal_constraints.json").read_text())
+    assert rep["met"] is False and rep["violated"] > 0 and len(rep["rows"]) == 90
+    _, _, data = read_storage(str(tmp_path / "full" / "coordinates.mot"))
+    assert data.shape[0] == 2 * len(half) - 1
+    assert gaitopt_main(["export", "--half-cycle", str(run), str(tmp_path / "half")]) == 0
+    capsys.readouterr()
+    _, labels, data = read_storage(str(tmp_path / "half" / "coordinates.mot"))
+    assert data.shape == (len(half), 24)
+    assert np.allclose(data[:, 0], half.t)
+    assert gaitopt_main(["report", str(run), "--out", str(tmp_path / "rep")]) == 0
+    out, err = capsys.readouterr()
+    assert "NOT PERIODIC" in out and "NOT PERIODIC" in err
+    assert "NOT PERIODIC" in (tmp_path / "rep" / "table1.md").read_text()
+    assert (tmp_path / "rep" / "terminal_constraints.json").is_file()
+
+
+def test_met_run_is_quiet(half, tmp_path, capsys):
+    names = constraint_names()
+    md = {"terminal_eq": json.dumps([1e-4] * len(names)), "terminal_names": json.dumps(names)}
+    write_trajectory_mcap(str(tmp_path / "ok.mcap"), half, md)
+    assert gaitopt_main(["export", str(tmp_path / "ok.mcap"), str(tmp_path / "o")]) == 0
+    assert "NOT PERIODIC" not in capsys.readouterr().err
+    assert json.loads((tmp_path / "o" / "terminal_constraints.json").read_text())["met"] is True
