@@ -42,8 +42,10 @@ from .optimizer import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
-FORMAT_VERSION = 2  # 2: OptState.radius (adaptive box trust region)
-READABLE_VERSIONS = (1, 2)  # 1 is migrated on load (radius = max_step)
+FORMAT_VERSION = 3  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals
+READABLE_VERSIONS = (1, 2, 3)  # 1 and 2 are migrated on load (radius = max_step; no residuals)
+#: OptState fields added in version 3; a v1/v2 state had no residuals (n_res = 0) and BFGS only.
+_V3_FIELDS = ("n_res", "res_weight", "r", "jac_res", "fd_rp", "fd_rm", "fb_r", "lm")
 DEFAULT_KEEP = 3
 _NAME = re.compile(r"^ckpt-(\d{6,})-(\d{6,})\.bin$")
 _DTYPES = {"float64": "<f8", "int64": "<i8", "bool": "|b1"}
@@ -149,6 +151,11 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         max_step = stored["config"].get("config", {}).get("max_step", 0.0)
         stored["radius"] = {"float": float(max_step).hex()}
     want = [f.name for f in dataclasses.fields(OptState)]
+    migrated: dict[str, Any] = {}
+    if version in (1, 2) and not set(_V3_FIELDS) & set(stored):
+        # v1/v2 -> v3: a problem without residuals; the arrays are empty, lm is unused (BFGS)
+        migrated = {k: None for k in _V3_FIELDS}
+        want = [w for w in want if w not in migrated]
     if sorted(stored) != sorted(want):
         missing = sorted(set(want) - set(stored))
         unknown = sorted(set(stored) - set(want))
@@ -181,6 +188,17 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         if isinstance(exc, CheckpointError):
             raise
         raise bad(f"malformed header: {type(exc).__name__}: {exc}") from None
+    if migrated:
+        n = int(kw["n"])
+
+        def empty(shape):
+            a = np.zeros(shape)
+            a.setflags(write=False)
+            return a
+
+        kw.update(n_res=0, res_weight=0.0, r=empty(0), jac_res=empty((0, n)),
+                  fd_rp=empty((n, 0)), fd_rm=empty((n, 0)), fb_r=empty(0),
+                  lm=float(kw["config"].lm_initial))
     extra = header.get("extra", {})
     return OptState(**kw), extra if isinstance(extra, dict) else {}
 
@@ -325,6 +343,8 @@ class Journal:
             self._fh = open(self.path, "ab")
         rec = {"i": int(index), "cost": float(result.cost).hex(), "eq": _b64(result.eq),
                "ineq": _b64(result.ineq), "ok": bool(result.ok), "reason": str(result.reason)}
+        if result.res.size:  # only problems with least-squares residuals; older records lack it
+            rec["res"] = _b64(result.res)
         self._fh.write(_seal(rec))
         self._fh.flush()
         os.fsync(self._fh.fileno())
@@ -360,7 +380,8 @@ class Journal:
                 break
             out.setdefault(int(rec["i"]), EvalResult(
                 cost=float.fromhex(rec["cost"]), eq=_unb64(rec["eq"]), ineq=_unb64(rec["ineq"]),
-                ok=bool(rec["ok"]), reason=rec["reason"]))
+                ok=bool(rec["ok"]), reason=rec["reason"],
+                res=_unb64(rec["res"]) if "res" in rec else np.zeros(0)))
         return out
 
     def close(self) -> None:

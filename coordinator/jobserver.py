@@ -347,6 +347,8 @@ class JobServer:
                 err = f"ResultMsg.eq: {r.eq.size} values, problem {spec.name} has n_eq={spec.n_eq}"
             elif r.ineq.shape != (spec.n_ineq,):
                 err = f"ResultMsg.ineq: {r.ineq.size} values, problem {spec.name} has n_ineq={spec.n_ineq}"
+            elif r.ok and r.res.shape != (spec.n_res,):
+                err = f"ResultMsg.res: {r.res.size} values, problem {spec.name} has n_res={spec.n_res}"
             elif r.cpu_s < 0:
                 err = f"ResultMsg.cpu_s: must be >= 0, got {r.cpu_s}"
         cur = self.cur
@@ -361,7 +363,8 @@ class JobServer:
             self.status.late_results += 1
             verdict = "late"
         else:
-            res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason)
+            res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason,
+                             res=r.res if r.ok else np.zeros(0))
             now = time.monotonic()
             verdict = cur.board.complete(r.index, r.worker_id, res, now)
             if verdict in ("accepted", "duplicate", "late"):

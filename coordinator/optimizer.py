@@ -45,6 +45,7 @@ from .sqp_step import (_alphas, _fd_fresh, _gradient_plan, _max_violation, _ro, 
                        _tell_line_search, _tell_soc)
 
 PHASES = ("gradient", "line_search", "soc", "done")
+HESSIANS = ("bfgs", "gauss_newton")
 STATUSES = ("running", "converged", "stopped", "failed")
 
 
@@ -92,6 +93,18 @@ class OptConfig:
         "relative tolerance of the interior-point QP solver, 1 (default 1e-10)"))
     qp_max_iterations: int = field(default=200, metadata=doc(
         "iteration limit of the QP solver, count (default 200)"))
+    hessian: str = field(default="bfgs", metadata=doc(
+        "QP Hessian: \"bfgs\" (damped BFGS of the Lagrangian) or \"gauss_newton\" (2 w J_r^T J_r of "
+        "the problem's residuals + lm I + BFGS of the rest, Levenberg-Marquardt damped) (default bfgs)"))
+    gn_bfgs_rest: bool = field(default=True, metadata=doc(
+        "gauss_newton: add a damped BFGS of the Lagrangian minus the residual term (starts at 0) "
+        "(default true)"))
+    lm_initial: float = field(default=1e-3, metadata=doc(
+        "gauss_newton: initial Levenberg-Marquardt damping lm, cost units per x unit squared (default 1e-3)"))
+    lm_min: float = field(default=1e-8, metadata=doc(
+        "gauss_newton: lower limit of lm, cost units per x unit squared (default 1e-8)"))
+    lm_max: float = field(default=1e8, metadata=doc(
+        "gauss_newton: upper limit of lm, cost units per x unit squared (default 1e8)"))
 
     def validate(self) -> None:
         if self.max_iterations < 0:
@@ -116,6 +129,10 @@ class OptConfig:
             raise ConfigError(f"fd_max_retries must be in 0..3, got {self.fd_max_retries}")
         if self.penalty_max_increases < 0 or self.qp_max_iterations < 1:
             raise ConfigError("penalty_max_increases must be >= 0 and qp_max_iterations >= 1")
+        if self.hessian not in HESSIANS:
+            raise ConfigError(f"hessian must be one of {', '.join(HESSIANS)}, got {self.hessian!r}")
+        if not (0 < self.lm_min <= self.lm_initial <= self.lm_max and math.isfinite(self.lm_max)):
+            raise ConfigError("need 0 < lm_min <= lm_initial <= lm_max < inf")
 
 
 # ------------------------------------------------------------------------ batch messages
@@ -171,23 +188,27 @@ def batch_key(batch: Batch) -> str:
 
 @dataclass(frozen=True, eq=False)
 class EvalResult:
-    """One evaluation's answer: cost, eq (n_eq,), ineq (n_ineq,); ok False means unusable."""
+    """One evaluation's answer: cost, eq (n_eq,), ineq (n_ineq,), res (n_res,: least-squares
+    residuals, see model.api.ProblemSpec.res_weight; empty without); ok False means unusable."""
 
     cost: float
     eq: np.ndarray
     ineq: np.ndarray
     ok: bool = True
     reason: str = ""
+    res: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self):
         object.__setattr__(self, "cost", float(self.cost))
         object.__setattr__(self, "eq", np.asarray(self.eq, dtype=np.float64).reshape(-1))
         object.__setattr__(self, "ineq", np.asarray(self.ineq, dtype=np.float64).reshape(-1))
+        object.__setattr__(self, "res", np.asarray(self.res, dtype=np.float64).reshape(-1))
         object.__setattr__(self, "ok", bool(self.ok))
 
     @classmethod
     def from_evaluation(cls, ev: Evaluation) -> "EvalResult":
-        return cls(cost=ev.cost, eq=ev.eq, ineq=ev.ineq, ok=ev.ok, reason=ev.reason)
+        return cls(cost=ev.cost, eq=ev.eq, ineq=ev.ineq, ok=ev.ok, reason=ev.reason,
+                   res=getattr(ev, "res", np.zeros(0)) if ev.ok else np.zeros(0))
 
 
 # --------------------------------------------------------------------------------- state
@@ -208,6 +229,10 @@ class OptState:
     soc_d (n,): second-order-corrected step (phase "soc"); fb_*: the first acceptable point of
     the line-search round that preceded it (taken if the corrected point is not acceptable).
     history (k, 5): rows (iteration, cost, max_violation, step_norm, alpha) per accepted step.
+    n_res, res_weight: least-squares part of the cost, res_weight r^T r (model.api.ProblemSpec);
+    r (n_res,): residuals at x; jac_res (n_res, n); fd_rp/fd_rm (n, n_res) at the +/- points;
+    fb_r (n_res,); lm: Levenberg-Marquardt damping (hessian "gauss_newton"; B then holds the
+    BFGS of the rest of the Lagrangian, without the residual term).
     """
 
     config: OptConfig
@@ -277,6 +302,14 @@ class OptState:
     best_cost: float
     best_violation: float
     history: np.ndarray
+    n_res: int
+    res_weight: float
+    r: np.ndarray
+    jac_res: np.ndarray
+    fd_rp: np.ndarray
+    fd_rm: np.ndarray
+    fb_r: np.ndarray
+    lm: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -319,20 +352,26 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         raise ValueError(f"{spec.name}: x0 must be finite with shape ({n},), got shape {x.shape}")
     x = np.clip(x, lower, upper)
     z = np.zeros
+    nr = int(getattr(spec, "n_res", 0))
+    wr = float(getattr(spec, "res_weight", 0.0))
+    if nr < 0 or not (wr >= 0 and math.isfinite(wr)):
+        raise ValueError(f"{spec.name}: n_res must be >= 0 and res_weight finite >= 0")
+    gn = config.hessian == "gauss_newton"
     return OptState(
         config=config, problem=spec.name, problem_digest=spec.digest, n=n, n_eq=me, n_ineq=mi,
         lower=_ro(lower), upper=_ro(upper), iteration=0, batch_seq=0, phase="gradient",
         status="running", reason="", message="", x=_ro(x), have_base=False, f=0.0,
         c=_ro(z(me)), g=_ro(z(mi)), grad=_ro(z(n)), jac_eq=_ro(z((me, n))), jac_ineq=_ro(z((mi, n))),
-        B=_ro(config.hessian_initial * np.eye(n)), bfgs_updates=0, b_reset=False,
+        B=_ro(z((n, n)) if gn else config.hessian_initial * np.eye(n)), bfgs_updates=0, b_reset=False,
         radius=float(config.max_step), lam_eq=_ro(z(me)), lam_ineq=_ro(z(mi)), penalty=float(config.penalty_initial),
         have_prev=False, s_prev=_ro(z(n)), lag_grad_prev=_ro(z(n)),
-        **_fd_fresh(n, me, mi),
+        **_fd_fresh(n, me, mi, nr),
         d=_ro(z(n)), soc_d=_ro(z(n)), fb_have=False, fb_alpha=0.0, fb_x=_ro(x), fb_f=0.0,
         fb_c=_ro(z(me)), fb_g=_ro(z(mi)), soc_tried=0, soc_accepted=0, merit0=0.0, dmerit=0.0, ls_round=0, evaluations=0, failed_evaluations=0,
         qp_iterations=0, kkt_optimality=math.inf, kkt_feasibility=math.inf, last_step_norm=0.0,
         last_alpha=0.0, have_best=False, best_x=_ro(x), best_cost=math.inf, best_violation=math.inf,
-        history=_ro(z((0, 5))))
+        history=_ro(z((0, 5))), n_res=nr, res_weight=wr, r=_ro(z(nr)), jac_res=_ro(z((nr, n))),
+        fb_r=_ro(z(nr)), lm=float(config.lm_initial))
 
 
 def _trial_point(st: OptState, alpha: float) -> np.ndarray:
@@ -369,7 +408,7 @@ def ask(state: OptState) -> Batch | None:
 
 
 # ----------------------------------------------------------------------------------- tell
-def _usable(r: EvalResult, me: int, mi: int, where: str) -> tuple[bool, str]:
+def _usable(r: EvalResult, me: int, mi: int, where: str, nr: int = 0) -> tuple[bool, str]:
     if not isinstance(r, EvalResult):
         raise TypeError(f"{where}: expected EvalResult, got {type(r).__name__}")
     if not r.ok:
@@ -378,7 +417,10 @@ def _usable(r: EvalResult, me: int, mi: int, where: str) -> tuple[bool, str]:
         # A worker that evaluated another problem: its numbers are unusable, not a crash.
         return False, (f"shape mismatch: eq{r.eq.shape} ineq{r.ineq.shape}, problem has "
                        f"n_eq={me}, n_ineq={mi}")
-    if not (math.isfinite(r.cost) and np.all(np.isfinite(r.eq)) and np.all(np.isfinite(r.ineq))):
+    if r.res.shape != (nr,):
+        return False, f"shape mismatch: res{r.res.shape}, problem has n_res={nr}"
+    if not (math.isfinite(r.cost) and np.all(np.isfinite(r.eq)) and np.all(np.isfinite(r.ineq))
+            and np.all(np.isfinite(r.res))):
         return False, "non-finite value in an ok result"
     return True, ""
 
@@ -400,7 +442,8 @@ def _tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
     if len(results) != len(batch.requests):
         raise ValueError(f"tell: batch {batch.seq} (iteration {batch.iteration}, {batch.phase}) has "
                          f"{len(batch.requests)} requests but {len(results)} results were given")
-    usable = [_usable(r, state.n_eq, state.n_ineq, f"tell: result {k}") for k, r in enumerate(results)]
+    usable = [_usable(r, state.n_eq, state.n_ineq, f"tell: result {k}", state.n_res)
+              for k, r in enumerate(results)]
     nfail = sum(1 for u in usable if not u[0])
     common = dict(batch_seq=state.batch_seq + 1, evaluations=state.evaluations + len(results),
                   failed_evaluations=state.failed_evaluations + nfail)
@@ -440,4 +483,7 @@ def summary(state: OptState) -> dict:
         "kkt_optimality": _num(state.kkt_optimality), "penalty": state.penalty,
         "evaluations": state.evaluations, "failed_evaluations": state.failed_evaluations,
         "batch_seq": state.batch_seq, "line_search_round": state.ls_round,
+        "hessian": state.config.hessian,
+        "lm": state.lm if state.config.hessian == "gauss_newton" else None,
+        "residual_ss": float(state.r @ state.r) if have and state.n_res else None,
     }

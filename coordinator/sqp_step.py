@@ -30,6 +30,14 @@ if TYPE_CHECKING:  # annotations only: coordinator.optimizer imports this module
 RADIUS_SHRINK = 0.25
 RADIUS_GROW = 2.0
 RADIUS_MIN_FRACTION = 1e-3
+#: Levenberg-Marquardt damping updates (hessian "gauss_newton"): divided by LM_DECREASE after
+#: an accepted full step, multiplied by LM_INCREASE after an accepted shorter step and by
+#: LM_FAIL when a line search found nothing. Factors of the usual LM schedules (Nielsen 1999,
+#: "Damping parameter in Marquardt's method", IMM-REP-1999-05, uses 1/3 and 2; Marquardt 1963
+#: uses 10).
+LM_DECREASE = 3.0
+LM_INCREASE = 2.0
+LM_FAIL = 10.0
 
 
 def _ro(a, dtype=np.float64) -> np.ndarray:
@@ -50,11 +58,33 @@ def _merit(f: float, c: np.ndarray, g: np.ndarray, nu: float) -> float:
     return f + nu * _viol1(c, g)
 
 
-def _fd_fresh(n: int, me: int, mi: int) -> dict:
+def _fd_fresh(n: int, me: int, mi: int, nr: int = 0) -> dict:
     z = np.zeros
     return dict(fd_done=_ro(z(n, bool), bool), fd_attempt=_ro(z(n, np.int64), np.int64),
                 fd_hp=_ro(z(n)), fd_hm=_ro(z(n)), fd_fp=_ro(z(n)), fd_cp=_ro(z((n, me))),
-                fd_gp=_ro(z((n, mi))), fd_fm=_ro(z(n)), fd_cm=_ro(z((n, me))), fd_gm=_ro(z((n, mi))))
+                fd_gp=_ro(z((n, mi))), fd_fm=_ro(z(n)), fd_cm=_ro(z((n, me))), fd_gm=_ro(z((n, mi))),
+                fd_rp=_ro(z((n, nr))), fd_rm=_ro(z((n, nr))))
+
+
+def _gauss_newton(st: OptState) -> bool:
+    return st.config.hessian == "gauss_newton"
+
+
+def _res_grad(st: OptState, jac_res: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Gradient of the least-squares part res_weight r^T r: 2 w J_r^T r (n,)."""
+    return 2.0 * st.res_weight * (jac_res.T @ r)
+
+
+def _hessian(st: OptState) -> np.ndarray:
+    """The QP's Hessian: B (BFGS), or for Gauss-Newton 2 w J_r^T J_r + B_rest + lm I
+    (Levenberg 1944 / Marquardt 1963 damping; N&W 2006 section 10.3)."""
+    if not _gauss_newton(st):
+        return st.B
+    H = 2.0 * st.res_weight * (st.jac_res.T @ st.jac_res)
+    if st.config.gn_bfgs_rest:
+        H = H + st.B
+    H[np.diag_indices_from(H)] += st.lm
+    return 0.5 * (H + H.T)
 
 
 
@@ -115,13 +145,14 @@ def _tell_gradient(st: OptState, batch: Batch, results, usable, kw: dict) -> Opt
             return _end(st, "failed", "base_failed",
                         f"evaluation of x at iteration {st.iteration} failed: {why}", **kw)
         r = results[0]
-        kw.update(have_base=True, f=r.cost, c=_ro(r.eq), g=_ro(r.ineq))
+        kw.update(have_base=True, f=r.cost, c=_ro(r.eq), g=_ro(r.ineq), r=_ro(r.res))
         _update_best(kw, st, st.x, r.cost, r.eq, r.ineq)
         k = 1
     done = np.array(st.fd_done)
     attempt = np.array(st.fd_attempt)
     hp, hm, fp, fm = (np.array(a) for a in (st.fd_hp, st.fd_hm, st.fd_fp, st.fd_fm))
     cp, cm, gp, gm = (np.array(a) for a in (st.fd_cp, st.fd_cm, st.fd_gp, st.fd_gm))
+    rp_, rm_ = np.array(st.fd_rp), np.array(st.fd_rm)
     exhausted = []
     for i, sp, sm in _gradient_plan(st):
         idx = [k] if sm is None else [k, k + 1]
@@ -135,17 +166,17 @@ def _tell_gradient(st: OptState, batch: Batch, results, usable, kw: dict) -> Opt
             continue
         rp = results[idx[0]]
         hp[i] = perturb(st.x, i, sp)[i] - st.x[i]  # the step actually taken, exact in floats
-        fp[i], cp[i], gp[i] = rp.cost, rp.eq, rp.ineq
+        fp[i], cp[i], gp[i], rp_[i] = rp.cost, rp.eq, rp.ineq, rp.res
         if sm is not None:
             rm = results[idx[1]]
             hm[i] = perturb(st.x, i, sm)[i] - st.x[i]
-            fm[i], cm[i], gm[i] = rm.cost, rm.eq, rm.ineq
+            fm[i], cm[i], gm[i], rm_[i] = rm.cost, rm.eq, rm.ineq, rm.res
         else:
             hm[i] = 0.0
         done[i] = True
     kw.update(fd_done=_ro(done, bool), fd_attempt=_ro(attempt, np.int64), fd_hp=_ro(hp),
               fd_hm=_ro(hm), fd_fp=_ro(fp), fd_fm=_ro(fm), fd_cp=_ro(cp), fd_cm=_ro(cm),
-              fd_gp=_ro(gp), fd_gm=_ro(gm))
+              fd_gp=_ro(gp), fd_gm=_ro(gm), fd_rp=_ro(rp_), fd_rm=_ro(rm_))
     if exhausted:
         names = ", ".join(f"x[{i}] ({why})" for i, why in exhausted[:5])
         more = f" and {len(exhausted) - 5} more" if len(exhausted) > 5 else ""
@@ -169,14 +200,20 @@ def _complete_gradient(st: OptState) -> OptState:
     g0 = np.where(central[:, None], st.fd_gm, st.g[None, :])
     jac_eq = ((st.fd_cp - c0) / den[:, None]).T.copy()
     jac_ineq = ((st.fd_gp - g0) / den[:, None]).T.copy()
+    r0 = np.where(central[:, None], st.fd_rm, st.r[None, :])
+    jac_res = ((st.fd_rp - r0) / den[:, None]).T.copy()
     B = np.array(st.B)
     updates = st.bfgs_updates
-    if st.have_prev:
-        y = grad - jac_eq.T @ st.lam_eq - jac_ineq.T @ st.lam_ineq - st.lag_grad_prev
+    gn = _gauss_newton(st)
+    if st.have_prev and (not gn or cfg.gn_bfgs_rest):
+        # Gauss-Newton: B models only the rest of the Lagrangian, so the residual term's
+        # gradient is taken out of y (it is in the Hessian exactly, as 2 w J_r^T J_r).
+        rest = grad - _res_grad(st, jac_res, st.r) if gn else grad
+        y = rest - jac_eq.T @ st.lam_eq - jac_ineq.T @ st.lam_ineq - st.lag_grad_prev
         B, did = _damped_bfgs(B, st.s_prev, y, cfg.bfgs_damping, first=(updates == 0))
         updates += int(did)
     st = dataclasses.replace(st, grad=_ro(grad), jac_eq=_ro(jac_eq), jac_ineq=_ro(jac_ineq),
-                             B=_ro(B), bfgs_updates=updates, b_reset=False)
+                             jac_res=_ro(jac_res), B=_ro(B), bfgs_updates=updates, b_reset=False)
     st = _new_direction(st)
     if st.status != "running":
         return st
@@ -228,7 +265,7 @@ def _qp_data(st: OptState) -> tuple:
     n, me, mi = st.n, st.n_eq, st.n_ineq
     N = n + 2 * me + mi
     H = np.zeros((N, N))
-    H[:n, :n] = st.B
+    H[:n, :n] = _hessian(st)
     A = np.zeros((me, N))
     A[:, :n] = st.jac_eq
     A[:, n:n + me] = -np.eye(me)
@@ -301,19 +338,25 @@ def _new_direction(st: OptState) -> OptState:
         qp_iterations=qp_its, kkt_optimality=opt, kkt_feasibility=_max_violation(st.c, st.g))
 
 
-def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g) -> OptState:
-    """Move to xn (values f, c, g known): BFGS data, history row, next gradient phase."""
+def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
+            r) -> OptState:
+    """Move to xn (values f, c, g, residuals r known): BFGS data, history row, next gradient
+    phase; Gauss-Newton: lm / LM_DECREASE after a full step, x LM_INCREASE after a shorter one."""
     cfg = st.config
     step = xn - st.x
-    lag_prev = st.grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
+    grad = st.grad - _res_grad(st, st.jac_res, st.r) if _gauss_newton(st) else st.grad
+    lag_prev = grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
+    if _gauss_newton(st):
+        lm = st.lm / LM_DECREASE if alpha == 1.0 else st.lm * LM_INCREASE
+        kw["lm"] = float(min(cfg.lm_max, max(cfg.lm_min, lm)))
     sn = float(np.max(np.abs(step), initial=0.0))
     it = st.iteration + 1
     row = np.array([[it, f, _max_violation(c, g), sn, alpha]])
-    kw.update(x=_ro(xn), have_base=True, f=float(f), c=_ro(c), g=_ro(g),
+    kw.update(x=_ro(xn), have_base=True, f=float(f), c=_ro(c), g=_ro(g), r=_ro(r),
               have_prev=True, s_prev=_ro(step), lag_grad_prev=_ro(lag_prev), iteration=it,
               phase="gradient", ls_round=0, last_step_norm=sn, last_alpha=float(alpha),
               fb_have=False, history=_ro(np.vstack([st.history, row])),
-              **_fd_fresh(st.n, st.n_eq, st.n_ineq))
+              **_fd_fresh(st.n, st.n_eq, st.n_ineq, st.n_res))
     if alpha == 1.0 and 0 < st.radius < cfg.max_step:
         kw["radius"] = min(cfg.max_step, st.radius * RADIUS_GROW)  # the model was trusted: widen
     new = dataclasses.replace(st, **kw)
@@ -353,14 +396,14 @@ def _tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> 
             if accepted is not None:
                 _, a, xa, ra = accepted
                 fb = dict(fb_have=True, fb_alpha=float(a), fb_x=_ro(xa), fb_f=ra.cost,
-                          fb_c=_ro(ra.eq), fb_g=_ro(ra.ineq))
+                          fb_c=_ro(ra.eq), fb_g=_ro(ra.ineq), fb_r=_ro(ra.res))
             else:
                 fb = dict(fb_have=False)
             return dataclasses.replace(st, phase="soc", soc_d=_ro(d_soc),
                                        soc_tried=st.soc_tried + 1, **fb, **kw)
     if accepted is not None:
         _, a, xn, r = accepted
-        return _accept(st, kw, a, xn, r.cost, r.eq, r.ineq)
+        return _accept(st, kw, a, xn, r.cost, r.eq, r.ineq, r.res)
     return _line_search_failed(st, kw)
 
 
@@ -371,9 +414,9 @@ def _tell_soc(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState
         _update_best(kw, st, xs, r.cost, r.eq, r.ineq)
         if _acceptable(st, 1.0, r):
             kw["soc_accepted"] = st.soc_accepted + 1
-            return _accept(st, kw, 1.0, xs, r.cost, r.eq, r.ineq)
+            return _accept(st, kw, 1.0, xs, r.cost, r.eq, r.ineq, r.res)
     if st.fb_have:
-        return _accept(st, kw, st.fb_alpha, st.fb_x, st.fb_f, st.fb_c, st.fb_g)
+        return _accept(st, kw, st.fb_alpha, st.fb_x, st.fb_f, st.fb_c, st.fb_g, st.fb_r)
     return _line_search_failed(dataclasses.replace(st, phase="line_search"), kw)
 
 
@@ -384,8 +427,14 @@ def _line_search_failed(st: OptState, kw: dict) -> OptState:
         return dataclasses.replace(st, phase="line_search", ls_round=st.ls_round + 1, **kw)
     if not st.b_reset:
         # The quasi-Newton model may be poor: restart from B = hessian_initial * I once.
-        fresh = dataclasses.replace(st, B=_ro(cfg.hessian_initial * np.eye(st.n)), b_reset=True,
-                                    bfgs_updates=0, **kw)
+        # Gauss-Newton: drop the BFGS of the rest and damp x LM_FAIL (a shorter, more
+        # gradient-like step), the Levenberg-Marquardt answer to a rejected step.
+        if _gauss_newton(st):
+            reset = dict(B=_ro(np.zeros((st.n, st.n))),
+                         lm=float(min(cfg.lm_max, max(cfg.lm_min, st.lm * LM_FAIL))))
+        else:
+            reset = dict(B=_ro(cfg.hessian_initial * np.eye(st.n)))
+        fresh = dataclasses.replace(st, **reset, b_reset=True, bfgs_updates=0, **kw)
         fresh = _new_direction(fresh)
         return dataclasses.replace(fresh, b_reset=True) if fresh.status == "running" else fresh
     if st.radius > RADIUS_MIN_FRACTION * cfg.max_step:

@@ -32,6 +32,12 @@ class ProblemSpec:
     variable_names: tuple[str, ...] = ()
     eq_names: tuple[str, ...] = ()
     ineq_names: tuple[str, ...] = ()
+    # Least-squares part of the cost (optional): cost = rest(x) + res_weight * r(x)^T r(x)
+    # with r (n_res,) returned in Evaluation.res, so an optimizer can build a Gauss-Newton
+    # Hessian 2 res_weight J_r^T J_r from the finite differences it already computes.
+    n_res: int = 0
+    res_weight: float = 0.0
+    res_names: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -45,6 +51,8 @@ class Evaluation:
         cost/eq/ineq are then NaN-free placeholders and must not be used.
     reason: "" when fine, otherwise a short machine-readable word plus detail ("diverged: ...").
     info: extra named scalars (gait: metabolic terms, distance_m, speed_m_s, fell as 0/1...).
+    res: (n_res,) least-squares residuals whose weighted sum of squares is part of cost
+        (ProblemSpec.res_weight); empty for problems without one.
     """
 
     cost: float
@@ -53,6 +61,7 @@ class Evaluation:
     ok: bool = True
     reason: str = ""
     info: Mapping[str, float] = field(default_factory=dict)
+    res: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def perturb(x: np.ndarray, index: int, step: float) -> np.ndarray:
@@ -66,7 +75,7 @@ def perturb(x: np.ndarray, index: int, step: float) -> np.ndarray:
 def failed(spec: ProblemSpec, reason: str, info: Mapping[str, float] | None = None) -> Evaluation:
     """An Evaluation meaning "no usable value": finite placeholders, ok=False."""
     return Evaluation(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq),
-                      ok=False, reason=reason, info=dict(info or {}))
+                      ok=False, reason=reason, info=dict(info or {}), res=np.zeros(spec.n_res))
 
 
 class Problem(Protocol):

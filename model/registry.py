@@ -9,6 +9,8 @@ from .configtools import ConfigError, from_mapping
 PROBLEMS: dict[str, str] = {
     "gait": "Anderson & Pandy (2001) half gait cycle: 810 controls, 90 terminal constraints (PyBullet)",
     "hs071": "Hock-Schittkowski 71: 4 variables, 1 equality, 1 inequality, f* = 17.0140173 (seconds)",
+    "lsq_sphere": "least squares |x - t|^2 on the unit sphere: n variables, 1 equality, residuals; "
+                  "x* = t/|t| (seconds)",
 }
 
 
@@ -22,6 +24,9 @@ def make_problem(name: str, section: Mapping[str, Any] | None = None, where: str
     if name == "hs071":
         from .hs071 import HS071, HS071Config
         return HS071(from_mapping(HS071Config, section, f"{where} [hs071]"))
+    if name == "lsq_sphere":
+        from .lsq import LsqConfig, LsqSphere
+        return LsqSphere(from_mapping(LsqConfig, section, f"{where} [lsq_sphere]"))
     if name == "gait":
         from .problem import GaitConfig, GaitProblem
         return GaitProblem(from_mapping(GaitConfig, section, f"{where} [gait]"))

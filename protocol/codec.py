@@ -54,7 +54,7 @@ SCHEMA: dict[type, tuple[tuple[str, str], ...]] = {
     m.NoWork: (("run_id", "str"), ("retry_s", "f64"), ("reason", "str")),
     m.ResultMsg: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("worker_id", "str"),
                   ("cost", "f64"), ("eq", "arr"), ("ineq", "arr"), ("ok", "bool"),
-                  ("reason", "str"), ("cpu_s", "f64")),
+                  ("reason", "str"), ("cpu_s", "f64"), ("res", "arr")),
     m.Ack: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("status", "str")),
     m.ErrorReply: (("reason", "str"),),
 }

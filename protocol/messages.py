@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VERSION = 1
+VERSION = 2  # 2: ResultMsg.res (least-squares residuals; empty for problems without)
 
 JOB_KINDS = ("base", "perturb", "point")
 
@@ -128,8 +128,9 @@ class NoWork:
 @dataclass(frozen=True)
 class ResultMsg:
     """The evaluation of job (run_id, batch_id, index) by worker_id. cost, eq (n_eq,),
-    ineq (n_ineq,) are finite always (placeholders when ok is False); cpu_s is the worker's
-    CPU time for this job, s."""
+    ineq (n_ineq,), res (n_res,) are finite always (placeholders when ok is False); cpu_s is
+    the worker's CPU time for this job, s. res: the problem's least-squares residuals
+    (model.api.ProblemSpec.n_res; empty when it has none)."""
 
     run_id: str
     batch_id: int
@@ -141,6 +142,7 @@ class ResultMsg:
     ok: bool
     reason: str
     cpu_s: float
+    res: np.ndarray = field(default_factory=_empty)
     VERSION: int = VERSION
 
 

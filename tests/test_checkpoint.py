@@ -219,3 +219,33 @@ def test_version_1_checkpoint_is_migrated():
     header["version"] = 7
     with pytest.raises(ck.CheckpointError, match="unsupported version 7"):
         ck.decode_state(ck._pack(header, payload), "v7.bin")
+
+
+def test_version_2_checkpoint_is_migrated():
+    """A checkpoint written before the least-squares residuals (format 2: no n_res, r, jac_res,
+    fd_rp, fd_rm, fb_r, lm, and an [optimizer] config without the Gauss-Newton fields) loads as
+    a problem without residuals, bit for bit the state the new code builds for it."""
+    import json
+    import struct
+
+    from coordinator import checkpoint as ck
+    from coordinator import optimizer as opt
+    from model.hs071 import HS071
+
+    st = opt.init(HS071().spec, opt.OptConfig(max_step=0.3))
+    data = ck.encode_state(st)
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    header = json.loads(data[16:16 + hlen])
+    payload = data[16 + hlen:-32]
+    header["version"] = 2
+    for k in ck._V3_FIELDS:
+        del header["fields"][k]
+    for k in ("hessian", "gn_bfgs_rest", "lm_initial", "lm_min", "lm_max"):
+        del header["fields"]["config"]["config"][k]
+    back, _ = ck.decode_state(ck._pack(header, payload), "v2.bin")
+    assert back.n_res == 0 and back.r.shape == (0,) and back.jac_res.shape == (0, 4)
+    assert ck.state_digest(back) == ck.state_digest(st)
+    del header["fields"]["radius"]  # a version 1 file lacks both
+    header["version"] = 1
+    back1, _ = ck.decode_state(ck._pack(header, payload), "v1.bin")
+    assert ck.state_digest(back1) == ck.state_digest(st)

@@ -34,6 +34,10 @@ SAMPLES = [
                 eq=np.zeros(0), ineq=np.zeros(0), ok=False, reason="diverged: NaN", cpu_s=0.0),
     m.Ack(run_id="run-1", batch_id=7, index=2, status="accepted"),
     m.ErrorReply(reason="unknown run id 'x'"),
+    # version 2: least-squares residuals travel with the result (gait tracking term)
+    m.ResultMsg(run_id="run-1", batch_id=7, index=4, worker_id="w-1", cost=1.5,
+                eq=np.array([0.25]), ineq=np.zeros(0), ok=True, reason="", cpu_s=0.02,
+                res=np.array([-1e-3, 0.5, 7.0])),
 ]
 
 
@@ -69,7 +73,7 @@ def test_every_message_type_is_sampled():
 def test_header_layout_is_explicit():
     data = codec.encode(m.ErrorReply(reason="hi"))
     # magic, version u16 LE, type u8, then u32 length + utf-8
-    assert data == b"GOPT" + struct.pack("<HB", 1, 10) + struct.pack("<I", 2) + b"hi"
+    assert data == b"GOPT" + struct.pack("<HB", m.VERSION, 10) + struct.pack("<I", 2) + b"hi"
 
 
 def test_arrays_travel_as_little_endian_float64():
@@ -155,7 +159,8 @@ def test_invalid_enum_bool_and_utf8():
     with pytest.raises(ProtocolError, match=r"Lease\.jobs\[0\]\.kind: unknown job kind code 9"):
         codec.decode(bytes(lease))
     res = bytearray(codec.encode(SAMPLES[9]))
-    ok_at = len(res) - 8 - 4 - len(b"diverged: NaN") - 1
+    # from the end: res (u32 count 0, no values), cpu_s f64, reason (u32 + bytes), ok u8
+    ok_at = len(res) - 4 - 8 - 4 - len(b"diverged: NaN") - 1
     assert res[ok_at] == 0
     res[ok_at] = 2
     with pytest.raises(ProtocolError, match=r"ResultMsg\.ok: bool byte must be 0 or 1"):

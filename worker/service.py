@@ -116,16 +116,21 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
         return fail(f"exception: {type(exc).__name__}: {exc}")
     eq = np.asarray(ev.eq, dtype=np.float64).reshape(-1)
     ineq = np.asarray(ev.ineq, dtype=np.float64).reshape(-1)
+    res = np.asarray(getattr(ev, "res", np.zeros(0)), dtype=np.float64).reshape(-1)
+    n_res = getattr(spec, "n_res", 0)
     cost = float(ev.cost)
     if eq.shape != (n_eq,) or ineq.shape != (n_ineq,):
         return fail(f"evaluation gave eq {eq.shape}, ineq {ineq.shape}; expected ({n_eq},), ({n_ineq},)")
     if not ev.ok:  # an outcome of the model at x (diverged, ...): deterministic, the answer
         return fail(ev.reason or "evaluation not ok", worker_error=False)
-    if not (math.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(ineq))):
+    if res.shape != (n_res,):
+        return fail(f"evaluation gave res {res.shape}; expected ({n_res},)")
+    if not (math.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(ineq))
+            and np.all(np.isfinite(res))):
         return fail("non-finite evaluation", worker_error=False)
     return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
                        worker_id=worker_id, cost=cost, eq=eq, ineq=ineq, ok=True,
-                       reason=ev.reason or "", cpu_s=max(0.0, time.process_time() - t0))
+                       reason=ev.reason or "", cpu_s=max(0.0, time.process_time() - t0), res=res)
 
 
 class Worker:

@@ -1,0 +1,76 @@
+"""The Gauss-Newton / Levenberg-Marquardt Hessian option on a constrained least-squares problem
+with a known answer (model/lsq.py), its checkpointing, and the BFGS default left unchanged."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from coordinator import checkpoint as ck
+from coordinator import optimizer as opt
+from model.lsq import LsqConfig, LsqSphere
+from model.registry import make_problem
+from tests.test_optimizer import fingerprint, run
+
+GN = opt.OptConfig(hessian="gauss_newton", max_iterations=100, tol_optimality=1e-6,
+                   tol_feasibility=1e-8, central=True, fd_step=1e-6)
+BFGS = dataclasses.replace(GN, hessian="bfgs")
+
+
+@pytest.mark.parametrize("rest", [True, False])
+def test_gauss_newton_finds_the_known_answer(rest):
+    p = LsqSphere(LsqConfig(n=20))
+    x_star, f_star = p.solution()
+    st = run(p, dataclasses.replace(GN, gn_bfgs_rest=rest))
+    assert st.status == "converged", st.message
+    np.testing.assert_allclose(st.x, x_star, atol=1e-6)
+    assert st.f == pytest.approx(f_star, rel=1e-8)
+    # J_r is the identity here: the finite-difference Jacobian of the residuals is exact
+    np.testing.assert_allclose(st.jac_res, np.eye(20), atol=1e-8)
+    assert st.n_res == 20 and st.res_weight == 1.0
+
+
+def test_gauss_newton_beats_bfgs_from_scratch():
+    """The point of the option: the residual curvature is known from the first iteration, so
+    far fewer iterations (each a full finite-difference gradient) than BFGS from I."""
+    p = LsqSphere(LsqConfig(n=40, weight=5.0, spread=0.5))
+    gn, bf = run(p, GN), run(p, BFGS)
+    assert gn.status == "converged" and bf.status == "converged"
+    x_star, _ = p.solution()
+    np.testing.assert_allclose(gn.x, x_star, atol=1e-6)
+    np.testing.assert_allclose(bf.x, x_star, atol=1e-5)
+    assert gn.iteration * 2 <= bf.iteration, (gn.iteration, bf.iteration)
+    assert gn.f == pytest.approx(p.solution()[1], rel=1e-8)
+
+
+def test_gauss_newton_state_is_deterministic_and_checkpointed():
+    p = LsqSphere(LsqConfig(n=6))
+    a, b = run(p, GN), run(p, GN)
+    assert fingerprint(a) == fingerprint(b)
+    # mid-run state (after a few batches) survives encode/decode bit for bit
+    st = opt.init(p.spec, GN)
+    for _ in range(5):
+        batch = opt.ask(st)
+        st = opt.tell(st, [opt.EvalResult.from_evaluation(p.evaluate(r.point(batch.base_x)))
+                           for r in batch.requests])
+    back, _ = ck.decode_state(ck.encode_state(st))
+    assert fingerprint(back) == fingerprint(st)
+    assert back.lm == st.lm and back.r.shape == (6,) and back.fd_rp.shape == (6, 6)
+
+
+def test_residuals_of_the_wrong_size_are_unusable():
+    p = LsqSphere(LsqConfig(n=4))
+    st = opt.init(p.spec, GN)
+    batch = opt.ask(st)
+    res = [opt.EvalResult.from_evaluation(p.evaluate(r.point(batch.base_x))) for r in batch.requests]
+    res[0] = dataclasses.replace(res[0], res=np.zeros(3))
+    st = opt.tell(st, res)
+    assert st.status == "failed" and "n_res" in st.message
+
+
+def test_registry_and_config_check():
+    assert make_problem("lsq_sphere", {"n": 5}).spec.n_res == 5
+    from model.configtools import ConfigError
+    with pytest.raises(ConfigError, match="hessian"):
+        opt.OptConfig(hessian="newton").validate()
