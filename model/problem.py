@@ -8,6 +8,18 @@ cost = E / d + w * integral(sum_j T_lig_j^2) dt        (Anderson & Pandy 2001, E
   w = 0.001 (paper, Eq. 2)
 constraints (90, zero = periodic): q(T) - M q(0) on 18 coordinates, qd(T) - M qd(0) on the
 same 18, a(T) - a(0)[mirror] on the 54 muscles; M mirrors right/left (model.symmetry).
+
+Optional, for building a starting point (all off by default, so the paper's problem is
+unchanged bit for bit, digest included):
+* tracking: cost = predictive_weight * (E/d + w T_lig) + tracking_weight * tracking_scale *
+  mean_{k,j} (q_j(t_k) - q_ref_j(t_k))^2 over the tracked coordinates j at M sample times
+  t_k = k T / M (k = 1..M), q_ref = data/reference_half_cycle.json time-normalised (its 0.62 s
+  onto the problem's T by phase). The residuals q - q_ref (rad) are returned in
+  ``Evaluation.res`` with ``ProblemSpec.res_weight`` = tracking_weight * tracking_scale / (M J),
+  so the optimizer can build a Gauss-Newton Hessian from its own finite differences.
+* velocity_constraint_scale: the 18 rate constraints are divided by it (1 = the paper's
+  formulation; ~3 rad/s puts them on the scale of the angle constraints, see
+  ``GaitProblem.terminal_eq`` for the residuals in the paper's units).
 """
 from __future__ import annotations
 
@@ -27,6 +39,19 @@ from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
 
 TERMS = ("basal", "activation", "maintenance", "shortening", "work")
 
+#: Default tracked coordinates: the sagittal and frontal joint angles and the pelvis orientation
+#: (transverse leg rotations, subtalar and mtp are left free: the reference's are least reliable
+#: and the paper's model moves them little).
+TRACKED_DEFAULT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation",
+                   "hip_flexion_r", "hip_adduction_r", "knee_angle_r", "ankle_angle_r",
+                   "hip_flexion_l", "hip_adduction_l", "knee_angle_l", "ankle_angle_l",
+                   "lumbar_extension", "lumbar_bending")
+#: Fields added for the staged (tracking -> predictive) solves, with the values that give the
+#: paper's problem; at these values they are left out of the digest (unchanged problem, same id).
+STAGE_DEFAULTS = {"tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
+                  "tracking_coordinates": TRACKED_DEFAULT, "tracking_samples": 14,
+                  "velocity_constraint_scale": 1.0}
+
 
 @dataclass(frozen=True)
 class GaitConfig:
@@ -44,6 +69,18 @@ class GaitConfig:
     fall_height_m: float = field(default=0.70, metadata=doc("pelvis height below which the body counts as fallen, m (default 0.70)"))
     x0_excitation: float = field(default=0.05, metadata=doc("default initial guess of every excitation node, 1 (default 0.05)"))
     x0_activation: float = field(default=0.05, metadata=doc("default initial guess of every initial activation, 1 (default 0.05)"))
+    tracking_weight: float = field(default=0.0, metadata=doc(
+        "homotopy weight of the reference-tracking term, 1 (default 0 = the paper's problem)"))
+    tracking_scale: float = field(default=1.0e4, metadata=doc(
+        "J/m per rad^2 of mean-square tracking error (default 1e4: 10 deg RMS ~ 300 J/m, the size of the metabolic cost)"))
+    predictive_weight: float = field(default=1.0, metadata=doc(
+        "factor on the paper's cost E/d + w T_lig, 1 (default 1; 0 = pure tracking)"))
+    tracking_coordinates: tuple[str, ...] = field(default=TRACKED_DEFAULT, metadata=doc(
+        "coordinates tracked, gait2354 names (default: pelvis orientation, sagittal+frontal hip, knee, ankle, lumbar)"))
+    tracking_samples: int = field(default=14, metadata=doc(
+        "tracking sample times t_k = k T / M, k = 1..M, count M (default 14: every 40 ms)"))
+    velocity_constraint_scale: float = field(default=1.0, metadata=doc(
+        "divisor of the 18 rate constraints, rad/s (default 1 = the paper's formulation; ~3 scales them like angles)"))
 
     def validate(self) -> None:
         if not 0.05 <= self.duration_s <= 5.0:
@@ -61,6 +98,21 @@ class GaitConfig:
                 raise ConfigError(f"{name} must be in [0, 1], got {v}")
         if self.ligament_weight < 0 or self.distance_floor_m <= 0:
             raise ConfigError("ligament_weight must be >= 0 and distance_floor_m > 0")
+        for name in ("tracking_weight", "predictive_weight"):
+            v = getattr(self, name)
+            if not (v >= 0 and np.isfinite(v)):
+                raise ConfigError(f"{name} must be finite and >= 0, got {v}")
+        if not (self.tracking_scale > 0 and np.isfinite(self.tracking_scale)):
+            raise ConfigError(f"tracking_scale must be > 0, got {self.tracking_scale}")
+        if self.tracking_weight == 0 and self.predictive_weight == 0:
+            raise ConfigError("tracking_weight and predictive_weight are both 0: nothing to minimise")
+        if not 1 <= self.tracking_samples <= self.duration_s / self.dt_s:
+            raise ConfigError(f"tracking_samples must be in [1, steps], got {self.tracking_samples}")
+        bad = [c for c in self.tracking_coordinates if c not in COORDINATES]
+        if bad or not self.tracking_coordinates or len(set(self.tracking_coordinates)) != len(self.tracking_coordinates):
+            raise ConfigError(f"tracking_coordinates must be distinct gait2354 coordinates, got {bad or self.tracking_coordinates}")
+        if not (self.velocity_constraint_scale > 0 and np.isfinite(self.velocity_constraint_scale)):
+            raise ConfigError(f"velocity_constraint_scale must be > 0, got {self.velocity_constraint_scale}")
 
 
 @dataclass
@@ -70,6 +122,7 @@ class Nominal:
     x: np.ndarray
     evaluation: Evaluation
     snapshots: dict  # step -> Simulator snapshot
+    samples: np.ndarray | None = None  # tracked coordinates at the tracking steps (tracking only)
 
 
 class GaitProblem:
@@ -83,16 +136,30 @@ class GaitProblem:
         n = self.layout.n
         x0 = np.concatenate([np.full(self.layout.n_excitation, config.x0_excitation),
                              np.full(N_MUSCLES, config.x0_activation)])
+        self.tracking = tracking_reference(config, self.n_steps) if config.tracking_weight > 0 else None
+        n_res, w_res, res_names = 0, 0.0, ()
+        if self.tracking is not None:
+            steps, ref = self.tracking
+            n_res = ref.size
+            w_res = config.tracking_weight * config.tracking_scale / n_res
+            res_names = tuple(f"{c}@{k * config.dt_s:.3f}s" for k in steps
+                              for c in config.tracking_coordinates)
+        self._track_idx = np.array([COORDINATES.index(c) for c in config.tracking_coordinates])
         self.spec = ProblemSpec(
             name="gait", n=n, n_eq=2 * len(CONSTRAINED_COORDS) + N_MUSCLES, n_ineq=0,
             lower=np.zeros(n), upper=np.ones(n), x0=x0, digest=self._digest(),
-            variable_names=tuple(self.layout.names()), eq_names=tuple(constraint_names()))
+            variable_names=tuple(self.layout.names()), eq_names=tuple(constraint_names()),
+            n_res=n_res, res_weight=w_res, res_names=res_names)
         self._nominal: Nominal | None = None
 
     def _digest(self) -> str:
         from importlib import resources
         geo = resources.files("model.data").joinpath("muscle_geometry.json").read_bytes()
-        blob = json.dumps({"problem": "gait", "config": to_mapping(self.config), "model": MODEL_VERSION,
+        cfg = to_mapping(self.config)
+        for k, v in STAGE_DEFAULTS.items():  # the paper's problem keeps the digest it always had
+            if getattr(self.config, k) == v:
+                cfg.pop(k, None)
+        blob = json.dumps({"problem": "gait", "config": cfg, "model": MODEL_VERSION,
                            "geometry": hashlib.sha256(geo).hexdigest()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -121,7 +188,9 @@ class GaitProblem:
             raise ValueError(f"gait: controls must have shape ({self.spec.n},), got {x.shape}")
         return x
 
-    def _finish(self, end, a0: np.ndarray) -> Evaluation:
+    def _finish(self, end, a0: np.ndarray, samples: np.ndarray | None = None) -> Evaluation:
+        """Cost and constraints from the end of a run; samples (M, J): the tracked coordinates
+        at the tracking steps but the last (None without tracking)."""
         init = self.initial
         if end.diverged:
             return failed(self.spec, end.reason, {"fell": 1.0})
@@ -132,11 +201,26 @@ class GaitProblem:
         total = float(st.energy.sum())
         cost = total / d_eff + self.config.ligament_weight * st.ligament_penalty
         c = np.array(CONSTRAINED_COORDS)
+        dqd = end.qd[c] - mirror_coordinates(init.qd)[c]
+        if self.config.velocity_constraint_scale != 1.0:
+            dqd = dqd / self.config.velocity_constraint_scale
         eq = np.concatenate([
             end.q[c] - mirror_coordinates(init.q)[c],
-            end.qd[c] - mirror_coordinates(init.qd)[c],
+            dqd,
             st.a - a0[MUSCLE_MIRROR],
         ])
+        res = np.zeros(0)
+        extra = {}
+        if self.tracking is not None:
+            _, ref = self.tracking
+            q_s = np.vstack([samples, end.q[self._track_idx][None, :]])
+            res = (q_s - ref).reshape(-1)
+            track = self.spec.res_weight * float(res @ res)
+            extra = {"paper_cost": float(cost), "tracking_cost": track,
+                     "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(res * res))))}
+            cost = self.config.predictive_weight * cost + track
+        elif self.config.predictive_weight != 1.0:
+            cost = self.config.predictive_weight * cost
         if not (np.isfinite(cost) and np.all(np.isfinite(eq))):
             return failed(self.spec, "diverged: non-finite cost or constraints", {"fell": 1.0})
         fell = st.min_pelvis_height < self.config.fall_height_m
@@ -144,8 +228,26 @@ class GaitProblem:
         info.update(metabolic_total_J=total, distance_m=d, speed_m_s=d / self.config.duration_s,
                     ligament_penalty=float(st.ligament_penalty), cost_per_m=total / d_eff,
                     fell=1.0 if fell else 0.0, min_pelvis_height_m=float(st.min_pelvis_height))
+        info.update(extra)
+        if self.tracking is not None and not np.all(np.isfinite(res)):
+            return failed(self.spec, "diverged: non-finite tracking residuals", {"fell": 1.0})
         return Evaluation(cost=float(cost), eq=eq, ineq=np.zeros(0), ok=True,
-                          reason="fell" if fell else "", info=info)
+                          reason="fell" if fell else "", info=info, res=res)
+
+    def terminal_eq(self, eq: np.ndarray) -> np.ndarray:
+        """The constraint residuals in the paper's units (rad, rad/s, 1): undoes
+        velocity_constraint_scale."""
+        eq = np.array(eq, dtype=np.float64, copy=True)
+        k = len(CONSTRAINED_COORDS)
+        eq[k:2 * k] *= self.config.velocity_constraint_scale
+        return eq
+
+    def _sampler(self, start_step: int = 0):
+        """A recorder (duck-typed like rollout.Recorder) keeping the tracked coordinates at the
+        tracking steps >= start_step, or None without tracking."""
+        if self.tracking is None:
+            return None
+        return _Sampler(self.tracking[0][:-1], self._track_idx, self.config.dt_s, start_step)
 
     def _run(self, x: np.ndarray, snapshot_at=frozenset(), recorder=None):
         u_hist, a0 = self._excitations(x)
@@ -154,13 +256,18 @@ class GaitProblem:
         end, snaps = self.sim.run(state, u_hist, self.n_steps, snapshot_at, recorder)
         return end, snaps, a0
 
+    def _run_sampled(self, x: np.ndarray, snapshot_at=frozenset()):
+        sampler = self._sampler()
+        end, snaps, a0 = self._run(x, snapshot_at, sampler)
+        return end, snaps, a0, (None if sampler is None else sampler.rows())
+
     def evaluate(self, x: np.ndarray) -> Evaluation:
         """Simulate the half cycle for controls x (810,) and return cost and constraints."""
         x = self._check_x(x)
         if not np.all(np.isfinite(x)):
             return failed(self.spec, "bad input: non-finite controls")
-        end, _, a0 = self._run(x)
-        return self._finish(end, a0)
+        end, _, a0, samples = self._run_sampled(x)
+        return self._finish(end, a0, samples)
 
     @cached_property
     def node_steps(self) -> tuple[int, ...]:
@@ -176,8 +283,9 @@ class GaitProblem:
             for snap in self._nominal.snapshots.values():
                 self.sim.forget(snap)
             self._nominal = None
-        end, snaps, a0 = self._run(x, frozenset(self.node_steps[1:]))
-        self._nominal = Nominal(x=x.copy(), evaluation=self._finish(end, a0), snapshots=snaps)
+        end, snaps, a0, samples = self._run_sampled(x, frozenset(self.node_steps[1:]))
+        self._nominal = Nominal(x=x.copy(), evaluation=self._finish(end, a0, samples), snapshots=snaps,
+                                samples=samples)
         return self._nominal
 
     def restart_step(self, index: int) -> int:
@@ -192,23 +300,92 @@ class GaitProblem:
         variable ``index`` starts to act. Bitwise equal to ``evaluate`` of that point."""
         xp = perturb(nominal.x, index, step)
         n0 = self.restart_step(index)
-        if n0 == 0 or n0 not in nominal.snapshots or not np.isfinite(xp[index]):
+        if n0 == 0 or n0 not in nominal.snapshots or not np.isfinite(xp[index]) \
+                or (self.tracking is not None and nominal.samples is None):
             return self.evaluate(xp)
         u_hist, a0 = self._excitations(xp)
         state = self.sim.restore(nominal.snapshots[n0])
-        end, _ = self.sim.run(state, u_hist, self.n_steps)
-        return self._finish(end, a0)
+        sampler = self._sampler(n0)
+        end, _ = self.sim.run(state, u_hist, self.n_steps, recorder=sampler)
+        samples = None
+        if sampler is not None:
+            # before n0 the perturbed run is the nominal one, bit for bit: take its samples
+            samples = sampler.rows(before=nominal.samples)
+        return self._finish(end, a0, samples)
 
     def simulate(self, x: np.ndarray, metadata: dict | None = None):
         """Evaluate x and record the full trajectory: (Evaluation, Trajectory)."""
         from .rollout import Recorder
         x = self._check_x(x)
         rec = Recorder(self.sim)
-        end, _, a0 = self._run(x, recorder=rec)
+        sampler = self._sampler()
+        end, _, a0 = self._run(x, recorder=_Both(rec, sampler) if sampler is not None else rec)
+        samples = None if sampler is None else sampler.rows()
         meta = {"half_cycle_s": repr(self.config.duration_s), "body_mass_kg": repr(self.sim.body.mass),
                 "dt_s": repr(self.config.dt_s)}
         meta.update(metadata or {})
-        return self._finish(end, a0), rec.trajectory(meta)
+        return self._finish(end, a0, samples), rec.trajectory(meta)
 
 
-__all__ = ["GaitConfig", "GaitProblem", "Nominal", "COORDINATES"]
+# ------------------------------------------------------------------------------ tracking
+def tracking_reference(config: GaitConfig, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(steps (M,), reference (M, J) rad): the tracking sample steps round(k n_steps / M),
+    k = 1..M (the last is the end of the half cycle), and the reference half cycle's tracked
+    coordinates there, interpolated linearly in phase = step / n_steps (time-normalised: the
+    file's 0.62 s half cycle is mapped onto the problem's duration)."""
+    from .gait2354 import reference_half_cycle_json
+    M = config.tracking_samples
+    steps = np.array([int(round(k * n_steps / M)) for k in range(1, M + 1)], dtype=np.int64)
+    if len(set(steps.tolist())) != M or steps[0] < 1:
+        raise ConfigError(f"tracking_samples {M}: sample steps collide for {n_steps} steps")
+    ref = reference_half_cycle_json()
+    phase = np.asarray(ref["phase"], dtype=np.float64)
+    s = steps / float(n_steps)
+    cols = [np.deg2rad(np.interp(s, phase, np.asarray(ref["coordinates"][c], dtype=np.float64)))
+            for c in config.tracking_coordinates]
+    return steps, np.column_stack(cols)
+
+
+class _Sampler:
+    """Keeps q[idx] at the given steps (the start-of-step state, i.e. after that many steps);
+    called like rollout.Recorder.add by Simulator.run."""
+
+    def __init__(self, steps, idx: np.ndarray, dt: float, start_step: int = 0):
+        self.steps = {int(s): k for k, s in enumerate(steps)}
+        self.idx, self.dt, self.start = idx, dt, start_step
+        self.data: dict[int, np.ndarray] = {}
+
+    def add(self, t, q, *rest) -> None:
+        n = int(round(t / self.dt))
+        k = self.steps.get(n)
+        if k is not None and n >= self.start:
+            self.data[k] = np.array(q[self.idx], dtype=np.float64)
+
+    def rows(self, before: np.ndarray | None = None) -> np.ndarray | None:
+        """(M-1, J) samples; rows of steps < start come from ``before``. None if incomplete
+        (a run that stopped early, e.g. diverged: _finish then fails anyway)."""
+        out = np.empty((len(self.steps), len(self.idx)))
+        for n, k in self.steps.items():
+            if n < self.start:
+                if before is None:
+                    return None
+                out[k] = before[k]
+            elif k in self.data:
+                out[k] = self.data[k]
+            else:
+                return np.full_like(out, np.nan)
+        return out
+
+
+class _Both:
+    """Feeds one Simulator.run to two recorders."""
+
+    def __init__(self, a, b):
+        self.a, self.b = a, b
+
+    def add(self, *args) -> None:
+        self.a.add(*args)
+        self.b.add(*args)
+
+
+__all__ = ["GaitConfig", "GaitProblem", "Nominal", "COORDINATES", "tracking_reference"]

@@ -1,0 +1,107 @@
+"""The optional tracking term and constraint scaling of the gait problem: off by default (the
+paper's problem, digest included, unchanged), residuals consistent with the cost, perturbed
+evaluations from snapshots bitwise equal to full ones, and the reference time-normalised."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from model.configtools import ConfigError, from_mapping, to_mapping
+from model.problem import STAGE_DEFAULTS, GaitConfig, GaitProblem, tracking_reference
+
+SHORT = dict(duration_s=0.12, nodes=4)
+
+
+@pytest.fixture(scope="module")
+def probs():
+    base = GaitProblem(GaitConfig(**SHORT))
+    trk = GaitProblem(GaitConfig(**SHORT, tracking_weight=0.5, tracking_samples=6,
+                                 velocity_constraint_scale=3.0))
+    yield base, trk
+    base.close()
+    trk.close()
+
+
+def test_default_is_the_papers_problem(probs):
+    base, trk = probs
+    cfg = GaitConfig(**SHORT)
+    # the digest as it was computed before these fields existed
+    old = {k: v for k, v in to_mapping(cfg).items() if k not in STAGE_DEFAULTS}
+    geo = __import__("importlib").resources.files("model.data").joinpath("muscle_geometry.json").read_bytes()
+    from model.gait2354 import MODEL_VERSION
+    blob = json.dumps({"problem": "gait", "config": old, "model": MODEL_VERSION,
+                       "geometry": hashlib.sha256(geo).hexdigest()}, sort_keys=True)
+    assert base.spec.digest == hashlib.sha256(blob.encode()).hexdigest()
+    assert base.spec.n_res == 0 and base.spec.res_weight == 0.0
+    assert trk.spec.digest != base.spec.digest
+    x = base.spec.x0.copy()
+    x[3] = 0.4
+    eb, et = base.evaluate(x), trk.evaluate(x)
+    assert eb.res.shape == (0,) and "tracking_cost" not in eb.info
+    # same simulation: the paper's cost is the same bits, the rate constraints are scaled
+    assert et.info["paper_cost"] == eb.cost
+    k = 18
+    np.testing.assert_array_equal(et.eq[:k], eb.eq[:k])
+    np.testing.assert_array_equal(et.eq[2 * k:], eb.eq[2 * k:])
+    np.testing.assert_allclose(et.eq[k:2 * k], eb.eq[k:2 * k] / 3.0, rtol=1e-15)
+    np.testing.assert_allclose(trk.terminal_eq(et.eq), eb.eq, rtol=1e-15)
+
+
+def test_residuals_make_the_cost(probs):
+    _, trk = probs
+    x = trk.spec.x0.copy()
+    ev = trk.evaluate(x)
+    assert ev.ok and ev.res.shape == (trk.spec.n_res,) == (6 * 13,)
+    assert ev.cost == pytest.approx(ev.info["paper_cost"] + trk.spec.res_weight * float(ev.res @ ev.res),
+                                    rel=1e-14)
+    assert trk.spec.res_weight == pytest.approx(0.5 * 1e4 / 78)
+    # the last sample is the end state: its residual is q(T) - q_ref(T) on the tracked coords
+    steps, ref = trk.tracking
+    assert steps[-1] == trk.n_steps and steps[0] == 20
+    assert ev.info["tracking_rms_deg"] == pytest.approx(np.degrees(np.sqrt(np.mean(ev.res ** 2))))
+
+
+def test_perturbed_equals_full_with_tracking(probs):
+    _, trk = probs
+    x = trk.spec.x0.copy()
+    x[5] = 0.3
+    nom = trk.nominal(x)
+    for i in (0, 2, 5, 7, trk.spec.n - 1):  # first node, later nodes, an initial activation
+        a = trk.evaluate_perturbed(nom, i, 1e-3)
+        xp = x.copy()
+        xp[i] += 1e-3
+        b = trk.evaluate(xp)
+        assert a.cost == b.cost, i
+        np.testing.assert_array_equal(a.res, b.res)
+        np.testing.assert_array_equal(a.eq, b.eq)
+    # a later node does not move the earlier samples
+    late = trk.evaluate_perturbed(nom, 2, 0.05)
+    k0 = int(np.searchsorted(trk.tracking[0], trk.restart_step(2)))
+    np.testing.assert_array_equal(late.res[:k0 * 13], nom.evaluation.res[:k0 * 13])
+    assert not np.array_equal(late.res, nom.evaluation.res)
+
+
+def test_reference_is_time_normalised():
+    cfg = GaitConfig(tracking_weight=1.0, tracking_samples=4, tracking_coordinates=("knee_angle_r",))
+    steps, ref = tracking_reference(cfg, 560)
+    assert steps.tolist() == [140, 280, 420, 560]
+    from model.gait2354 import reference_half_cycle_json
+    r = reference_half_cycle_json()
+    assert ref[-1, 0] == pytest.approx(np.deg2rad(r["coordinates"]["knee_angle_r"][-1]))
+    assert ref[1, 0] == pytest.approx(np.deg2rad(np.interp(0.5, r["phase"], r["coordinates"]["knee_angle_r"])))
+
+
+def test_config_checks():
+    with pytest.raises(ConfigError, match="tracking_coordinates"):
+        from_mapping(GaitConfig, {"tracking_weight": 1.0, "tracking_coordinates": ["nope"]})
+    with pytest.raises(ConfigError, match="nothing to minimise"):
+        from_mapping(GaitConfig, {"predictive_weight": 0.0})
+    with pytest.raises(ConfigError, match="velocity_constraint_scale"):
+        from_mapping(GaitConfig, {"velocity_constraint_scale": 0.0})
+    cfg = from_mapping(GaitConfig, {"tracking_weight": 1.0, "tracking_coordinates": ["knee_angle_r"]})
+    assert cfg.tracking_coordinates == ("knee_angle_r",)
+    assert dataclasses.replace(cfg, tracking_weight=0.0).tracking_weight == 0.0
