@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue the run in --run-dir from its latest valid checkpoint")
     p.add_argument("--eval-delay", type=float, metavar="S",
                    help="hs071 only: artificial delay per evaluation, s (timing, not numbers)")
+    p.add_argument("--x0-from", metavar="PATH", help="start from another run's result.json "
+                   "(or RUN_DIR, or a .npy of the controls); overrides the config's x0_from")
     p.set_defaults(func=_coordinator)
 
     s = sub.add_parser("status", help="print the status of a running coordinator")
@@ -59,6 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     so.add_argument("--listen", metavar="ENDPOINT",
                     help="coordinator endpoint (default: a free port on 127.0.0.1)")
     so.add_argument("--quiet", action="store_true", help="no progress lines")
+    so.add_argument("--x0-from", metavar="PATH", help="start from another run's result.json "
+                    "(or RUN_DIR, or a .npy of the controls); overrides the config's x0_from")
     so.set_defaults(func=_solve)
 
 
@@ -84,7 +88,8 @@ def _coordinator(args: argparse.Namespace) -> int:
     from .service import CoordinatorOptions, RunFailed, run_coordinator
     opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
                               listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
-                              resume=args.resume, eval_delay_s=args.eval_delay)
+                              resume=args.resume, eval_delay_s=args.eval_delay,
+                              x0_from=args.x0_from)
     try:
         return run_coordinator(opts)
     except RunFailed as exc:
@@ -159,7 +164,8 @@ def _solve(args: argparse.Namespace) -> int:
         run_dir = Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         return solve(args.config, args.problem, args.workers, run_dir, args.eval_delay,
-                     resume=args.resume, quiet=args.quiet, listen=args.listen)
+                     resume=args.resume, quiet=args.quiet, listen=args.listen,
+                     x0_from=args.x0_from)
     except RunFailed as exc:
         print(f"gaitopt solve: {exc}", file=sys.stderr)
         return 1

@@ -3,6 +3,7 @@ the problem sections.
 
     problem = "hs071"          # a name from model.registry.PROBLEMS
     seed = 0
+    x0_from = ""               # warm start: a run's result.json (its x) or a .npy; "" = default
     [optimizer]                # coordinator.optimizer.OptConfig
     [server]                   # ServerConfig below
     [hs071]                    # passed to model.registry.make_problem("hs071", ...)
@@ -74,6 +75,7 @@ class RunConfig:
     seed: int = 0
     optimizer: OptConfig = OptConfig()
     server: ServerConfig = ServerConfig()
+    x0_from: str = ""
     sections: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: MappingProxyType({}))
 
 
@@ -83,6 +85,9 @@ class _Top:
     seed: int = 0
     optimizer: OptConfig = OptConfig()
     server: ServerConfig = ServerConfig()
+    x0_from: str = field(default="", metadata=doc(
+        "start point: a run's result.json (its x) or a .npy file of the controls; relative to "
+        "the config file's folder (default \"\" = the problem's x0)"))
 
 
 def _section_class(name: str):
@@ -94,6 +99,9 @@ def _section_class(name: str):
         if name == "gait":
             from model.problem import GaitConfig
             return GaitConfig
+        if name == "lsq_sphere":
+            from model.lsq import LsqConfig
+            return LsqConfig
     except ImportError:
         return None
     return None
@@ -121,13 +129,18 @@ def run_config_from_mapping(data: Mapping[str, Any], where: str = "config") -> R
     if base.problem not in sections:
         sections[base.problem] = MappingProxyType(_normalise_section(base.problem, {}, where))
     return RunConfig(problem=base.problem, seed=base.seed, optimizer=base.optimizer,
-                     server=base.server, sections=MappingProxyType(dict(sorted(sections.items()))))
+                     server=base.server, x0_from=base.x0_from,
+                     sections=MappingProxyType(dict(sorted(sections.items()))))
 
 
 def load_run_config(path: str | Path) -> RunConfig:
-    """Read and check a run config file."""
+    """Read and check a run config file. A relative x0_from is made absolute against the
+    file's folder (so the frozen copy in a run directory names the same file)."""
     p = Path(path)
-    return run_config_from_mapping(load_toml(p), str(p))
+    cfg = run_config_from_mapping(load_toml(p), str(p))
+    if cfg.x0_from and not Path(cfg.x0_from).is_absolute():
+        cfg = dataclasses.replace(cfg, x0_from=str((p.parent / cfg.x0_from).resolve()))
+    return cfg
 
 
 def default_run_config(problem: str = "hs071") -> RunConfig:
@@ -143,6 +156,8 @@ def problem_section(cfg: RunConfig) -> Mapping[str, Any]:
 def _plain(cfg: RunConfig) -> dict:
     out = {"problem": cfg.problem, "seed": cfg.seed, "optimizer": to_mapping(cfg.optimizer),
            "server": to_mapping(cfg.server)}
+    if cfg.x0_from:  # written only when set, so configs without a warm start read as before
+        out["x0_from"] = cfg.x0_from
     for name, table in cfg.sections.items():
         out[name] = json.loads(json.dumps(dict(table)))  # deep plain copy
     return out

@@ -14,6 +14,7 @@ from the journal are leased again, so a resumed run is bitwise identical.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -69,6 +70,7 @@ class CoordinatorOptions:
     resume: bool = False
     eval_delay_s: float | None = None
     linger_s: float = 0.5
+    x0_from: str | None = None  # overrides the config's x0_from (frozen into config.toml)
 
 
 def _problem_section(cfg: Any) -> dict:
@@ -89,6 +91,12 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
                               f"(problem = {requested.problem!r})")
     elif opts.problem is not None:
         requested = runconfig.default_run_config(opts.problem)
+    if opts.x0_from:
+        if requested is None:
+            requested = runconfig.load_run_config(run_dir / "config.toml") if opts.resume else None
+        if requested is None:
+            raise ConfigError("--x0-from needs --config or --problem")
+        requested = dataclasses.replace(requested, x0_from=str(Path(opts.x0_from).resolve()))
     if opts.resume:
         if not frozen_path.exists():
             raise ConfigError(f"--resume: {frozen_path} not found (no run to resume in {run_dir})")
@@ -172,8 +180,18 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
             if state.problem_digest != spec.digest:
                 raise RunFailed(f"{path}: checkpoint is for problem digest {state.problem_digest[:16]}, "
                                 f"the run config gives {spec.digest[:16]}")
+    x0 = None
+    if state is None and cfg.x0_from:
+        from .warmstart import load_x0, recorded_x0
+        x0 = recorded_x0(run_dir, spec) if opts.resume else None
+        if x0 is None:
+            x0, x0_info = load_x0(cfg.x0_from, spec)
+            log(f"warm start from {x0_info['source']} (x0 sha256 {x0_info['x0_sha256'][:16]})")
+        else:
+            x0_info = None
+            log(f"warm start from the recorded {run_dir / 'x0.npy'}")
     if state is None:
-        state = opt.init(spec, cfg.optimizer)
+        state = opt.init(spec, cfg.optimizer, x0)
     server_cfg = cfg.server
     listen = tuple(opts.listen) if opts.listen else tuple(getattr(server_cfg, "listen", ()) or ())
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
@@ -187,6 +205,9 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         if not opts.resume:  # freeze the run only once it can actually start
             run_dir.mkdir(parents=True, exist_ok=True)
             atomic_write(run_dir / "config.toml", runconfig.run_config_to_toml(cfg).encode())
+            if x0 is not None and x0_info is not None:
+                from .warmstart import record_x0
+                record_x0(run_dir, x0, x0_info)
         run_id = _run_id(run_dir)
         served = Served(run_id=run_id, problem=cfg.problem, problem_toml=dumps_toml(section),
                         spec=spec, lease_timeout_s=float(server_cfg.lease_timeout_s),

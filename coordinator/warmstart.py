@@ -1,0 +1,80 @@
+"""Warm start: a run begins from another run's result (or a saved controls file), so solves
+can be chained in stages (tracking -> lower tracking weights -> the paper's problem).
+
+Sources (``x0_from`` in the run config, or ``--x0-from``):
+* ``RUN_DIR/result.json`` (or RUN_DIR itself): its ``x``; the result's problem must match;
+* ``FILE.npy``: a float64 vector of the problem's n controls (e.g. results/walking/controls.npy).
+
+The start point is recorded in the new run directory as ``x0.npy`` (the exact bits) and
+``x0.json`` (source path, its sha256, the x's sha256, and the source run's cost and violation
+when known), written before the first batch. A resumed run without a checkpoint yet restarts
+from ``x0.npy``, never from the source again, so editing or re-running the source stage cannot
+change a run that has begun.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from model.configtools import ConfigError
+
+from .checkpoint import atomic_write
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def load_x0(source: str | Path, spec) -> tuple[np.ndarray, dict]:
+    """(x0 (n,), description) from ``source``; ConfigError naming the file when unusable."""
+    p = Path(source)
+    if p.is_dir():
+        p = p / "result.json"
+    if not p.is_file():
+        raise ConfigError(f"x0_from: {p} not found")
+    raw = p.read_bytes()
+    info: dict = {"source": str(p), "source_sha256": _sha(raw)}
+    if p.suffix == ".npy":
+        try:
+            x = np.load(p, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise ConfigError(f"x0_from: {p} is not a readable .npy: {exc}") from None
+    else:
+        try:
+            doc = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"x0_from: {p} is not JSON: {exc}") from None
+        if not isinstance(doc, dict) or "x" not in doc:
+            raise ConfigError(f"x0_from: {p} has no 'x' (expected a run's result.json)")
+        if doc.get("problem") not in (None, spec.name):
+            raise ConfigError(f"x0_from: {p} is a result of problem {doc.get('problem')!r}, "
+                              f"this run solves {spec.name!r}")
+        x = np.asarray(doc["x"], dtype=np.float64)
+        info.update({k: doc.get(k) for k in ("cost", "max_violation", "iterations", "status",
+                                               "x_sha256")})
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape != (spec.n,) or not np.all(np.isfinite(x)):
+        raise ConfigError(f"x0_from: {p} holds {x.size} values (finite: "
+                          f"{bool(np.all(np.isfinite(x)))}); problem {spec.name} needs {spec.n}")
+    info["x0_sha256"] = _sha(np.ascontiguousarray(x, dtype="<f8").tobytes())
+    return x, info
+
+
+def record_x0(run_dir: Path, x: np.ndarray, info: dict) -> None:
+    """Write RUN_DIR/x0.npy and x0.json (atomically)."""
+    import io
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(x, dtype="<f8"), allow_pickle=False)
+    atomic_write(run_dir / "x0.npy", buf.getvalue())
+    atomic_write(run_dir / "x0.json", (json.dumps(info, indent=1, sort_keys=True) + "\n").encode())
+
+
+def recorded_x0(run_dir: Path, spec) -> np.ndarray | None:
+    """The x0 recorded in run_dir (None when the run has no warm start)."""
+    p = run_dir / "x0.npy"
+    if not p.is_file():
+        return None
+    return load_x0(p, spec)[0]

@@ -1,0 +1,114 @@
+"""Staged runs through real processes (coordinator + workers over Zenoh on 127.0.0.1): the
+Gauss-Newton option on a problem with residuals (lsq_sphere, known answer) reproduces its
+x_sha256 with 1 and 2 workers and across a kill -9 / --resume, and a second stage warm-started
+from the first (`x0_from`) records where it started and reaches the same answer."""
+from __future__ import annotations
+
+import json
+import signal
+
+import numpy as np
+import pytest
+
+from helpers_proc import Procs, free_port, read_result, wait_exit, wait_for
+
+pytestmark = pytest.mark.slow
+
+CONFIG = """problem = "lsq_sphere"
+{x0}
+[optimizer]
+hessian = "gauss_newton"
+max_iterations = 60
+central = true
+fd_step = 1e-6
+tol_feasibility = 1e-8
+[server]
+batch_size = 3
+[lsq_sphere]
+n = 12
+spread = {spread}
+weight = 5.0
+"""
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path / "logs")
+    yield p
+    p.kill_all()
+
+
+def _write(tmp_path, name, spread=0.5, x0=""):
+    p = tmp_path / name
+    p.write_text(CONFIG.format(spread=spread, x0=x0))
+    return p
+
+
+def _run(procs, cfg, run_dir, n_workers, tag, *extra):
+    port = free_port()
+    coord = procs.start(f"c{tag}", "coordinator", "--run-dir", str(run_dir), "--listen",
+                        f"tcp/127.0.0.1:{port}", "--config", str(cfg), *extra)
+    ws = [procs.start(f"w{tag}{i}", "worker", "--connect", f"tcp/127.0.0.1:{port}", "--id",
+                      f"w{tag}{i}") for i in range(n_workers)]
+    return coord, ws, port
+
+
+def _finish(procs, coord, ws):
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    for w in ws:
+        w.send_signal(signal.SIGTERM)
+    for w in ws:
+        wait_exit(w, procs=procs)
+
+
+def test_gauss_newton_stages_through_workers(tmp_path, procs):
+    from model.lsq import LsqConfig, LsqSphere
+    x_star, f_star = LsqSphere(LsqConfig(n=12, spread=0.5, weight=5.0)).solution()
+    cfg = _write(tmp_path, "gn.toml")
+    c, ws, _ = _run(procs, cfg, tmp_path / "one", 1, "a")
+    _finish(procs, c, ws)
+    one = read_result(tmp_path / "one")
+    assert one["success"], one["message"]
+    np.testing.assert_allclose(one["x"], x_star, atol=1e-6)
+    assert one["cost"] == pytest.approx(f_star, rel=1e-8)
+
+    # two workers, killed coordinator (kill -9 after a few checkpoints) and --resume
+    c, ws, port = _run(procs, cfg, tmp_path / "two", 2, "b")
+    wait_for(lambda: len(list((tmp_path / "two" / "checkpoints").glob("*.bin"))) >= 2
+             if (tmp_path / "two" / "checkpoints").is_dir() else False,
+             "two checkpoints", timeout=120, procs=procs)
+    c.send_signal(signal.SIGKILL)
+    c.wait()
+    c2 = procs.start("cb2", "coordinator", "--run-dir", str(tmp_path / "two"), "--listen",
+                     f"tcp/127.0.0.1:{port}", "--resume")
+    _finish(procs, c2, ws)
+    two = read_result(tmp_path / "two")
+    assert two["x_sha256"] == one["x_sha256"]
+
+    # stage 2: another problem (other residual scales), warm-started from stage 1's result via the config's x0_from
+    cfg2 = _write(tmp_path, "gn2.toml", spread=0.25, x0='x0_from = "one/result.json"')
+    c, ws, _ = _run(procs, cfg2, tmp_path / "stage2", 1, "c")
+    _finish(procs, c, ws)
+    rec = json.loads((tmp_path / "stage2" / "x0.json").read_text())
+    assert rec["source"] == str((tmp_path / "one" / "result.json").resolve())
+    assert rec["x_sha256"] == one["x_sha256"]
+    assert np.load(tmp_path / "stage2" / "x0.npy").tolist() == one["x"]
+    assert 'x0_from = "' in (tmp_path / "stage2" / "config.toml").read_text()
+    s2 = read_result(tmp_path / "stage2")
+    x2, f2 = LsqSphere(LsqConfig(n=12, spread=0.25, weight=5.0)).solution()
+    assert s2["success"] and s2["iterations"] > 0 and s2["cost"] == pytest.approx(f2, rel=1e-8)
+    np.testing.assert_allclose(s2["x"], x2, atol=1e-6)
+
+    # the same stage from --x0-from on the command line gives the same bits
+    c, ws, _ = _run(procs, _write(tmp_path, "gn3.toml", spread=0.25), tmp_path / "stage2b", 2, "d",
+                    "--x0-from", str(tmp_path / "one"))
+    _finish(procs, c, ws)
+    assert read_result(tmp_path / "stage2b")["x_sha256"] == s2["x_sha256"]
+
+
+def test_x0_from_is_checked(tmp_path, procs):
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.zeros(3))
+    c, ws, _ = _run(procs, _write(tmp_path, "b.toml"), tmp_path / "r", 0, "e", "--x0-from", str(bad))
+    assert wait_exit(c, procs=procs) != 0
+    assert "needs 12" in procs.log_of(c)
