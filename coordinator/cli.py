@@ -15,10 +15,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gaitopt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from model import cli as model_cli
-    from model import output_cli
+    from model import diagnose, output_cli
     from worker import cli as worker_cli
     from coordinator import commands as coordinator_cli
-    for mod in (model_cli, output_cli, worker_cli, coordinator_cli):
+    for mod in (model_cli, output_cli, diagnose, worker_cli, coordinator_cli):
         mod.register(sub)
     bench = sub.add_parser("bench", help="speed benchmarks (CPU time and throughput)")
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")

@@ -112,3 +112,34 @@ def test_x0_from_is_checked(tmp_path, procs):
     c, ws, _ = _run(procs, _write(tmp_path, "b.toml"), tmp_path / "r", 0, "e", "--x0-from", str(bad))
     assert wait_exit(c, procs=procs) != 0
     assert "needs 12" in procs.log_of(c)
+
+
+def test_chain_script_runs_skips_and_resumes(tmp_path):
+    """deploy/walking/chain.sh on two small stages: runs both (the second warm-started from the
+    first), then a second call skips them; a stage with config.toml but no result.json is
+    resumed."""
+    import os
+    import shutil
+    import subprocess
+
+    from helpers_proc import REPO
+    cdir = tmp_path / "stages"
+    cdir.mkdir()
+    _write(cdir, "s1.toml", spread=0.5)
+    _write(cdir, "s2.toml", spread=0.25)
+    env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2")
+    base = tmp_path / "chain"
+    cmd = [str(REPO / "deploy" / "walking" / "chain.sh"), str(base), "--", "--workers", "1", "--quiet"]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r1, r2 = read_result(base / "s1"), read_result(base / "s2")
+    assert r1["success"] and r2["success"]
+    assert json.loads((base / "s2" / "x0.json").read_text())["x_sha256"] == r1["x_sha256"]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stderr.count("skipped") == 2, out.stderr[-3000:]
+    # an interrupted stage: drop its result (the checkpoints stay) and run the chain again
+    (base / "s2" / "result.json").unlink()
+    shutil.rmtree(base / "s2" / "checkpoints")
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "resuming" in out.stderr, out.stderr[-3000:]
+    assert read_result(base / "s2")["x_sha256"] == r2["x_sha256"]

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# The walking pipeline as one command: tracking first, then a homotopy that lowers the tracking
+# weight to zero while the paper's cost comes in (deploy/walking/01_track.toml .. 06_paper.toml;
+# evidence: ../shared/design/notes-converging-shooting.md section 4, strategy 1).
+#
+#   deploy/walking/chain.sh [BASE_DIR] [-- extra gaitopt solve options, e.g. --workers 8]
+#
+# Each stage is an ordinary run of the product in BASE_DIR/<stage> (default BASE_DIR:
+# runs/walking), warm-started from the previous stage's result.json (recorded there as
+# x0.npy / x0.json). Run the same command again to continue: a finished stage (result.json
+# present) is skipped, an interrupted one (config.toml but no result.json) is resumed with
+# --resume from its latest checkpoint, the next one starts fresh. STAGES="01_track 02_w1" limits
+# the stages run; CONFIG_DIR (default deploy/walking) is where the stage configs are read.
+# Stop any time with Ctrl-C / SIGTERM (the running stage checkpoints).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+./deploy/setup.sh
+base="${1:-runs/walking}"
+[ $# -gt 0 ] && shift
+[ "${1:-}" = "--" ] && shift
+stages="${STAGES:-01_track 02_w1 03_w0.3 04_w0.1 05_w0.03 06_paper}"
+prev=""
+for stage in $stages; do
+    cfg="${CONFIG_DIR:-deploy/walking}/${stage}.toml"
+    dir="$base/$stage"
+    [ -f "$cfg" ] || { echo "chain: no stage config $cfg" >&2; exit 2; }
+    if [ -f "$dir/result.json" ]; then
+        echo "chain: $stage done ($dir/result.json); skipped" >&2
+    elif [ -f "$dir/config.toml" ]; then
+        echo "chain: $stage interrupted; resuming $dir" >&2
+        .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" --resume \
+            ${prev:+--x0-from "$prev/result.json"} "$@"
+    else
+        echo "chain: $stage starting in $dir${prev:+ from $prev/result.json}" >&2
+        mkdir -p "$base"
+        .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" \
+            ${prev:+--x0-from "$prev/result.json"} "$@"
+    fi
+    prev="$dir"
+done
+echo "chain: finished; the last stage's result: $prev/result.json (gaitopt report $prev)" >&2
