@@ -143,3 +143,57 @@ def test_chain_script_runs_skips_and_resumes(tmp_path):
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "resuming" in out.stderr, out.stderr[-3000:]
     assert read_result(base / "s2")["x_sha256"] == r2["x_sha256"]
+
+
+GAIT_TRACKING = """problem = "gait"
+[optimizer]
+hessian = "gauss_newton"
+lm_initial = 1.0
+max_iterations = 2
+max_step = 0.05
+[server]
+batch_size = 8
+lease_timeout_s = 300.0
+[gait]
+duration_s = 0.12
+nodes = 4
+tracking_weight = 1.0
+predictive_weight = 0.0
+tracking_samples = 3
+velocity_constraint_scale = 3.0
+"""
+
+
+def test_gait_tracking_stage_through_workers_equals_serial(tmp_path, procs):
+    """A tracking stage with the Gauss-Newton Hessian on the (shortened) gait problem: the
+    coordinator and 2 workers (snapshot restarts, residuals over the wire) give bit for bit the
+    iterate of a serial loop that re-simulates every point in full."""
+    import hashlib
+
+    from coordinator.runconfig import load_run_config, problem_section
+    from model.registry import make_problem
+    path = tmp_path / "track.toml"
+    path.write_text(GAIT_TRACKING)
+    c, ws, _ = _run(procs, path, tmp_path / "run", 2, "g")
+    _finish(procs, c, ws)
+    res = read_result(tmp_path / "run")
+    cfg = load_run_config(path)
+    prob = make_problem("gait", problem_section(cfg))
+    try:
+        assert prob.spec.n_res == 3 * 13
+        st = opt_run(prob, cfg.optimizer)
+    finally:
+        prob.close()
+    x = st.x
+    assert res["iterations"] == st.iteration == 2 and res["evaluations"] == st.evaluations
+    assert res["x_sha256"] == hashlib.sha256(np.ascontiguousarray(x, dtype="<f8").tobytes()).hexdigest()
+    assert np.any(st.jac_res != 0) and st.res_weight > 0
+
+
+def opt_run(prob, config):
+    from coordinator import optimizer as opt
+    st = opt.init(prob.spec, config)
+    while (batch := opt.ask(st)) is not None:
+        st = opt.tell(st, [opt.EvalResult.from_evaluation(prob.evaluate(r.point(batch.base_x)))
+                           for r in batch.requests])
+    return st
