@@ -301,9 +301,9 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
     os.makedirs(outdir, exist_ok=True)
     chk = from_trajectory(half)
     # A figure of a non-periodic half cycle looks like a gait cycle; its title must not let it.
-    warn = "" if chk.met else (f"\nNOT PERIODIC ({len(chk.violated())}/{len(chk.rows)} terminal "
-                               f"constraints unmet; worst {chk.rows[0].name} "
-                               f"{chk.rows[0].value:+.3g} {chk.rows[0].unit})")
+    warn = "" if chk.met else (f"\nNOT PERIODIC: {len(chk.violated())}/{len(chk.rows)} terminal "
+                               f"constraints unmet\nworst {chk.rows[0].name} "
+                               f"{chk.rows[0].value:+.3g} {chk.rows[0].unit}")
     cyc = cycle_of(half)
     full, o, pc = cyc.full, cyc.order, cyc.percent
     comp = load_compare_csv(compare_csv) if compare_csv else {}
