@@ -84,7 +84,7 @@ class OptConfig:
     bfgs_damping: float = field(default=0.2, metadata=doc(
         "Powell damping threshold theta: damp when s^T y < theta s^T B s, 1 (default 0.2)"))
     hessian_initial: float = field(default=1.0, metadata=doc(
-        "initial B = hessian_initial * I, cost units per x unit squared (default 1)"))
+        "initial B = hessian_initial * I (bfgs; gauss_newton starts its B of the rest at 0), cost units per x unit squared (default 1)"))
     penalty_initial: float = field(default=10.0, metadata=doc(
         "initial L1 merit / elastic penalty nu, cost units per constraint unit (default 10)"))
     penalty_max_increases: int = field(default=4, metadata=doc(
