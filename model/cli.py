@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .actuators import MUSCLE_SET
 from .configtools import ConfigError, load_toml
 
 
@@ -38,13 +39,46 @@ def load_controls(path: str, n: int) -> np.ndarray:
     return x
 
 
+def muscle_rows() -> list[dict]:
+    """One row per actuator: name, members, parameters, crossed coordinates and the moment
+    arms r = -dL/dq [m] at the default posture (all coordinates 0), from the exact paths."""
+    from . import actuators, gait2354 as g
+    from .geometry import muscle_coordinates
+    from .paths import ExactGeometry
+    table = g.muscle_table()
+    _, arms = ExactGeometry().evaluate(np.zeros(g.N_DOF))
+    rows = []
+    for i, name in enumerate(g.MUSCLES):
+        mem = [m.muscle if m.part == "whole" else f"{m.muscle} ({m.part})" for m in actuators.members() if m.actuator == i]
+        coords = [g.COORDINATES[c] for c in muscle_coordinates()[i]]
+        rows.append({"name": name, "members": mem, "fmax_n": float(table.fmax[i]), "lopt_m": float(table.lopt[i]),
+                     "tendon_slack_m": float(table.lts[i]), "pennation_rad": float(table.alpha0[i]),
+                     "coordinates": coords,
+                     "moment_arms_m": {c: float(arms[i, g.COORD_INDEX[c]]) for c in coords}})
+    return rows
+
+
+def cmd_muscles(args) -> int:
+    rows = muscle_rows()
+    if args.json:
+        print(json.dumps({"muscle_set": MUSCLE_SET, "actuators": rows}))
+        return 0
+    print(f"muscle set: {MUSCLE_SET}; moment arms r = -dL/dq at the default posture, cm")
+    for r in rows:
+        arms = ", ".join(f"{c} {100 * v:+.2f}" for c, v in r["moment_arms_m"].items())
+        print(f"{r['name']:9s} Fmax {r['fmax_n']:6.0f} N  lopt {100 * r['lopt_m']:5.2f} cm  "
+              f"lts {100 * r['tendon_slack_m']:5.2f} cm  pennation {np.rad2deg(r['pennation_rad']):4.1f} deg  "
+              f"[{' + '.join(r['members'])}]  {arms}")
+    return 0
+
+
 def cmd_info(args) -> int:
     from . import gait2354 as g
     from .problem import GaitProblem
     cfg = _gait_config(args.config)
     prob = GaitProblem(cfg)
     info = {
-        "dof": g.N_DOF, "muscles": g.N_MUSCLES, "mass_kg": g.TOTAL_MASS,
+        "dof": g.N_DOF, "muscles": g.N_MUSCLES, "muscle_set": MUSCLE_SET, "mass_kg": g.TOTAL_MASS,
         "coordinates": list(g.COORDINATES), "muscle_names": list(g.MUSCLES),
         "controls": prob.spec.n, "constraints": prob.spec.n_eq,
         "controls_layout": "x[m*(nodes-1)+k] = excitation node k of muscle m (k < nodes-1, the last node is tied to "
@@ -55,7 +89,7 @@ def cmd_info(args) -> int:
     if args.json:
         print(json.dumps(info))
     else:
-        for k in ("dof", "muscles", "mass_kg", "controls", "constraints", "nodes", "duration_s", "dt_s", "model_version"):
+        for k in ("dof", "muscles", "muscle_set", "mass_kg", "controls", "constraints", "nodes", "duration_s", "dt_s", "model_version"):
             print(f"{k:>14}: {info[k]}")
         print(f"{'layout':>14}: {info['controls_layout']}")
     return 0
@@ -159,6 +193,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.add_argument("--config", help="run TOML with a [gait] section")
     info.add_argument("--json", action="store_true")
     info.set_defaults(func=cmd_info)
+    mus = msub.add_parser("muscles", help="the 54 actuators: members, parameters, moment arms at the default posture")
+    mus.add_argument("--json", action="store_true")
+    mus.set_defaults(func=cmd_muscles)
     sim = sub.add_parser("simulate", help="simulate one half cycle and print cost and constraints")
     sim.add_argument("--config", help="run TOML with a [gait] section")
     sim.add_argument("--controls", help=".npy float64 vector of the 810 controls (default: the initial guess)")

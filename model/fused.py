@@ -1,6 +1,6 @@
 """The Python side of one 1 ms simulation step as one compiled (numba) kernel.
 
-Why: the step's equations (model.geometry's fitted paths, model.muscle, model.ligaments,
+Why: the step's equations (model.paths' exact muscle paths, model.muscle, model.ligaments,
 model.contact, model.metabolics, model.activation) are ~120 small numpy calls on arrays of 10-54
 elements; their call overhead costs ~150 us per step, ~10x the arithmetic. Here the SAME equations
 are written as scalar loops over muscles / points and compiled once (``cache=True``: the machine
@@ -10,7 +10,7 @@ The numpy modules stay the readable reference: every constant is read from them 
 (``_muscle_constants`` etc.) and passed into the compiled functions as arrays, so no number is
 typed twice; each function below names the numpy function and equations it mirrors, in the same
 order of floating-point operations where that is cheap. The results are NOT bitwise equal to the
-numpy path (libm vs numpy's exp/sinh/..., and summation order of the geometry matvec and the
+numpy path (libm vs numpy's exp/sinh/..., and summation order of the
 metabolic sums), but agree to ~1e-15 relative per function and ~1e-13 for a whole step (a 1e-16
 difference in a musculotendon length moves the tendon strain of a short stiff tendon by ~1e-13
 relative), and to ~1e-14 in a 0.56 s rollout's cost (tests/test_fused.py). Deterministic:
@@ -26,7 +26,7 @@ import math
 import numba
 import numpy as np
 
-from . import activation, contact, ligaments, metabolics, muscle
+from . import activation, contact, ligaments, metabolics, muscle, paths
 from .gait2354 import N_DOF, N_MUSCLES
 from .muscle import MuscleOutput
 
@@ -118,160 +118,10 @@ def _ligament_rows() -> np.ndarray:
     return np.ascontiguousarray(np.stack([lg.K1, lg.K3, lg.K2, lg.K4, lg._K2_TH2, lg._K4_TH1]), dtype=np.float64)
 
 
-# ---- geometry (model.geometry.MuscleGeometry.evaluate) ---------------------------------------
-def _row_chunks(Wflat: np.ndarray, rows: np.ndarray, nr: int, nk: int):
-    """The used rows of W (nb * nr, nk) as chunks of 4 rows with one sparsity pattern.
-
-    A muscle's length and its moment arms use the monomials of its coordinates (33 patterns
-    for the 212 rows); rows of one pattern are cut into chunks of 4 (the last one padded with
-    zero rows, slot -1). Per chunk: the flat monomial indices it uses (cols, between
-    col_ptr[c] and col_ptr[c + 1]), the output slots (4 per chunk) and the weights as
-    (n_cols, 4) row-major blocks, w[4 col_ptr[c]:4 col_ptr[c + 1]].
-    """
-    groups: dict = {}
-    for slot, r in enumerate(rows):
-        nz = np.flatnonzero(Wflat[r])
-        groups.setdefault((r // nr, tuple(nz)), []).append(slot)
-    col_ptr, cols, slots, w = [0], [], [], []
-    for (b, nz), members in groups.items():
-        nz = np.array(nz, dtype=np.int64)
-        for i in range(0, len(members), 4):
-            chunk = members[i:i + 4]
-            block = np.zeros((len(nz), 4))
-            block[:, :len(chunk)] = Wflat[rows[chunk]][:, nz].T
-            cols.extend(b * nk + nz)
-            col_ptr.append(len(cols))
-            slots.extend(chunk + [-1] * (4 - len(chunk)))
-            w.extend(block.ravel())
-    i64 = lambda x: np.array(x, dtype=np.int64)  # noqa: E731
-    return i64(col_ptr), i64(cols), i64(slots), np.array(w, dtype=np.float64)
-
-
-def pack_geometry(geom) -> tuple:
-    """MuscleGeometry -> the tuple ``geometry_kernel`` reads, in this order (flat (nb * nv,)
-    block variables, see MuscleGeometry's docstring):
-
-    var (int), center, inv_half, lo, hi: the block variables' coordinate, centre, 1/half-width
-        and box; degree: int; factors (nf, nb * nk) int: flat index into the power table;
-    chunks: ``_row_chunks`` of the used rows of Y = W mon (54 lengths, then n_arm moment arms);
-    arm_muscle, arm_coord, arm_var (n_arm,) int: each moment arm's muscle, coordinate, variable;
-    chunks2: the rows of Y2 = W2 mon (second derivatives; used outside the box only);
-    hess_arm, hess_j, hess_i (n_h,) int: the moment arm each second derivative adds to, and
-        the variables j (of dq_j) and i (that must be inside the box); n_rows, n_h: ints.
-    """
-    nb, nr, nk = geom.W.shape
-    rows = np.concatenate([geom.len_idx, geom.arm_src])
-    g1 = _row_chunks(geom.W.reshape(-1, nk), rows, nr, nk)
-    g2 = _row_chunks(geom.W2.reshape(-1, nk), np.asarray(geom.hess_src), geom.W2.shape[1], nk)
-    dst_to_arm = {int(d): k for k, d in enumerate(geom.arm_dst)}
-    if len(dst_to_arm) != len(geom.arm_dst) or not all(int(d) in dst_to_arm for d in geom.hess_dst):
-        raise ValueError("MuscleGeometry: second-derivative rows must target moment arms of the same muscle")
-    hess_arm = np.array([dst_to_arm[int(d)] for d in geom.hess_dst], np.int64)
-    f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
-    i64 = lambda x: np.ascontiguousarray(x, dtype=np.int64)  # noqa: E731
-    return (i64(geom.var.ravel()), f64(geom.center.ravel()), f64(geom.inv_half.ravel()),
-            f64(geom.lo.ravel()), f64(geom.hi.ravel()), int(geom.degree), i64(geom.factors.reshape(-1, nb * nk)),
-            g1, i64(geom.arm_muscle), i64(np.asarray(geom.arm_dst) % N_DOF), i64(geom.arm_var),
-            g2, hess_arm, i64(geom.hess_j), i64(geom.hess_i), len(rows), len(geom.hess_src))
-
-
-#: positions in the pack_geometry tuple used outside geometry_kernel
-GEO_ARM_MUSCLE, GEO_ARM_COORD = 8, 9
-
-
-def geometry_scratch(geo: tuple) -> tuple:
-    """Work arrays for ``geometry_kernel`` (allocated once, reused every step): qv, dq (nb nv,),
-    power table ((degree + 1) nb nv,), monomials (nb nk,), Y (n_rows,), Y2 (n_h,), per-muscle
-    and per-moment-arm accumulators."""
-    var, _, _, _, _, deg, factors, _, arm_muscle, _, _, _, _, _, _, n_rows, n_h = geo
-    nbv, nbk = var.shape[0], factors.shape[1]
-    return (np.zeros(nbv), np.zeros(nbv), np.zeros((deg + 1) * nbv), np.zeros(nbk), np.zeros(n_rows),
-            np.zeros(n_h), np.zeros(N_MUSCLES), np.zeros(arm_muscle.shape[0]))
-
-
-@numba.njit(**_JIT)
-def _chunked_matvec(chunks, x, y):
-    """y[slot] = sum_c W[slot, c] x[c] over the row chunks of ``_row_chunks``. Each y is
-    summed over its pattern's columns in order (deterministic). Four rows at a time with four
-    independent sums: a single sum per row is add-latency-bound (5 us instead of 2.7 us for
-    the 10k terms)."""
-    col_ptr, cols, slots, w = chunks
-    for ch in range(col_ptr.shape[0] - 1):
-        s0 = s1 = s2 = s3 = 0.0
-        o = 4 * col_ptr[ch]
-        for c in range(col_ptr[ch], col_ptr[ch + 1]):
-            xc = x[cols[c]]
-            s0 += w[o] * xc
-            s1 += w[o + 1] * xc
-            s2 += w[o + 2] * xc
-            s3 += w[o + 3] * xc
-            o += 4
-        b = 4 * ch
-        y[slots[b]] = s0
-        if slots[b + 1] >= 0:
-            y[slots[b + 1]] = s1
-        if slots[b + 2] >= 0:
-            y[slots[b + 2]] = s2
-        if slots[b + 3] >= 0:
-            y[slots[b + 3]] = s3
-
-
-@numba.njit(**_JIT)
-def geometry_kernel(q, geo, scratch, lmt, arm):
-    """Fitted lengths lmt (54,) m and the nonzero moment arms arm (n_arm,) m/rad at q (23,),
-    written in place; arm[k] is r[arm_muscle[k], arm_coord[k]]. MuscleGeometry.evaluate with
-    its linear continuation outside the fitted box (_evaluate_outside)."""
-    (var, center, inv_half, lo, hi, deg, factors, chunks, arm_muscle, arm_coord, arm_var,
-     chunks2, hess_arm, hess_j, hess_i, _, n_h) = geo
-    qv, dq, pw, mon, Y, Y2, acc, acc_arm = scratch
-    nbv = var.shape[0]
-    outside = False
-    for i in range(nbv):
-        qv[i] = q[var[i]]
-        if abs((qv[i] - center[i]) * inv_half[i]) > 1.0:
-            outside = True
-    for i in range(nbv):  # dq = q - clip(q, lo, hi): zero inside the box
-        qc = qv[i]
-        if outside:
-            qc = min(max(qc, lo[i]), hi[i])
-        dq[i] = qv[i] - qc
-        pw[i] = 1.0
-        pw[nbv + i] = (qc - center[i]) * inv_half[i]
-    for p in range(2, deg + 1):  # pw[p] = u**p by repeated products
-        for i in range(nbv):
-            pw[p * nbv + i] = pw[(p - 1) * nbv + i] * pw[nbv + i]
-    nf, nbk = factors.shape
-    for k in range(nbk):
-        m = pw[factors[0, k]]
-        for f in range(1, nf):
-            m *= pw[factors[f, k]]
-        mon[k] = m
-    n_m = lmt.shape[0]
-    _chunked_matvec(chunks, mon, Y)
-    n_arm = arm.shape[0]
-    for k in range(n_arm):
-        arm[k] = Y[n_m + k]
-    if not outside:
-        for i in range(n_m):
-            lmt[i] = Y[i]
-        return
-    for i in range(n_m):
-        acc[i] = 0.0
-    for k in range(n_arm):
-        acc[arm_muscle[k]] += arm[k] * dq[arm_var[k]]
-    # r_i gains sum_{j != i} dr_j/dq_i dq_j for every i, and L the mixed second-order terms of
-    # pairs outside the box (MuscleGeometry._evaluate_outside: r continuous across faces)
-    _chunked_matvec(chunks2, mon, Y2)
-    for k in range(n_arm):
-        acc_arm[k] = 0.0
-    for h in range(n_h):
-        t = Y2[h] * dq[hess_j[h]]
-        acc_arm[hess_arm[h]] += t
-        acc[arm_muscle[hess_arm[h]]] += 0.5 * t * dq[hess_i[h]]
-    for i in range(n_m):
-        lmt[i] = Y[i] - acc[i]
-    for k in range(n_arm):
-        arm[k] += acc_arm[k]
+# ---- geometry: model.paths.path_kernel (exact paths, compiled there) -------------------------
+#: positions of the (actuator, coordinate) arm layout in PathKernelTables.as_tuple()
+GEO_ARM_MUSCLE = list(paths.PathKernelTables.__dataclass_fields__).index("arm_muscle")
+GEO_ARM_COORD = list(paths.PathKernelTables.__dataclass_fields__).index("arm_coord")
 
 
 # ---- muscle (model.muscle._evaluate / muscle_step / _output) -------------------------------
@@ -421,7 +271,7 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
     shortening, work totals), and accumulates acc (7,): energy (5) J += rates dt, ligament
     penalty += sum(t_lig^2) dt, min pelvis height = min(., q[4]). lmt, arm, vmt, per_muscle:
     scratch ((54,), (n_arm,), (54,), (4, 54))."""
-    geometry_kernel(q, geo, gscratch, lmt, arm)
+    paths.path_kernel(q, geo, gscratch, lmt, arm)
     arm_muscle, arm_coord = geo[GEO_ARM_MUSCLE], geo[GEO_ARM_COORD]
     n_m = lm.shape[0]
     for i in range(n_m):
@@ -466,8 +316,8 @@ class FusedStep:
 
     def __init__(self, dt: float, table, contact_params, metabolic_params, masses, basal_w: float, geometry):
         self.dt = float(dt)
-        self.geo = pack_geometry(geometry)
-        self.gscratch = geometry_scratch(self.geo)
+        self.geo = geometry.packed
+        self.gscratch = paths.kernel_scratch(geometry.tables)
         self.mc = _muscle_constants()
         self.mr = _muscle_rows(table, masses)
         self.cc = _contact_constants(contact_params)
@@ -500,5 +350,5 @@ class FusedStep:
         return r
 
 
-__all__ = ["FusedStep", "step_kernel", "geometry_kernel", "muscle_kernel", "activation_kernel",
-           "ligament_kernel", "contact_kernel", "metabolic_kernel", "pack_geometry", "geometry_scratch"]
+__all__ = ["FusedStep", "step_kernel", "muscle_kernel", "activation_kernel",
+           "ligament_kernel", "contact_kernel", "metabolic_kernel"]

@@ -1,8 +1,11 @@
-"""The gait2354 model data (OpenSim, CC BY 3.0; see model/data/LICENSE-NOTES.md), loaded once.
+"""The model data (OpenSim gait2354 skeleton, gait2392 muscles; CC BY 3.0, see
+model/data/LICENSE-NOTES.md), loaded once.
 
 Order conventions used everywhere in gaitopt:
-- coordinates: gait2354's ``dof_list`` order (23 names, ``COORDINATES``);
-- muscles: the order of ``gait2354_muscles.json`` (54 names, ``MUSCLES``).
+- coordinates: gait2354's ``dof_list`` order (23 names, ``COORDINATES``; gait2392 has the same
+  skeleton);
+- muscles: the paper's 54 actuators (``model.actuators.ACTUATORS``, e.g. ``PFEV_r``), each
+  lumping gait2392 muscles (``MUSCLES``).
 Frames are Y-up, X forward, Z right; knee flexion is negative.
 """
 from __future__ import annotations
@@ -14,7 +17,9 @@ from importlib import resources
 
 import numpy as np
 
-MODEL_VERSION = "gait2354@20a888b9+gaitopt-1"
+from .actuators import ACTUATORS
+
+MODEL_VERSION = "gait2354-skeleton+gait2392-ap2001-actuators@20a888b9+gaitopt-2"
 
 
 def _load(name: str) -> dict:
@@ -25,12 +30,6 @@ def _load(name: str) -> dict:
 def bodies_json() -> dict:
     """The raw converted body/joint data (see data/GAIT2354_SUMMARY.md)."""
     return _load("gait2354_bodies.json")
-
-
-@lru_cache(maxsize=None)
-def muscles_json() -> dict:
-    """The raw converted muscle data (parameters and path points)."""
-    return _load("gait2354_muscles.json")
 
 
 @lru_cache(maxsize=None)
@@ -53,7 +52,7 @@ ROTATIONAL = np.array([d["motion_type"] == "rotational" for d in bodies_json()["
 #: The 17 joint (non-pelvis) rotational coordinates at which ligament torques act (paper Eq. 2).
 JOINT_COORDS: tuple[int, ...] = tuple(range(6, 23))
 
-MUSCLES: tuple[str, ...] = tuple(m["name"] for m in muscles_json()["muscles"])
+MUSCLES: tuple[str, ...] = ACTUATORS
 N_MUSCLES = len(MUSCLES)  # 54
 MUSCLE_INDEX = {n: i for i, n in enumerate(MUSCLES)}
 TOTAL_MASS = float(sum(b["mass"] for b in bodies_json()["bodies"]))  # 75.1646 kg
@@ -85,13 +84,18 @@ class MuscleTable:
 
 @lru_cache(maxsize=None)
 def muscle_table() -> MuscleTable:
-    ms = muscles_json()["muscles"]
-    lopt = np.array([m["optimal_fiber_length"] for m in ms])
+    """The 54 actuators' parameters by the lumping rule of model.actuators: Fmax summed over
+    the members, lopt / tendon slack / pennation their Fmax-weighted means."""
+    from . import actuators, geometry  # geometry needs this module's names: import late
+    ms = actuators.members()
+    fmax = np.bincount([m.actuator for m in ms], weights=[m.fmax for m in ms], minlength=N_MUSCLES)
+    lopt_m, lts_m = actuators.member_fibre_tendon(geometry.member_lengths(np.zeros(N_DOF)))
+    lopt = actuators.lumped(lopt_m)
     return MuscleTable(
-        fmax=np.array([m["max_isometric_force"] for m in ms]),
+        fmax=fmax,
         lopt=lopt,
-        lts=np.array([m["tendon_slack_length"] for m in ms]),
-        alpha0=np.array([m["pennation_angle_at_optimal"] for m in ms]),
+        lts=actuators.lumped(lts_m),
+        alpha0=actuators.lumped([m.alpha0 for m in ms]),
         vmax=10.0 * lopt,
     )
 

@@ -91,9 +91,10 @@ class GaitProblem:
 
     def _digest(self) -> str:
         from importlib import resources
-        geo = resources.files("model.data").joinpath("muscle_geometry.json").read_bytes()
+        data = b"".join(resources.files("model.data").joinpath(f).read_bytes()
+                        for f in ("gait2354_bodies.json", "gait2392_muscles.json"))
         blob = json.dumps({"problem": "gait", "config": to_mapping(self.config), "model": MODEL_VERSION,
-                           "geometry": hashlib.sha256(geo).hexdigest()}, sort_keys=True)
+                           "data": hashlib.sha256(data).hexdigest()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
     # -- lazily built heavy parts ---------------------------------------------------------

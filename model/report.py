@@ -38,18 +38,15 @@ PAPER_CYCLE = {"duration_s": 1.12, "distance_m": 1.52, "mass_kg": 71.005}
 UNITS = ("J", "J/s", "J/m", "J/(kg m)", "J/(kg s)")
 TERMS = (*METABOLIC_TERMS, "total")
 
-#: Fig. 9 panels: paper group (Fig. 2 abbreviations) -> right-side gait2354 muscles (the
-#: mapping of data/GAIT2354_SUMMARY.md; middle gluteal parts get panels of their own).
-FIG9_GROUPS = (
-    ("ERCSPN", ("ercspn_r",)), ("EXTOBL", ("extobl_r",)), ("INTOBL", ("intobl_r",)),
-    ("GMAXM", ("glut_max3_r",)), ("GMAXL", ("glut_max1_r",)), ("GMAX mid", ("glut_max2_r",)),
-    ("GMEDP", ("glut_med3_r",)), ("GMEDA", ("glut_med1_r",)), ("GMED mid", ("glut_med2_r",)),
-    ("ILPSO", ("iliacus_r", "psoas_r")), ("ADM", ("add_mag2_r",)), ("TFL", ("tfl_r",)),
-    ("SAR", ("sar_r",)), ("GRA", ("grac_r",)), ("PECT", ("pect_r",)), ("PIRI", ("peri_r",)),
-    ("HAMS", ("bifemlh_r",)), ("RF", ("rect_fem_r",)), ("VAS", ("vas_int_r",)),
-    ("BFSH", ("bifemsh_r",)), ("GAS", ("med_gas_r",)), ("SOL", ("soleus_r",)),
-    ("DFIN", ("tib_ant_r",)), ("PFIN", ("tib_post_r",)), ("ext. rot.", ("quad_fem_r", "gem_r")))
-FIG9_MISSING = ("ADLB", "PFEV", "DFEV", "FDH", "EDH")
+#: Fig. 9 panels: the paper's actuators (Fig. 2 abbreviations), right side; trunk first, then
+#: the 24 leg actuators in the caption's order (model.actuators). The 27 panels are the model's
+#: own actuators, so each can be put beside the paper's panel of the same name.
+def _fig9_groups() -> tuple[tuple[str, tuple[str, ...]], ...]:
+    from .actuators import LEG_GROUPS, TRUNK_GROUPS
+    return tuple((g, (f"{g}_r",)) for g, _ in TRUNK_GROUPS) + tuple((g, (f"{g}_r",)) for g, _ in LEG_GROUPS)
+
+
+FIG9_GROUPS = _fig9_groups()
 
 ANGLE_FIGS = (
     ("fig4_pelvis.png", "Fig. 4 Pelvis", (("pelvis_list", "List (right +)"),
@@ -334,7 +331,9 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
     _finish(fig, axes[-1], os.path.join(outdir, "fig8_grf.png"))
     files.append(os.path.join(outdir, "fig8_grf.png"))
     midx = {n: i for i, n in enumerate(full.muscle_names)}
-    fig, axes = plt.subplots(5, 5, figsize=(11, 9), sharex=True, sharey=True)
+    fig, axes = plt.subplots(6, 5, figsize=(11, 10.5), sharex=True, sharey=True)
+    for ax in axes.flat[len(FIG9_GROUPS):]:
+        ax.axis("off")
     for ax, (group, muscles) in zip(axes.flat, FIG9_GROUPS):
         for k, mname in enumerate(muscles):
             if mname in comp:
@@ -342,13 +341,12 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
             if mname in midx:
                 _line(ax, pc, full.excitation[o, midx[mname]], color="k",
                       ls=("-", "--")[k % 2], lw=1.0, label=mname)
-        ax.set_title(f"{group}: {', '.join(m[:-2] for m in muscles)}", fontsize=7)
+        ax.set_title(group, fontsize=7)
         ax.set_ylim(0, 1)
         ax.set_xlim(0, 100)
         ax.tick_params(labelsize=6)
         _events(ax, cyc.events, top=False)
-    fig.suptitle("Fig. 9 Muscle excitations, right side (0..1); no gait2354 muscle for "
-                 + ", ".join(FIG9_MISSING), fontsize=9)
+    fig.suptitle("Fig. 9 Muscle excitations, right side (0..1), the paper's 54 actuators", fontsize=9)
     fig.supxlabel("% of gait cycle (0 = right heel strike)", fontsize=8)
     fig.tight_layout()
     path = os.path.join(outdir, "fig9_excitations.png")

@@ -2,7 +2,7 @@
 
 One step of length dt (explicit in the skeleton, each pure module's own stable update):
  1. read q, qd and the 10 foot points' positions/velocities from the body;
- 2. musculotendon lengths and moment arms from the fitted geometry, vmt = -R qd;
+ 2. musculotendon lengths and moment arms from the exact paths (model.paths), vmt = -R qd;
  3. muscle step (tendon force now, fibre length next), joint torques R^T F + ligaments;
  4. contact forces from foot springs, bristle update;
  5. metabolic rates and the ligament penalty integrand accumulated (rectangle rule);
@@ -19,7 +19,7 @@ import numpy as np
 from . import activation, contact, ligaments, metabolics, muscle
 from .body import Body
 from .gait2354 import muscle_table
-from .geometry import MuscleGeometry
+from .paths import ExactGeometry
 from .trajectory import Trajectory
 
 #: Numerical guard for a blown-up simulation: joint rates beyond this (rad/s or m/s) mean the
@@ -68,7 +68,7 @@ class Simulator:
         itself bitwise deterministic); False runs the numpy modules (the reference)."""
         self.dt = dt
         self.body = Body(dt=dt)
-        self.geometry = MuscleGeometry.load()
+        self.geometry = ExactGeometry()
         self.table = muscle_table()
         self.contact_params = contact.ContactParams()
         self.metabolic_params = metabolics.MetabolicParams()

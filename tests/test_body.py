@@ -422,9 +422,9 @@ def test_equilibrium_fiber_length_equals_full_bisection():
     for k in range(3):
         a = rng.uniform(0.0, 1.0, 54) if k else np.zeros(54)
         lmt = (T.lopt + T.lts) * rng.uniform(0.85, 1.1, 54)
-        lopt = T.lopt
+        lopt = 1.0 / d.inv_lopt  # as the function computes it (lumped lopt: 1/(1/x) != x)
         x_lo = np.sqrt(np.maximum((M.EQ_SHORT_FRACTION * lopt) ** 2 - d.h ** 2, (M.EQ_MIN_PROJECTION * lopt) ** 2))
-        x_hi = np.maximum(lmt - M.EQ_SLACK_TENDON * T.lts, x_lo * M.EQ_MIN_WIDTH)
+        x_hi = np.maximum(lmt - M.EQ_SLACK_TENDON / d.inv_lts, x_lo * M.EQ_MIN_WIDTH)
         r_lo = M._balance(d, x_lo, a, lmt)
         lo, hi = x_lo.copy(), x_hi.copy()
         for _ in range(M.EQ_ITERATIONS):

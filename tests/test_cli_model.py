@@ -20,8 +20,8 @@ def test_model_info_json():
     assert (d["dof"], d["muscles"], d["controls"], d["constraints"]) == (23, 54, 810, 90)
     assert abs(d["mass_kg"] - 75.1646) < 1e-9
     assert d["coordinates"][0] == "pelvis_tilt" and len(d["coordinates"]) == 23
-    assert d["muscle_names"][0] == "glut_med1_r" and len(d["muscle_names"]) == 54
-    assert len(d["control_names"]) == 810 and d["control_names"][-1] == "a0[extobl_l]"
+    assert d["muscle_names"][0] == "ILPSO_r" and d["muscle_set"].startswith("anderson-pandy-2001") and len(d["muscle_names"]) == 54
+    assert len(d["control_names"]) == 810 and d["control_names"][-1] == "a0[INTOBL_l]"
 
 
 def test_simulate_json_fields_and_controls_file(tmp_path):
@@ -63,3 +63,19 @@ def test_bench_rollout_json(tmp_path):
     d = json.loads(out.stdout)
     assert d["rollout_cpu_ms"] > 0 and d["restart_cpu_ms"] > 0 and d["realtime_factor"] > 0
     assert d["steps"] == 120
+
+
+def test_model_muscles_json():
+    out = _run("model", "muscles", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    rows = {r["name"]: r for r in d["actuators"]}
+    assert len(rows) == 54 and d["muscle_set"].startswith("anderson-pandy-2001")
+    for side in ("r", "l"):
+        for ev in ("PFEV", "DFEV"):  # every evertor everts (r on subtalar < 0)
+            assert rows[f"{ev}_{side}"]["moment_arms_m"][f"subtalar_angle_{side}"] < 0
+        assert rows[f"FDH_{side}"]["coordinates"] == [f"mtp_angle_{side}"]
+        assert rows[f"EDH_{side}"]["moment_arms_m"][f"mtp_angle_{side}"] > 0
+    assert rows["HAMS_r"]["members"] == ["semimem_r", "semiten_r", "bifemlh_r"]
+    assert rows["HAMS_r"]["fmax_n"] == 1288.0 + 410.0 + 896.0
+    assert rows["PFIN_l"]["members"][1] == "flex_dig_l (hindfoot)"

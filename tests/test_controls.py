@@ -34,7 +34,7 @@ def test_mirror_controls_swaps_sides():
     rng = np.random.default_rng(2)
     x = rng.uniform(size=810)
     xm = LAYOUT.mirror(x)
-    r, l = MUSCLES.index("soleus_r"), MUSCLES.index("soleus_l")
+    r, l = MUSCLES.index("SOL_r"), MUSCLES.index("SOL_l")
     assert xm[LAYOUT.excitation_index(l, 4)] == x[LAYOUT.excitation_index(r, 4)]
     assert np.array_equal(LAYOUT.mirror(xm), x)
 

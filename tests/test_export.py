@@ -76,7 +76,7 @@ def test_mirror_signs_follow_joint_geometry(half):
 def test_mirror_swaps_sides(half):
     m = mirror_trajectory(half)
     mi = gait2354.MUSCLE_INDEX
-    assert np.array_equal(m.excitation[:, mi["soleus_r"]], half.excitation[:, mi["soleus_l"]])
+    assert np.array_equal(m.excitation[:, mi["SOL_r"]], half.excitation[:, mi["SOL_l"]])
     assert np.array_equal(m.grf[:, 0, :2], half.grf[:, 1, :2])
     assert np.array_equal(m.grf[:, 0, 2], -half.grf[:, 1, 2])
     assert np.array_equal(m.contact_position[:, 0], half.contact_position[:, 5] * [1, 1, -1])

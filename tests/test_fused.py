@@ -1,7 +1,7 @@
 """The compiled step (model.fused) against the numpy modules it mirrors (the reference).
 
 Every comparison is with the numpy function of the same equations on the same random,
-realistic state: joint angles inside (and, for the geometry, also outside) the fitted box, fibre
+realistic state: joint angles inside (and, for the geometry, also beyond) the full range, fibre
 lengths near static balance, activations in [0, 1], contact points from 3 cm above to 1.2 cm
 into the ground. Agreement is required to 1e-12 of each quantity's scale (the two differ only
 by libm vs numpy rounding and summation order), and to 1e-8 for a whole 0.56 s rollout's cost
@@ -10,7 +10,7 @@ and constraints. Budget: < 60 s including numba's first compile (cached afterwar
 import numpy as np
 import pytest
 
-from model import activation, contact, fused, ligaments, metabolics, muscle
+from model import activation, contact, fused, geometry, ligaments, metabolics, muscle, paths
 from model.gait2354 import N_DOF, N_MUSCLES
 from model.problem import GaitConfig, GaitProblem
 from model.rollout import Simulator
@@ -38,19 +38,23 @@ def sim():
 
 def random_state(sim, rng, outside=False):
     g = sim.geometry
+    lower, upper = geometry.full_range()
     q = np.zeros(N_DOF)
-    m = np.isfinite(g.lower)
-    q[m] = rng.uniform(g.lower[m], g.upper[m]) * 0.9 + 0.05 * (g.lower[m] + g.upper[m])
+    m = np.isfinite(lower)
+    q[m] = rng.uniform(lower[m], upper[m]) * 0.9 + 0.05 * (lower[m] + upper[m])
     q[3], q[4], q[5] = rng.normal(0, 0.5), 0.95 + rng.normal(0, 0.02), rng.normal(0, 0.1)
     q[0:3] = rng.normal(0, 0.1, 3)
-    if outside:  # knee past full extension, hip past its adduction limit
-        q[9] = g.upper[9] + 0.15
-        q[7] = g.lower[7] - 0.1
+    if outside:  # knee past full extension, hip past its adduction range
+        q[9] = upper[9] + 0.15
+        q[7] = lower[7] - 0.1
     qd = rng.normal(0, 2.0, N_DOF)
     a = rng.uniform(0, 1, N_MUSCLES)
     u = rng.uniform(0, 1, N_MUSCLES)
     lmt, _ = g.evaluate(q)
     lm = muscle.equilibrium_fiber_length(sim.table, a, lmt) * (1 + rng.normal(0, 0.03, N_MUSCLES))
+    # extreme postures leave some fibres at the short end of the balance search: keep the noisy
+    # lengths above the pennation height h = lopt sin(alpha0), where cos(alpha) is defined
+    lm = np.maximum(lm, 1.1 * sim.table.lopt * np.sin(sim.table.alpha0) + 1e-4)
     pos = rng.normal(0, 0.3, (10, 3))
     pos[:, 1] = rng.uniform(-0.012, 0.03, 10)
     pos[0, 1] = 0.5  # far in the air: exercises the yield-rate floor
@@ -66,11 +70,12 @@ def test_geometry_lengths_and_moment_arms(sim, outside):
     rng = np.random.default_rng(1 + outside)
     for _ in range(5):
         q = random_state(sim, rng, outside)[0]
-        lmt_ref, r_ref = sim.geometry.evaluate(q)
-        assert (np.abs((q[sim.geometry.var] - sim.geometry.center) * sim.geometry.inv_half).max() > 1) == outside
-        fused.geometry_kernel(q, fs.geo, fs.gscratch, fs.lmt, fs.arm)
+        # the reference: the numpy exact paths (lengths) and their central differences
+        lmt_ref = geometry.path_length(q)
+        r_ref = geometry.moment_arms_numeric(q, coords=range(6, N_DOF))
+        paths.path_kernel(q, fs.geo, fs.gscratch, fs.lmt, fs.arm)
         close(fs.lmt, lmt_ref)
-        close(fs.moment_arm_matrix(), r_ref)
+        close(fs.moment_arm_matrix(), r_ref, rtol=1e-8)  # the central differences' own error
 
 
 def test_muscle_step_and_outputs(sim):

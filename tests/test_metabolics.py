@@ -57,8 +57,8 @@ def test_isometric_does_no_work_and_no_shortening_heat():
 
 
 def test_hand_values_for_soleus():
-    i = MUSCLE_INDEX["soleus_r"]
-    m = 4000.0 / 0.25e6 * 1059.7 * 0.05  # 0.84776 kg
+    i = MUSCLE_INDEX["SOL_r"]
+    m = 3549.0 / 0.25e6 * 1059.7 * 0.05  # 0.75218 kg (gait2392 soleus: Fmax 3549 N, lopt 5 cm)
     assert abs(MASS[i] - m) < 1e-12
     u, a, v, f, fl = 0.5, 0.4, -0.2, 1000.0, 0.9
     sel = np.array([i])
@@ -71,11 +71,11 @@ def test_hand_values_for_soleus():
     m_hand = m * l1 * (0.5 * 74 * np.sin(0.2 * np.pi) + 0.5 * 111 * (1 - np.cos(0.2 * np.pi)))
     vs = 0.01 * 0.5  # 0.01 vmax, vmax = 10 lopt/s = 0.5 m/s
     q = np.hypot(v, vs)
-    s_hand = (0.16 * a * fl * 4000 + 0.18 * f) * 0.5 * (q - v) * (1 - vs / q)
+    s_hand = (0.16 * a * fl * 3549 + 0.18 * f) * 0.5 * (q - v) * (1 - vs / q)
     assert abs(act[0] - a_hand) < 1e-9 and abs(maint[0] - m_hand) < 1e-6 * m_hand
     assert abs(short[0] - s_hand) < 1e-9 and abs(work[0] - 200.0) < 1e-12
     # g ~ |v| - vs when shortening much faster than vs
-    assert abs(s_hand - (0.16 * 0.4 * 0.9 * 4000 + 180) * (0.2 - vs)) < 1e-3 * s_hand
+    assert abs(s_hand - (0.16 * 0.4 * 0.9 * 3549 + 180) * (0.2 - vs)) < 1e-3 * s_hand
 
 
 def test_shortening_heat_is_smooth_at_zero_velocity():
