@@ -381,6 +381,31 @@ class Body:
             self._chain_kinematics()
         return self._pos.copy(), self._vel.copy()
 
+    def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
+        """Generalized forces (23,) [N m, N], gait2354 order, that give the accelerations qdd
+        (23,) at the state (q, qd) (23,) with no ground contact (PyBullet's recursive Newton-Euler,
+        calculateInverseDynamics, on this multibody: gravity included, damping 0). Leaves the
+        body's own state unchanged."""
+        q, qd, qdd = (np.asarray(v, dtype=np.float64) for v in (q, qd, qdd))
+        if q.shape != (N_DOF,) or qd.shape != (N_DOF,) or qdd.shape != (N_DOF,):
+            raise ValueError(f"Body.inverse_dynamics: q, qd, qdd must have shape ({N_DOF},)")
+        order = np.argsort(_PB_JOINT_ARR)  # coordinate of PyBullet joint j
+        out = p.calculateInverseDynamics(self._bid, q[order].tolist(), qd[order].tolist(), qdd[order].tolist(),
+                                         physicsClientId=self._cid)
+        return np.asarray(out, dtype=np.float64)[_PB_JOINT_ARR]
+
+    def contact_generalized_forces(self, contact_forces) -> np.ndarray:
+        """(23,) [N m, N]: J^T F of forces (10, 3) N at the contact points of the current state."""
+        f = np.asarray(contact_forces, dtype=np.float64)
+        if f.shape != (10, 3):
+            raise ValueError(f"Body.contact_generalized_forces: forces must be (10, 3), got {f.shape}")
+        if not self._fk_valid:
+            self._chain_kinematics()
+        out = np.zeros(N_DOF)
+        joint_forces(np.zeros(N_DOF), f, self._pos, self._origin, self._axis_w, _PB_JOINT_ARR, _PARENT,
+                     _PRISMATIC, _CP_LINK_ARR, out)
+        return out
+
     def contact_kinematics_pybullet(self) -> tuple[np.ndarray, np.ndarray]:
         """contact_kinematics from PyBullet's link states (the reference; also refreshes the
         link-frame cache that applyExternalForce takes its lever arms from)."""

@@ -72,6 +72,30 @@ def cmd_muscles(args) -> int:
     return 0
 
 
+def cmd_guess(args) -> int:
+    """Static optimisation along the measured half cycle -> an .npy of the 810 controls."""
+    from .initial_guess import static_guess
+    from .problem import GaitProblem
+    prob = GaitProblem(_gait_config(args.config))
+    try:
+        g = static_guess(prob, n_samples=args.samples)
+        np.save(args.out, g.x)
+        ev = prob.evaluate(g.x)
+    finally:
+        prob.close()
+    bw = prob.sim.body.mass * 9.80665
+    out = {"out": str(args.out), "samples": int(len(g.t)),
+           "reserve_rms_nm": float(np.sqrt(np.mean(g.residual[:, 6:] ** 2))),
+           "grf_vertical_bw_median": float(np.median(g.grf[:, :, 1].sum(axis=1) / bw)),
+           "replay": {"ok": ev.ok, "cost": ev.cost, "max_violation": float(np.max(np.abs(ev.eq))),
+                      "min_pelvis_height_m": ev.info.get("min_pelvis_height_m"), "fell": ev.reason == "fell"}}
+    print(json.dumps(out) if args.json else
+          f"wrote {args.out}: reserve torques {out['reserve_rms_nm']:.1f} N m RMS; replayed open loop: cost "
+          f"{ev.cost:.1f}, max violation {out['replay']['max_violation']:.2f}, lowest pelvis "
+          f"{out['replay']['min_pelvis_height_m']:.3f} m")
+    return 0
+
+
 def cmd_info(args) -> int:
     from . import gait2354 as g
     from .problem import GaitProblem
@@ -196,6 +220,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     mus = msub.add_parser("muscles", help="the 54 actuators: members, parameters, moment arms at the default posture")
     mus.add_argument("--json", action="store_true")
     mus.set_defaults(func=cmd_muscles)
+    gs = msub.add_parser("guess", help="a starting point: static optimisation along the measured half cycle")
+    gs.add_argument("--config", help="run TOML with a [gait] section")
+    gs.add_argument("--out", required=True, help="write the 810 controls here (.npy)")
+    gs.add_argument("--samples", type=int, default=57, help="time samples over the half cycle (default 57)")
+    gs.add_argument("--json", action="store_true")
+    gs.set_defaults(func=cmd_guess)
     sim = sub.add_parser("simulate", help="simulate one half cycle and print cost and constraints")
     sim.add_argument("--config", help="run TOML with a [gait] section")
     sim.add_argument("--controls", help=".npy float64 vector of the 810 controls (default: the initial guess)")

@@ -79,3 +79,13 @@ def test_model_muscles_json():
     assert rows["HAMS_r"]["members"] == ["semimem_r", "semiten_r", "bifemlh_r"]
     assert rows["HAMS_r"]["fmax_n"] == 1288.0 + 410.0 + 896.0
     assert rows["PFIN_l"]["members"][1] == "flex_dig_l (hindfoot)"
+
+
+def test_model_guess_writes_controls_simulate_accepts(tmp_path):
+    out = _run("model", "guess", "--out", str(tmp_path / "g.npy"), "--samples", "15", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    x = np.load(tmp_path / "g.npy")
+    assert x.shape == (810,) and d["samples"] == 15 and d["replay"]["ok"]
+    sim = _run("simulate", "--controls", str(tmp_path / "g.npy"), "--json")
+    assert json.loads(sim.stdout)["cost"] == d["replay"]["cost"]  # the same controls, the same bits
