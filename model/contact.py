@@ -15,12 +15,27 @@ y = 0, Y up; a point's height is h = pos_y.
     Fy    = Fe * eps log(1 + exp((1 - beta vy / Fe) / eps))      smooth max(Fe - beta vy, 0) (C3)
 
 The horizontal force is linear in the displacement z (x, z components) of a "bristle" between
-the point and the ground (stick), and the bristle yields like a Dahl friction element, so the
-force cannot exceed mu times the load and has no Coulomb switch:
+the point and the ground (stick), and the bristle yields like a Dahl friction element; the
+resulting bristle force Fb is then saturated smoothly by the Coulomb bound mu Fy of the normal
+force actually applied (C3), so no tangential force exists without a normal one:
 
-    Fx,z  = -(Fe / l_h) z - beta (v_xz - r_slip z),  r_slip = s(|v_xz|) / (mu l_h)         (C4)
+    Fb    = -(Fe / l_h) z - beta (v_xz - r_slip z),  r_slip = s(|v_xz|) / (mu l_h)         (C4)
+    Fx,z  = Fb / (1 + (|Fb| / (mu Fy))^p)^(1/p)                                            (C6)
     dz/dt = v_xz - r z,  r = r_slip + k_air / (1 + Fe / F_air)^3                           (C5)
     s(v)  = sqrt(v^2 + v_eps^2) - v_eps            (smooth |v|, s(0) = 0: no creep at rest)
+
+Why (C6): the bristle force of (C4) scales with the elastic force Fe, but the applied normal
+force Fy of (C3) is Fe reduced by damping, and vanishes while a loaded point lifts off (vy > 0).
+Without (C6) the left foot of the default controls, in the air at t = 0 (Fy = 0) but with Fe
+> 0 from the toe-off posture, got 21.7 N of horizontal force decaying over ~35 ms. (C6) gives
+|F_xz| < mu Fy at every point and step, strictly (the factor is a smooth function of
+|Fb|^2 / (mu Fy)^2 for p = 4: no max/min/abs, so finite differences of a rollout stay smooth);
+it is the identity to 1.5 % for |Fb| <= mu Fy / 2 and to 0.1 % for |Fb| <= mu Fy / 4 (walking
+stance uses ~0.25 of the friction cone). Chosen over the alternative Fb Fy / Fe (load-scaled
+bristle) because that bounds the force only if |Fb| <= mu Fe, which the damper term of (C4)
+breaks in transients (up to beta |v|). Cost: a sliding point saturates at |Fb| = mu Fe, i.e.
+|F_xz| = mu Fy 2^(-1/4) = 0.84 mu Fy when Fy = Fe (effective sliding coefficient 0.67 for
+mu = 0.8); p is ``friction_sharpness`` (larger p: closer to mu, sharper knee).
 
 While the point is still (v ~ 0) z is its displacement since touch-down and the force is a
 linear spring of stiffness Fe / l_h (tangential stiffness ~ normal load). While it slides at
@@ -44,6 +59,7 @@ Parameters (ContactParams) and why:
 - l_h = 1 cm, mu = 0.8: horizontal stiffness 14.7 kN/m per point at the static load (Simbody's
   default friction spring is 20 kN/m); static friction coefficient of a shoe/foot on a floor.
 - v_eps = 1 mm/s: smoothing of |v| in (C5); below it the bristle barely yields.
+- p = 4: exponent of the smooth saturation (C6) (see above; |Fb|^4 = (|Fb|^2)^2 is a polynomial).
 
 Symbols
 -------
@@ -65,6 +81,9 @@ Symbols
 | k_air   | bristle relaxation rate off the ground           | 1/s    |
 | F_air   | load scale of the relaxation                     | N      |
 | v_eps   | smoothing speed of |v| in (C5)                  | m/s    |
+| Fb      | bristle force of (C4) before the saturation (C6) | N      |
+| Fy      | applied normal force (C3)                        | N      |
+| p       | exponent of the smooth saturation (C6)           | -      |
 """
 from __future__ import annotations
 
@@ -96,13 +115,17 @@ class ContactParams:
     k_air: float = 1000.0  # 1/s, bristle relaxation rate off the ground
     f_air: float = 2.0  # N, load scale of the follow rate
     v_eps: float = 0.001  # m/s, smoothing speed of |v| in the bristle yield rate (C5)
+    friction_sharpness: float = 4.0  # -, p of the smooth Coulomb saturation (C6)
 
     def __post_init__(self):
         for name in ("f_ref", "decay", "b_max", "f_b", "eps", "slip_length", "mu", "k_air",
-                     "f_air", "v_eps"):
+                     "f_air", "v_eps", "friction_sharpness"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"ContactParams.{name} must be finite and > 0, got {v!r}")
+        # (|Fb|/(mu Fy))^p must not overflow where the saturation matters (ratio up to 1e9)
+        if not 1.0 <= self.friction_sharpness <= 64.0:
+            raise ValueError(f"ContactParams.friction_sharpness must be in [1, 64], got {self.friction_sharpness!r}")
 
 
 def _check(name, arr, cols):
@@ -117,7 +140,7 @@ def elastic_normal_force(params: ContactParams, height: np.ndarray) -> np.ndarra
 
 def contact_forces(params: ContactParams, pos: np.ndarray, vel: np.ndarray,
                    z: np.ndarray) -> np.ndarray:
-    """Ground forces on the 10 contact points, Eqs. (C1)-(C5).
+    """Ground forces on the 10 contact points, Eqs. (C1)-(C6).
 
     Args:
         params: ContactParams.
@@ -135,8 +158,24 @@ def contact_forces(params: ContactParams, pos: np.ndarray, vel: np.ndarray,
     beta = c * fe
     vxz = vel[:, 0::2]
     zdot = vxz - _slip_rate(params, vxz)[:, None] * z
-    out[:, 0::2] = -((fe * (1.0 / params.slip_length))[:, None] * z + beta[:, None] * zdot)
+    fb = -((fe * (1.0 / params.slip_length))[:, None] * z + beta[:, None] * zdot)
+    out[:, 0::2] = fb * friction_saturation(params, fb[:, 0], fb[:, 1], out[:, 1])[:, None]
     return out
+
+
+#: N^2, floor added to (mu Fy)^2 in (C6) so that a point whose Fy underflows to 0 (vy > ~9 m/s
+#: into the air) gives 0, not 0/0; it loosens the bound by at most 1e-15 N.
+FRICTION_FLOOR_N2 = 1e-30
+
+
+def friction_saturation(params: ContactParams, fbx: np.ndarray, fbz: np.ndarray,
+                        fy: np.ndarray) -> np.ndarray:
+    """The factor of Eq. (C6), (1 + (|Fb|^2 / (mu Fy)^2)^(p/2))^(-1/p), in (0, 1]; same shapes
+    as the inputs (N). A ratio that overflows gives 0 (no force), never NaN."""
+    m2 = params.mu * params.mu * fy * fy + FRICTION_FLOOR_N2
+    with np.errstate(over="ignore"):
+        ratio = (fbx * fbx + fbz * fbz) / m2
+        return (1.0 + ratio ** (0.5 * params.friction_sharpness)) ** (-1.0 / params.friction_sharpness)
 
 
 def _slip_rate(params: ContactParams, vxz: np.ndarray) -> np.ndarray:

@@ -50,8 +50,8 @@ N_MC = 34
 N_MR = 9
 # contact scalars (ContactParams, Eqs. C1-C5)
 (CC_F_REF, CC_H_REF, CC_DECAY, CC_B_MAX, CC_F_B, CC_EPS, CC_SLIP, CC_MU, CC_K_AIR, CC_F_AIR,
- CC_V_EPS, CC_R_FLOOR) = range(12)
-N_CC = 12
+ CC_V_EPS, CC_R_FLOOR, CC_SHARP, CC_F_FLOOR) = range(14)
+N_CC = 14
 # metabolic scalars (MetabolicParams, Eqs. E1-E5)
 (ME_FST, ME_A_ST, ME_A_FT, ME_M_ST, ME_M_FT, ME_PHI, ME_ISO, ME_CE, ME_VSMOOTH, ME_LSMOOTH,
  ME_HALF_PI, ME_BASAL_W) = range(12)
@@ -99,6 +99,7 @@ def _contact_constants(cp: contact.ContactParams) -> np.ndarray:
     c[CC_EPS], c[CC_SLIP], c[CC_MU], c[CC_K_AIR], c[CC_F_AIR], c[CC_V_EPS] = (
         cp.eps, cp.slip_length, cp.mu, cp.k_air, cp.f_air, cp.v_eps)
     c[CC_R_FLOOR] = contact.YIELD_RATE_FLOOR  # the positive floor of the yield rate r (C5)
+    c[CC_SHARP], c[CC_F_FLOOR] = cp.friction_sharpness, contact.FRICTION_FLOOR_N2  # (C6)
     return c
 
 
@@ -352,7 +353,7 @@ def ligament_kernel(q17, qd17, lg, damping, out):
     return ss
 
 
-# ---- contact (model.contact.contact_forces / bristle_step, Eqs. C1-C5) -----------------------
+# ---- contact (model.contact.contact_forces / bristle_step, Eqs. C1-C6) -----------------------
 @numba.njit(**_JIT)
 def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
     """Ground forces (10, 3) N on the points (contact_forces) and the bristles after dt
@@ -360,6 +361,7 @@ def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
     inv_decay, inv_eps = 1.0 / cc[CC_DECAY], 1.0 / cc[CC_EPS]
     inv_slip, inv_musl, inv_fair = 1.0 / cc[CC_SLIP], 1.0 / (cc[CC_MU] * cc[CC_SLIP]), 1.0 / cc[CC_F_AIR]
     e = cc[CC_V_EPS]
+    mu, sharp = cc[CC_MU], cc[CC_SHARP]
     for p in range(pos.shape[0]):
         fe = cc[CC_F_REF] * math.exp((cc[CC_H_REF] - pos[p, 1]) * inv_decay)
         c = cc[CC_B_MAX] / (fe + cc[CC_F_B])
@@ -369,8 +371,15 @@ def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
         r_slip = (math.sqrt(vx * vx + vz * vz + e * e) - e) * inv_musl
         zx, zz = z[p, 0], z[p, 1]
         k = fe * inv_slip
-        forces[p, 0] = -(k * zx + beta * (vx - r_slip * zx))
-        forces[p, 2] = -(k * zz + beta * (vz - r_slip * zz))
+        fbx = -(k * zx + beta * (vx - r_slip * zx))
+        fbz = -(k * zz + beta * (vz - r_slip * zz))
+        # (C6) contact.friction_saturation: |F_xz| < mu Fy; an overflowing ratio gives 0
+        fy = forces[p, 1]
+        m2 = mu * mu * fy * fy + cc[CC_F_FLOOR]
+        ratio = (fbx * fbx + fbz * fbz) / m2
+        sat = (1.0 + ratio ** (0.5 * sharp)) ** (-1.0 / sharp)
+        forces[p, 0] = fbx * sat
+        forces[p, 2] = fbz * sat
         air = 1.0 / (1.0 + fe * inv_fair)
         r = r_slip + cc[CC_K_AIR] * (air * air * air) + cc[CC_R_FLOOR]
         decay = math.exp(-r * dt)

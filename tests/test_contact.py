@@ -56,11 +56,16 @@ def test_horizontal_force_linear_in_displacement_for_loaded_point():
         z[0, 0] = d
         fx.append(contact_forces(P, pos, vel, z)[0, 0])
     # the bristle's load-scaled relaxation (~0.002 1/s at this load) adds a damping force
-    # 1e-7 relative: hence rtol 1e-6
-    assert np.allclose(fx, -fe * np.array([0.001, 0.002, 0.003]) / 0.010, rtol=1e-6)
+    # 1e-7 relative: hence rtol 1e-6. Linear up to the saturation (C6) against mu Fy:
+    # factor (1 + (|Fb| / (mu Fy))^4)^(-1/4) = 0.99994, 0.9990, 0.9951 at 1, 2, 3 mm
+    fb = -fe * np.array([0.001, 0.002, 0.003]) / 0.010
+    hand = fb / (1.0 + (fb / (0.8 * fe * FACTOR0)) ** 4) ** 0.25
+    assert np.allclose(fx, hand, rtol=1e-6)
+    assert np.allclose(fx, fb, rtol=5e-3)
     # at rest on an unstretched bristle, a velocity adds damping -beta (v - r z) = -beta v
     f = contact_forces(P, pos, _one_point(0, v=(0.1, 0, 0))[1], initial_bristles(pos))
-    assert abs(f[0, 0] + 400.0 * fe / (fe + 50.0) * 0.1) < 1e-9
+    fb = -400.0 * fe / (fe + 50.0) * 0.1  # -29.87 N, then (C6): factor 0.99897
+    assert abs(f[0, 0] - fb / (1.0 + (fb / (0.8 * fe * FACTOR0)) ** 4) ** 0.25) < 1e-9
 
 
 def test_sliding_force_is_bounded_by_friction():
@@ -74,12 +79,63 @@ def test_sliding_force_is_bounded_by_friction():
         f = contact_forces(P, pos, vel, z)
         peak = max(peak, abs(f[0, 0]))
         z = bristle_step(P, pos, vel, z, 1e-3)
-    # steady sliding: z = mu l_h v / s(v), s(v) = sqrt(v^2 + v_eps^2) - v_eps (Eq. C5)
-    hand = 0.8 * fe * 0.5 / (np.sqrt(0.25 + 1e-6) - 1e-3)
+    # steady sliding: z = mu l_h v / s(v), s(v) = sqrt(v^2 + v_eps^2) - v_eps (Eq. C5), so the
+    # bristle force is Fb = mu Fe v / s(v), then saturated by (C6) against mu Fy, Fy = Fe FACTOR0
+    fb = 0.8 * fe * 0.5 / (np.sqrt(0.25 + 1e-6) - 1e-3)
+    hand = fb / (1.0 + (fb / (0.8 * fe * FACTOR0)) ** 4) ** 0.25  # ~0.84 mu Fy (module doc)
     assert abs(f[0, 0]) == pytest.approx(hand, rel=5e-5)  # + the tiny air relaxation (2e-3 1/s)
-    # the onset transient is the bristle damper: at most beta v (hand value) above nothing
-    beta = 400.0 * fe / (fe + 50.0)
-    assert peak <= beta * 0.5 + 1e-9
+    assert 0.83 * 0.8 * fe < abs(f[0, 0]) < 0.85 * 0.8 * fe
+    # the onset transient (the bristle damper, up to beta v = 148 N) is held below mu Fy too
+    assert peak < 0.8 * fe * FACTOR0
+
+
+def test_tangential_force_vanishes_with_normal_force():
+    # A loaded-posture point (Fe = F_ref at h_ref) lifting off at 0.5 m/s: the damping of (C3)
+    # takes Fy to ~0 (c vy = 400/(147.4+50) * 0.5 = 1.01 > 1), while the bristle force of (C4)
+    # scales with Fe. Without (C6) Fx = -beta v_x = -149 N * 0.3 = -45 N here.
+    pos, vel = _one_point(-0.010, v=(0.3, 0.5, 0.0))
+    z = initial_bristles(pos)
+    z[0, 0] = 0.004
+    f = contact_forces(P, pos, vel, z)
+    fe = elastic_normal_force(P, np.array(-0.010))
+    fy_hand = 0.1 * fe * np.log1p(np.exp((1.0 - 400.0 / (fe + 50.0) * 0.5) / 0.1))
+    assert f[0, 1] == pytest.approx(fy_hand, rel=1e-12) and f[0, 1] < 0.1 * fe
+    assert np.hypot(f[0, 0], f[0, 2]) < 0.8 * f[0, 1]
+    # the factor of (C6): 1 at no load ratio, 2^(-1/4) at |Fb| = mu Fy, -> mu Fy / |Fb| beyond
+    fy = np.array([10.0, 10.0, 10.0, 0.0])
+    fb = np.array([0.0, 8.0, 800.0, 1.0])
+    from model.contact import friction_saturation
+    s = friction_saturation(P, fb, np.zeros(4), fy)
+    assert s[0] == 1.0 and s[1] == pytest.approx(2 ** -0.25, rel=1e-14)
+    assert s[2] * 800.0 == pytest.approx(8.0, rel=1e-6) and s[2] * 800.0 < 8.0
+    assert s[3] * 1.0 < 1e-14  # no normal force: no tangential force (and no NaN)
+    # smooth: converges to the hard Coulomb clip min(|Fb|, mu Fy) as p grows
+    # (worst error at |Fb| = mu Fy: 1 - 2^(-1/p) = 0.043, 0.021, 0.0108)
+    for p, tol in ((16.0, 0.044), (32.0, 0.022), (64.0, 0.011)):
+        sp = friction_saturation(ContactParams(friction_sharpness=p), fb[:3], np.zeros(3), fy[:3])
+        hard = np.minimum(fb[:3], 8.0)
+        assert np.max(np.abs(sp * fb[:3] - hard)) <= tol * 8.0
+
+
+def test_rollout_tangential_force_within_friction_cone_at_every_step():
+    # The default controls' half cycle (the left foot is in the air at t = 0: before (C6) it
+    # carried 21.7 N horizontally with Fy = 0): |F_xz| <= mu Fy at every point and step.
+    from model.problem import GaitConfig, GaitProblem
+    prob = GaitProblem(GaitConfig())
+    try:
+        _, traj = prob.simulate(prob.spec.x0)
+    finally:
+        prob.close()
+    f = traj.contact_force  # (T, 10, 3) N
+    assert traj.t[0] == 0.0 and f.shape[0] == 560
+    ft = np.hypot(f[..., 0], f[..., 2])
+    assert np.all(ft <= 0.8 * f[..., 1] + 1e-12)
+    left = f[0, 5:]  # the left foot's five points at t = 0
+    assert left[:, 1].sum() < 1.0 and np.hypot(left[:, 0], left[:, 2]).sum() < 0.8
+    # and the count of the issue: samples with |Fy| < 1 N but tangential force > 1 N
+    fy_foot = f[:, 5:, 1].sum(axis=1)
+    ft_foot = np.hypot(f[:, 5:, 0].sum(axis=1), f[:, 5:, 2].sum(axis=1))
+    assert int(np.sum((fy_foot < 1.0) & (ft_foot > 1.0))) == 0
 
 
 def test_ground_never_pulls():
@@ -148,3 +204,5 @@ def test_shapes_and_params_are_checked():
         initial_bristles(np.zeros((9, 3)))
     with pytest.raises(ValueError, match="decay"):
         ContactParams(decay=0.0)
+    with pytest.raises(ValueError, match="friction_sharpness"):
+        ContactParams(friction_sharpness=65.0)
