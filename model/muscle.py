@@ -39,6 +39,10 @@ kappa (y - ys) with kappa = 6 ~ the slope of fv^-1 at the bounds: the excess for
 So v~ is a smooth, strictly increasing function of y and the balance ft = fibre force x
 cos(alpha) holds exactly at every state (the damper part is reported in passive_fiber_force).
 
+Initial state (equilibrium_fiber_length): the fibre length at which the fibre velocity of
+(M1)-(M3) takes up the whole musculotendon rate, v = vmt cos(alpha) (M4), so the tendon force
+has zero rate at t = 0 (vmt = 0: static balance).
+
 Time stepping (muscle_step): linearly implicit (Rosenbrock-) Euler on dl/dt = f(l, lmt(t)),
     l' = l + dt (f + dt (df/dlmt) vmt) / (1 - dt J),  J ~ df/dl <= 0,
 with J from the stiff part of (M1)-(M3) (tendon and passive stiffness through dv/dy; the fl
@@ -307,11 +311,13 @@ def muscle_step(table, lm: np.ndarray, a: np.ndarray, lmt: np.ndarray, vmt: np.n
     return lm_next, _output(d, lm, ft, fl, afl, ca, ftca, ys, vn)
 
 
-def _balance(d: _Derived, x, a, lmt):
-    """Fibre velocity v~ at projected fibre length x: a strictly increasing function of y that
-    is zero exactly at static balance y = fv(0) = 1 (ft/ca - fp = a fl + eps)."""
+def _balance(d: _Derived, x, a, lmt, target):
+    """Residual of (M4) at projected fibre length x: v~ - target cos(alpha), target = vmt / vmax.
+    v~ is a strictly increasing function of y (zero exactly at static balance y = fv(0) = 1)
+    and y falls as x grows (the tendon shortens), so the residual changes sign once where
+    cos(alpha) = x / lm varies slowly."""
     lm = np.sqrt(x * x + d.h * d.h)
-    return _evaluate(d, lm, a, lmt, False)[6]
+    return _evaluate(d, lm, a, lmt, False)[6] - target * (x / lm)
 
 
 # Bracket and iteration count of equilibrium_fiber_length's bisection (numerical choices, not
@@ -327,8 +333,18 @@ _EQ_MEMO: list[tuple] = []  # (derived constants, input key, result) of the last
 _EQ_MEMO_SIZE = 8
 
 
-def equilibrium_fiber_length(table, a: np.ndarray, lmt: np.ndarray, iterations: int = EQ_ITERATIONS) -> np.ndarray:
-    """Fibre length (n,) m at which the muscle is in static balance at zero fibre velocity.
+def equilibrium_fiber_length(table, a: np.ndarray, lmt: np.ndarray, iterations: int = EQ_ITERATIONS,
+                             vmt: np.ndarray | None = None) -> np.ndarray:
+    """Fibre length (n,) m at which the muscle is in force-length-velocity balance.
+
+    With vmt (n,) m/s, the musculotendon lengthening rate (-R qd in the rollout), the balance
+    is the one at which the tendon force does not change at t = 0: the fibre takes up all of
+    vmt, d(lm cos(alpha))/dt = vmt, i.e. (pennation at constant thickness, x dx = lm dlm)
+        v(lm) = vmt cos(alpha(lm))                                                     (M4)
+    where v is the fibre velocity of (M1)-(M3) at that state. Then dlt/dt = 0 and dFt/dt = 0
+    at t = 0: no start-up transient in the force (Anderson & Pandy 2001: initial fibre
+    lengths from equilibrium at the initial joint velocities). vmt None (or zeros) is static
+    balance, v = 0.
 
     Vectorised bisection on the projected fibre length x = lm cos(alpha) between
     EQ_SHORT_FRACTION lopt and the length at which the tendon is EQ_SLACK_TENDON lts. Where the
@@ -346,19 +362,20 @@ def equilibrium_fiber_length(table, a: np.ndarray, lmt: np.ndarray, iterations: 
     d = _derived(table)
     a = np.broadcast_to(np.asarray(a, float), d.fmax.shape)
     lmt = np.broadcast_to(np.asarray(lmt, float), d.fmax.shape)
-    key = (a.tobytes(), lmt.tobytes(), int(iterations))
+    target = np.zeros(d.fmax.shape) if vmt is None else np.broadcast_to(np.asarray(vmt, float), d.fmax.shape) / d.vmax
+    key = (a.tobytes(), lmt.tobytes(), int(iterations), target.tobytes())
     for dk, k, lm in _EQ_MEMO:
         if dk is d and k == key:  # the memo keeps d alive: identity cannot be reused
             return lm.copy()
     lopt = 1.0 / d.inv_lopt
     x_lo = np.sqrt(np.maximum((EQ_SHORT_FRACTION * lopt) ** 2 - d.h**2, (EQ_MIN_PROJECTION * lopt) ** 2))
     x_hi = np.maximum(lmt - EQ_SLACK_TENDON / d.inv_lts, x_lo * EQ_MIN_WIDTH)
-    r_lo = _balance(d, x_lo, a, lmt)
+    r_lo = _balance(d, x_lo, a, lmt, target)
     lo, hi = x_lo.copy(), x_hi.copy()
     s_lo = np.sign(r_lo)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        same = np.sign(_balance(d, mid, a, lmt)) == s_lo
+        same = np.sign(_balance(d, mid, a, lmt, target)) == s_lo
         lo_next = np.where(same, mid, lo)
         hi_next = np.where(same, hi, mid)
         if np.array_equal(lo_next, lo) and np.array_equal(hi_next, hi):

@@ -87,10 +87,12 @@ class Simulator:
     # -- set-up ---------------------------------------------------------------------------
     def start(self, q0: np.ndarray, qd0: np.ndarray, a0: np.ndarray) -> SimState:
         """Put the body in (q0, qd0) and build the muscle/contact state for activations a0:
-        fibre lengths in static equilibrium (zero fibre velocity), unstretched friction bristles."""
+        fibre lengths in force-length-velocity equilibrium at the initial joint velocities
+        (musculotendon rate vmt = -R qd0 taken up by the fibres, model.muscle (M4): the tendon
+        force starts without a transient), unstretched friction bristles."""
         self.body.set_state(q0, qd0)
-        lmt, _ = self.geometry.evaluate(q0)
-        lm = muscle.equilibrium_fiber_length(self.table, a0, lmt)
+        lmt, arms = self.geometry.evaluate(q0)
+        lm = muscle.equilibrium_fiber_length(self.table, a0, lmt, vmt=-(arms @ np.asarray(qd0, float)))
         pos, _ = self.body.contact_kinematics()
         return SimState(step=0, lm=lm, a=np.array(a0, dtype=np.float64), bristle=contact.initial_bristles(pos),
                         energy=np.zeros(5), ligament_penalty=0.0, min_pelvis_height=float(q0[4]))

@@ -157,3 +157,64 @@ def test_bad_table_is_named():
     bad = Bad(T.fmax, -T.lopt, T.lts, T.alpha0, T.vmax)
     with pytest.raises(ValueError, match="lopt"):
         M.muscle_output(bad, T.lopt, np.zeros(54), T.lts + T.lopt)
+
+
+def test_velocity_equilibrium_has_no_tendon_force_rate():
+    # (M4): with vmt given, the fibre takes up vmt (v = vmt cos(alpha)), so the tendon length
+    # and force do not change at t = 0. Checked against the continuous rate by an explicit
+    # 1 us step of both lengths: dFt/dt ~ 0, while the static balance (v = 0) sees the full
+    # tendon stiffness times vmt (Thelen's 51.9 Fmax per unit strain x vmt / lts).
+    a = np.full(54, 0.5)
+    lmt = _lmt(0.0)
+    rng = np.random.default_rng(3)
+    vmt = rng.uniform(-0.3, 0.3, 54) * T.vmax  # up to 0.3 vmax either way, m/s
+    h = 1e-6
+
+    def ft_rate(lm):
+        out = M.muscle_output(T, lm, a, lmt)
+        later = M.muscle_output(T, lm + h * out.fiber_velocity, a, lmt + h * vmt)
+        return (later.tendon_force - out.tendon_force) / h / T.fmax, out
+
+    rate_new, out = ft_rate(M.equilibrium_fiber_length(T, a, lmt, vmt=vmt))
+    ca = np.cos(out.pennation)
+    assert np.allclose(out.fiber_velocity, vmt * ca, rtol=0, atol=1e-9 * np.max(T.vmax))
+    rate_old, _ = ft_rate(M.equilibrium_fiber_length(T, a, lmt))
+    taut = np.abs(rate_old) > 1.0  # Fmax/s; muscles with a slack tendon have no rate either way
+    assert taut.sum() > 40
+    assert np.max(np.abs(rate_new)) < 1e-3 * np.max(np.abs(rate_old))
+    # vmt = 0 is the static balance, bitwise
+    assert np.array_equal(M.equilibrium_fiber_length(T, a, lmt, vmt=np.zeros(54)),
+                          M.equilibrium_fiber_length(T, a, lmt))
+
+
+def test_rollout_starts_without_tendon_force_transient():
+    # The real start of the default controls' half cycle (Simulator.start, initial joint
+    # velocities of the paper's toe-off state): the tendon forces' change over the first 1 ms
+    # step with the fibres in force-length-velocity balance, against the same run started from
+    # static balance (the old start). Measured: sum |dFt/dt| 81 kN/s vs 480 kN/s and the worst
+    # muscle 4.0 vs 21.2 Fmax/s; what remains comes from the joints' acceleration within the
+    # step and the activation change, not from the initial state.
+    from dataclasses import replace
+    from model.problem import GaitConfig, GaitProblem
+    from model.rollout import Recorder
+    prob = GaitProblem(GaitConfig())
+    try:
+        sim, init = prob.sim, prob.initial
+        u_hist, a0 = prob._excitations(prob.spec.x0)
+        lmt, _ = sim.geometry.evaluate(init.q)
+
+        def first_rates(static: bool):
+            st = sim.start(init.q, init.qd, a0)
+            if static:
+                st = replace(st, lm=M.equilibrium_fiber_length(sim.table, a0, lmt))
+            rec = Recorder(sim)
+            sim.run(st, u_hist, 3, recorder=rec)
+            f = np.array([r[7] for r in rec.rows])  # tendon forces, N
+            return np.diff(f, axis=0)[0] / sim.dt
+
+        new, old = first_rates(False), first_rates(True)
+    finally:
+        prob.close()
+    assert np.abs(old).sum() > 2e5  # the transient the old start had (N/s)
+    assert np.abs(new).sum() < 0.3 * np.abs(old).sum()
+    assert np.max(np.abs(new) / T.fmax) < 0.3 * np.max(np.abs(old) / T.fmax)
