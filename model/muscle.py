@@ -311,7 +311,7 @@ def muscle_step(table, lm: np.ndarray, a: np.ndarray, lmt: np.ndarray, vmt: np.n
     return lm_next, _output(d, lm, ft, fl, afl, ca, ftca, ys, vn)
 
 
-def _balance(d: _Derived, x, a, lmt, target):
+def _balance(d: _Derived, x, a, lmt, target=0.0):
     """Residual of (M4) at projected fibre length x: v~ - target cos(alpha), target = vmt / vmax.
     v~ is a strictly increasing function of y (zero exactly at static balance y = fv(0) = 1)
     and y falls as x grows (the tendon shortens), so the residual changes sign once where
