@@ -74,6 +74,9 @@ def cmd_simulate(args) -> int:
     terms = ("basal", "activation", "maintenance", "shortening", "work")
     metabolic = {t: ev.info.get(f"metabolic_{t}_J", float("nan")) for t in terms}
     metabolic["total"] = ev.info.get("metabolic_total_J", float("nan"))
+    # positive and negative muscle work, J per half cycle (work = their sum; the cost uses work)
+    metabolic["work_positive"] = ev.info.get("metabolic_work_positive_J", float("nan"))
+    metabolic["work_negative"] = ev.info.get("metabolic_work_negative_J", float("nan"))
     out = {
         "ok": ev.ok, "cost": ev.cost, "constraint_norm": float(np.linalg.norm(ev.eq)),
         "max_violation": float(np.max(np.abs(ev.eq))) if ev.eq.size else 0.0,

@@ -52,16 +52,19 @@ N_MR = 9
 (CC_F_REF, CC_H_REF, CC_DECAY, CC_B_MAX, CC_F_B, CC_EPS, CC_SLIP, CC_MU, CC_K_AIR, CC_F_AIR,
  CC_V_EPS, CC_R_FLOOR, CC_SHARP, CC_F_FLOOR) = range(14)
 N_CC = 14
-# metabolic scalars (MetabolicParams, Eqs. E1-E5)
-(ME_FST, ME_A_ST, ME_A_FT, ME_M_ST, ME_M_FT, ME_PHI, ME_ISO, ME_CE, ME_VSMOOTH, ME_LSMOOTH,
- ME_HALF_PI, ME_BASAL_W) = range(12)
-ME_LSIGN, ME_LOFF = 12, 16  # four entries each (metabolics._L_SIGN, _L_OFF)
-N_ME = 20
+# metabolic scalars (MetabolicParams, Eqs. E1-E7), the switches (metabolics.switch_factors)
+(ME_FST, ME_A_ST, ME_A_FT, ME_M_ST, ME_M_FT, ME_PHI, ME_VSMOOTH, ME_LSMOOTH, ME_HALF_PI, ME_BASAL_W,
+ ME_EFFORT, ME_SHORT_C, ME_LEN_C, ME_ISO, ME_CE, ME_LEN_CE, ME_HMIN, ME_PSMOOTH) = range(18)
+ME_SW = 18  # eight entries: on_A, on_M, on_S, on_W, min heat, forbid, negative work, force-dependent
+ME_LSIGN, ME_LOFF = 26, 30  # four entries each (metabolics._L_SIGN, _L_OFF)
+N_ME = 34
+N_PER_MUSCLE = 5  # metabolic_kernel rows: A, M, S, W, W+
 # ligament rows (model.ligaments, Eq. L1) and the damping in LG_SCAL
 (LG_K1, LG_K3, LG_K2, LG_K4, LG_K2TH2, LG_K4TH1) = range(6)
-# accumulators acc: energy (5) J, ligament penalty N^2 m^2 s, min pelvis height m
-ACC_PENALTY, ACC_MIN_H = 5, 6
-N_ACC = 7
+# accumulators acc: energy (5) J, ligament penalty N^2 m^2 s, min pelvis height m, positive and
+# negative muscle work J
+ACC_PENALTY, ACC_MIN_H, ACC_WORK_POS, ACC_WORK_NEG = 5, 6, 7, 8
+N_ACC = 9
 # muscle outputs mo (8, 54): the MuscleOutput fields in their dataclass order
 MO_FIELDS = tuple(MuscleOutput.__dataclass_fields__)
 (MO_FT, MO_LM, MO_VM, MO_ACTIVE, MO_PASSIVE, MO_PENN, MO_FL, MO_FV) = range(8)
@@ -106,9 +109,13 @@ def _contact_constants(cp: contact.ContactParams) -> np.ndarray:
 def _metabolic_constants(mp: metabolics.MetabolicParams, basal_w: float) -> np.ndarray:
     c = np.zeros(N_ME)
     c[ME_FST], c[ME_A_ST], c[ME_A_FT] = mp.slow_twitch_fraction, mp.activation_slow, mp.activation_fast
-    c[ME_M_ST], c[ME_M_FT], c[ME_PHI] = mp.maintenance_slow, mp.maintenance_fast, mp.decay_factor
-    c[ME_ISO], c[ME_CE], c[ME_VSMOOTH] = mp.shortening_iso, mp.shortening_ce, mp.velocity_smoothing
-    c[ME_LSMOOTH], c[ME_HALF_PI], c[ME_BASAL_W] = mp.length_smoothing, metabolics._HALF_PI, basal_w
+    c[ME_M_ST], c[ME_M_FT], c[ME_PHI] = mp.maintenance_slow, mp.maintenance_fast, mp.decay_function_value
+    c[ME_VSMOOTH], c[ME_LSMOOTH], c[ME_HALF_PI] = mp.velocity_smoothing, mp.length_smoothing, metabolics._HALF_PI
+    c[ME_BASAL_W], c[ME_EFFORT] = basal_w, mp.muscle_effort_scaling_factor
+    c[ME_SHORT_C], c[ME_LEN_C] = mp.shortening_constant, mp.lengthening_constant
+    c[ME_ISO], c[ME_CE], c[ME_LEN_CE] = mp.shortening_iso, mp.shortening_ce, mp.lengthening_ce
+    c[ME_HMIN], c[ME_PSMOOTH] = mp.minimum_heat_rate_w_per_kg, mp.power_smoothing_w_per_kg
+    c[ME_SW:ME_SW + 8] = metabolics.switch_factors(mp)
     c[ME_LSIGN:ME_LSIGN + 4] = metabolics._L_SIGN.ravel()
     c[ME_LOFF:ME_LOFF + 4] = metabolics._L_OFF.ravel()
     return c
@@ -388,20 +395,23 @@ def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
         z_next[p, 1] = zz * decay + vz * gain
 
 
-# ---- metabolics (model.metabolics.metabolic_rates, Eqs. E1-E4) -------------------------------
+# ---- metabolics (model.metabolics.metabolic_rates, Eqs. E1-E6) -------------------------------
 @numba.njit(**_JIT)
-def metabolic_kernel(u, a, lm, vm, active, fl, me, mr, per_muscle):
-    """Per-muscle rates (4, 54) W (activation, maintenance, shortening, work) into per_muscle."""
+def metabolic_kernel(u, a, lm, vm, active, passive, fl, me, mr, per_muscle):
+    """Per-muscle rates (5, 54) W (activation, maintenance, shortening, work, positive work)
+    into per_muscle, the same operations in the same order as metabolics.metabolic_rates."""
     fst = me[ME_FST]
     fft = 1.0 - fst
-    c_as, c_af = me[ME_PHI] * fst * me[ME_A_ST], me[ME_PHI] * fft * me[ME_A_FT]
-    c_ms, c_mf = fst * me[ME_M_ST], fft * me[ME_M_FT]
+    e = me[ME_EFFORT]
+    on_a, on_m, on_s, on_w = me[ME_SW], me[ME_SW + 1], me[ME_SW + 2], me[ME_SW + 3]
+    min_heat, forbid = me[ME_SW + 4] != 0.0, me[ME_SW + 5] != 0.0
+    neg_work, force_dep = me[ME_SW + 6] != 0.0, me[ME_SW + 7] != 0.0
     s2 = me[ME_LSMOOTH] * me[ME_LSMOOTH]
     for i in range(u.shape[0]):
-        hu = u[i] * me[ME_HALF_PI]
-        ha = a[i] * me[ME_HALF_PI]
+        hu = (e * u[i]) * me[ME_HALF_PI]
+        exc_slow, exc_fast = fst * math.sin(hu), fft * (1.0 - math.cos(hu))
         mass = mr[MR_MASS, i]
-        per_muscle[0, i] = mass * (c_as * math.sin(hu) + c_af * (1.0 - math.cos(hu)))
+        act = (mass * me[ME_PHI]) * (me[ME_A_ST] * exc_slow + me[ME_A_FT] * exc_fast)
         ln = lm[i] / mr[MR_LOPT, i]
         x0 = ln * me[ME_LSIGN] + me[ME_LOFF]
         x1 = ln * me[ME_LSIGN + 1] + me[ME_LOFF + 1]
@@ -410,13 +420,36 @@ def metabolic_kernel(u, a, lm, vm, active, fl, me, mr, per_muscle):
         rr0, rr1 = x0 + math.sqrt(x0 * x0 + s2), x1 + math.sqrt(x1 * x1 + s2)
         rr2, rr3 = x2 + math.sqrt(x2 * x2 + s2), x3 + math.sqrt(x3 * x3 + s2)
         length = 0.5 * (1.0 + rr0 - rr1) * (rr2 - rr3)
-        per_muscle[1, i] = (mass * length) * (c_ms * math.sin(ha) + c_mf * (1.0 - math.cos(ha)))
+        maint = (mass * length) * (me[ME_M_ST] * exc_slow + me[ME_M_FT] * exc_fast)
+        f_ce = e * active[i]
+        f_tot = f_ce + passive[i]
         vs = me[ME_VSMOOTH] * mr[MR_VMAX, i]
         v = vm[i]
-        q = math.sqrt(v * v + vs * vs)
-        per_muscle[2, i] = ((me[ME_ISO] * mr[MR_FMAX, i]) * (a[i] * fl[i]) + me[ME_CE] * active[i]) * (
-            0.5 * (q - v) * (1.0 - vs / q))
-        per_muscle[3, i] = -active[i] * v
+        root = math.sqrt(v * v + vs * vs)
+        short_part = 0.5 * (root - v)
+        length_part = 0.5 * (root + v)
+        if force_dep:
+            a_s = me[ME_ISO] * ((e * a[i]) * fl[i] * mr[MR_FMAX, i]) + me[ME_CE] * f_tot
+            a_l = me[ME_LEN_CE] * f_tot
+        else:
+            a_s = me[ME_SHORT_C] * f_tot
+            a_l = me[ME_LEN_C] * f_tot
+        short = a_s * short_part - a_l * length_part
+        work = -f_ce * v if neg_work else f_ce * short_part
+        ps = me[ME_PSMOOTH] * mass
+        ps2 = ps * ps
+        if forbid:  # (E5)
+            tot = act + maint + short + work
+            short = short + 0.5 * (math.sqrt(tot * tot + ps2) - tot)
+        if min_heat:  # (E6)
+            gap = me[ME_HMIN] * mass - (act + maint + short)
+            short = short + 0.5 * (gap + math.sqrt(gap * gap + ps2))
+        work = work * on_w
+        per_muscle[0, i] = act * on_a
+        per_muscle[1, i] = maint * on_m
+        per_muscle[2, i] = short * on_s
+        per_muscle[3, i] = work
+        per_muscle[4, i] = max(work, 0.0)
 
 
 # ---- the whole step --------------------------------------------------------------------------
@@ -427,9 +460,9 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
     excitation u. Writes lm_next, a_next, z_next (the state after dt), mo (8, 54) MuscleOutput
     rows at the start of the step, tau (23,) N m / N (R^T F + ligaments; tau[0:6] = 0),
     forces (10, 3) N, t_lig (17,) N m, rates (5,) W (basal, activation, maintenance,
-    shortening, work totals), and accumulates acc (7,): energy (5) J += rates dt, ligament
-    penalty += sum(t_lig^2) dt, min pelvis height = min(., q[4]). lmt, arm, vmt, per_muscle:
-    scratch ((54,), (n_arm,), (54,), (4, 54))."""
+    shortening, work totals), and accumulates acc (9,): energy (5) J += rates dt, ligament
+    penalty += sum(t_lig^2) dt, min pelvis height = min(., q[4]), positive and negative muscle
+    work J. lmt, arm, vmt, per_muscle: scratch ((54,), (n_arm,), (54,), (5, 54))."""
     geometry_kernel(q, geo, gscratch, lmt, arm)
     arm_muscle, arm_coord = geo[GEO_ARM_MUSCLE], geo[GEO_ARM_COORD]
     n_m = lm.shape[0]
@@ -448,7 +481,7 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
     for j in range(N_LIG):
         tau[LIG0 + j] += t_lig[j]
     contact_kernel(dt, pos, vel, z, cc, forces, z_next)
-    metabolic_kernel(u, a, mo[MO_LM], mo[MO_VM], mo[MO_ACTIVE], mo[MO_FL], me, mr, per_muscle)
+    metabolic_kernel(u, a, mo[MO_LM], mo[MO_VM], mo[MO_ACTIVE], mo[MO_PASSIVE], mo[MO_FL], me, mr, per_muscle)
     rates[0] = me[ME_BASAL_W]
     for t in range(4):
         s = 0.0
@@ -457,6 +490,11 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
         rates[t + 1] = s
     for t in range(5):
         acc[t] += rates[t] * dt
+    s = 0.0
+    for i in range(n_m):
+        s += per_muscle[4, i]
+    acc[ACC_WORK_POS] += s * dt
+    acc[ACC_WORK_NEG] += (rates[4] - s) * dt
     acc[ACC_PENALTY] += ss * dt
     if q[4] < acc[ACC_MIN_H]:
         acc[ACC_MIN_H] = q[4]
@@ -469,7 +507,7 @@ class FusedStep:
     Built once from the Simulator's parameters. ``__call__`` returns nothing; after it:
     ``lm_next, a_next, z_next`` hold the state after dt, ``tau`` (23,), ``forces`` (10, 3),
     ``t_lig`` (17,), ``rates`` (5,) and ``muscle_output`` (a MuscleOutput of views on ``mo``)
-    describe the step, and ``acc`` (7,) has been accumulated (see step_kernel). The caller
+    describe the step, and ``acc`` (9,) has been accumulated (see step_kernel). The caller
     swaps state buffers (``swap``) and copies what it wants to keep: the buffers are reused.
     """
 
@@ -489,7 +527,7 @@ class FusedStep:
         self.tau, self.forces = np.zeros(N_DOF), np.zeros((N_POINTS, 3))
         self.t_lig, self.rates, self.acc = np.zeros(N_LIG), np.zeros(5), np.zeros(N_ACC)
         self.lmt, self.arm, self.vmt = np.zeros(n_m), np.zeros(n_arm), np.zeros(n_m)
-        self.per_muscle = np.zeros((4, n_m))
+        self.per_muscle = np.zeros((N_PER_MUSCLE, n_m))
         self.lm_next, self.a_next, self.z_next = np.zeros(n_m), np.zeros(n_m), np.zeros((N_POINTS, 2))
 
     def __call__(self, q, qd, pos, vel, u, lm, a, z, lm_next=None, a_next=None, z_next=None) -> None:

@@ -2,89 +2,176 @@
 
     E_dot = B + sum_m (A_m + M_m + S_m + W_m)                          (paper Eq. 1)
 
-Anderson & Pandy's own heat model (Anderson 1999 thesis) is not available to us; we use
-Bhargava, Pandy & Anderson (2004, J Biomech 37:81-88), a descendant of it with exactly these
-terms (activation, maintenance, shortening heat, mechanical work, basal), in the form and with
-the defaults of OpenSim's Bhargava2004MuscleMetabolicsProbe:
+Anderson & Pandy's own heat model (Anderson 1999 thesis) is not available to us. We implement
+one published model exactly as named: Bhargava, Pandy & Anderson (2004, J Biomech 37:81-88) in
+the form of OpenSim's ``Bhargava2004MuscleMetabolicsProbe`` (opensim-core,
+OpenSim/Simulation/Model/Bhargava2004MuscleMetabolicsProbe.cpp, ``constructProperties`` and
+``computeProbeInputs``) with that probe's default switches, so OpenSim users can check our
+numbers. Per muscle, with u, a, F_CE scaled by the effort factor e (default 1):
 
-    A = m phi [f_ST A_ST sin(pi u / 2) + f_FT A_FT (1 - cos(pi u / 2))]             (E1)
-    M = m L(l~) [f_ST M_ST sin(pi a / 2) + f_FT M_FT (1 - cos(pi a / 2))]           (E2)
-    S = (0.16 F_iso + 0.18 F_ce) g(v),   F_iso = a fl Fmax                          (E3)
-    W = -F_ce v                                                                      (E4)
-    B = 1.2 W/kg x body mass                                                         (E5)
+    A  = m phi [r A_ST sin(pi u / 2) + (1 - r) A_FT (1 - cos(pi u / 2))]            (E1)
+    M  = m L(l~) [r M_ST sin(pi u / 2) + (1 - r) M_FT (1 - cos(pi u / 2))]          (E2)
+    S  = a_s P(v) - a_l N(v)     (OpenSim: S = -alpha v, alpha = a_s if v <= 0 else a_l) (E3)
+         default (use_force_dependent_shortening_prop_constant = false):
+             a_s = 0.25 F_tot,                      a_l = 0
+         force dependent (true):
+             a_s = 0.16 F_iso + 0.18 F_tot,         a_l = 0.157 F_tot
+    W  = -F_CE v                 (include_negative_mechanical_work = true, default)  (E4)
+       =  F_CE P(v)              (false: only positive work)
+    S += Q(-(A + M + S + W))     (forbid_negative_total_power = true, default)        (E5)
+    S += Q(h_min m - (A + M + S))  (enforce_minimum_heat_rate_per_muscle = true,     (E6)
+                                 default; h_min = 1.0 W/kg; only when A, M, S are all on)
+    B  = b_c (body mass)^b_e     (basal_coefficient, basal_exponent)                  (E7)
 
-- Activation heat uses the excitation u, maintenance the activation a (Bhargava 2004).
-  phi = 1 (the stimulation-decay factor off, as in OpenSim and PredSim).
-- L(l~): OpenSim's default piecewise-linear maintenance length dependence, points
-  (0, 0.5) (0.5, 0.5) (1, 1) (1.5, 0) (2, 0), with its corners rounded by smooth ramps of
-  scale 0.02 (in l~); see ``maintenance_length_factor``.
-- Shortening heat (E3): Bhargava's force-dependent coefficient for shortening. g(v) is a smooth
-  max(-v, 0) that is 0 with zero slope at v = 0 and never negative:
-      g(v) = (q - v)(1 - vs/q) / 2,  q = sqrt(v^2 + vs^2),  vs = 0.01 vmax
-  (g ~ -v - vs when shortening faster than a few vs, ~ v^2/(4 vs) near 0, ~ vs^2/(4 v) -> 0 when
-  lengthening). Bhargava's lengthening coefficient (0.157 F_ce, a negative heat) is NOT used:
-  every heat term here is >= 0, so the total heat of each muscle is >= 0 by construction.
-- Mechanical work (E4), v positive = lengthening: positive when shortening; negative work
-  (lengthening under load) IS counted, as in Bhargava 2004 / OpenSim's default
-  include_negative_mechanical_work. So A + M + S + W of a muscle can be negative while it is
-  stretched; ``muscle_total_rate`` offers OpenSim's "forbid negative total power" rule as a
-  smooth floor for callers that want it; Eq. (1) itself sums the raw terms.
-- Muscle mass m = Fmax / sigma * rho * lopt with sigma = 0.25 MPa (Bhargava) and
-  rho = 1059.7 kg/m^3; fibre types 50 % slow-twitch in every muscle (no per-muscle data).
-- Basal: 1.2 W/kg (Bhargava 2004 / OpenSim default). Anderson & Pandy (2001, Table 1) report
-  107 J/s for their 71.005 kg model, i.e. 1.51 W/kg (``BASAL_ANDERSON_PANDY_W_PER_KG``).
+F_tot = F_CE + F_passive (OpenSim's fiber_force_total), F_iso = a fl Fmax, v the fibre velocity
+(+ lengthening). Both A and M use the excitation u (OpenSim's probe; Bhargava 2004 uses the
+excitation for A and the activation for M; we follow the probe we name). phi = 1 is the probe's
+hard-coded "decay_function_value" ("as used by Anderson & Pandy (1999)"). L(l~) is the probe's
+default PiecewiseLinearFunction (0, 0.5) (0.5, 0.5) (1, 1) (1.5, 0) (2, 0).
+
+What the issue claimed, checked against that source: the constant coefficient 0.25 is the
+default (true; it multiplies F_CE + F_passive, and lengthening heat is 0); forbid negative total
+power is on by default and is done by raising S (true); the 1 W/kg minimum heat rate per muscle
+is also in the Bhargava2004 probe, on by default (``enforce_minimum_heat_rate_per_muscle``,
+"adapted from Umberger(2003), page 104"), not only in Umberger2010's probe. It clamps the heat
+A + M + S (after E5), not the total.
+
+Smooth versions (finite differences of whole rollouts must survive): every switch on a sign
+is a squareplus with a stated scale, and each converges to the exact rule as its scale -> 0
+(tests/test_metabolics.py):
+    P(v) = (sqrt(v^2 + vs^2) - v) / 2 ~ max(-v, 0),  N(v) = P(v) + v ~ max(v, 0),  vs = 0.01 vmax
+    Q(x) = (x + sqrt(x^2 + ps^2)) / 2 ~ max(x, 0),   ps = 0.05 W/kg x m
+The two floors (E5), (E6) and their corrections go into S, as OpenSim does for (E5); so the
+four reported terms always add up to the muscle's total. Positive and negative muscle work are
+reported separately, W+ = max(W, 0) and W- = W - W+ <= 0 per muscle, summed over muscles and
+integrated (J per half cycle); they are only reported, never differentiated, so the split is
+exact. The cost uses the net W = W+ + W- (both), and with (E5) on a muscle's negative work can
+only cancel its own heat, never make its total negative.
+
+Basal coefficient: default 1.2 W/kg, the probe's default ("for standing (Umberger, 2003,
+p105)"): the model named here, checkable in OpenSim. Anderson & Pandy's Table 1 implies
+107 J/s / 71.005 kg = 1.51 W/kg (``BASAL_ANDERSON_PANDY_W_PER_KG``); set basal_coefficient to it
+to compare with the paper's basal row. We do not default to it because the paper's other heat
+terms come from a model we do not have (Anderson 1999), so matching only B would not make the
+totals comparable, while the probe's own default makes every term checkable.
+
+Muscle mass m = Fmax / sigma * rho * lopt (the probe's default: sigma = 0.25 MPa, rho =
+1059.7 kg/m^3); fibre types r = 0.5 in every muscle (probe default; no per-muscle data).
 
 Symbols
 -------
 | symbol      | meaning                                             | unit  |
 |-------------|-----------------------------------------------------|-------|
 | m           | muscle mass                                         | kg    |
-| u, a        | excitation, activation                              | -     |
-| f_ST, f_FT  | slow / fast-twitch fibre fractions (0.5, 0.5)       | -     |
+| u, a        | excitation, activation (x effort factor e)          | -     |
+| r           | slow-twitch fibre ratio (0.5)                       | -     |
 | A_ST, A_FT  | activation heat constants 40, 133                   | W/kg  |
 | M_ST, M_FT  | maintenance heat constants 74, 111                  | W/kg  |
 | phi         | activation-heat decay factor (1)                    | -     |
 | l~          | fibre length / lopt                                 | -     |
 | fl          | active force-length factor                          | -     |
-| F_ce        | active (contractile) fibre force a fl fv Fmax       | N     |
+| F_CE        | active (contractile) fibre force a fl fv Fmax (x e) | N     |
+| F_passive   | passive fibre force (MuscleOutput)                  | N     |
+| F_tot       | F_CE + F_passive                                    | N     |
+| F_iso       | a fl Fmax (x e)                                     | N     |
 | v           | fibre velocity, + lengthening                       | m/s   |
-| vs          | smoothing velocity of g, 0.01 vmax                  | m/s   |
+| vs          | velocity smoothing of P, N: 0.01 vmax               | m/s   |
+| ps          | power smoothing of Q: 0.05 W/kg x m                 | W     |
+| h_min       | minimum heat rate per muscle mass (1.0)             | W/kg  |
+| b_c, b_e    | basal coefficient (1.2) and exponent (1)            | W/kg^b_e, - |
 | A, M, S, W  | activation, maintenance, shortening heat, work rate | W     |
+| W+, W-      | positive and negative part of W                     | W     |
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-#: Anderson & Pandy (2001) Table 1: basal heat 107 J/s for a 71.005 kg model.
+from .configtools import ConfigError, doc
+
+#: Anderson & Pandy (2001) Table 1: basal heat 107 J/s for a 71.005 kg model (1.507 W/kg).
 BASAL_ANDERSON_PANDY_W_PER_KG = 107.0 / 71.005
+
+_SRC = "OpenSim Bhargava2004MuscleMetabolicsProbe"
 
 
 @dataclass(frozen=True)
 class MetabolicParams:
-    """Constants of Eqs. (E1)-(E5), Bhargava et al. (2004) / OpenSim defaults."""
+    """Switches and constants of Eqs. (E1)-(E7) (TOML table [gait.metabolics]); every default
+    is the default of OpenSim's Bhargava2004MuscleMetabolicsProbe (its constructProperties, its
+    MetabolicMuscleParameter defaults and the constants of computeProbeInputs)."""
 
-    slow_twitch_fraction: float = 0.5  # -, assumed for every muscle
-    activation_slow: float = 40.0  # W/kg, A_ST
-    activation_fast: float = 133.0  # W/kg, A_FT
-    maintenance_slow: float = 74.0  # W/kg, M_ST
-    maintenance_fast: float = 111.0  # W/kg, M_FT
-    decay_factor: float = 1.0  # -, phi
-    shortening_iso: float = 0.16  # -, coefficient of F_iso in (E3)
-    shortening_ce: float = 0.18  # -, coefficient of F_ce in (E3)
-    velocity_smoothing: float = 0.01  # -, vs / vmax in g(v)
-    length_smoothing: float = 0.02  # -, squareplus scale of the corners of L(l~)
-    specific_tension: float = 0.25e6  # Pa, sigma
-    density: float = 1059.7  # kg/m^3, rho
-    basal_w_per_kg: float = 1.2  # W/kg
+    # -- switches (probe properties) --
+    activation_rate_on: bool = field(default=True, metadata=doc(f"include A (E1) (default true, {_SRC})"))
+    maintenance_rate_on: bool = field(default=True, metadata=doc(f"include M (E2) (default true, {_SRC})"))
+    shortening_rate_on: bool = field(default=True, metadata=doc(f"include S (E3) (default true, {_SRC})"))
+    basal_rate_on: bool = field(default=True, metadata=doc(f"include B (E7) (default true, {_SRC})"))
+    mechanical_work_rate_on: bool = field(default=True, metadata=doc(f"include W (E4) (default true, {_SRC})"))
+    enforce_minimum_heat_rate_per_muscle: bool = field(default=True, metadata=doc(
+        f"floor A + M + S at minimum_heat_rate_w_per_kg x m when A, M, S are on (E6) (default true, {_SRC})"))
+    use_force_dependent_shortening_prop_constant: bool = field(default=False, metadata=doc(
+        f"Bhargava's force-dependent alpha instead of the constant 0.25 F_tot (E3) (default false, {_SRC})"))
+    include_negative_mechanical_work: bool = field(default=True, metadata=doc(
+        f"W = -F_CE v also while lengthening (E4) (default true, {_SRC})"))
+    forbid_negative_total_power: bool = field(default=True, metadata=doc(
+        f"raise S so that A + M + S + W >= 0 per muscle (E5) (default true, {_SRC})"))
+    # -- whole-body constants --
+    basal_coefficient: float = field(default=1.2, metadata=doc(
+        f"b_c of (E7), W/kg^basal_exponent (default 1.2, {_SRC}; 1.507 = Anderson & Pandy 2001 Table 1)"))
+    basal_exponent: float = field(default=1.0, metadata=doc(f"b_e of (E7), 1 (default 1.0, {_SRC})"))
+    muscle_effort_scaling_factor: float = field(default=1.0, metadata=doc(
+        f"e: scales u, a and F_CE inside the probe, 1 (default 1.0, {_SRC})"))
+    minimum_heat_rate_w_per_kg: float = field(default=1.0, metadata=doc(
+        f"h_min of (E6), W/kg (default 1.0, {_SRC} computeProbeInputs, after Umberger 2003 p104)"))
+    decay_function_value: float = field(default=1.0, metadata=doc(
+        f"phi of (E1), 1 (default 1.0, hard-coded in {_SRC} 'as used by Anderson & Pandy (1999)')"))
+    # -- shortening heat coefficients (computeProbeInputs; Bhargava 2004 for the force-dependent ones) --
+    shortening_constant: float = field(default=0.25, metadata=doc(
+        f"alpha / F_tot when shortening, constant form, 1 (default 0.25, {_SRC})"))
+    lengthening_constant: float = field(default=0.0, metadata=doc(
+        f"alpha / F_tot when lengthening, constant form, 1 (default 0.0, {_SRC})"))
+    shortening_iso: float = field(default=0.16, metadata=doc(
+        "coefficient of F_iso when shortening, force-dependent form, 1 (default 0.16, Bhargava 2004)"))
+    shortening_ce: float = field(default=0.18, metadata=doc(
+        "coefficient of F_tot when shortening, force-dependent form, 1 (default 0.18, Bhargava 2004)"))
+    lengthening_ce: float = field(default=0.157, metadata=doc(
+        "coefficient of F_tot when lengthening, force-dependent form, 1 (default 0.157, Bhargava 2004)"))
+    # -- muscle constants (MetabolicMuscleParameter defaults, "from Bhargava et al (2004)") --
+    slow_twitch_fraction: float = field(default=0.5, metadata=doc(f"r, every muscle, 1 (default 0.5, {_SRC})"))
+    activation_slow: float = field(default=40.0, metadata=doc("A_ST, W/kg (default 40, Bhargava 2004)"))
+    activation_fast: float = field(default=133.0, metadata=doc("A_FT, W/kg (default 133, Bhargava 2004)"))
+    maintenance_slow: float = field(default=74.0, metadata=doc("M_ST, W/kg (default 74, Bhargava 2004)"))
+    maintenance_fast: float = field(default=111.0, metadata=doc("M_FT, W/kg (default 111, Bhargava 2004)"))
+    specific_tension: float = field(default=0.25e6, metadata=doc(f"sigma, Pa (default 0.25e6, {_SRC})"))
+    density: float = field(default=1059.7, metadata=doc(f"rho, kg/m^3 (default 1059.7, {_SRC})"))
+    # -- smoothing (ours: the probe's rules are exact switches) --
+    velocity_smoothing: float = field(default=0.01, metadata=doc(
+        "vs / vmax of P(v), N(v) in (E3), (E4), 1 (default 0.01)"))
+    length_smoothing: float = field(default=0.02, metadata=doc(
+        "squareplus scale of the corners of L(l~) in (E2), 1 (default 0.02)"))
+    power_smoothing_w_per_kg: float = field(default=0.05, metadata=doc(
+        "ps / m of Q in (E5), (E6), W/kg (default 0.05)"))
 
     def __post_init__(self):
         if not 0.0 <= self.slow_twitch_fraction <= 1.0:
-            raise ValueError(f"MetabolicParams.slow_twitch_fraction must be in [0, 1], got {self.slow_twitch_fraction!r}")
-        for name in ("velocity_smoothing", "length_smoothing", "specific_tension", "density"):
+            raise ConfigError(f"MetabolicParams.slow_twitch_fraction must be in [0, 1], got {self.slow_twitch_fraction!r}")
+        for name in ("velocity_smoothing", "length_smoothing", "power_smoothing_w_per_kg", "specific_tension",
+                     "density"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"MetabolicParams.{name} must be > 0, got {getattr(self, name)!r}")
+                raise ConfigError(f"MetabolicParams.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("basal_coefficient", "muscle_effort_scaling_factor", "minimum_heat_rate_w_per_kg",
+                     "decay_function_value"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"MetabolicParams.{name} must be >= 0, got {getattr(self, name)!r}")
+
+    def validate(self) -> None:
+        self.__post_init__()
+
+    @property
+    def heat_all_on(self) -> bool:
+        """A, M and S all on: the probe then sums the (possibly floored) total heat (E6)."""
+        return self.activation_rate_on and self.maintenance_rate_on and self.shortening_rate_on
 
 
 def muscle_masses(table, params: MetabolicParams = MetabolicParams()) -> np.ndarray:
@@ -93,10 +180,12 @@ def muscle_masses(table, params: MetabolicParams = MetabolicParams()) -> np.ndar
 
 
 def basal_rate(body_mass_kg: float, params: MetabolicParams = MetabolicParams()) -> float:
-    """Whole-body basal heat rate B, W (Eq. E5)."""
+    """Whole-body basal heat rate B, W (Eq. E7); 0 when basal_rate_on is false."""
     if not body_mass_kg > 0:
         raise ValueError(f"basal_rate: body mass must be > 0 kg, got {body_mass_kg!r}")
-    return params.basal_w_per_kg * float(body_mass_kg)
+    if not params.basal_rate_on:
+        return 0.0
+    return params.basal_coefficient * float(body_mass_kg) ** params.basal_exponent
 
 
 # Arguments of the four ramps of L: r(l~ - 0.5), r(l~ - 1), r(1.5 - l~), r(1 - l~).
@@ -119,10 +208,20 @@ def maintenance_length_factor(lm_norm: np.ndarray, params: MetabolicParams = Met
     return 0.5 * (1.0 + rr[0] - rr[1]) * (rr[2] - rr[3])
 
 
+def switch_factors(params: MetabolicParams) -> np.ndarray:
+    """The switches as numbers (read by the compiled kernel too), in this order: on_A, on_M,
+    on_S, on_W, minimum heat applies (enforce and A, M, S on), forbid negative total power,
+    include negative work, force-dependent shortening constant; each 0.0 or 1.0."""
+    p = params
+    return np.array([p.activation_rate_on, p.maintenance_rate_on, p.shortening_rate_on, p.mechanical_work_rate_on,
+                     p.enforce_minimum_heat_rate_per_muscle and p.heat_all_on, p.forbid_negative_total_power,
+                     p.include_negative_mechanical_work, p.use_force_dependent_shortening_prop_constant], dtype=float)
+
+
 def metabolic_rates(params: MetabolicParams, masses: np.ndarray, table, u: np.ndarray, a: np.ndarray,
-                    lm: np.ndarray, vm: np.ndarray, active_force: np.ndarray,
-                    fl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-muscle rates of Eqs. (E1)-(E4), each (n,) W.
+                    lm: np.ndarray, vm: np.ndarray, active_force: np.ndarray, passive_force: np.ndarray,
+                    fl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-muscle rates of Eqs. (E1)-(E6), each (n,) W.
 
     Args:
         params: MetabolicParams.
@@ -131,32 +230,46 @@ def metabolic_rates(params: MetabolicParams, masses: np.ndarray, table, u: np.nd
         u, a: (n,) excitation and activation, in [0, 1].
         lm: (n,) fibre length, m.   vm: (n,) fibre velocity, m/s, + lengthening.
         active_force: (n,) N, a fl fv Fmax (MuscleOutput.active_fiber_force).
+        passive_force: (n,) N (MuscleOutput.passive_fiber_force).
         fl: (n,) active force-length factor (MuscleOutput.fl).
 
     Returns:
-        (activation A, maintenance M, shortening S, work W), each (n,) W; A, M, S >= 0.
+        (activation A, maintenance M, shortening S, work W, positive work W+ = max(W, 0)),
+        each (n,) W, switched-off terms 0; S includes the corrections of (E5), (E6);
+        W- = W - W+ <= 0.
     """
+    on_a, on_m, on_s, on_w, min_heat, forbid, neg_work, force_dep = switch_factors(params)
+    e = params.muscle_effort_scaling_factor
     fst = params.slow_twitch_fraction
     fft = 1.0 - fst
-    hu = u * _HALF_PI
-    ha = a * _HALF_PI
-    c_as, c_af = params.decay_factor * fst * params.activation_slow, params.decay_factor * fft * params.activation_fast
-    act = masses * (c_as * np.sin(hu) + c_af * (1.0 - np.cos(hu)))
-    c_ms, c_mf = fst * params.maintenance_slow, fft * params.maintenance_fast
+    hu = (e * u) * _HALF_PI
+    exc_slow, exc_fast = fst * np.sin(hu), fft * (1.0 - np.cos(hu))
+    act = (masses * params.decay_function_value) * (params.activation_slow * exc_slow + params.activation_fast * exc_fast)
     maint = (masses * maintenance_length_factor(lm / table.lopt, params)) * (
-        c_ms * np.sin(ha) + c_mf * (1.0 - np.cos(ha)))
+        params.maintenance_slow * exc_slow + params.maintenance_fast * exc_fast)
+    f_ce = e * active_force
+    f_tot = f_ce + passive_force
     vs = params.velocity_smoothing * table.vmax
-    q = np.sqrt(vm * vm + vs * vs)
-    short = ((params.shortening_iso * table.fmax) * (a * fl) + params.shortening_ce * active_force) * (
-        0.5 * (q - vm) * (1.0 - vs / q))
-    return act, maint, short, -active_force * vm
-
-
-def muscle_total_rate(act, maint, short, work, scale_w: float = 0.1) -> np.ndarray:
-    """A + M + S + W per muscle with OpenSim's 'forbid negative total power' as a smooth floor.
-
-    Returns 0.5 (E + sqrt(E^2 + scale^2)) in W: always > 0, ~E for E >> scale, scale/2 at E = 0,
-    -> 0 for E << -scale. Not used by Eq. (1) unless the caller chooses to.
-    """
-    e = act + maint + short + work
-    return 0.5 * (e + np.sqrt(e * e + scale_w * scale_w))
+    root = np.sqrt(vm * vm + vs * vs)
+    short_part = 0.5 * (root - vm)  # P(v) ~ max(-v, 0), m/s
+    length_part = 0.5 * (root + vm)  # N(v) = P(v) + v ~ max(v, 0), m/s
+    if force_dep:
+        a_s = params.shortening_iso * ((e * a) * fl * table.fmax) + params.shortening_ce * f_tot
+        a_l = params.lengthening_ce * f_tot
+    else:
+        a_s = params.shortening_constant * f_tot
+        a_l = params.lengthening_constant * f_tot
+    short = a_s * short_part - a_l * length_part
+    work = -f_ce * vm if neg_work else f_ce * short_part
+    ps = params.power_smoothing_w_per_kg * masses
+    ps2 = ps * ps
+    if forbid:  # (E5): S += Q(-E)
+        tot = act + maint + short + work
+        short = short + 0.5 * (np.sqrt(tot * tot + ps2) - tot)
+    if min_heat:  # (E6): S += Q(h_min m - H)
+        gap = params.minimum_heat_rate_w_per_kg * masses - (act + maint + short)
+        short = short + 0.5 * (gap + np.sqrt(gap * gap + ps2))
+    work = work * on_w
+    # reported only (never in the cost or constraints, so an exact split costs no smoothness)
+    work_pos = np.maximum(work, 0.0)
+    return act * on_a, maint * on_m, short * on_s, work, work_pos

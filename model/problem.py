@@ -23,6 +23,7 @@ from .configtools import ConfigError, doc, to_mapping
 from .controls import ControlLayout, excitation_history, interpolation_table
 from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, N_MUSCLES
 from .initial_state import InitialState, solve_initial_state
+from .metabolics import MetabolicParams
 from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
 
 TERMS = ("basal", "activation", "maintenance", "shortening", "work")
@@ -44,6 +45,9 @@ class GaitConfig:
     fall_height_m: float = field(default=0.70, metadata=doc("pelvis height below which the body counts as fallen, m (default 0.70)"))
     x0_excitation: float = field(default=0.05, metadata=doc("default initial guess of every excitation node, 1 (default 0.05)"))
     x0_activation: float = field(default=0.05, metadata=doc("default initial guess of every initial activation, 1 (default 0.05)"))
+    metabolics: MetabolicParams = field(default_factory=MetabolicParams, metadata=doc(
+        "table [gait.metabolics]: switches and constants of the metabolic model (default: OpenSim "
+        "Bhargava2004MuscleMetabolicsProbe's defaults, model.metabolics)"))
 
     def validate(self) -> None:
         if not 0.05 <= self.duration_s <= 5.0:
@@ -100,7 +104,7 @@ class GaitProblem:
     @cached_property
     def sim(self):
         from .rollout import Simulator
-        return Simulator(self.config.dt_s)
+        return Simulator(self.config.dt_s, metabolic_params=self.config.metabolics)
 
     @cached_property
     def initial(self) -> InitialState:
@@ -141,6 +145,9 @@ class GaitProblem:
             return failed(self.spec, "diverged: non-finite cost or constraints", {"fell": 1.0})
         fell = st.min_pelvis_height < self.config.fall_height_m
         info = {f"metabolic_{k}_J": float(v) for k, v in zip(TERMS, st.energy)}
+        # the cost's work term is the net work (positive + negative), model.metabolics (E4)
+        info.update(metabolic_work_positive_J=float(st.work_split[0]),
+                    metabolic_work_negative_J=float(st.work_split[1]))
         info.update(metabolic_total_J=total, distance_m=d, speed_m_s=d / self.config.duration_s,
                     ligament_penalty=float(st.ligament_penalty), cost_per_m=total / d_eff,
                     fell=1.0 if fell else 0.0, min_pelvis_height_m=float(st.min_pelvis_height))
@@ -205,10 +212,14 @@ class GaitProblem:
         x = self._check_x(x)
         rec = Recorder(self.sim)
         end, _, a0 = self._run(x, recorder=rec)
+        ev = self._finish(end, a0)
         meta = {"half_cycle_s": repr(self.config.duration_s), "body_mass_kg": repr(self.sim.body.mass),
                 "dt_s": repr(self.config.dt_s)}
+        for k in ("metabolic_work_positive_J", "metabolic_work_negative_J"):
+            if k in ev.info:  # the recorded rates hold only the net work: Table 1 reads these
+                meta[k] = repr(ev.info[k])
         meta.update(metadata or {})
-        return self._finish(end, a0), rec.trajectory(meta)
+        return ev, rec.trajectory(meta)
 
 
 __all__ = ["GaitConfig", "GaitProblem", "Nominal", "COORDINATES"]

@@ -12,7 +12,7 @@ run restarted from a snapshot is bitwise identical to the uninterrupted one.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,6 +36,7 @@ class SimState:
     energy: (5,) J accumulated basal, activation, maintenance, shortening, work.
     ligament_penalty: integral of summed squared ligament torques, N^2 m^2 s.
     min_pelvis_height: m, lowest pelvis_ty so far (fall detection).
+    work_split: (2,) J accumulated positive and negative muscle work (their sum is energy[4]).
     """
 
     step: int
@@ -45,6 +46,7 @@ class SimState:
     energy: np.ndarray
     ligament_penalty: float
     min_pelvis_height: float
+    work_split: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 @dataclass(frozen=True)
@@ -62,18 +64,20 @@ class RunEnd:
 class Simulator:
     """Owns one PyBullet body and the model's parameters; runs stretches of simulation."""
 
-    def __init__(self, dt: float, fused: bool = True):
+    def __init__(self, dt: float, fused: bool = True,
+                 metabolic_params: metabolics.MetabolicParams = metabolics.MetabolicParams()):
         """fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (the same
         equations; a rollout's cost agrees with the numpy path to ~1e-14, not bitwise, and is
-        itself bitwise deterministic); False runs the numpy modules (the reference)."""
+        itself bitwise deterministic); False runs the numpy modules (the reference).
+        metabolic_params: the metabolic model's switches and constants (GaitConfig.metabolics)."""
         self.dt = dt
         self.body = Body(dt=dt)
         self.geometry = MuscleGeometry.load()
         self.table = muscle_table()
         self.contact_params = contact.ContactParams()
-        self.metabolic_params = metabolics.MetabolicParams()
-        self.masses = metabolics.muscle_masses(self.table)
-        self.basal_w = float(metabolics.basal_rate(self.body.mass))
+        self.metabolic_params = metabolic_params
+        self.masses = metabolics.muscle_masses(self.table, metabolic_params)
+        self.basal_w = float(metabolics.basal_rate(self.body.mass, metabolic_params))
         self.lig_index = np.asarray(ligaments.LIGAMENT_COORDS)
         self.fused = None
         if fused:
@@ -122,6 +126,7 @@ class Simulator:
         cp, mp, masses, lig = self.contact_params, self.metabolic_params, self.masses, self.lig_index
         lm, a, bristle = state.lm, state.a, state.bristle
         energy = state.energy.copy()
+        work_split = np.array(state.work_split, dtype=np.float64)
         penalty = state.ligament_penalty
         min_h = state.min_pelvis_height
         basal_j = self.basal_w * dt
@@ -129,10 +134,10 @@ class Simulator:
         n = state.step
         while n < stop:
             if n in snapshot_at:
-                snaps[n] = self.snapshot(SimState(n, lm, a, bristle, energy.copy(), penalty, min_h))
+                snaps[n] = self.snapshot(SimState(n, lm, a, bristle, energy.copy(), penalty, min_h, work_split.copy()))
             q, qd = body.get_state()
             if n % CHECK_EVERY == 0 and not (np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE):
-                st = SimState(n, lm, a, bristle, energy, penalty, min_h)
+                st = SimState(n, lm, a, bristle, energy, penalty, min_h, work_split)
                 return RunEnd(st, q, qd, np.full(3, np.nan), True,
                               f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
             pos, vel = body.contact_kinematics()
@@ -144,8 +149,9 @@ class Simulator:
             t_lig = ligaments.ligament_torques(q[lig], qd[lig])
             tau[lig] += t_lig
             forces = contact.contact_forces(cp, pos, vel, bristle)
-            act, mnt, sht, wrk = metabolics.metabolic_rates(mp, masses, table, u, a, mo.fiber_length,
-                                                            mo.fiber_velocity, mo.active_fiber_force, mo.fl)
+            act, mnt, sht, wrk, wpos = metabolics.metabolic_rates(
+                mp, masses, table, u, a, mo.fiber_length, mo.fiber_velocity, mo.active_fiber_force,
+                mo.passive_fiber_force, mo.fl)
             if recorder is not None:
                 recorder.add(n * dt, q, qd, u, a, mo, pos, forces,
                              (self.basal_w, act.sum(), mnt.sum(), sht.sum(), wrk.sum()), t_lig)
@@ -154,6 +160,8 @@ class Simulator:
             energy[2] += mnt.sum() * dt
             energy[3] += sht.sum() * dt
             energy[4] += wrk.sum() * dt
+            work_split[0] += wpos.sum() * dt
+            work_split[1] += (wrk.sum() - wpos.sum()) * dt
             penalty += float(t_lig @ t_lig) * dt
             if q[4] < min_h:
                 min_h = float(q[4])
@@ -165,7 +173,7 @@ class Simulator:
         q, qd = body.get_state()
         diverged = not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE)
         com, _ = body.com()
-        st = SimState(n, lm, a, bristle, energy, penalty, min_h)
+        st = SimState(n, lm, a, bristle, energy, penalty, min_h, work_split)
         return RunEnd(st, q, qd, com, diverged, "diverged: non-finite final state" if diverged else ""), snaps
 
     def _run_fused(self, state: SimState, u_hist: np.ndarray, stop: int, snapshot_at: frozenset,
@@ -180,9 +188,11 @@ class Simulator:
         acc = fs.acc  # energy (5), ligament penalty, min pelvis height: accumulated by the kernel
         acc[0:5] = state.energy
         acc[5], acc[6] = state.ligament_penalty, state.min_pelvis_height
+        acc[7:9] = state.work_split
 
         def sim_state(k: int) -> SimState:
-            return SimState(k, lm.copy(), a.copy(), bristle.copy(), acc[0:5].copy(), float(acc[5]), float(acc[6]))
+            return SimState(k, lm.copy(), a.copy(), bristle.copy(), acc[0:5].copy(), float(acc[5]), float(acc[6]),
+                            acc[7:9].copy())
 
         tau, forces = fs.tau, fs.forces
         snaps: dict = {}

@@ -114,17 +114,31 @@ def test_ligament_torques_and_penalty(sim):
         assert ss == pytest.approx(float(ref @ ref), rel=RTOL)
 
 
-def test_metabolic_rates(sim):
+# the probe's default switches, and every switch flipped (the kernel must follow each one)
+METABOLIC_VARIANTS = [
+    metabolics.MetabolicParams(),
+    metabolics.MetabolicParams(use_force_dependent_shortening_prop_constant=True, include_negative_mechanical_work=False,
+                               forbid_negative_total_power=False, muscle_effort_scaling_factor=0.8),
+    metabolics.MetabolicParams(enforce_minimum_heat_rate_per_muscle=False, activation_rate_on=False,
+                               mechanical_work_rate_on=False, decay_function_value=0.7),
+    metabolics.MetabolicParams(maintenance_rate_on=False, shortening_rate_on=False, minimum_heat_rate_w_per_kg=5.0),
+]
+
+
+@pytest.mark.parametrize("variant", range(len(METABOLIC_VARIANTS)))
+def test_metabolic_rates(sim, variant):
+    mp = METABOLIC_VARIANTS[variant]
+    me = fused._metabolic_constants(mp, 1.0)
     rng = np.random.default_rng(6)
     for _ in range(5):
         q, qd, _, _, u, lm, a, _ = random_state(sim, rng)
         lmt, r = sim.geometry.evaluate(q)
         _, mo = muscle.muscle_step(sim.table, lm, a, lmt, -(r @ qd), DT)
-        per = np.zeros((4, N_MUSCLES))
-        fused.metabolic_kernel(u, a, mo.fiber_length, mo.fiber_velocity, mo.active_fiber_force, mo.fl,
-                               sim.fused.me, sim.fused.mr, per)
-        ref = metabolics.metabolic_rates(sim.metabolic_params, sim.masses, sim.table, u, a, mo.fiber_length,
-                                         mo.fiber_velocity, mo.active_fiber_force, mo.fl)
+        per = np.zeros((fused.N_PER_MUSCLE, N_MUSCLES))
+        fused.metabolic_kernel(u, a, mo.fiber_length, mo.fiber_velocity, mo.active_fiber_force,
+                               mo.passive_fiber_force, mo.fl, me, sim.fused.mr, per)
+        ref = metabolics.metabolic_rates(mp, sim.masses, sim.table, u, a, mo.fiber_length, mo.fiber_velocity,
+                                         mo.active_fiber_force, mo.passive_fiber_force, mo.fl)
         for got, want in zip(per, ref):
             close(got, want)
 
@@ -147,9 +161,10 @@ def reference_step(sim, q, qd, pos, vel, u, lm, a, z):
     tau[6:23] += t_lig
     forces = contact.contact_forces(sim.contact_params, pos, vel, z)
     rates = metabolics.metabolic_rates(sim.metabolic_params, sim.masses, sim.table, u, a, mo.fiber_length,
-                                       mo.fiber_velocity, mo.active_fiber_force, mo.fl)
+                                       mo.fiber_velocity, mo.active_fiber_force, mo.passive_fiber_force, mo.fl)
     return dict(lm_next=lm_next, mo=mo, tau=tau, t_lig=t_lig, forces=forces,
-                rates=np.array([sim.basal_w] + [x.sum() for x in rates]),
+                rates=np.array([sim.basal_w] + [x.sum() for x in rates[:4]]),
+                work_split=np.array([rates[4].sum(), rates[3].sum() - rates[4].sum()]),
                 z_next=contact.bristle_step(sim.contact_params, pos, vel, z, DT),
                 a_next=activation.activation_step(u, a, DT), penalty=float(t_lig @ t_lig))
 
@@ -161,7 +176,7 @@ def test_full_step(sim, outside):
     for _ in range(4):
         state = random_state(sim, rng, outside)
         ref = reference_step(sim, *state)
-        fs.acc[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 2.0]
+        fs.acc[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 2.0, 7.0, -8.0]
         fs(*state)
         for name in ("lm_next", "a_next", "z_next", "tau", "t_lig", "forces", "rates"):
             close(getattr(fs, name), ref[name])
@@ -171,6 +186,8 @@ def test_full_step(sim, outside):
         close(fs.acc[0:5] - [1.0, 2.0, 3.0, 4.0, 5.0], ref["rates"] * DT, rtol=1e-10)
         assert fs.acc[5] - 6.0 == pytest.approx(ref["penalty"] * DT, rel=1e-10)
         assert fs.acc[6] == min(2.0, state[0][4])
+        close(fs.acc[7:9] - [7.0, -8.0], ref["work_split"] * DT, rtol=1e-10)
+        assert ref["work_split"][0] >= 0.0 >= ref["work_split"][1]
 
 
 def test_step_is_deterministic_and_leaves_inputs_alone(sim):
@@ -189,7 +206,8 @@ def test_rollout_matches_numpy_path():
     fast = GaitProblem(GaitConfig())
     ref = GaitProblem(GaitConfig())
     try:
-        ref.__dict__["sim"] = Simulator(ref.config.dt_s, fused=False)  # the reference path
+        ref.__dict__["sim"] = Simulator(ref.config.dt_s, fused=False,  # the reference path
+                                        metabolic_params=ref.config.metabolics)
         assert fast.sim.fused is not None and ref.sim.fused is None
         x = np.clip(fast.spec.x0 + np.random.default_rng(11).normal(0, 0.02, fast.spec.n), 0, 1)
         a, b = fast.evaluate(x), ref.evaluate(x)
