@@ -426,8 +426,9 @@ def metabolic_kernel(u, a, lm, vm, active, passive, fl, me, mr, per_muscle):
         vs = me[ME_VSMOOTH] * mr[MR_VMAX, i]
         v = vm[i]
         root = math.sqrt(v * v + vs * vs)
-        short_part = 0.5 * (root - v)
-        length_part = 0.5 * (root + v)
+        damp = 0.5 * (1.0 - vs / root)
+        short_part = (root - v) * damp
+        length_part = (root + v) * damp
         if force_dep:
             a_s = me[ME_ISO] * ((e * a[i]) * fl[i] * mr[MR_FMAX, i]) + me[ME_CE] * f_tot
             a_l = me[ME_LEN_CE] * f_tot

@@ -39,8 +39,12 @@ A + M + S (after E5), not the total.
 Smooth versions (finite differences of whole rollouts must survive): every switch on a sign
 is a squareplus with a stated scale, and each converges to the exact rule as its scale -> 0
 (tests/test_metabolics.py):
-    P(v) = (sqrt(v^2 + vs^2) - v) / 2 ~ max(-v, 0),  N(v) = P(v) + v ~ max(v, 0),  vs = 0.01 vmax
+    P(v) = (q - v)(1 - vs/q) / 2 ~ max(-v, 0),  N(v) = P(-v) ~ max(v, 0),
+           q = sqrt(v^2 + vs^2),  vs = 0.01 vmax
     Q(x) = (x + sqrt(x^2 + ps^2)) / 2 ~ max(x, 0),   ps = 0.05 W/kg x m
+P is 0 with zero slope at v = 0 (an isometric muscle has no shortening heat, as in the probe),
+~ -v - vs when shortening faster than a few vs and ~ vs^2 / (4 |v|) -> 0 when lengthening; so
+|P - max(-v, 0)| <= vs. Q's bias is ps / 2 at x = 0 and -> 0 away from it.
 The two floors (E5), (E6) and their corrections go into S, as OpenSim does for (E5); so the
 four reported terms always add up to the muscle's total. Positive and negative muscle work are
 reported separately, W+ = max(W, 0) and W- = W - W+ <= 0 per muscle, summed over muscles and
@@ -251,8 +255,9 @@ def metabolic_rates(params: MetabolicParams, masses: np.ndarray, table, u: np.nd
     f_tot = f_ce + passive_force
     vs = params.velocity_smoothing * table.vmax
     root = np.sqrt(vm * vm + vs * vs)
-    short_part = 0.5 * (root - vm)  # P(v) ~ max(-v, 0), m/s
-    length_part = 0.5 * (root + vm)  # N(v) = P(v) + v ~ max(v, 0), m/s
+    damp = 0.5 * (1.0 - vs / root)
+    short_part = (root - vm) * damp  # P(v) ~ max(-v, 0), m/s
+    length_part = (root + vm) * damp  # N(v) = P(-v) ~ max(v, 0), m/s
     if force_dep:
         a_s = params.shortening_iso * ((e * a) * fl * table.fmax) + params.shortening_ce * f_tot
         a_l = params.lengthening_ce * f_tot
