@@ -37,6 +37,8 @@ PAPER_TABLE1 = {
 PAPER_CYCLE = {"duration_s": 1.12, "distance_m": 1.52, "mass_kg": 71.005}
 UNITS = ("J", "J/s", "J/m", "J/(kg m)", "J/(kg s)")
 TERMS = (*METABOLIC_TERMS, "total")
+#: extra Table 1 rows below the paper's (which reports only the net work)
+SPLIT_TERMS = ("work_positive", "work_negative")
 
 #: Fig. 9 panels: paper group (Fig. 2 abbreviations) -> right-side gait2354 muscles (the
 #: mapping of data/GAIT2354_SUMMARY.md; middle gluteal parts get panels of their own).
@@ -185,13 +187,25 @@ def load_compare_csv(path: str) -> dict[str, tuple[np.ndarray, np.ndarray, np.nd
 class EnergyTable:
     """Metabolic energy over a full cycle (2 x the half cycle, as the paper's Table 1).
 
-    joules: (6,) J in TERMS order; values: (6, 5) in UNITS order.
+    joules: (6,) J in TERMS order; values: (6, 5) in UNITS order. work_split: (2,) J, positive
+    and negative muscle work (their sum is the work row, which is what the cost uses), from
+    the recording's metadata (the recorded rates hold only the net work); None if not recorded.
     """
 
     joules: np.ndarray
     duration_s: float
     distance_m: float
     mass_kg: float
+    work_split: np.ndarray | None = None
+
+    @property
+    def split_values(self) -> np.ndarray | None:
+        """(2, 5) work_positive, work_negative in UNITS order, or None."""
+        if self.work_split is None:
+            return None
+        j = np.asarray(self.work_split, float)
+        d, x, m = self.duration_s, self.distance_m, self.mass_kg
+        return np.column_stack([j, j / d, j / x, j / (m * x), j / (m * d)])
 
     @property
     def values(self) -> np.ndarray:
@@ -215,8 +229,12 @@ def energy_table(half: Trajectory, mass_kg: float | None = None) -> EnergyTable:
     joules = np.append(e, e.sum())
     duration = 2.0 * T
     distance = 2.0 * float(half.com[-1, 0] + half.com_velocity[-1, 0] * gap - half.com[0, 0])
+    split = None
+    keys = ("metabolic_work_positive_J", "metabolic_work_negative_J")
+    if all(k in half.metadata for k in keys):  # J per half cycle (model.problem.simulate)
+        split = 2.0 * np.array([float(half.metadata[k]) for k in keys])
     return EnergyTable(joules, duration, distance,
-                       body_mass(half) if mass_kg is None else float(mass_kg))
+                       body_mass(half) if mass_kg is None else float(mass_kg), split)
 
 
 def write_table1(table: EnergyTable, outdir: str) -> tuple[str, str, str]:
@@ -229,6 +247,9 @@ def write_table1(table: EnergyTable, outdir: str) -> tuple[str, str, str]:
         for i, term in enumerate(TERMS):
             w.writerow([term, *(repr(float(v)) for v in table.values[i]),
                         *(repr(float(v)) for v in PAPER_TABLE1[term])])
+        if table.split_values is not None:  # the paper reports only the net work
+            for term, row in zip(SPLIT_TERMS, table.split_values):
+                w.writerow([term, *(repr(float(v)) for v in row), *("",) * len(keys)])
     speed = table.distance_m / table.duration_s
     head = (f"Table 1: metabolic energy over one full cycle (2 x the simulated half cycle). "
             f"Model: {table.distance_m:.3f} m in {table.duration_s:.3f} s "
@@ -239,6 +260,13 @@ def write_table1(table: EnergyTable, outdir: str) -> tuple[str, str, str]:
     for i, term in enumerate(TERMS):
         cells = [f"{table.values[i, k]:.4g} ({PAPER_TABLE1[term][k]:g})" for k in range(5)]
         lines.append(f"| {term} | " + " | ".join(cells) + " |")
+    if table.split_values is not None:
+        for term, row in zip(SPLIT_TERMS, table.split_values):
+            lines.append(f"| {term} | " + " | ".join(f"{v:.4g} (-)" for v in row) + " |")
+        lines += ["", "work = work_positive + work_negative (muscle fibres, net); the cost uses the "
+                  "net work, and each muscle's total rate is kept >= 0 (model.metabolics)."]
+    else:
+        lines += ["", "work_positive / work_negative: not in this recording's metadata."]
     text = "\n".join(lines) + "\n"
     with open(md_path, "w") as f:
         f.write(text)

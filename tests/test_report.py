@@ -130,3 +130,24 @@ def test_energy_of_start_of_step_samples(half):
     dt = half.t[1] - half.t[0]
     want = 2 * (rec.com[-1, 0] + rec.com_velocity[-1, 0] * dt - rec.com[0, 0])
     assert e.distance_m == pytest.approx(want, rel=1e-12)
+
+
+def test_table1_reports_positive_and_negative_work(half, tmp_path):
+    """The work split comes from the recording's metadata (J per half cycle, written by
+    GaitProblem.simulate) and is doubled like every row; it adds up to the work row when the
+    metadata are consistent with the rates (148 W x 0.56 s = 82.88 J per half cycle)."""
+    from model.report import SPLIT_TERMS, write_table1
+    md = {**half.metadata, "metabolic_work_positive_J": repr(100.0), "metabolic_work_negative_J": repr(-17.12)}
+    e = energy_table(replace(half, metadata=md))
+    assert e.work_split == pytest.approx([200.0, -34.24], rel=1e-15)
+    assert e.work_split.sum() == pytest.approx(e.joules[4], rel=1e-12)  # = 148 W x 1.12 s
+    _, _, text = write_table1(e, str(tmp_path))
+    rows = list(csv.DictReader(open(tmp_path / "table1.csv")))
+    assert [r["term"] for r in rows] == [*TERMS, *SPLIT_TERMS]
+    assert float(rows[-2]["J"]) == 200.0 and float(rows[-1]["J"]) == pytest.approx(-34.24)
+    assert float(rows[-1]["J_per_s"]) == pytest.approx(-34.24 / 1.12) and rows[-1]["paper_J"] == ""
+    assert "| work_positive |" in text and "uses the net work" in text
+    # an older recording without the split: the paper's rows only, and the table says so
+    _, _, text = write_table1(energy_table(half), str(tmp_path))
+    assert [r["term"] for r in csv.DictReader(open(tmp_path / "table1.csv"))] == list(TERMS)
+    assert "not in this recording" in text
