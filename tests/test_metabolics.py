@@ -252,3 +252,27 @@ def test_switches_reach_the_simulator_from_the_toml_config():
         from_mapping(GaitConfig, {"metabolics": {"no_such_switch": True}}, "test [gait]")
     x = np.linspace(-2, 5, 100001)
     assert np.all(maintenance_length_factor(x) >= 0)
+
+
+def test_simulate_json_reports_work_split_and_the_config_switches_change_it(tmp_path):
+    """`gaitopt simulate --json` (the installed command): metabolic.work_positive >= 0 >=
+    metabolic.work_negative, adding up to metabolic.work (the net work the cost uses); a
+    [gait.metabolics] table in the run TOML reaches the rollout (basal_coefficient 1.507 W/kg
+    gives 1.507 x 75.1646 kg x 0.12 s of basal heat)."""
+    import json
+    import subprocess
+
+    from helpers_proc import GAITOPT
+    runs = {}
+    for name, extra in (("default", ""), ("paper_basal", "[gait.metabolics]\nbasal_coefficient = 1.50694\n")):
+        cfg = tmp_path / f"{name}.toml"
+        cfg.write_text("[gait]\nduration_s = 0.12\nnodes = 4\n" + extra)
+        out = subprocess.run([GAITOPT, "simulate", "--config", str(cfg), "--json"], capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        runs[name] = json.loads(out.stdout)["metabolic"]
+    m = runs["default"]
+    assert m["work_positive"] >= 0.0 >= m["work_negative"]
+    assert m["work_positive"] + m["work_negative"] == pytest.approx(m["work"], rel=1e-9, abs=1e-9)
+    assert m["basal"] == pytest.approx(1.2 * 75.1646 * 0.12, rel=1e-6)
+    assert runs["paper_basal"]["basal"] == pytest.approx(1.50694 * 75.1646 * 0.12, rel=1e-6)
