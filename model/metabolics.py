@@ -41,7 +41,13 @@ is a squareplus with a stated scale, and each converges to the exact rule as its
 (tests/test_metabolics.py):
     P(v) = (q - v)(1 - vs/q) / 2 ~ max(-v, 0),  N(v) = P(-v) ~ max(v, 0),
            q = sqrt(v^2 + vs^2),  vs = 0.01 vmax
-    Q(x) = (x + sqrt(x^2 + ps^2)) / 2 ~ max(x, 0),   ps = 0.05 W/kg x m
+    Q(x) = (x + sqrt(x^2 + ps^2)) / 2 ~ max(x, 0),   ps = 0.5 W/kg x m
+Why ps = 0.5 W/kg: the forbid floor (E5) acts every step on muscles stretched under load, and
+a control step h moves their E by ~(dE/du) h per step; at ps = 0.05 W/kg the floor's curvature
+showed in the cost's forward differences (the 1e-5 vs 1e-4 gap was 0.30 of the 1e-3 vs 1e-4
+gap for excitation node 3 of muscle 21, where a smooth function gives 0.1; at 0.5 W/kg: 0.10).
+Its bias is ps / 2 = 0.25 W/kg x m where E = 0 exactly, and ps^2 / (4 h_min) = 0.06 W/kg x m
+for a resting muscle on the minimum-heat floor.
 P is 0 with zero slope at v = 0 (an isometric muscle has no shortening heat, as in the probe),
 ~ -v - vs when shortening faster than a few vs and ~ vs^2 / (4 |v|) -> 0 when lengthening; so
 |P - max(-v, 0)| <= vs. Q's bias is ps / 2 at x = 0 and -> 0 away from it.
@@ -80,7 +86,7 @@ Symbols
 | F_iso       | a fl Fmax (x e)                                     | N     |
 | v           | fibre velocity, + lengthening                       | m/s   |
 | vs          | velocity smoothing of P, N: 0.01 vmax               | m/s   |
-| ps          | power smoothing of Q: 0.05 W/kg x m                 | W     |
+| ps          | power smoothing of Q: 0.5 W/kg x m                  | W     |
 | h_min       | minimum heat rate per muscle mass (1.0)             | W/kg  |
 | b_c, b_e    | basal coefficient (1.2) and exponent (1)            | W/kg^b_e, - |
 | A, M, S, W  | activation, maintenance, shortening heat, work rate | W     |
@@ -154,8 +160,9 @@ class MetabolicParams:
         "vs / vmax of P(v), N(v) in (E3), (E4), 1 (default 0.01)"))
     length_smoothing: float = field(default=0.02, metadata=doc(
         "squareplus scale of the corners of L(l~) in (E2), 1 (default 0.02)"))
-    power_smoothing_w_per_kg: float = field(default=0.05, metadata=doc(
-        "ps / m of Q in (E5), (E6), W/kg (default 0.05)"))
+    power_smoothing_w_per_kg: float = field(default=0.5, metadata=doc(
+        "ps / m of Q in (E5), (E6), W/kg (default 0.5: forward differences of a rollout at steps "
+        "1e-3..1e-5 stay first order; 0.05 did not)"))
 
     def __post_init__(self):
         if not 0.0 <= self.slow_twitch_fraction <= 1.0:

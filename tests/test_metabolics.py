@@ -141,23 +141,24 @@ def test_hand_values_for_soleus():
     vs = 0.01 * 0.5  # 0.01 vmax, vmax = 10 lopt/s = 0.5 m/s
     q = np.hypot(v, vs)
     s_hand = 0.25 * (f + fp) * 0.5 * (q - v) * (1 - vs / q)  # alpha = 0.25 F_tot, P(v) ~ |v| - vs
-    # the two floors are far away (total ~ 300 W): their corrections are ps^2 / (4 E) < 1e-5 W
+    # the two floors are far away (E ~ 300 W, H ~ 100 W): their corrections ps^2 / (4 |x|) add
+    # 1.5e-4 + 4.5e-4 W (ps = 0.5 W/kg x 0.848 kg)
     assert act[0] == pytest.approx(a_hand, rel=1e-12) and maint[0] == pytest.approx(m_hand, rel=1e-12)
-    assert short[0] == pytest.approx(s_hand, abs=1e-5) and abs(s_hand - 0.25 * 1100 * (0.2 - vs)) < 0.01
+    assert short[0] == pytest.approx(s_hand, abs=1e-3) and abs(s_hand - 0.25 * 1100 * (0.2 - vs)) < 0.01
     assert work[0] == pytest.approx(200.0, rel=1e-15) and wpos[0] == work[0]
 
 
 def test_negative_total_power_is_forbidden_by_raising_shortening_heat():
     # soleus lengthening at 0.25 m/s under 2000 N of active force, resting excitation u = 0.05:
     # W = -500 W dwarfs the heat, the probe raises S so the muscle's total is 0 (smoothed:
-    # Q(0) = ps / 2 = 0.025 W/kg x m), and the minimum heat rate keeps A + M + S >= 1 W/kg x m.
+    # Q(0) = ps / 2 = 0.25 W/kg x m), and the minimum heat rate keeps A + M + S >= 1 W/kg x m.
     i = MUSCLE_INDEX["soleus_r"]
     sel = np.array([i])
     args = [np.array([x]) for x in (0.05, 0.05, 0.05, 0.25, 2000.0, 50.0, 1.0)]
     act, maint, short, work, wpos = metabolic_rates(P, MASS[sel], _Rep(sel), *args)
     total = act + maint + short + work
     assert work[0] == -500.0 and wpos[0] == 0.0
-    assert 0.0 < total[0] <= 0.5 * 0.05 * MASS[i] + 1e-12
+    assert 0.0 < total[0] <= 0.5 * 0.5 * MASS[i] + 1e-12
     assert act[0] + maint[0] + short[0] >= 1.0 * MASS[i]
     # switched off: negative work is a refund, the total goes negative (the old behaviour)
     off = MetabolicParams(forbid_negative_total_power=False)
@@ -168,12 +169,15 @@ def test_minimum_heat_rate_for_a_resting_muscle():
     zeros = np.zeros(54)
     act, maint, short, work, _ = metabolic_rates(P, MASS, T, zeros, zeros, T.lopt, zeros, zeros, zeros, zeros)
     heat = act + maint + short
-    # A = M = 0 at u = 0; the floor lifts S to 1 W/kg x m (+ ps^2 / (4 m) = 6e-4 m from the
-    # smooth floor 1 W/kg above the heat ps / 2 the forbid floor gives at E = 0)
+    # A = M = 0 at u = 0; the forbid floor gives S = Q(0) = ps / 2 = 0.25 W/kg x m, then the
+    # minimum-heat floor adds Q(0.75) = (0.75 + sqrt(0.75^2 + 0.5^2)) / 2 = 0.8257 W/kg x m
     assert np.all(act == 0) and np.all(maint == 0) and np.all(work == 0)
-    assert np.all(heat >= MASS) and np.allclose(heat, MASS, rtol=1e-3)
+    hand = 0.25 + 0.5 * (0.75 + np.sqrt(0.75 ** 2 + 0.5 ** 2))  # 1.0757 W/kg
+    assert np.all(heat >= MASS) and np.allclose(heat, MASS * hand, rtol=1e-12)
     off = MetabolicParams(enforce_minimum_heat_rate_per_muscle=False)
-    assert np.max(sum(metabolic_rates(off, MASS, T, zeros, zeros, T.lopt, zeros, zeros, zeros, zeros)[:3])) < 0.03 * MASS.max()
+    # without it only the forbid floor's Q(0) = ps / 2 remains
+    heat_off = sum(metabolic_rates(off, MASS, T, zeros, zeros, T.lopt, zeros, zeros, zeros, zeros)[:3])
+    assert np.allclose(heat_off, 0.25 * MASS, rtol=1e-12)
 
 
 def test_lengthening_heat_of_the_force_dependent_form():
