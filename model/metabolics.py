@@ -24,8 +24,9 @@ numbers. Per muscle, with u, a, F_CE scaled by the effort factor e (default 1):
     B  = b_c (body mass)^b_e     (basal_coefficient, basal_exponent)                  (E7)
 
 F_tot = F_CE + F_passive (OpenSim's fiber_force_total), F_iso = a fl Fmax, v the fibre velocity
-(+ lengthening). Both A and M use the excitation u (OpenSim's probe; Bhargava 2004 uses the
-excitation for A and the activation for M; we follow the probe we name). phi = 1 is the probe's
+(+ lengthening). Both A and M use the excitation u, as the probe computes them (the previous
+version of this module used the activation for M, attributing that to Bhargava 2004, which we
+could not check; we follow the probe we name). phi = 1 is the probe's
 hard-coded "decay_function_value" ("as used by Anderson & Pandy (1999)"). L(l~) is the probe's
 default PiecewiseLinearFunction (0, 0.5) (0.5, 0.5) (1, 1) (1.5, 0) (2, 0).
 
