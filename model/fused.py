@@ -1,6 +1,6 @@
 """The Python side of one 1 ms simulation step as one compiled (numba) kernel.
 
-Why: the step's equations (model.geometry's fitted paths, model.muscle, model.ligaments,
+Why: the step's equations (model.paths' exact muscle paths, model.muscle, model.ligaments,
 model.contact, model.metabolics, model.activation) are ~120 small numpy calls on arrays of 10-54
 elements; their call overhead costs ~150 us per step, ~10x the arithmetic. Here the SAME equations
 are written as scalar loops over muscles / points and compiled once (``cache=True``: the machine
@@ -10,7 +10,7 @@ The numpy modules stay the readable reference: every constant is read from them 
 (``_muscle_constants`` etc.) and passed into the compiled functions as arrays, so no number is
 typed twice; each function below names the numpy function and equations it mirrors, in the same
 order of floating-point operations where that is cheap. The results are NOT bitwise equal to the
-numpy path (libm vs numpy's exp/sinh/..., and summation order of the geometry matvec and the
+numpy path (libm vs numpy's exp/sinh/..., and summation order of the
 metabolic sums), but agree to ~1e-15 relative per function and ~1e-13 for a whole step (a 1e-16
 difference in a musculotendon length moves the tendon strain of a short stiff tendon by ~1e-13
 relative), and to ~1e-14 in a 0.56 s rollout's cost (tests/test_fused.py). Deterministic:
@@ -26,7 +26,7 @@ import math
 import numba
 import numpy as np
 
-from . import activation, contact, ligaments, metabolics, muscle
+from . import activation, contact, ligaments, metabolics, muscle, paths
 from .gait2354 import N_DOF, N_MUSCLES
 from .muscle import MuscleOutput
 
@@ -50,18 +50,21 @@ N_MC = 34
 N_MR = 9
 # contact scalars (ContactParams, Eqs. C1-C5)
 (CC_F_REF, CC_H_REF, CC_DECAY, CC_B_MAX, CC_F_B, CC_EPS, CC_SLIP, CC_MU, CC_K_AIR, CC_F_AIR,
- CC_V_EPS, CC_R_FLOOR) = range(12)
-N_CC = 12
-# metabolic scalars (MetabolicParams, Eqs. E1-E5)
-(ME_FST, ME_A_ST, ME_A_FT, ME_M_ST, ME_M_FT, ME_PHI, ME_ISO, ME_CE, ME_VSMOOTH, ME_LSMOOTH,
- ME_HALF_PI, ME_BASAL_W) = range(12)
-ME_LSIGN, ME_LOFF = 12, 16  # four entries each (metabolics._L_SIGN, _L_OFF)
-N_ME = 20
+ CC_V_EPS, CC_R_FLOOR, CC_SHARP, CC_F_FLOOR) = range(14)
+N_CC = 14
+# metabolic scalars (MetabolicParams, Eqs. E1-E7), the switches (metabolics.switch_factors)
+(ME_FST, ME_A_ST, ME_A_FT, ME_M_ST, ME_M_FT, ME_PHI, ME_VSMOOTH, ME_LSMOOTH, ME_HALF_PI, ME_BASAL_W,
+ ME_EFFORT, ME_SHORT_C, ME_LEN_C, ME_ISO, ME_CE, ME_LEN_CE, ME_HMIN, ME_PSMOOTH) = range(18)
+ME_SW = 18  # eight entries: on_A, on_M, on_S, on_W, min heat, forbid, negative work, force-dependent
+ME_LSIGN, ME_LOFF = 26, 30  # four entries each (metabolics._L_SIGN, _L_OFF)
+N_ME = 34
+N_PER_MUSCLE = 5  # metabolic_kernel rows: A, M, S, W, W+
 # ligament rows (model.ligaments, Eq. L1) and the damping in LG_SCAL
 (LG_K1, LG_K3, LG_K2, LG_K4, LG_K2TH2, LG_K4TH1) = range(6)
-# accumulators acc: energy (5) J, ligament penalty N^2 m^2 s, min pelvis height m
-ACC_PENALTY, ACC_MIN_H = 5, 6
-N_ACC = 7
+# accumulators acc: energy (5) J, ligament penalty N^2 m^2 s, min pelvis height m, positive and
+# negative muscle work J
+ACC_PENALTY, ACC_MIN_H, ACC_WORK_POS, ACC_WORK_NEG = 5, 6, 7, 8
+N_ACC = 9
 # muscle outputs mo (8, 54): the MuscleOutput fields in their dataclass order
 MO_FIELDS = tuple(MuscleOutput.__dataclass_fields__)
 (MO_FT, MO_LM, MO_VM, MO_ACTIVE, MO_PASSIVE, MO_PENN, MO_FL, MO_FV) = range(8)
@@ -99,15 +102,20 @@ def _contact_constants(cp: contact.ContactParams) -> np.ndarray:
     c[CC_EPS], c[CC_SLIP], c[CC_MU], c[CC_K_AIR], c[CC_F_AIR], c[CC_V_EPS] = (
         cp.eps, cp.slip_length, cp.mu, cp.k_air, cp.f_air, cp.v_eps)
     c[CC_R_FLOOR] = contact.YIELD_RATE_FLOOR  # the positive floor of the yield rate r (C5)
+    c[CC_SHARP], c[CC_F_FLOOR] = cp.friction_sharpness, contact.FRICTION_FLOOR_N2  # (C6)
     return c
 
 
 def _metabolic_constants(mp: metabolics.MetabolicParams, basal_w: float) -> np.ndarray:
     c = np.zeros(N_ME)
     c[ME_FST], c[ME_A_ST], c[ME_A_FT] = mp.slow_twitch_fraction, mp.activation_slow, mp.activation_fast
-    c[ME_M_ST], c[ME_M_FT], c[ME_PHI] = mp.maintenance_slow, mp.maintenance_fast, mp.decay_factor
-    c[ME_ISO], c[ME_CE], c[ME_VSMOOTH] = mp.shortening_iso, mp.shortening_ce, mp.velocity_smoothing
-    c[ME_LSMOOTH], c[ME_HALF_PI], c[ME_BASAL_W] = mp.length_smoothing, metabolics._HALF_PI, basal_w
+    c[ME_M_ST], c[ME_M_FT], c[ME_PHI] = mp.maintenance_slow, mp.maintenance_fast, mp.decay_function_value
+    c[ME_VSMOOTH], c[ME_LSMOOTH], c[ME_HALF_PI] = mp.velocity_smoothing, mp.length_smoothing, metabolics._HALF_PI
+    c[ME_BASAL_W], c[ME_EFFORT] = basal_w, mp.muscle_effort_scaling_factor
+    c[ME_SHORT_C], c[ME_LEN_C] = mp.shortening_constant, mp.lengthening_constant
+    c[ME_ISO], c[ME_CE], c[ME_LEN_CE] = mp.shortening_iso, mp.shortening_ce, mp.lengthening_ce
+    c[ME_HMIN], c[ME_PSMOOTH] = mp.minimum_heat_rate_w_per_kg, mp.power_smoothing_w_per_kg
+    c[ME_SW:ME_SW + 8] = metabolics.switch_factors(mp)
     c[ME_LSIGN:ME_LSIGN + 4] = metabolics._L_SIGN.ravel()
     c[ME_LOFF:ME_LOFF + 4] = metabolics._L_OFF.ravel()
     return c
@@ -118,160 +126,10 @@ def _ligament_rows() -> np.ndarray:
     return np.ascontiguousarray(np.stack([lg.K1, lg.K3, lg.K2, lg.K4, lg._K2_TH2, lg._K4_TH1]), dtype=np.float64)
 
 
-# ---- geometry (model.geometry.MuscleGeometry.evaluate) ---------------------------------------
-def _row_chunks(Wflat: np.ndarray, rows: np.ndarray, nr: int, nk: int):
-    """The used rows of W (nb * nr, nk) as chunks of 4 rows with one sparsity pattern.
-
-    A muscle's length and its moment arms use the monomials of its coordinates (33 patterns
-    for the 212 rows); rows of one pattern are cut into chunks of 4 (the last one padded with
-    zero rows, slot -1). Per chunk: the flat monomial indices it uses (cols, between
-    col_ptr[c] and col_ptr[c + 1]), the output slots (4 per chunk) and the weights as
-    (n_cols, 4) row-major blocks, w[4 col_ptr[c]:4 col_ptr[c + 1]].
-    """
-    groups: dict = {}
-    for slot, r in enumerate(rows):
-        nz = np.flatnonzero(Wflat[r])
-        groups.setdefault((r // nr, tuple(nz)), []).append(slot)
-    col_ptr, cols, slots, w = [0], [], [], []
-    for (b, nz), members in groups.items():
-        nz = np.array(nz, dtype=np.int64)
-        for i in range(0, len(members), 4):
-            chunk = members[i:i + 4]
-            block = np.zeros((len(nz), 4))
-            block[:, :len(chunk)] = Wflat[rows[chunk]][:, nz].T
-            cols.extend(b * nk + nz)
-            col_ptr.append(len(cols))
-            slots.extend(chunk + [-1] * (4 - len(chunk)))
-            w.extend(block.ravel())
-    i64 = lambda x: np.array(x, dtype=np.int64)  # noqa: E731
-    return i64(col_ptr), i64(cols), i64(slots), np.array(w, dtype=np.float64)
-
-
-def pack_geometry(geom) -> tuple:
-    """MuscleGeometry -> the tuple ``geometry_kernel`` reads, in this order (flat (nb * nv,)
-    block variables, see MuscleGeometry's docstring):
-
-    var (int), center, inv_half, lo, hi: the block variables' coordinate, centre, 1/half-width
-        and box; degree: int; factors (nf, nb * nk) int: flat index into the power table;
-    chunks: ``_row_chunks`` of the used rows of Y = W mon (54 lengths, then n_arm moment arms);
-    arm_muscle, arm_coord, arm_var (n_arm,) int: each moment arm's muscle, coordinate, variable;
-    chunks2: the rows of Y2 = W2 mon (second derivatives; used outside the box only);
-    hess_arm, hess_j, hess_i (n_h,) int: the moment arm each second derivative adds to, and
-        the variables j (of dq_j) and i (that must be inside the box); n_rows, n_h: ints.
-    """
-    nb, nr, nk = geom.W.shape
-    rows = np.concatenate([geom.len_idx, geom.arm_src])
-    g1 = _row_chunks(geom.W.reshape(-1, nk), rows, nr, nk)
-    g2 = _row_chunks(geom.W2.reshape(-1, nk), np.asarray(geom.hess_src), geom.W2.shape[1], nk)
-    dst_to_arm = {int(d): k for k, d in enumerate(geom.arm_dst)}
-    if len(dst_to_arm) != len(geom.arm_dst) or not all(int(d) in dst_to_arm for d in geom.hess_dst):
-        raise ValueError("MuscleGeometry: second-derivative rows must target moment arms of the same muscle")
-    hess_arm = np.array([dst_to_arm[int(d)] for d in geom.hess_dst], np.int64)
-    f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
-    i64 = lambda x: np.ascontiguousarray(x, dtype=np.int64)  # noqa: E731
-    return (i64(geom.var.ravel()), f64(geom.center.ravel()), f64(geom.inv_half.ravel()),
-            f64(geom.lo.ravel()), f64(geom.hi.ravel()), int(geom.degree), i64(geom.factors.reshape(-1, nb * nk)),
-            g1, i64(geom.arm_muscle), i64(np.asarray(geom.arm_dst) % N_DOF), i64(geom.arm_var),
-            g2, hess_arm, i64(geom.hess_j), i64(geom.hess_i), len(rows), len(geom.hess_src))
-
-
-#: positions in the pack_geometry tuple used outside geometry_kernel
-GEO_ARM_MUSCLE, GEO_ARM_COORD = 8, 9
-
-
-def geometry_scratch(geo: tuple) -> tuple:
-    """Work arrays for ``geometry_kernel`` (allocated once, reused every step): qv, dq (nb nv,),
-    power table ((degree + 1) nb nv,), monomials (nb nk,), Y (n_rows,), Y2 (n_h,), per-muscle
-    and per-moment-arm accumulators."""
-    var, _, _, _, _, deg, factors, _, arm_muscle, _, _, _, _, _, _, n_rows, n_h = geo
-    nbv, nbk = var.shape[0], factors.shape[1]
-    return (np.zeros(nbv), np.zeros(nbv), np.zeros((deg + 1) * nbv), np.zeros(nbk), np.zeros(n_rows),
-            np.zeros(n_h), np.zeros(N_MUSCLES), np.zeros(arm_muscle.shape[0]))
-
-
-@numba.njit(**_JIT)
-def _chunked_matvec(chunks, x, y):
-    """y[slot] = sum_c W[slot, c] x[c] over the row chunks of ``_row_chunks``. Each y is
-    summed over its pattern's columns in order (deterministic). Four rows at a time with four
-    independent sums: a single sum per row is add-latency-bound (5 us instead of 2.7 us for
-    the 10k terms)."""
-    col_ptr, cols, slots, w = chunks
-    for ch in range(col_ptr.shape[0] - 1):
-        s0 = s1 = s2 = s3 = 0.0
-        o = 4 * col_ptr[ch]
-        for c in range(col_ptr[ch], col_ptr[ch + 1]):
-            xc = x[cols[c]]
-            s0 += w[o] * xc
-            s1 += w[o + 1] * xc
-            s2 += w[o + 2] * xc
-            s3 += w[o + 3] * xc
-            o += 4
-        b = 4 * ch
-        y[slots[b]] = s0
-        if slots[b + 1] >= 0:
-            y[slots[b + 1]] = s1
-        if slots[b + 2] >= 0:
-            y[slots[b + 2]] = s2
-        if slots[b + 3] >= 0:
-            y[slots[b + 3]] = s3
-
-
-@numba.njit(**_JIT)
-def geometry_kernel(q, geo, scratch, lmt, arm):
-    """Fitted lengths lmt (54,) m and the nonzero moment arms arm (n_arm,) m/rad at q (23,),
-    written in place; arm[k] is r[arm_muscle[k], arm_coord[k]]. MuscleGeometry.evaluate with
-    its linear continuation outside the fitted box (_evaluate_outside)."""
-    (var, center, inv_half, lo, hi, deg, factors, chunks, arm_muscle, arm_coord, arm_var,
-     chunks2, hess_arm, hess_j, hess_i, _, n_h) = geo
-    qv, dq, pw, mon, Y, Y2, acc, acc_arm = scratch
-    nbv = var.shape[0]
-    outside = False
-    for i in range(nbv):
-        qv[i] = q[var[i]]
-        if abs((qv[i] - center[i]) * inv_half[i]) > 1.0:
-            outside = True
-    for i in range(nbv):  # dq = q - clip(q, lo, hi): zero inside the box
-        qc = qv[i]
-        if outside:
-            qc = min(max(qc, lo[i]), hi[i])
-        dq[i] = qv[i] - qc
-        pw[i] = 1.0
-        pw[nbv + i] = (qc - center[i]) * inv_half[i]
-    for p in range(2, deg + 1):  # pw[p] = u**p by repeated products
-        for i in range(nbv):
-            pw[p * nbv + i] = pw[(p - 1) * nbv + i] * pw[nbv + i]
-    nf, nbk = factors.shape
-    for k in range(nbk):
-        m = pw[factors[0, k]]
-        for f in range(1, nf):
-            m *= pw[factors[f, k]]
-        mon[k] = m
-    n_m = lmt.shape[0]
-    _chunked_matvec(chunks, mon, Y)
-    n_arm = arm.shape[0]
-    for k in range(n_arm):
-        arm[k] = Y[n_m + k]
-    if not outside:
-        for i in range(n_m):
-            lmt[i] = Y[i]
-        return
-    for i in range(n_m):
-        acc[i] = 0.0
-    for k in range(n_arm):
-        acc[arm_muscle[k]] += arm[k] * dq[arm_var[k]]
-    # r_i gains sum_{j != i} dr_j/dq_i dq_j for every i, and L the mixed second-order terms of
-    # pairs outside the box (MuscleGeometry._evaluate_outside: r continuous across faces)
-    _chunked_matvec(chunks2, mon, Y2)
-    for k in range(n_arm):
-        acc_arm[k] = 0.0
-    for h in range(n_h):
-        t = Y2[h] * dq[hess_j[h]]
-        acc_arm[hess_arm[h]] += t
-        acc[arm_muscle[hess_arm[h]]] += 0.5 * t * dq[hess_i[h]]
-    for i in range(n_m):
-        lmt[i] = Y[i] - acc[i]
-    for k in range(n_arm):
-        arm[k] += acc_arm[k]
+# ---- geometry: model.paths.path_kernel (exact paths, compiled there) -------------------------
+#: positions of the (actuator, coordinate) arm layout in PathKernelTables.as_tuple()
+GEO_ARM_MUSCLE = list(paths.PathKernelTables.__dataclass_fields__).index("arm_muscle")
+GEO_ARM_COORD = list(paths.PathKernelTables.__dataclass_fields__).index("arm_coord")
 
 
 # ---- muscle (model.muscle._evaluate / muscle_step / _output) -------------------------------
@@ -352,7 +210,7 @@ def ligament_kernel(q17, qd17, lg, damping, out):
     return ss
 
 
-# ---- contact (model.contact.contact_forces / bristle_step, Eqs. C1-C5) -----------------------
+# ---- contact (model.contact.contact_forces / bristle_step, Eqs. C1-C6) -----------------------
 @numba.njit(**_JIT)
 def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
     """Ground forces (10, 3) N on the points (contact_forces) and the bristles after dt
@@ -360,6 +218,7 @@ def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
     inv_decay, inv_eps = 1.0 / cc[CC_DECAY], 1.0 / cc[CC_EPS]
     inv_slip, inv_musl, inv_fair = 1.0 / cc[CC_SLIP], 1.0 / (cc[CC_MU] * cc[CC_SLIP]), 1.0 / cc[CC_F_AIR]
     e = cc[CC_V_EPS]
+    mu, sharp = cc[CC_MU], cc[CC_SHARP]
     for p in range(pos.shape[0]):
         fe = cc[CC_F_REF] * math.exp((cc[CC_H_REF] - pos[p, 1]) * inv_decay)
         c = cc[CC_B_MAX] / (fe + cc[CC_F_B])
@@ -369,8 +228,15 @@ def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
         r_slip = (math.sqrt(vx * vx + vz * vz + e * e) - e) * inv_musl
         zx, zz = z[p, 0], z[p, 1]
         k = fe * inv_slip
-        forces[p, 0] = -(k * zx + beta * (vx - r_slip * zx))
-        forces[p, 2] = -(k * zz + beta * (vz - r_slip * zz))
+        fbx = -(k * zx + beta * (vx - r_slip * zx))
+        fbz = -(k * zz + beta * (vz - r_slip * zz))
+        # (C6) contact.friction_saturation: |F_xz| < mu Fy; an overflowing ratio gives 0
+        fy = forces[p, 1]
+        m2 = mu * mu * fy * fy + cc[CC_F_FLOOR]
+        ratio = (fbx * fbx + fbz * fbz) / m2
+        sat = (1.0 + ratio ** (0.5 * sharp)) ** (-1.0 / sharp)
+        forces[p, 0] = fbx * sat
+        forces[p, 2] = fbz * sat
         air = 1.0 / (1.0 + fe * inv_fair)
         r = r_slip + cc[CC_K_AIR] * (air * air * air) + cc[CC_R_FLOOR]
         decay = math.exp(-r * dt)
@@ -379,20 +245,23 @@ def contact_kernel(dt, pos, vel, z, cc, forces, z_next):
         z_next[p, 1] = zz * decay + vz * gain
 
 
-# ---- metabolics (model.metabolics.metabolic_rates, Eqs. E1-E4) -------------------------------
+# ---- metabolics (model.metabolics.metabolic_rates, Eqs. E1-E6) -------------------------------
 @numba.njit(**_JIT)
-def metabolic_kernel(u, a, lm, vm, active, fl, me, mr, per_muscle):
-    """Per-muscle rates (4, 54) W (activation, maintenance, shortening, work) into per_muscle."""
+def metabolic_kernel(u, a, lm, vm, active, passive, fl, me, mr, per_muscle):
+    """Per-muscle rates (5, 54) W (activation, maintenance, shortening, work, positive work)
+    into per_muscle, the same operations in the same order as metabolics.metabolic_rates."""
     fst = me[ME_FST]
     fft = 1.0 - fst
-    c_as, c_af = me[ME_PHI] * fst * me[ME_A_ST], me[ME_PHI] * fft * me[ME_A_FT]
-    c_ms, c_mf = fst * me[ME_M_ST], fft * me[ME_M_FT]
+    e = me[ME_EFFORT]
+    on_a, on_m, on_s, on_w = me[ME_SW], me[ME_SW + 1], me[ME_SW + 2], me[ME_SW + 3]
+    min_heat, forbid = me[ME_SW + 4] != 0.0, me[ME_SW + 5] != 0.0
+    neg_work, force_dep = me[ME_SW + 6] != 0.0, me[ME_SW + 7] != 0.0
     s2 = me[ME_LSMOOTH] * me[ME_LSMOOTH]
     for i in range(u.shape[0]):
-        hu = u[i] * me[ME_HALF_PI]
-        ha = a[i] * me[ME_HALF_PI]
+        hu = (e * u[i]) * me[ME_HALF_PI]
+        exc_slow, exc_fast = fst * math.sin(hu), fft * (1.0 - math.cos(hu))
         mass = mr[MR_MASS, i]
-        per_muscle[0, i] = mass * (c_as * math.sin(hu) + c_af * (1.0 - math.cos(hu)))
+        act = (mass * me[ME_PHI]) * (me[ME_A_ST] * exc_slow + me[ME_A_FT] * exc_fast)
         ln = lm[i] / mr[MR_LOPT, i]
         x0 = ln * me[ME_LSIGN] + me[ME_LOFF]
         x1 = ln * me[ME_LSIGN + 1] + me[ME_LOFF + 1]
@@ -401,13 +270,37 @@ def metabolic_kernel(u, a, lm, vm, active, fl, me, mr, per_muscle):
         rr0, rr1 = x0 + math.sqrt(x0 * x0 + s2), x1 + math.sqrt(x1 * x1 + s2)
         rr2, rr3 = x2 + math.sqrt(x2 * x2 + s2), x3 + math.sqrt(x3 * x3 + s2)
         length = 0.5 * (1.0 + rr0 - rr1) * (rr2 - rr3)
-        per_muscle[1, i] = (mass * length) * (c_ms * math.sin(ha) + c_mf * (1.0 - math.cos(ha)))
+        maint = (mass * length) * (me[ME_M_ST] * exc_slow + me[ME_M_FT] * exc_fast)
+        f_ce = e * active[i]
+        f_tot = f_ce + passive[i]
         vs = me[ME_VSMOOTH] * mr[MR_VMAX, i]
         v = vm[i]
-        q = math.sqrt(v * v + vs * vs)
-        per_muscle[2, i] = ((me[ME_ISO] * mr[MR_FMAX, i]) * (a[i] * fl[i]) + me[ME_CE] * active[i]) * (
-            0.5 * (q - v) * (1.0 - vs / q))
-        per_muscle[3, i] = -active[i] * v
+        root = math.sqrt(v * v + vs * vs)
+        damp = 0.5 * (1.0 - vs / root)
+        short_part = (root - v) * damp
+        length_part = (root + v) * damp
+        if force_dep:
+            a_s = me[ME_ISO] * ((e * a[i]) * fl[i] * mr[MR_FMAX, i]) + me[ME_CE] * f_tot
+            a_l = me[ME_LEN_CE] * f_tot
+        else:
+            a_s = me[ME_SHORT_C] * f_tot
+            a_l = me[ME_LEN_C] * f_tot
+        short = a_s * short_part - a_l * length_part
+        work = -f_ce * v if neg_work else f_ce * short_part
+        ps = me[ME_PSMOOTH] * mass
+        ps2 = ps * ps
+        if forbid:  # (E5)
+            tot = act + maint + short + work
+            short = short + 0.5 * (math.sqrt(tot * tot + ps2) - tot)
+        if min_heat:  # (E6)
+            gap = me[ME_HMIN] * mass - (act + maint + short)
+            short = short + 0.5 * (gap + math.sqrt(gap * gap + ps2))
+        work = work * on_w
+        per_muscle[0, i] = act * on_a
+        per_muscle[1, i] = maint * on_m
+        per_muscle[2, i] = short * on_s
+        per_muscle[3, i] = work
+        per_muscle[4, i] = max(work, 0.0)
 
 
 # ---- the whole step --------------------------------------------------------------------------
@@ -418,10 +311,10 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
     excitation u. Writes lm_next, a_next, z_next (the state after dt), mo (8, 54) MuscleOutput
     rows at the start of the step, tau (23,) N m / N (R^T F + ligaments; tau[0:6] = 0),
     forces (10, 3) N, t_lig (17,) N m, rates (5,) W (basal, activation, maintenance,
-    shortening, work totals), and accumulates acc (7,): energy (5) J += rates dt, ligament
-    penalty += sum(t_lig^2) dt, min pelvis height = min(., q[4]). lmt, arm, vmt, per_muscle:
-    scratch ((54,), (n_arm,), (54,), (4, 54))."""
-    geometry_kernel(q, geo, gscratch, lmt, arm)
+    shortening, work totals), and accumulates acc (9,): energy (5) J += rates dt, ligament
+    penalty += sum(t_lig^2) dt, min pelvis height = min(., q[4]), positive and negative muscle
+    work J. lmt, arm, vmt, per_muscle: scratch ((54,), (n_arm,), (54,), (5, 54))."""
+    paths.path_kernel(q, geo, gscratch, lmt, arm)
     arm_muscle, arm_coord = geo[GEO_ARM_MUSCLE], geo[GEO_ARM_COORD]
     n_m = lm.shape[0]
     for i in range(n_m):
@@ -439,7 +332,7 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
     for j in range(N_LIG):
         tau[LIG0 + j] += t_lig[j]
     contact_kernel(dt, pos, vel, z, cc, forces, z_next)
-    metabolic_kernel(u, a, mo[MO_LM], mo[MO_VM], mo[MO_ACTIVE], mo[MO_FL], me, mr, per_muscle)
+    metabolic_kernel(u, a, mo[MO_LM], mo[MO_VM], mo[MO_ACTIVE], mo[MO_PASSIVE], mo[MO_FL], me, mr, per_muscle)
     rates[0] = me[ME_BASAL_W]
     for t in range(4):
         s = 0.0
@@ -448,6 +341,11 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
         rates[t + 1] = s
     for t in range(5):
         acc[t] += rates[t] * dt
+    s = 0.0
+    for i in range(n_m):
+        s += per_muscle[4, i]
+    acc[ACC_WORK_POS] += s * dt
+    acc[ACC_WORK_NEG] += (rates[4] - s) * dt
     acc[ACC_PENALTY] += ss * dt
     if q[4] < acc[ACC_MIN_H]:
         acc[ACC_MIN_H] = q[4]
@@ -460,14 +358,14 @@ class FusedStep:
     Built once from the Simulator's parameters. ``__call__`` returns nothing; after it:
     ``lm_next, a_next, z_next`` hold the state after dt, ``tau`` (23,), ``forces`` (10, 3),
     ``t_lig`` (17,), ``rates`` (5,) and ``muscle_output`` (a MuscleOutput of views on ``mo``)
-    describe the step, and ``acc`` (7,) has been accumulated (see step_kernel). The caller
+    describe the step, and ``acc`` (9,) has been accumulated (see step_kernel). The caller
     swaps state buffers (``swap``) and copies what it wants to keep: the buffers are reused.
     """
 
     def __init__(self, dt: float, table, contact_params, metabolic_params, masses, basal_w: float, geometry):
         self.dt = float(dt)
-        self.geo = pack_geometry(geometry)
-        self.gscratch = geometry_scratch(self.geo)
+        self.geo = geometry.packed
+        self.gscratch = paths.kernel_scratch(geometry.tables)
         self.mc = _muscle_constants()
         self.mr = _muscle_rows(table, masses)
         self.cc = _contact_constants(contact_params)
@@ -480,7 +378,7 @@ class FusedStep:
         self.tau, self.forces = np.zeros(N_DOF), np.zeros((N_POINTS, 3))
         self.t_lig, self.rates, self.acc = np.zeros(N_LIG), np.zeros(5), np.zeros(N_ACC)
         self.lmt, self.arm, self.vmt = np.zeros(n_m), np.zeros(n_arm), np.zeros(n_m)
-        self.per_muscle = np.zeros((4, n_m))
+        self.per_muscle = np.zeros((N_PER_MUSCLE, n_m))
         self.lm_next, self.a_next, self.z_next = np.zeros(n_m), np.zeros(n_m), np.zeros((N_POINTS, 2))
 
     def __call__(self, q, qd, pos, vel, u, lm, a, z, lm_next=None, a_next=None, z_next=None) -> None:
@@ -500,5 +398,5 @@ class FusedStep:
         return r
 
 
-__all__ = ["FusedStep", "step_kernel", "geometry_kernel", "muscle_kernel", "activation_kernel",
-           "ligament_kernel", "contact_kernel", "metabolic_kernel", "pack_geometry", "geometry_scratch"]
+__all__ = ["FusedStep", "step_kernel", "muscle_kernel", "activation_kernel",
+           "ligament_kernel", "contact_kernel", "metabolic_kernel"]

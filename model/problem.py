@@ -35,6 +35,7 @@ from .configtools import ConfigError, doc, to_mapping
 from .controls import ControlLayout, excitation_history, interpolation_table
 from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, N_MUSCLES
 from .initial_state import InitialState, solve_initial_state
+from .metabolics import MetabolicParams
 from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
 
 TERMS = ("basal", "activation", "maintenance", "shortening", "work")
@@ -81,6 +82,9 @@ class GaitConfig:
         "tracking sample times t_k = k T / M, k = 1..M, count M (default 14: every 40 ms)"))
     velocity_constraint_scale: float = field(default=1.0, metadata=doc(
         "divisor of the 18 rate constraints, rad/s (default 1 = the paper's formulation; ~3 scales them like angles)"))
+    metabolics: MetabolicParams = field(default_factory=MetabolicParams, metadata=doc(
+        "table [gait.metabolics]: switches and constants of the metabolic model (default: OpenSim "
+        "Bhargava2004MuscleMetabolicsProbe's defaults, model.metabolics)"))
 
     def validate(self) -> None:
         if not 0.05 <= self.duration_s <= 5.0:
@@ -154,20 +158,21 @@ class GaitProblem:
 
     def _digest(self) -> str:
         from importlib import resources
-        geo = resources.files("model.data").joinpath("muscle_geometry.json").read_bytes()
+        data = b"".join(resources.files("model.data").joinpath(f).read_bytes()
+                        for f in ("gait2354_bodies.json", "gait2392_muscles.json"))
         cfg = to_mapping(self.config)
         for k, v in STAGE_DEFAULTS.items():  # the paper's problem keeps the digest it always had
             if getattr(self.config, k) == v:
                 cfg.pop(k, None)
         blob = json.dumps({"problem": "gait", "config": cfg, "model": MODEL_VERSION,
-                           "geometry": hashlib.sha256(geo).hexdigest()}, sort_keys=True)
+                           "data": hashlib.sha256(data).hexdigest()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
     # -- lazily built heavy parts ---------------------------------------------------------
     @cached_property
     def sim(self):
         from .rollout import Simulator
-        return Simulator(self.config.dt_s)
+        return Simulator(self.config.dt_s, metabolic_params=self.config.metabolics)
 
     @cached_property
     def initial(self) -> InitialState:
@@ -225,6 +230,9 @@ class GaitProblem:
             return failed(self.spec, "diverged: non-finite cost or constraints", {"fell": 1.0})
         fell = st.min_pelvis_height < self.config.fall_height_m
         info = {f"metabolic_{k}_J": float(v) for k, v in zip(TERMS, st.energy)}
+        # the cost's work term is the net work (positive + negative), model.metabolics (E4)
+        info.update(metabolic_work_positive_J=float(st.work_split[0]),
+                    metabolic_work_negative_J=float(st.work_split[1]))
         info.update(metabolic_total_J=total, distance_m=d, speed_m_s=d / self.config.duration_s,
                     ligament_penalty=float(st.ligament_penalty), cost_per_m=total / d_eff,
                     fell=1.0 if fell else 0.0, min_pelvis_height_m=float(st.min_pelvis_height))
@@ -321,10 +329,14 @@ class GaitProblem:
         sampler = self._sampler()
         end, _, a0 = self._run(x, recorder=_Both(rec, sampler) if sampler is not None else rec)
         samples = None if sampler is None else sampler.rows()
+        ev = self._finish(end, a0, samples)
         meta = {"half_cycle_s": repr(self.config.duration_s), "body_mass_kg": repr(self.sim.body.mass),
                 "dt_s": repr(self.config.dt_s)}
+        for k in ("metabolic_work_positive_J", "metabolic_work_negative_J"):
+            if k in ev.info:  # the recorded rates hold only the net work: Table 1 reads these
+                meta[k] = repr(ev.info[k])
         meta.update(metadata or {})
-        return self._finish(end, a0, samples), rec.trajectory(meta)
+        return ev, rec.trajectory(meta)
 
 
 # ------------------------------------------------------------------------------ tracking

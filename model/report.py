@@ -37,19 +37,18 @@ PAPER_TABLE1 = {
 PAPER_CYCLE = {"duration_s": 1.12, "distance_m": 1.52, "mass_kg": 71.005}
 UNITS = ("J", "J/s", "J/m", "J/(kg m)", "J/(kg s)")
 TERMS = (*METABOLIC_TERMS, "total")
+#: extra Table 1 rows below the paper's (which reports only the net work)
+SPLIT_TERMS = ("work_positive", "work_negative")
 
-#: Fig. 9 panels: paper group (Fig. 2 abbreviations) -> right-side gait2354 muscles (the
-#: mapping of data/GAIT2354_SUMMARY.md; middle gluteal parts get panels of their own).
-FIG9_GROUPS = (
-    ("ERCSPN", ("ercspn_r",)), ("EXTOBL", ("extobl_r",)), ("INTOBL", ("intobl_r",)),
-    ("GMAXM", ("glut_max3_r",)), ("GMAXL", ("glut_max1_r",)), ("GMAX mid", ("glut_max2_r",)),
-    ("GMEDP", ("glut_med3_r",)), ("GMEDA", ("glut_med1_r",)), ("GMED mid", ("glut_med2_r",)),
-    ("ILPSO", ("iliacus_r", "psoas_r")), ("ADM", ("add_mag2_r",)), ("TFL", ("tfl_r",)),
-    ("SAR", ("sar_r",)), ("GRA", ("grac_r",)), ("PECT", ("pect_r",)), ("PIRI", ("peri_r",)),
-    ("HAMS", ("bifemlh_r",)), ("RF", ("rect_fem_r",)), ("VAS", ("vas_int_r",)),
-    ("BFSH", ("bifemsh_r",)), ("GAS", ("med_gas_r",)), ("SOL", ("soleus_r",)),
-    ("DFIN", ("tib_ant_r",)), ("PFIN", ("tib_post_r",)), ("ext. rot.", ("quad_fem_r", "gem_r")))
-FIG9_MISSING = ("ADLB", "PFEV", "DFEV", "FDH", "EDH")
+#: Fig. 9 panels: the paper's actuators (Fig. 2 abbreviations), right side; trunk first, then
+#: the 24 leg actuators in the caption's order (model.actuators). The 27 panels are the model's
+#: own actuators, so each can be put beside the paper's panel of the same name.
+def _fig9_groups() -> tuple[tuple[str, tuple[str, ...]], ...]:
+    from .actuators import LEG_GROUPS, TRUNK_GROUPS
+    return tuple((g, (f"{g}_r",)) for g, _ in TRUNK_GROUPS) + tuple((g, (f"{g}_r",)) for g, _ in LEG_GROUPS)
+
+
+FIG9_GROUPS = _fig9_groups()
 
 ANGLE_FIGS = (
     ("fig4_pelvis.png", "Fig. 4 Pelvis", (("pelvis_list", "List (right +)"),
@@ -185,13 +184,25 @@ def load_compare_csv(path: str) -> dict[str, tuple[np.ndarray, np.ndarray, np.nd
 class EnergyTable:
     """Metabolic energy over a full cycle (2 x the half cycle, as the paper's Table 1).
 
-    joules: (6,) J in TERMS order; values: (6, 5) in UNITS order.
+    joules: (6,) J in TERMS order; values: (6, 5) in UNITS order. work_split: (2,) J, positive
+    and negative muscle work (their sum is the work row, which is what the cost uses), from
+    the recording's metadata (the recorded rates hold only the net work); None if not recorded.
     """
 
     joules: np.ndarray
     duration_s: float
     distance_m: float
     mass_kg: float
+    work_split: np.ndarray | None = None
+
+    @property
+    def split_values(self) -> np.ndarray | None:
+        """(2, 5) work_positive, work_negative in UNITS order, or None."""
+        if self.work_split is None:
+            return None
+        j = np.asarray(self.work_split, float)
+        d, x, m = self.duration_s, self.distance_m, self.mass_kg
+        return np.column_stack([j, j / d, j / x, j / (m * x), j / (m * d)])
 
     @property
     def values(self) -> np.ndarray:
@@ -215,8 +226,12 @@ def energy_table(half: Trajectory, mass_kg: float | None = None) -> EnergyTable:
     joules = np.append(e, e.sum())
     duration = 2.0 * T
     distance = 2.0 * float(half.com[-1, 0] + half.com_velocity[-1, 0] * gap - half.com[0, 0])
+    split = None
+    keys = ("metabolic_work_positive_J", "metabolic_work_negative_J")
+    if all(k in half.metadata for k in keys):  # J per half cycle (model.problem.simulate)
+        split = 2.0 * np.array([float(half.metadata[k]) for k in keys])
     return EnergyTable(joules, duration, distance,
-                       body_mass(half) if mass_kg is None else float(mass_kg))
+                       body_mass(half) if mass_kg is None else float(mass_kg), split)
 
 
 def write_table1(table: EnergyTable, outdir: str) -> tuple[str, str, str]:
@@ -229,6 +244,9 @@ def write_table1(table: EnergyTable, outdir: str) -> tuple[str, str, str]:
         for i, term in enumerate(TERMS):
             w.writerow([term, *(repr(float(v)) for v in table.values[i]),
                         *(repr(float(v)) for v in PAPER_TABLE1[term])])
+        if table.split_values is not None:  # the paper reports only the net work
+            for term, row in zip(SPLIT_TERMS, table.split_values):
+                w.writerow([term, *(repr(float(v)) for v in row), *("",) * len(keys)])
     speed = table.distance_m / table.duration_s
     head = (f"Table 1: metabolic energy over one full cycle (2 x the simulated half cycle). "
             f"Model: {table.distance_m:.3f} m in {table.duration_s:.3f} s "
@@ -239,6 +257,13 @@ def write_table1(table: EnergyTable, outdir: str) -> tuple[str, str, str]:
     for i, term in enumerate(TERMS):
         cells = [f"{table.values[i, k]:.4g} ({PAPER_TABLE1[term][k]:g})" for k in range(5)]
         lines.append(f"| {term} | " + " | ".join(cells) + " |")
+    if table.split_values is not None:
+        for term, row in zip(SPLIT_TERMS, table.split_values):
+            lines.append(f"| {term} | " + " | ".join(f"{v:.4g} (-)" for v in row) + " |")
+        lines += ["", "work = work_positive + work_negative (muscle fibres, net); the cost uses the "
+                  "net work, and each muscle's total rate is kept >= 0 (model.metabolics)."]
+    else:
+        lines += ["", "work_positive / work_negative: not in this recording's metadata."]
     text = "\n".join(lines) + "\n"
     with open(md_path, "w") as f:
         f.write(text)
@@ -342,7 +367,9 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
     _finish(fig, axes[-1], os.path.join(outdir, "fig8_grf.png"))
     files.append(os.path.join(outdir, "fig8_grf.png"))
     midx = {n: i for i, n in enumerate(full.muscle_names)}
-    fig, axes = plt.subplots(5, 5, figsize=(11, 9), sharex=True, sharey=True)
+    fig, axes = plt.subplots(6, 5, figsize=(11, 10.5), sharex=True, sharey=True)
+    for ax in axes.flat[len(FIG9_GROUPS):]:
+        ax.axis("off")
     for ax, (group, muscles) in zip(axes.flat, FIG9_GROUPS):
         for k, mname in enumerate(muscles):
             if mname in comp:
@@ -350,13 +377,13 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
             if mname in midx:
                 _line(ax, pc, full.excitation[o, midx[mname]], color="k",
                       ls=("-", "--")[k % 2], lw=1.0, label=mname)
-        ax.set_title(f"{group}: {', '.join(m[:-2] for m in muscles)}", fontsize=7)
+        ax.set_title(group, fontsize=7)
         ax.set_ylim(0, 1)
         ax.set_xlim(0, 100)
         ax.tick_params(labelsize=6)
         _events(ax, cyc.events, top=False)
-    fig.suptitle("Fig. 9 Muscle excitations, right side (0..1); no gait2354 muscle for "
-                 + ", ".join(FIG9_MISSING) + warn, fontsize=9)
+    fig.suptitle("Fig. 9 Muscle excitations, right side (0..1), the paper's 54 actuators" + warn,
+                 fontsize=9)
     fig.supxlabel("% of gait cycle (0 = right heel strike)", fontsize=8)
     fig.tight_layout()
     path = os.path.join(outdir, "fig9_excitations.png")

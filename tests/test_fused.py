@@ -1,7 +1,7 @@
 """The compiled step (model.fused) against the numpy modules it mirrors (the reference).
 
 Every comparison is with the numpy function of the same equations on the same random,
-realistic state: joint angles inside (and, for the geometry, also outside) the fitted box, fibre
+realistic state: joint angles inside (and, for the geometry, also beyond) the full range, fibre
 lengths near static balance, activations in [0, 1], contact points from 3 cm above to 1.2 cm
 into the ground. Agreement is required to 1e-12 of each quantity's scale (the two differ only
 by libm vs numpy rounding and summation order), and to 1e-8 for a whole 0.56 s rollout's cost
@@ -10,7 +10,7 @@ and constraints. Budget: < 60 s including numba's first compile (cached afterwar
 import numpy as np
 import pytest
 
-from model import activation, contact, fused, ligaments, metabolics, muscle
+from model import activation, contact, fused, geometry, ligaments, metabolics, muscle, paths
 from model.gait2354 import N_DOF, N_MUSCLES
 from model.problem import GaitConfig, GaitProblem
 from model.rollout import Simulator
@@ -38,19 +38,23 @@ def sim():
 
 def random_state(sim, rng, outside=False):
     g = sim.geometry
+    lower, upper = geometry.full_range()
     q = np.zeros(N_DOF)
-    m = np.isfinite(g.lower)
-    q[m] = rng.uniform(g.lower[m], g.upper[m]) * 0.9 + 0.05 * (g.lower[m] + g.upper[m])
+    m = np.isfinite(lower)
+    q[m] = rng.uniform(lower[m], upper[m]) * 0.9 + 0.05 * (lower[m] + upper[m])
     q[3], q[4], q[5] = rng.normal(0, 0.5), 0.95 + rng.normal(0, 0.02), rng.normal(0, 0.1)
     q[0:3] = rng.normal(0, 0.1, 3)
-    if outside:  # knee past full extension, hip past its adduction limit
-        q[9] = g.upper[9] + 0.15
-        q[7] = g.lower[7] - 0.1
+    if outside:  # knee past full extension, hip past its adduction range
+        q[9] = upper[9] + 0.15
+        q[7] = lower[7] - 0.1
     qd = rng.normal(0, 2.0, N_DOF)
     a = rng.uniform(0, 1, N_MUSCLES)
     u = rng.uniform(0, 1, N_MUSCLES)
     lmt, _ = g.evaluate(q)
     lm = muscle.equilibrium_fiber_length(sim.table, a, lmt) * (1 + rng.normal(0, 0.03, N_MUSCLES))
+    # extreme postures leave some fibres at the short end of the balance search: keep the noisy
+    # lengths above the pennation height h = lopt sin(alpha0), where cos(alpha) is defined
+    lm = np.maximum(lm, 1.1 * sim.table.lopt * np.sin(sim.table.alpha0) + 1e-4)
     pos = rng.normal(0, 0.3, (10, 3))
     pos[:, 1] = rng.uniform(-0.012, 0.03, 10)
     pos[0, 1] = 0.5  # far in the air: exercises the yield-rate floor
@@ -66,11 +70,12 @@ def test_geometry_lengths_and_moment_arms(sim, outside):
     rng = np.random.default_rng(1 + outside)
     for _ in range(5):
         q = random_state(sim, rng, outside)[0]
-        lmt_ref, r_ref = sim.geometry.evaluate(q)
-        assert (np.abs((q[sim.geometry.var] - sim.geometry.center) * sim.geometry.inv_half).max() > 1) == outside
-        fused.geometry_kernel(q, fs.geo, fs.gscratch, fs.lmt, fs.arm)
+        # the reference: the numpy exact paths (lengths) and their central differences
+        lmt_ref = geometry.path_length(q)
+        r_ref = geometry.moment_arms_numeric(q, coords=range(6, N_DOF))
+        paths.path_kernel(q, fs.geo, fs.gscratch, fs.lmt, fs.arm)
         close(fs.lmt, lmt_ref)
-        close(fs.moment_arm_matrix(), r_ref)
+        close(fs.moment_arm_matrix(), r_ref, rtol=1e-8)  # the central differences' own error
 
 
 def test_muscle_step_and_outputs(sim):
@@ -114,17 +119,31 @@ def test_ligament_torques_and_penalty(sim):
         assert ss == pytest.approx(float(ref @ ref), rel=RTOL)
 
 
-def test_metabolic_rates(sim):
+# the probe's default switches, and every switch flipped (the kernel must follow each one)
+METABOLIC_VARIANTS = [
+    metabolics.MetabolicParams(),
+    metabolics.MetabolicParams(use_force_dependent_shortening_prop_constant=True, include_negative_mechanical_work=False,
+                               forbid_negative_total_power=False, muscle_effort_scaling_factor=0.8),
+    metabolics.MetabolicParams(enforce_minimum_heat_rate_per_muscle=False, activation_rate_on=False,
+                               mechanical_work_rate_on=False, decay_function_value=0.7),
+    metabolics.MetabolicParams(maintenance_rate_on=False, shortening_rate_on=False, minimum_heat_rate_w_per_kg=5.0),
+]
+
+
+@pytest.mark.parametrize("variant", range(len(METABOLIC_VARIANTS)))
+def test_metabolic_rates(sim, variant):
+    mp = METABOLIC_VARIANTS[variant]
+    me = fused._metabolic_constants(mp, 1.0)
     rng = np.random.default_rng(6)
     for _ in range(5):
         q, qd, _, _, u, lm, a, _ = random_state(sim, rng)
         lmt, r = sim.geometry.evaluate(q)
         _, mo = muscle.muscle_step(sim.table, lm, a, lmt, -(r @ qd), DT)
-        per = np.zeros((4, N_MUSCLES))
-        fused.metabolic_kernel(u, a, mo.fiber_length, mo.fiber_velocity, mo.active_fiber_force, mo.fl,
-                               sim.fused.me, sim.fused.mr, per)
-        ref = metabolics.metabolic_rates(sim.metabolic_params, sim.masses, sim.table, u, a, mo.fiber_length,
-                                         mo.fiber_velocity, mo.active_fiber_force, mo.fl)
+        per = np.zeros((fused.N_PER_MUSCLE, N_MUSCLES))
+        fused.metabolic_kernel(u, a, mo.fiber_length, mo.fiber_velocity, mo.active_fiber_force,
+                               mo.passive_fiber_force, mo.fl, me, sim.fused.mr, per)
+        ref = metabolics.metabolic_rates(mp, sim.masses, sim.table, u, a, mo.fiber_length, mo.fiber_velocity,
+                                         mo.active_fiber_force, mo.passive_fiber_force, mo.fl)
         for got, want in zip(per, ref):
             close(got, want)
 
@@ -147,9 +166,10 @@ def reference_step(sim, q, qd, pos, vel, u, lm, a, z):
     tau[6:23] += t_lig
     forces = contact.contact_forces(sim.contact_params, pos, vel, z)
     rates = metabolics.metabolic_rates(sim.metabolic_params, sim.masses, sim.table, u, a, mo.fiber_length,
-                                       mo.fiber_velocity, mo.active_fiber_force, mo.fl)
+                                       mo.fiber_velocity, mo.active_fiber_force, mo.passive_fiber_force, mo.fl)
     return dict(lm_next=lm_next, mo=mo, tau=tau, t_lig=t_lig, forces=forces,
-                rates=np.array([sim.basal_w] + [x.sum() for x in rates]),
+                rates=np.array([sim.basal_w] + [x.sum() for x in rates[:4]]),
+                work_split=np.array([rates[4].sum(), rates[3].sum() - rates[4].sum()]),
                 z_next=contact.bristle_step(sim.contact_params, pos, vel, z, DT),
                 a_next=activation.activation_step(u, a, DT), penalty=float(t_lig @ t_lig))
 
@@ -161,7 +181,7 @@ def test_full_step(sim, outside):
     for _ in range(4):
         state = random_state(sim, rng, outside)
         ref = reference_step(sim, *state)
-        fs.acc[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 2.0]
+        fs.acc[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 2.0, 7.0, -8.0]
         fs(*state)
         for name in ("lm_next", "a_next", "z_next", "tau", "t_lig", "forces", "rates"):
             close(getattr(fs, name), ref[name])
@@ -171,6 +191,8 @@ def test_full_step(sim, outside):
         close(fs.acc[0:5] - [1.0, 2.0, 3.0, 4.0, 5.0], ref["rates"] * DT, rtol=1e-10)
         assert fs.acc[5] - 6.0 == pytest.approx(ref["penalty"] * DT, rel=1e-10)
         assert fs.acc[6] == min(2.0, state[0][4])
+        close(fs.acc[7:9] - [7.0, -8.0], ref["work_split"] * DT, rtol=1e-10)
+        assert ref["work_split"][0] >= 0.0 >= ref["work_split"][1]
 
 
 def test_step_is_deterministic_and_leaves_inputs_alone(sim):
@@ -189,7 +211,8 @@ def test_rollout_matches_numpy_path():
     fast = GaitProblem(GaitConfig())
     ref = GaitProblem(GaitConfig())
     try:
-        ref.__dict__["sim"] = Simulator(ref.config.dt_s, fused=False)  # the reference path
+        ref.__dict__["sim"] = Simulator(ref.config.dt_s, fused=False,  # the reference path
+                                        metabolic_params=ref.config.metabolics)
         assert fast.sim.fused is not None and ref.sim.fused is None
         x = np.clip(fast.spec.x0 + np.random.default_rng(11).normal(0, 0.02, fast.spec.n), 0, 1)
         a, b = fast.evaluate(x), ref.evaluate(x)

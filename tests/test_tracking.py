@@ -31,10 +31,13 @@ def test_default_is_the_papers_problem(probs):
     cfg = GaitConfig(**SHORT)
     # the digest as it was computed before these fields existed
     old = {k: v for k, v in to_mapping(cfg).items() if k not in STAGE_DEFAULTS}
-    geo = __import__("importlib").resources.files("model.data").joinpath("muscle_geometry.json").read_bytes()
+    from importlib import resources
+
     from model.gait2354 import MODEL_VERSION
+    data = b"".join(resources.files("model.data").joinpath(f).read_bytes()
+                    for f in ("gait2354_bodies.json", "gait2392_muscles.json"))
     blob = json.dumps({"problem": "gait", "config": old, "model": MODEL_VERSION,
-                       "geometry": hashlib.sha256(geo).hexdigest()}, sort_keys=True)
+                       "data": hashlib.sha256(data).hexdigest()}, sort_keys=True)
     assert base.spec.digest == hashlib.sha256(blob.encode()).hexdigest()
     assert base.spec.n_res == 0 and base.spec.res_weight == 0.0
     assert trk.spec.digest != base.spec.digest
