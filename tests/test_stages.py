@@ -127,7 +127,7 @@ def test_chain_script_runs_skips_and_resumes(tmp_path):
     cdir.mkdir()
     _write(cdir, "s1.toml", spread=0.5)
     _write(cdir, "s2.toml", spread=0.25)
-    env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2")
+    env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2", X0="none")
     base = tmp_path / "chain"
     cmd = [str(REPO / "deploy" / "walking" / "chain.sh"), str(base), "--", "--workers", "1", "--quiet"]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)

@@ -10,7 +10,11 @@
 # x0.npy / x0.json). Run the same command again to continue: a finished stage (result.json
 # present) is skipped, an interrupted one (config.toml but no result.json) is resumed with
 # --resume from its latest checkpoint, the next one starts fresh. STAGES="01_track 02_w1" limits
-# the stages run; CONFIG_DIR (default deploy/walking) is where the stage configs are read.
+# the stages run (the first of them starts from X0, below); CONFIG_DIR (default deploy/walking)
+# is where the stage configs are read.
+# The first stage starts from X0: "guess" (default: `gaitopt model guess`, static optimisation
+# along the measured half cycle, written once to BASE_DIR/guess.npy), "none" (the problem's
+# constant x0) or a path (result.json, RUN_DIR or .npy).
 # Stop any time with Ctrl-C / SIGTERM (the running stage checkpoints).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -19,8 +23,20 @@ base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
 stages="${STAGES:-01_track 02_w1 03_w0.3 04_w0.1 05_w0.03 06_paper}"
+x0="${X0:-guess}"
+mkdir -p "$base"
+if [ "$x0" = "guess" ]; then
+    x0="$base/guess.npy"
+    [ -f "$x0" ] || .venv/bin/gaitopt model guess --out "$x0"
+elif [ "$x0" = "none" ]; then
+    x0=""
+fi
 prev=""
+first=1
 for stage in $stages; do
+    # the first stage run here starts from X0, every later one from the stage before it
+    if [ -n "$prev" ]; then start="$prev/result.json"; elif [ "$first" = 1 ]; then start="$x0"; fi
+    first=0
     cfg="${CONFIG_DIR:-deploy/walking}/${stage}.toml"
     dir="$base/$stage"
     [ -f "$cfg" ] || { echo "chain: no stage config $cfg" >&2; exit 2; }
@@ -29,12 +45,11 @@ for stage in $stages; do
     elif [ -f "$dir/config.toml" ]; then
         echo "chain: $stage interrupted; resuming $dir" >&2
         .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" --resume \
-            ${prev:+--x0-from "$prev/result.json"} "$@"
+            ${start:+--x0-from "$start"} "$@"
     else
-        echo "chain: $stage starting in $dir${prev:+ from $prev/result.json}" >&2
-        mkdir -p "$base"
+        echo "chain: $stage starting in $dir${start:+ from $start}" >&2
         .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" \
-            ${prev:+--x0-from "$prev/result.json"} "$@"
+            ${start:+--x0-from "$start"} "$@"
     fi
     prev="$dir"
 done
