@@ -9,7 +9,9 @@ Step band: for a few columns i (spread over the excitation nodes and initial act
 steps h = 1e-2 .. 1e-8 the forward quotients D_h = (F(x + h e_i) - F(x)) / h of the cost and of
 the 90 constraints (rad, rad/s, 1) are compared between neighbouring steps:
 rel(h) = |D_h - D_h'|_2 / max(|D_h|_2, |D_h'|_2). A step whose rel to both neighbours is below
-1 % lies in the band. eps_f ~ |D_hmin - D_best|_inf * h_min estimates the noise floor.
+1 % lies in the band; ``best_step`` is the h whose quotient agrees best with the next smaller
+one (below it cancellation noise grows). eps_f ~ |D_hmin - D_best|_inf * h_min estimates the
+noise floor.
 
 Jacobian: all n columns at one step (default 1e-4) through the problem's snapshot restarts;
 singular values of J as the paper states the constraints (rad, rad/s, 1) and with the 18 rate
@@ -77,6 +79,7 @@ def step_band(problem, x: np.ndarray, columns, steps=STEPS) -> dict:
         out.append({"column": int(i), "name": problem.spec.variable_names[i] if problem.spec.variable_names else str(i),
                     "x": float(x[i]), "rel_to_next": rel, "in_band": in_band,
                     "band": [steps[k] for k, b in enumerate(in_band) if b],
+                    "best_step": steps[best] if rel else None,
                     "cost_quotients": [None if d is None else float(d[0]) for d in D],
                     "eq_norm_quotients": [None if d is None else float(np.linalg.norm(d[1:])) for d in D],
                     "noise_estimate": eps})
@@ -158,11 +161,13 @@ def cmd_fdcheck(args) -> int:
     b = rep["band"]
     print(f"point: {rep['point']}  cost {b['cost']:.6g}  max |c| {b['max_violation']:.3g} (rad, rad/s, 1)")
     print("relative change of the forward quotient (cost + 90 constraints) to the next smaller step:")
-    print(f"{'column':>28} " + " ".join(f"{h:>8.0e}" for h in b["steps"][:-1]) + "   band")
+    print(f"{'column':>28} " + " ".join(f"{h:>8.0e}" for h in b["steps"][:-1])
+          + "   band (rel < 1 %), best h, noise")
     for c in b["columns"]:
         cells = " ".join("    fail" if r is None else f"{r:8.1e}" for r in c["rel_to_next"])
         band = f"{min(c['band']):.0e}..{max(c['band']):.0e}" if c["band"] else "none"
-        print(f"{c['name'][:28]:>28} {cells}   {band}  eps~{c['noise_estimate'] or float('nan'):.1e}")
+        print(f"{c['name'][:28]:>28} {cells}   {band}  best {c['best_step']:.0e}  "
+              f"eps~{c['noise_estimate'] or float('nan'):.1e}")
     if "svd" in rep:
         for name, s in rep["svd"].items():
             sv = s["singular_values"]
