@@ -143,10 +143,16 @@ def cmd_simulate(args) -> int:
         "ligament_penalty": ev.info.get("ligament_penalty", float("nan")),
         "fell": bool(ev.info.get("fell", 1.0) > 0.5) or not ev.ok, "reason": ev.reason,
     }
+    for k in ("paper_cost", "tracking_cost", "tracking_rms_deg"):  # a tracking config only
+        if k in ev.info:
+            out[k] = ev.info[k]
     if traj is not None:
         from .record import write_trajectory_mcap
         meta = {"cost": repr(ev.cost), "constraint_violation": repr(out["max_violation"]),
-                "model_version": g.MODEL_VERSION, "config": json.dumps(_cfg_dict(cfg)), "git_commit": _git_commit()}
+                "model_version": g.MODEL_VERSION, "config": json.dumps(_cfg_dict(cfg)), "git_commit": _git_commit(),
+                # exact terminal residuals in the paper's units, for export/report's check
+                "terminal_eq": json.dumps([float(v) for v in prob.terminal_eq(ev.eq)]),
+                "terminal_names": json.dumps(list(prob.spec.eq_names))}
         write_trajectory_mcap(args.out, traj, meta)
         out["mcap"] = str(args.out)
     if args.json:
@@ -154,6 +160,9 @@ def cmd_simulate(args) -> int:
     else:
         print(f"cost {out['cost']:.6g}  |c| {out['constraint_norm']:.4g}  distance {out['distance_m']:.3f} m  "
               f"speed {out['speed_m_s']:.3f} m/s  fell {out['fell']}  {out['reason']}")
+        if "tracking_rms_deg" in out:
+            print(f"tracking: {out['tracking_rms_deg']:.2f} deg RMS ({out['tracking_cost']:.6g} of the cost); "
+                  f"paper's cost {out['paper_cost']:.6g} J/m")
         print("metabolic (J per half cycle): " + ", ".join(f"{k} {v:.1f}" for k, v in metabolic.items()))
     return 0 if ev.ok else 1
 

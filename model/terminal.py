@@ -110,7 +110,7 @@ def from_trajectory(traj) -> TerminalCheck:
     if "terminal_eq" in md:
         eq = np.asarray(json.loads(md["terminal_eq"]), dtype=np.float64)
         stored = json.loads(md.get("terminal_names", "null")) or names
-        return _check(stored, eq, "residuals recorded with the run")
+        return _check(stored, eq, "residuals recorded with the trajectory")
     _, gap, includes_end = end_gap(traj)
     c = np.array(CONSTRAINED_COORDS)
     q_end = traj.q[-1] + (0.0 if includes_end else gap) * traj.qd[-1]

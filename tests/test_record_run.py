@@ -32,7 +32,7 @@ def test_record_run_writes_best_mcap(tmp_path):
     assert json.loads(traj.metadata["terminal_eq"]) == [float(v) for v in ev.eq]
     from model.terminal import from_trajectory
     chk = from_trajectory(traj)
-    assert chk.source == "residuals recorded with the run" and not chk.met
+    assert chk.source == "residuals recorded with the trajectory" and not chk.met
     np.testing.assert_allclose(traj.excitation[0], prob.layout.split(x)[0][0])
 
 

@@ -80,3 +80,24 @@ def test_met_run_is_quiet(half, tmp_path, capsys):
     assert gaitopt_main(["export", str(tmp_path / "ok.mcap"), str(tmp_path / "o")]) == 0
     assert "NOT PERIODIC" not in capsys.readouterr().err
     assert json.loads((tmp_path / "o" / "terminal_constraints.json").read_text())["met"] is True
+
+
+def test_simulate_out_records_the_exact_residuals(tmp_path, capsys):
+    """`gaitopt simulate --out` stores the terminal residuals in the paper's units (undoing a
+    config's velocity_constraint_scale), and prints the tracking figures of a tracking config."""
+    from model.problem import GaitConfig, GaitProblem
+    from model.record import read_trajectory_mcap
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('problem = "gait"\n[gait]\nduration_s = 0.12\nnodes = 4\ntracking_weight = 1.0\n'
+                   'tracking_samples = 3\nvelocity_constraint_scale = 3.0\n')
+    assert gaitopt_main(["simulate", "--config", str(cfg), "--out", str(tmp_path / "s.mcap")]) == 0
+    assert "deg RMS" in capsys.readouterr().out
+    traj = read_trajectory_mcap(str(tmp_path / "s.mcap"))
+    prob = GaitProblem(GaitConfig(duration_s=0.12, nodes=4))  # same simulation, paper's units
+    try:
+        want = prob.evaluate(prob.spec.x0).eq
+    finally:
+        prob.close()
+    got = np.array(json.loads(traj.metadata["terminal_eq"]))
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15)
+    assert from_trajectory(traj).source == "residuals recorded with the trajectory"
