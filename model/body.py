@@ -355,6 +355,37 @@ class Body:
         self._q = np.fromiter(map(_G0, js), np.float64, N_DOF)
         self._qd = np.fromiter(map(_G1, js), np.float64, N_DOF)
 
+    def read_state_into(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Write the current q (23,) [rad, m] and qd (23,) [rad/s, m/s] (gait2354 order) into
+        the given float64 arrays: one getJointStates, no new arrays (the rollout's hot path;
+        get_state() makes fresh copies and caches them for contact_kinematics instead)."""
+        qs, qds, _, _ = zip(*p.getJointStates(self._bid, _PB_JOINT_LIST, physicsClientId=self._cid))
+        q[:] = qs
+        qd[:] = qds
+
+    def kernel_tables(self) -> tuple:
+        """The link tree for model.body_kernels / model.stepper: (pb_joint (23,) int, parent (23,)
+        int (-1 base), prismatic (23,) bool, pivot (23, 3) m, axis (23, 3), cp_link (10,) int,
+        cp_local (10, 3) m). Read-only by convention (module constants)."""
+        return _PB_JOINT_ARR, _PARENT, _PRISMATIC, _PIVOT, _AXIS, _CP_LINK_ARR, _CP_LOCAL
+
+    def kernel_buffers(self) -> tuple:
+        """This body's kinematics scratch (origin (23, 3) m, rot (23, 3, 3), axis_w (23, 3),
+        pos (10, 3) m, vel (10, 3) m/s, tau_total (23,) N m / N), which model.stepper writes
+        in place; the body forgets its own cached kinematics whenever it steps or is reset."""
+        return self._origin, self._rot, self._axis_w, self._pos, self._vel, self._tau_total
+
+    def step_generalized(self, tau_total: np.ndarray) -> None:
+        """Advance one dt with the generalized forces tau_total (23,) [N m, N] (gait2354 order,
+        all 23 joints, pelvis included) = muscle and ligament torques + J^T F of the contact
+        forces, as body_kernels.joint_forces computes them (that kernel also refuses actuated
+        pelvis torques). The hot path of model.stepper: step() = joint_forces + this."""
+        cid = self._cid
+        p.setJointMotorControlArray(self._bid, _PB_JOINT_LIST, p.TORQUE_CONTROL, forces=tau_total.tolist(),
+                                    physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        self._invalidate()
+
     def _chain_kinematics(self) -> None:
         if self._q is None:
             self._read_state()
@@ -451,11 +482,7 @@ class Body:
         if joint_forces(tau, f, self._pos, self._origin, self._axis_w, _PB_JOINT_ARR, _PARENT, _PRISMATIC,
                         _CP_LINK_ARR, out):  # the kernel tests tau[0:6] (nothing is applied yet)
             raise ValueError(f"Body.step: tau[0:6] (pelvis) must be 0, got {tau[0:6].tolist()}")
-        cid = self._cid
-        p.setJointMotorControlArray(self._bid, _PB_JOINT_LIST, p.TORQUE_CONTROL, forces=out.tolist(),
-                                    physicsClientId=cid)
-        p.stepSimulation(physicsClientId=cid)
-        self._invalidate()
+        self.step_generalized(out)
 
     def _step_external_forces(self, tau: np.ndarray, f: np.ndarray) -> None:
         """step() of the reference path: one applyExternalForce per nonzero contact force."""

@@ -76,6 +76,7 @@ class Simulator:
         self.basal_w = float(metabolics.basal_rate(self.body.mass))
         self.lig_index = np.asarray(ligaments.LIGAMENT_COORDS)
         self.fused = None
+        self._stepper = None  # model.stepper.Stepper, built on the first fused run
         if fused:
             from .fused import FusedStep
             self.fused = FusedStep(dt, self.table, self.contact_params, self.metabolic_params, self.masses,
@@ -168,13 +169,19 @@ class Simulator:
 
     def _run_fused(self, state: SimState, u_hist: np.ndarray, stop: int, snapshot_at: frozenset,
                    recorder: "Recorder | None") -> tuple[RunEnd, dict]:
-        """``run`` with steps 2-6 in one compiled call (model.fused). The kernel writes into
-        reused buffers: state arrays are double-buffered (swapped after each step) and copied
-        into every SimState handed out, so snapshots never alias the buffers."""
+        """``run`` with steps 1-6 in ONE compiled call per step (model.stepper.step_all: the
+        body's kinematics, model.fused's step and the generalized contact forces), between one
+        getJointStates and one setJointMotorControlArray + stepSimulation. The state arrays
+        are updated in place by the kernel and copied into every SimState handed out, so
+        snapshots never alias them."""
+        from .stepper import DIVERGED, PELVIS_TORQUE
         body, dt, fs = self.body, self.dt, self.fused
+        if self._stepper is None:
+            from .stepper import Stepper
+            self._stepper = Stepper(fs, body.kernel_tables(), body.kernel_buffers(), CHECK_EVERY, DIVERGED_RATE)
+        stepper = self._stepper
         u_hist = np.ascontiguousarray(u_hist, dtype=np.float64)
         lm, a, bristle = (np.array(x, dtype=np.float64) for x in (state.lm, state.a, state.bristle))
-        lm_next, a_next, z_next = np.empty_like(lm), np.empty_like(a), np.empty_like(bristle)
         acc = fs.acc  # energy (5), ligament penalty, min pelvis height: accumulated by the kernel
         acc[0:5] = state.energy
         acc[5], acc[6] = state.ligament_penalty, state.min_pelvis_height
@@ -182,24 +189,28 @@ class Simulator:
         def sim_state(k: int) -> SimState:
             return SimState(k, lm.copy(), a.copy(), bristle.copy(), acc[0:5].copy(), float(acc[5]), float(acc[6]))
 
-        tau, forces = fs.tau, fs.forces
+        step = stepper.bind(u_hist, lm, a, bristle)
+        q, qd = stepper.q, stepper.qd
+        _, _, _, pos, _, tau_total = body.kernel_buffers()
+        read, advance = body.read_state_into, body.step_generalized
         snaps: dict = {}
         n = state.step
         while n < stop:
             if n in snapshot_at:
                 snaps[n] = self.snapshot(sim_state(n))
-            q, qd = body.get_state()
-            if n % CHECK_EVERY == 0 and not (np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE):
-                return RunEnd(sim_state(n), q, qd, np.full(3, np.nan), True,
-                              f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
-            pos, vel = body.contact_kinematics()
-            fs(q, qd, pos, vel, u_hist[n], lm, a, bristle, lm_next, a_next, z_next)
+            read(q, qd)
+            a_rec = a.copy() if recorder is not None else None  # the kernel updates a in place
+            code = step(n)
+            if code:
+                if code == DIVERGED:
+                    return RunEnd(sim_state(n), q.copy(), qd.copy(), np.full(3, np.nan), True,
+                                  f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
+                if code == PELVIS_TORQUE:
+                    raise ValueError(f"Simulator: pelvis torques must be 0, got {fs.tau[0:6].tolist()}")
+                raise AssertionError(f"step_all returned {code}")
             if recorder is not None:
-                recorder.add(n * dt, q, qd, u_hist[n], a, fs.muscle_output, pos, forces, fs.rates, fs.t_lig)
-            lm, lm_next = lm_next, lm
-            a, a_next = a_next, a
-            bristle, z_next = z_next, bristle
-            body.step(tau, forces)
+                recorder.add(n * dt, q, qd, u_hist[n], a_rec, fs.muscle_output, pos, fs.forces, fs.rates, fs.t_lig)
+            advance(tau_total)
             n += 1
         q, qd = body.get_state()
         diverged = not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE)

@@ -1,0 +1,112 @@
+"""One compiled call per simulation step: the body's forward kinematics, the fused step and the
+generalized contact forces in ONE numba kernel, called through its compiled entry point.
+
+Why (profile of a 0.56 s rollout, us per 1 ms step, 2-core machine, before this module): the
+engine's stepSimulation ~17.5, the fused kernel's arithmetic ~18.5, getJointStates + conversion
+~10, setJointMotorControlArray ~2.6, and ~25 us of Python glue around them: three compiled
+calls per step (chain_kinematics, step_kernel, joint_forces), each typing and unboxing its
+arguments again (~90 ns per array: step_kernel alone takes ~55 arrays), copies of q, qd, pos
+and vel, shape checks, a numpy divergence test every 10 steps. Here the three kernels run as one
+(``step_all``, which calls the unchanged model.fused.step_kernel and model.body_kernels
+functions, so the arithmetic and its order are the same: bitwise the same trajectory as the
+three separate calls), the divergence test is inside it, and ``Stepper`` calls the compiled
+entry point for argument types fixed once (no per-call type dispatch).
+
+Nothing here imports pybullet: model/body.py reads the state and steps the engine.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .body_kernels import chain_kinematics, joint_forces
+from .fused import step_kernel
+
+_JIT = dict(cache=True, nogil=False, fastmath=False, error_model="numpy")
+
+#: step_all return codes
+OK, DIVERGED, PELVIS_TORQUE = 0, 1, 2
+
+
+@numba.njit(**_JIT)
+def step_all(n, check_every, max_rate, u_hist, q, qd,
+             pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
+             origin, rot, axis_w, pos, vel, tau_total,
+             dt, geo, gscratch, mc, mr, cc, me, lg, lig_damping,
+             lm, a, z, lm_next, a_next, z_next, mo, tau, forces, t_lig, rates, acc, lmt, arm, vmt, per_muscle):
+    """Step ``n`` of model.rollout's loop from the joint state q, qd (23,) [rad, m; rad/s, m/s]
+    (gait2354 order) and excitations u_hist[n] (54,).
+
+    1. If n % check_every == 0 and any |qd| is not < max_rate (also NaN): return DIVERGED,
+       having changed nothing (the rollout's divergence guard).
+    2. chain_kinematics: link frames (origin (23, 3) m, rot (23, 3, 3), axis_w (23, 3)) and the
+       10 contact points' pos, vel (10, 3) [m, m/s] (model.body_kernels, link tables of Body).
+    3. model.fused.step_kernel: muscles, ligaments, contact, metabolics, activation into the
+       fused buffers (mo, tau, forces, t_lig, rates, acc, lm_next, a_next, z_next; see there).
+    4. joint_forces: tau_total (23,) [N m, N] = tau + J^T forces, for all 23 joints in gait2354
+       order (what Body.step_generalized applies). Returns PELVIS_TORQUE if tau[0:6] != 0.
+    5. lm, a, z (54,), (54,), (10, 2) := lm_next, a_next, z_next (the state after dt).
+    Returns OK (0)."""
+    if n % check_every == 0:
+        for i in range(qd.shape[0]):
+            if not (abs(qd[i]) < max_rate):
+                return DIVERGED
+    chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
+                     origin, rot, axis_w, pos, vel)
+    step_kernel(dt, q, qd, pos, vel, u_hist[n], lm, a, z, geo, gscratch, mc, mr, cc, me, lg, lig_damping,
+                lm_next, a_next, z_next, mo, tau, forces, t_lig, rates, acc, lmt, arm, vmt, per_muscle)
+    if joint_forces(tau, forces, pos, origin, axis_w, pb_joint, parent, prismatic, cp_link, tau_total):
+        return PELVIS_TORQUE
+    lm[:] = lm_next
+    a[:] = a_next
+    z[:] = z_next
+    return OK
+
+
+def compiled_entry(dispatcher, args: tuple):
+    """The machine-code entry point of ``dispatcher`` for exactly the types of ``args``
+    (compiled, or loaded from numba's cache, once). Calling it skips numba's per-call type
+    dispatch (typeof of every argument, ~40 % of the call overhead); the arguments must then
+    keep these types, which holds because Stepper passes the same buffers every call."""
+    sig = tuple(numba.typeof(x) for x in args)
+    dispatcher.compile(sig)
+    return dispatcher.overloads[sig].entry_point
+
+
+class Stepper:
+    """Binds step_all to one Simulator's buffers. ``q, qd`` (23,) are what the caller fills
+    from the body before each call; after ``stepper(n)``: Body buffers (pos, vel, tau_total)
+    and FusedStep buffers (mo, forces, rates, t_lig, acc) describe step n, and lm, a, z hold
+    the state after it. ``bind(u_hist, lm, a, z)`` sets the run's excitations (n_steps, 54)
+    and state arrays (updated in place) and returns the per-step callable ``f(n) -> code``."""
+
+    def __init__(self, fused, kinematic_tables: tuple, kinematic_buffers: tuple, check_every: int,
+                 max_rate: float):
+        self.fs = fused
+        self.q = np.zeros(kinematic_buffers[0].shape[0])
+        self.qd = np.zeros_like(self.q)
+        self.tables = kinematic_tables
+        self.buffers = kinematic_buffers
+        self.check_every, self.max_rate = int(check_every), float(max_rate)
+        self._entry = None
+
+    def bind(self, u_hist: np.ndarray, lm: np.ndarray, a: np.ndarray, z: np.ndarray):
+        fs = self.fs
+        for name, x, shape in (("lm", lm, fs.lm_next.shape), ("a", a, fs.a_next.shape),
+                               ("z", z, fs.z_next.shape)):
+            if x.dtype != np.float64 or x.shape != shape or not x.flags.c_contiguous:
+                raise ValueError(f"Stepper.bind: {name} must be float64 C-contiguous {shape}, got {x.dtype} {x.shape}")
+        if u_hist.dtype != np.float64 or u_hist.ndim != 2 or not u_hist.flags.c_contiguous:
+            raise ValueError("Stepper.bind: u_hist must be a float64 C-contiguous (n_steps, 54) array")
+        tail = (self.q, self.qd) + self.tables + self.buffers + (
+            fs.dt, fs.geo, fs.gscratch, fs.mc, fs.mr, fs.cc, fs.me, fs.lg, fs.lig_damping,
+            lm, a, z, fs.lm_next, fs.a_next, fs.z_next, fs.mo, fs.tau, fs.forces, fs.t_lig, fs.rates, fs.acc,
+            fs.lmt, fs.arm, fs.vmt, fs.per_muscle)
+        head = (self.check_every, self.max_rate, u_hist)
+        if self._entry is None:
+            self._entry = compiled_entry(step_all, (0,) + head + tail)
+        entry, args = self._entry, head + tail
+        return lambda n: entry(n, *args)
+
+
+__all__ = ["step_all", "Stepper", "compiled_entry", "OK", "DIVERGED", "PELVIS_TORQUE"]
