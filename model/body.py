@@ -554,3 +554,90 @@ def benchmark_step(n: int = 1000) -> dict:
         k = 1e6 / n
         return {"n": n, "us_per_step": (t_get + t_ck + t_step) * k, "get_state_us": t_get * k,
                 "contact_kinematics_us": t_ck * k, "step_us": t_step * k}
+
+
+# ---- the engine floor ------------------------------------------------------------------------
+# Copied from the team's shared tools (../shared/tools/engine_floor.py, "machine-speed yardstick
+# for rollout benchmarks"; see NOTICE) so `gaitopt bench rollout` can measure it in the same run
+# as the rollout: the same reference body and the same measure, only split into build / time /
+# close so a benchmark can interleave it with rollouts (a ratio from one run is robust on a noisy
+# shared machine, absolute times are not).
+class EngineFloor:
+    """The reference body of the shared engine_floor tool: a free base (11.8 kg) plus 17 revolute
+    joints with gait2354-like segment masses (3-DOF hips and back as chains through 1e-3 kg
+    links), no collision shapes, default velocity motors off, gravity (0, -9.80665, 0), 1 ms.
+    ``cpu_ms(steps)`` = CPU ms of ``steps`` bare stepSimulation calls: a 0.56 s rollout at 1 ms
+    cannot beat 560 of them."""
+
+    def __init__(self):
+        self._cid = c = p.connect(p.DIRECT)
+        if c < 0:
+            raise RuntimeError("EngineFloor: pybullet.connect(DIRECT) failed")
+        p.setGravity(0, -9.80665, 0, physicsClientId=c)
+        p.setTimeStep(0.001, physicsClientId=c)
+        masses, parents, axes, pos = [], [], [], []
+
+        def add(parent, axis, m, offset):
+            masses.append(m)
+            parents.append(parent)
+            axes.append(axis)
+            pos.append(offset)
+            return len(masses)  # link index (1-based for parent refs)
+
+        for side in (+1, -1):
+            h1 = add(0, [0, 0, 1], 0.001, [-0.07, -0.066, 0.083 * side])
+            h2 = add(h1, [1, 0, 0], 0.001, [0, 0, 0])
+            fem = add(h2, [0, 1, 0], 9.3, [0, 0, 0])
+            tib = add(fem, [0, 0, 1], 3.7, [0, -0.4, 0])
+            tal = add(tib, [0, 0, 1], 0.1, [0, -0.43, 0])
+            cal = add(tal, [1, 0, 0], 1.25, [-0.05, -0.04, 0])
+            add(cal, [0, 0, 1], 0.22, [0.18, 0, 0])
+        b1 = add(0, [0, 0, 1], 0.001, [-0.1, 0.08, 0])
+        b2 = add(b1, [1, 0, 0], 0.001, [0, 0, 0])
+        add(b2, [0, 1, 0], 34.2, [0, 0, 0])
+        n = len(masses)
+        self._bid = bid = p.createMultiBody(
+            baseMass=11.8, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1, basePosition=[0, 1, 0],
+            linkMasses=masses, linkCollisionShapeIndices=[-1] * n, linkVisualShapeIndices=[-1] * n,
+            linkPositions=pos, linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=parents,
+            linkJointTypes=[p.JOINT_REVOLUTE] * n, linkJointAxis=axes, physicsClientId=c)
+        p.setJointMotorControlArray(bid, list(range(n)), p.VELOCITY_CONTROL, forces=[0] * n, physicsClientId=c)
+
+    def cpu_ms(self, steps: int = 560) -> float:
+        """CPU ms (process time) of ``steps`` bare stepSimulation calls from where the body is."""
+        c = self._cid
+        t0 = time.process_time()
+        for _ in range(steps):
+            p.stepSimulation(physicsClientId=c)
+        return 1e3 * (time.process_time() - t0)
+
+    def close(self) -> None:
+        if self._cid is not None:
+            p.disconnect(self._cid)
+            self._cid = None
+
+
+def engine_floor_ms(steps: int = 560, repeats: int = 5) -> float:
+    """The shared tool's figure: best of ``repeats`` CPU ms of ``steps`` bare steps."""
+    f = EngineFloor()
+    try:
+        return min(f.cpu_ms(steps) for _ in range(repeats))
+    finally:
+        f.close()
+
+
+def engine_step_cpu_us(body: "Body", steps: int = 560) -> float:
+    """CPU us per bare stepSimulation of ``body`` itself (the torques last set, no reads, no
+    kernels): the engine's share of a rollout step. The state is saved and restored, so the
+    body is where it was."""
+    sid = body.save()
+    try:
+        c = body._cid
+        t0 = time.process_time()
+        for _ in range(steps):
+            p.stepSimulation(physicsClientId=c)
+        return 1e6 * (time.process_time() - t0) / steps
+    finally:
+        body.restore(sid)
+        body.remove(sid)

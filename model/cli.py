@@ -113,17 +113,30 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def bench_rollout(config=None, repeats: int = 7) -> dict:
-    """CPU time of full rollouts and of a restart from the snapshot halfway through."""
+def bench_rollout(config=None, repeats: int = 7, peer: str | None = None) -> dict:
+    """CPU time of full rollouts and of a restart from the snapshot halfway through, the engine
+    floor (model.body.EngineFloor: the reference body of the team's engine_floor tool) measured
+    in the same run, interleaved with the rollouts (one floor measure after each rollout, so a
+    drift of the machine's speed hits both), and a per-step profile. floor_ratio = median
+    rollout / median floor; engine_floor_ms is that median (engine_floor_ms_min: the tool's own
+    best-of figure). peer="opensim": also OpenSim's forward simulation (model.peer)."""
+    from .body import EngineFloor
     from .problem import GaitConfig, GaitProblem
+    from .rollout import profile_steps
     prob = GaitProblem(config or GaitConfig())
     x = prob.spec.x0
     prob.evaluate(x)  # warm-up: builds the body and solves the initial state
-    full = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        prob.evaluate(x)
-        full.append(time.process_time() - t0)
+    floor = EngineFloor()
+    try:
+        floor.cpu_ms(prob.n_steps)  # warm-up
+        full, floors = [], []
+        for _ in range(repeats):
+            t0 = time.process_time()
+            prob.evaluate(x)
+            full.append(time.process_time() - t0)
+            floors.append(1e-3 * floor.cpu_ms(prob.n_steps))
+    finally:
+        floor.close()
     nom = prob.nominal(x)
     k_half = prob.layout.free_nodes // 2 + 1  # node whose influence starts at T/2 (for 15 nodes)
     idx = prob.layout.excitation_index(0, k_half)
@@ -132,22 +145,37 @@ def bench_rollout(config=None, repeats: int = 7) -> dict:
         t0 = time.process_time()
         prob.evaluate_perturbed(nom, idx, 1e-4)
         restart.append(time.process_time() - t0)
-    med = statistics.median(full)
-    return {
+    u_hist, a0 = prob._excitations(x)
+    init = prob.initial
+    prof = profile_steps(prob.sim, prob.sim.start(init.q, init.qd, a0), u_hist, prob.n_steps)
+    med, fmed = statistics.median(full), statistics.median(floors)
+    out = {
         "rollout_cpu_ms": 1e3 * med, "rollout_cpu_ms_min": 1e3 * min(full),
+        "engine_floor_ms": 1e3 * fmed, "engine_floor_ms_min": 1e3 * min(floors), "floor_ratio": med / fmed,
         "realtime_factor": prob.config.duration_s / med, "restart_cpu_ms": 1e3 * statistics.median(restart),
         "restart_from_s": prob.restart_step(idx) * prob.config.dt_s, "steps": prob.n_steps,
         "us_per_step": 1e6 * med / prob.n_steps, "repeats": repeats,
+        "profile_us_per_step": {k: (round(v, 2) if isinstance(v, float) else v) for k, v in prof.items()},
     }
+    prob.close()
+    if peer is not None:
+        from .peer import peer_forward_cpu_s
+        pr = peer_forward_cpu_s(peer, prob.config.duration_s)
+        out["peer"] = pr
+        if pr.get("cpu_s"):
+            out["peer_ratio"] = pr["cpu_s"] / med
+    return out
 
 
 def cmd_bench_rollout(args) -> int:
-    res = bench_rollout(_gait_config(args.config), args.repeats)
+    res = bench_rollout(_gait_config(args.config), args.repeats, args.peer)
     if args.json:
         print(json.dumps(res))
     else:
         for k, v in res.items():
             print(f"{k:>20}: {v:.4g}" if isinstance(v, float) else f"{k:>20}: {v}")
+    if args.peer and not res.get("peer", {}).get("cpu_s"):
+        print(f"gaitopt bench rollout: --peer {args.peer}: {res['peer']['error']}", file=sys.stderr)
     return 0
 
 
@@ -186,4 +214,6 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     b.add_argument("--config", help="run TOML with a [gait] section")
     b.add_argument("--repeats", type=int, default=7)
     b.add_argument("--json", action="store_true")
+    b.add_argument("--peer", choices=["opensim"], help="also time OpenSim's forward simulation of the model over "
+                   "the same half cycle (needs the optional extra: pip install 'gaitopt[peer]')")
     b.set_defaults(func=cmd_bench_rollout)

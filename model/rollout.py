@@ -218,6 +218,64 @@ class Simulator:
         return RunEnd(sim_state(n), q, qd, com, diverged, "diverged: non-finite final state" if diverged else ""), snaps
 
 
+def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: int) -> dict:
+    """Where a fused rollout's step goes: the loop of Simulator._run_fused from ``state`` to
+    ``stop`` with a CPU timer (time.process_time: on a shared machine a wall clock also counts
+    other processes' time slices) around each part, then the
+    body's bare engine step. Returns us per step: state_read (getJointStates into q, qd),
+    kernel (model.stepper.step_all: kinematics, muscles, contact, metabolics, J^T F),
+    motor_and_engine (setJointMotorControlArray + stepSimulation), engine_bare (stepSimulation
+    alone, same body, model.body.engine_step_cpu_us), python_glue (the rest of the loop: total
+    minus the timed parts and minus the timer's own cost, timer_us, measured here), total. Leaves the body wherever the run ended."""
+    import time as _t
+    from .body import engine_step_cpu_us
+    from .stepper import Stepper
+    if sim.fused is None:
+        raise ValueError("profile_steps: needs a fused Simulator")
+    body = sim.body
+    if sim._stepper is None:
+        sim._stepper = Stepper(sim.fused, body.kernel_tables(), body.kernel_buffers(), CHECK_EVERY, DIVERGED_RATE)
+    sp = sim._stepper
+    lm, a, z = state.lm.copy(), state.a.copy(), state.bristle.copy()
+    step = sp.bind(np.ascontiguousarray(u_hist, dtype=np.float64), lm, a, z)
+    q, qd = sp.q, sp.qd
+    tau_total = body.kernel_buffers()[5]
+    read, advance, clock = body.read_state_into, body.step_generalized, _t.process_time
+    t0 = clock()
+    for _ in range(1000):
+        clock()
+    timer = (clock() - t0) / 1000  # s per clock() read
+    t_read = t_kernel = t_adv = 0.0
+    n = state.step
+    snapshot_at: frozenset = frozenset()
+    t_start = clock()
+    while n < stop:
+        if n in snapshot_at:  # as in the loop (never true here)
+            pass
+        t0 = clock()
+        read(q, qd)
+        t1 = clock()
+        if step(n):
+            break
+        t2 = clock()
+        advance(tau_total)
+        t3 = clock()
+        t_read += t1 - t0
+        t_kernel += t2 - t1
+        t_adv += t3 - t2
+        n += 1
+    total = clock() - t_start
+    k = 1e6 / max(n - state.step, 1)
+    engine = engine_step_cpu_us(body, 560)
+    # each timed part holds ~1 timer read; 4 reads per step in all
+    m = n - state.step
+    t_read, t_kernel, t_adv = (x - m * timer for x in (t_read, t_kernel, t_adv))
+    total -= 4 * m * timer
+    return {"state_read_us": t_read * k, "kernel_us": t_kernel * k, "motor_and_engine_us": t_adv * k,
+            "engine_bare_us": engine, "python_glue_us": (total - t_read - t_kernel - t_adv) * k,
+            "total_us": total * k, "timer_us": 1e6 * timer, "steps": m}
+
+
 class Recorder:
     """Collects per-step samples into a Trajectory (only when recording is asked for)."""
 
@@ -248,4 +306,4 @@ class Recorder:
             body_names=tuple(self.sim.body.body_names), metadata=dict(metadata or {}))
 
 
-__all__ = ["Simulator", "SimState", "RunEnd", "Recorder"]
+__all__ = ["Simulator", "SimState", "RunEnd", "Recorder", "profile_steps"]

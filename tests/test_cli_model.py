@@ -63,3 +63,26 @@ def test_bench_rollout_json(tmp_path):
     d = json.loads(out.stdout)
     assert d["rollout_cpu_ms"] > 0 and d["restart_cpu_ms"] > 0 and d["realtime_factor"] > 0
     assert d["steps"] == 120
+    # the engine floor is measured in the same run, over as many steps as the rollout has
+    assert d["engine_floor_ms"] > 0 and d["engine_floor_ms_min"] <= d["engine_floor_ms"]
+    assert abs(d["floor_ratio"] - d["rollout_cpu_ms"] / d["engine_floor_ms"]) < 1e-9 * d["floor_ratio"]
+    prof = d["profile_us_per_step"]
+    for key in ("state_read_us", "kernel_us", "motor_and_engine_us", "engine_bare_us", "python_glue_us", "total_us"):
+        assert key in prof, key
+    assert prof["steps"] == 120 and prof["kernel_us"] > 0 and prof["engine_bare_us"] > 0
+
+
+def test_bench_rollout_peer_opensim(tmp_path):
+    """--peer opensim times OpenSim in the same run when the optional extra is installed, and
+    says how to install it otherwise (exit 0 either way: the rollout figures are still good)."""
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT)
+    out = _run("bench", "rollout", "--config", str(cfg), "--repeats", "1", "--json", "--peer", "opensim")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)  # stdout is only the JSON (OpenSim's own log is silenced)
+    peer = d["peer"]
+    if "cpu_s" in peer:
+        assert peer["cpu_s"] > 0 and abs(peer["final_time_s"] - 0.12) < 1e-9 and peer["engine"] == "opensim"
+        assert abs(d["peer_ratio"] - 1e3 * peer["cpu_s"] / d["rollout_cpu_ms"]) < 1e-9 * d["peer_ratio"]
+    else:
+        assert "pip install 'gaitopt[peer]'" in peer["error"] and "gaitopt[peer]" in out.stderr
