@@ -92,9 +92,10 @@ def _warmup(spec, workers: int) -> opt.Batch:
 
 
 def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers: int,
-           lease_timeout_s: float = 600.0) -> tuple[list[float], list[float], list[str]]:
+           lease_timeout_s: float = 600.0) -> tuple[list[float], list[float], list[str], list[float]]:
     """Serve ``batches`` (after the workers are up); (wall s per batch, workers' CPU s per
-    batch, reasons of the evaluations of the last batch that failed)."""
+    batch, reasons of the evaluations of the last batch that failed, this process's CPU s per
+    batch: the job server with all its threads)."""
     from worker.service import stop_workers
     stop = StopFlag()
     try:
@@ -103,33 +104,57 @@ def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers:
                             spec=spec, lease_timeout_s=lease_timeout_s, batch_size=batch_size)
             srv = JobServer(served, session, stop, journal=None, log=lambda t: None)
             _wait_workers(srv, n_workers)
-            walls, cpus = [], []
+            walls, cpus, own = [], [], []
             failed: list[str] = []
             for b in batches:
-                t0 = time.perf_counter()
+                t0, own0 = time.perf_counter(), time.process_time()
                 cpu0 = srv.cpu_s
                 res = srv.serve_batch(b)
                 walls.append(time.perf_counter() - t0)
+                own.append(time.process_time() - own0)
                 cpus.append(srv.cpu_s - cpu0)
                 failed = [r.reason for r in res if not r.ok]  # of the last batch
-            return walls, cpus, failed
+            return walls, cpus, failed, own
     finally:
         stop_workers(pool.children)
 
 
-def dispatch(workers: int, jobs: int = 2000, rounds: int = 3, batch_size: int = 1) -> dict:
-    """jobs/s of the job server with the null problem (best of ``rounds`` batches)."""
+def default_batch_size() -> int:
+    """Jobs per lease of a run that does not set it (coordinator.runconfig's default)."""
+    from .runconfig import ServerConfig
+    return int(ServerConfig().batch_size)
+
+
+def dispatch(workers: int, jobs: int = 2000, rounds: int = 3, batch_size: int | None = None,
+             floor_requests: int = 2000) -> dict:
+    """jobs/s of the job server with the null problem (best of ``rounds`` batches), and in the
+    same run the bare Zenoh request rate zenoh_floor_rps (protocol.transport.query_floor_rps,
+    measured before and after the dispatch rounds, the mean of the two reported; both in
+    zenoh_floor_rps_all); floor_ratio = jobs_per_s / zenoh_floor_rps.
+    batch_size: jobs per lease (default: a run's default, default_batch_size())."""
+    from protocol.transport import query_floor_rps
+    import statistics
+    batch_size = default_batch_size() if batch_size is None else int(batch_size)
+    floors = [query_floor_rps(f"tcp/127.0.0.1:{free_port()}", n=floor_requests)]
     spec = NullProblem().spec
     pool = _start(workers, "d")
     batches = [_gradient_batch(spec, 0, 20, 1e-3)]  # warm-up: first lease, batch fetch
     batches += [_gradient_batch(spec, k + 1, jobs - 1, 1e-3) for k in range(rounds)]
-    walls, _, failed = _serve(pool, "null", spec, batches, batch_size, workers)
+    walls, _, failed, own = _serve(pool, "null", spec, batches, batch_size, workers)
     if failed:
         raise RuntimeError(f"null problem: {len(failed)} evaluations failed, e.g. {failed[0]}")
+    floors.append(query_floor_rps(f"tcp/127.0.0.1:{free_port()}", n=floor_requests))
     best = min(walls[1:])
+    own = own[1:]
+    floor = statistics.median(floors)
     return {"bench": "dispatch", "workers": workers, "jobs": jobs, "batch_size": batch_size,
             "rounds": rounds, "wall_s": round(best, 4), "jobs_per_s": round(jobs / best, 1),
-            "wall_s_all": [round(w, 4) for w in walls[1:]]}
+            "wall_s_all": [round(w, 4) for w in walls[1:]],
+            "zenoh_floor_rps": round(floor, 1), "zenoh_floor_rps_all": [round(f, 1) for f in floors],
+            "floor_ratio": round(jobs / best / floor, 3),
+            # CPU of the job server process per job (leases, results, acks, its zenoh threads):
+            # what bounds how many workers one coordinator can keep busy
+            "coordinator_cpu_us_per_job": round(1e6 * statistics.median(own) / jobs, 1)}
 
 
 def _full_rollout_cpu(problem, repeats: int = 5) -> float:
@@ -155,7 +180,7 @@ def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1
     step = 1e-4
     out = {"bench": "gradient", "problem": "gait", "workers": workers, "evaluations": n + 1}
     pool = _start(workers, "g")
-    walls, cpus, failed = _serve(pool, "gait", spec, [_warmup(spec, workers),
+    walls, cpus, failed, _ = _serve(pool, "gait", spec, [_warmup(spec, workers),
                                                      _gradient_batch(spec, 1, n, step)],
                                 batch_size, workers)
     walls = walls[1:]
@@ -169,7 +194,7 @@ def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1
     if failed:
         out["failed_example"] = failed[0][:200]
     pool1 = _start(1, "g1")
-    walls1, _, _ = _serve(pool1, "gait", spec, [_warmup(spec, 1), _gradient_batch(spec, 1, n, step)],
+    walls1, _, _, _ = _serve(pool1, "gait", spec, [_warmup(spec, 1), _gradient_batch(spec, 1, n, step)],
                           batch_size, 1)
     out["wall_s_one_worker"] = round(walls1[1], 3)
     out["speedup"] = round(walls1[1] / walls[0], 3)

@@ -318,14 +318,25 @@ class Journal:
         with self._lock:
             self._append(key, index, result)
 
+    def append_many(self, key: str, items) -> None:
+        """Record accepted results [(index, EvalResult), ...] of batch ``key`` with ONE flush +
+        fsync (a ResultBatch's results: durable together before they are acknowledged). Each
+        record is sealed on its own, so a torn write loses at most the records after it."""
+        with self._lock:
+            self._append_records(key, items)
+
     def _append(self, key: str, index: int, result: EvalResult) -> None:
+        self._append_records(key, [(index, result)])
+
+    def _append_records(self, key: str, items) -> None:
         if self._current_key() != key:
             self._reset(key)
         if self._fh is None:
             self._fh = open(self.path, "ab")
-        rec = {"i": int(index), "cost": float(result.cost).hex(), "eq": _b64(result.eq),
-               "ineq": _b64(result.ineq), "ok": bool(result.ok), "reason": str(result.reason)}
-        self._fh.write(_seal(rec))
+        for index, result in items:
+            rec = {"i": int(index), "cost": float(result.cost).hex(), "eq": _b64(result.eq),
+                   "ineq": _b64(result.ineq), "ok": bool(result.ok), "reason": str(result.reason)}
+            self._fh.write(_seal(rec))
         self._fh.flush()
         os.fsync(self._fh.fileno())
 

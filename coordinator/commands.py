@@ -68,7 +68,8 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     d.add_argument("--workers", type=int, default=2, metavar="N")
     d.add_argument("--jobs", type=int, default=2000, metavar="K", help="jobs per timed batch")
     d.add_argument("--rounds", type=int, default=3, help="timed batches (best is reported)")
-    d.add_argument("--batch-size", type=int, default=1, help="jobs per lease")
+    d.add_argument("--batch-size", type=int, default=None,
+                   help="jobs per lease (default: a run's default batch_size, 8)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=_bench_dispatch)
     g = bench_sub.add_parser("gradient", help="one gait gradient (811 evaluations): N workers vs 1")

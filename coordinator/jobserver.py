@@ -5,8 +5,9 @@ results, status) and liveliness changes arrive in one queue (protocol.transport 
 there) and are answered from this thread, so no locks are needed and nothing runs inside a
 zenoh callback.
 
-Per batch: JobBoard -> leases to workers (``batch_size`` jobs each) -> results validated,
-journaled (fsync) before they are acknowledged -> expired leases and jobs of workers whose
+Per batch: JobBoard -> leases to workers (``batch_size`` jobs each) -> results (one query per
+result, or a worker's results of a lease in one ResultBatch) validated, journaled (one fsync per
+query) before they are acknowledged -> expired leases and jobs of workers whose
 liveliness token vanished go back to the queue -> every job done: the results in INDEX order.
 The run loop around it (ask, tell, checkpoint, resume) is coordinator/service.py.
 """
@@ -74,6 +75,7 @@ class JobServer:
         self.status = Status(run_id=served.run_id, problem=served.problem)
         self.cur: _Current | None = None
         self.cpu_s = 0.0  # workers' CPU time of accepted results, s
+        self._pending_journal: list = []  # (batch key, index, EvalResult) accepted, not yet journaled
         rid = served.run_id
         session.serve(keys.RUN, "run", self.inbox)
         # Status is answered by its own thread from a snapshot, so it answers even while
@@ -235,7 +237,11 @@ class JobServer:
             elif inc.tag == "batch":
                 self._on_batch(inc, codec.decode(inc.payload, m.BatchQuery))
             elif inc.tag == "result":
-                self._on_result(inc, codec.decode(inc.payload, m.ResultMsg))
+                msg = codec.decode(inc.payload, (m.ResultMsg, m.ResultBatch))
+                if isinstance(msg, m.ResultBatch):
+                    self._on_result_batch(inc, msg)
+                else:
+                    self._on_result(inc, msg)
             else:
                 self._reject(inc, f"no handler for {inc.tag!r}")
         except codec.ProtocolError as exc:
@@ -305,13 +311,15 @@ class JobServer:
         inc.reply(data)
 
     def _on_worker_error(self, inc: Incoming, r: m.ResultMsg) -> None:
+        inc.reply(codec.encode(self._take_worker_error(r)))
+
+    def _take_worker_error(self, r: m.ResultMsg) -> m.Ack:
         """The worker could not evaluate (see protocol.messages.WORKER_ERROR): its jobs go back
         to the queue for others, it gets no more of this batch, and the job counts a loss
         (MAX_LOSSES distinct workers failing one job poison it as a failed evaluation)."""
         cur = self.cur
         if cur is None or r.batch_id != cur.batch.seq or not 0 <= r.index < len(cur.batch.requests):
-            return inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id,
-                                                index=r.index, status="unknown")))
+            return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status="unknown")
         self.status.seen(r.worker_id)
         self.status.worker_errors += 1
         first = r.worker_id not in cur.broken
@@ -322,8 +330,7 @@ class JobServer:
                      f"{r.reason[len(m.WORKER_ERROR):][:200]}; its jobs are requeued for others")
             self._count_loss(int(r.index), r.worker_id)
         self._update_jobs()
-        inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
-                                     status="requeued")))
+        return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status="requeued")
 
     def _on_batch(self, inc: Incoming, q: m.BatchQuery) -> None:
         err = self._check_run_worker(q.run_id, q.worker_id)
@@ -337,11 +344,12 @@ class JobServer:
                 reason=f"batch {q.batch_id} is not being served (current: {cur})")))
         inc.reply(self.cur.announce)
 
-    def _on_result(self, inc: Incoming, r: m.ResultMsg) -> None:
+    def _result_error(self, r: m.ResultMsg) -> str:
+        """Why ``r`` must be refused ("" if it may be taken)."""
         err = self._check_run_worker(r.run_id, r.worker_id)
         spec = self.s.spec
         if not err and m.is_worker_error(r.ok, r.reason):
-            return self._on_worker_error(inc, r)
+            return ""
         if not err:
             if r.eq.shape != (spec.n_eq,):
                 err = f"ResultMsg.eq: {r.eq.size} values, problem {spec.name} has n_eq={spec.n_eq}"
@@ -354,8 +362,48 @@ class JobServer:
             err = f"ResultMsg.batch_id: unknown batch {r.batch_id} (current: {None if cur is None else cur.batch.seq})"
         if not err and r.batch_id == cur.batch.seq and not 0 <= r.index < len(cur.batch.requests):
             err = f"ResultMsg.index: {r.index} not in [0, {len(cur.batch.requests)})"
+        return err
+
+    def _on_result(self, inc: Incoming, r: m.ResultMsg) -> None:
+        err = self._result_error(r)
         if err:
             return self._reject(inc, err)
+        ack = self._take_result(r)
+        if self.journal is not None and self._pending_journal:
+            self._flush_journal()  # durable before the ack
+        inc.reply(codec.encode(ack))
+
+    def _on_result_batch(self, inc: Incoming, rb: m.ResultBatch) -> None:
+        """A lease's results in one query: all validated first (one bad item refuses the
+        batch, nothing taken), then taken in order, journaled with ONE fsync, acked together."""
+        err = self._check_run_worker(rb.run_id, rb.worker_id)
+        for i, r in enumerate(rb.results):
+            if err:
+                break
+            if (r.run_id, r.batch_id, r.worker_id) != (rb.run_id, rb.batch_id, rb.worker_id):
+                err = (f"ResultBatch.results[{i}]: run/batch/worker ({r.run_id}, {r.batch_id}, {r.worker_id}) "
+                       f"differ from the batch's ({rb.run_id}, {rb.batch_id}, {rb.worker_id})")
+            else:
+                e = self._result_error(r)
+                err = f"ResultBatch.results[{i}]: {e}" if e else ""
+        if err:
+            return self._reject(inc, err)
+        acks = [self._take_result(r) for r in rb.results]
+        if self.journal is not None and self._pending_journal:
+            self._flush_journal()  # durable before the acks
+        inc.reply(codec.encode(m.AckBatch(run_id=self.s.run_id, batch_id=rb.batch_id, acks=tuple(acks))))
+
+    def _flush_journal(self) -> None:
+        key, items = self._pending_journal[0][0], [(i, res) for _, i, res in self._pending_journal]
+        self._pending_journal = []
+        self.journal.append_many(key, items)
+
+    def _take_result(self, r: m.ResultMsg) -> m.Ack:
+        """Take one validated result (see _result_error); the Ack to send. Accepted results
+        are queued for the journal (the caller flushes before it acks)."""
+        if m.is_worker_error(r.ok, r.reason):
+            return self._take_worker_error(r)
+        cur = self.cur
         self.status.seen(r.worker_id)
         if r.batch_id < cur.batch.seq:  # an earlier batch, already told to the optimizer
             self.status.late_results += 1
@@ -370,7 +418,7 @@ class JobServer:
                 cur.board.renew(r.worker_id, now)
             if verdict == "accepted":
                 if self.journal is not None:
-                    self.journal.append(cur.key, r.index, res)  # durable before the ack
+                    self._pending_journal.append((cur.key, r.index, res))
                 self.status.accepted(r.worker_id)
                 self.cpu_s += r.cpu_s
             elif verdict == "duplicate":
@@ -380,8 +428,7 @@ class JobServer:
             else:
                 self.status.unknown_results += 1
         self._update_jobs()
-        inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
-                                     status=verdict)))
+        return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status=verdict)
 
 
 def invalid_requests(batch: Any, spec: Any) -> dict:

@@ -9,6 +9,8 @@ Layout (little-endian):
         f64   = float64, must be finite
         arr   = u32 count | count float64, all finite   (a 1-D array, shape (count,))
         jobs  = u32 count | count x (u32 index | u8 kind | i32 var | f64 step | u8 has_x | [arr])
+        results / acks = u32 count | count x (u32 length | an encoded ResultMsg / Ack, header
+                included, decoded and checked like a message of its own)
 Nothing may follow the last field.
 
 ``decode`` raises ProtocolError naming the message type and the field for: wrong magic,
@@ -37,6 +39,7 @@ MAX_ARRAY = 1 << 24  # floats; far above any problem (gait: 810), guards absurd 
 TYPE_IDS: dict[type, int] = {
     m.RunQuery: 1, m.RunInfo: 2, m.BatchQuery: 3, m.BatchAnnounce: 4, m.LeaseRequest: 5,
     m.Lease: 6, m.NoWork: 7, m.ResultMsg: 8, m.Ack: 9, m.ErrorReply: 10,
+    m.ResultBatch: 11, m.AckBatch: 12,
 }
 _BY_ID = {v: k for k, v in TYPE_IDS.items()}
 
@@ -57,7 +60,11 @@ SCHEMA: dict[type, tuple[tuple[str, str], ...]] = {
                   ("reason", "str"), ("cpu_s", "f64")),
     m.Ack: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("status", "str")),
     m.ErrorReply: (("reason", "str"),),
+    m.ResultBatch: (("run_id", "str"), ("batch_id", "int"), ("worker_id", "str"), ("results", "results")),
+    m.AckBatch: (("run_id", "str"), ("batch_id", "int"), ("acks", "acks")),
 }
+_NESTED = {"results": m.ResultMsg, "acks": m.Ack}  # field code -> the message type of its items
+MAX_ITEMS = 1 << 16  # results / acks in one message
 
 
 class ProtocolError(ValueError):
@@ -116,6 +123,16 @@ def _put(out: list[bytes], code: str, value, where: str) -> None:
             else:
                 out.append(b"\x01")
                 _put_arr(out, job.x, f"{w}.x")
+    elif code in _NESTED:
+        if len(value) > MAX_ITEMS:
+            raise ProtocolError(f"{where}: {len(value)} items exceed {MAX_ITEMS}")
+        out.append(_U32.pack(len(value)))
+        for i, item in enumerate(value):
+            if type(item) is not _NESTED[code]:
+                raise ProtocolError(f"{where}[{i}]: expected {_NESTED[code].__name__}, got {type(item).__name__}")
+            b = encode(item)
+            out.append(_U32.pack(len(b)))
+            out.append(b)
     else:  # pragma: no cover - schema typo
         raise AssertionError(code)
 
@@ -203,6 +220,19 @@ class _Reader:
                 x = self.arr(f"{w}.x") if has_x else None
                 jobs.append(m.Job(index=index, kind=m.JOB_KINDS[kind], var=var, step=step, x=x))
             return tuple(jobs)
+        if code in _NESTED:
+            (count,) = self.unpack(_U32, where)
+            if count > MAX_ITEMS:
+                raise ProtocolError(f"{where}: item count {count} exceeds {MAX_ITEMS}")
+            items = []
+            for i in range(count):
+                (n,) = self.unpack(_U32, f"{where}[{i}]")
+                raw = self.take(n, f"{where}[{i}]")
+                try:
+                    items.append(decode(raw, _NESTED[code]))
+                except ProtocolError as exc:
+                    raise ProtocolError(f"{where}[{i}]: {exc}") from None
+            return tuple(items)
         raise AssertionError(code)  # pragma: no cover
 
 

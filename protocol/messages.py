@@ -10,6 +10,7 @@ Flow (workers pull; see protocol/keys.py for the keys):
     LeaseRequest  -> gaitopt/<run>/lease    -> Lease (jobs) | NoWork (retry in s) | ErrorReply
     BatchQuery    -> gaitopt/<run>/batch/<b> -> BatchAnnounce (base x, problem, config) | ErrorReply
     ResultMsg     -> gaitopt/<run>/result   -> Ack (accepted|duplicate|late|unknown) | ErrorReply
+    ResultBatch   -> gaitopt/<run>/result   -> AckBatch (one Ack per result, same order) | ErrorReply
 
 Status is JSON (a dict), not a binary message: it is for people and scripts.
 """
@@ -168,6 +169,30 @@ class Ack:
 
 
 @dataclass(frozen=True)
+class ResultBatch:
+    """Several results of one worker for one batch in one query: a worker returns the results
+    of a lease together (as the coordinator leases jobs together), so a lease of k jobs costs
+    2 round trips instead of k + 1. Every item must carry this run_id, batch_id and worker_id;
+    the coordinator validates all before taking any (a refusal refuses the whole batch)."""
+
+    run_id: str
+    batch_id: int
+    worker_id: str
+    results: tuple[ResultMsg, ...] = ()
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
+class AckBatch:
+    """The verdicts on a ResultBatch: acks[i] is the Ack of results[i]."""
+
+    run_id: str
+    batch_id: int
+    acks: tuple[Ack, ...] = ()
+    VERSION: int = VERSION
+
+
+@dataclass(frozen=True)
 class ErrorReply:
     """The request was refused; reason says what was wrong and where."""
 
@@ -176,4 +201,4 @@ class ErrorReply:
 
 
 MESSAGE_TYPES = (RunQuery, RunInfo, BatchQuery, BatchAnnounce, LeaseRequest, Lease, NoWork,
-                 ResultMsg, Ack, ErrorReply)
+                 ResultMsg, Ack, ErrorReply, ResultBatch, AckBatch)

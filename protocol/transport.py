@@ -268,3 +268,82 @@ def open_session(mode: str, listen: Sequence[str] = (), connect: Sequence[str] =
     # reports every failure itself. RUST_LOG=error (or info, debug) turns it back on.
     zenoh.init_log_from_env_or("off")
     return Session(zenoh.open(make_config(mode, listen, connect, lease_ms)))
+
+
+# ----------------------------------------------------------------------------- transport floor
+FLOOR_KEY = "gaitopt/bench/floor"
+
+
+def _floor_querier(endpoint: str, n: int, in_flight: int, out) -> None:
+    """Spawned child of query_floor_rps: ``n`` queries on FLOOR_KEY, ``in_flight`` at a time;
+    puts (requests answered, wall s) on ``out``."""
+    import collections
+    import time
+    zenoh.init_log_from_env_or("off")
+    z = zenoh.open(make_config("client", connect=(endpoint,)))
+    try:
+        def drain(handler) -> int:
+            got = 0
+            for r in handler:
+                got += r.ok is not None
+            return got
+        for _ in range(3 * in_flight):  # warm-up: the route to the queryable is resolved
+            drain(z.get(FLOOR_KEY, payload=b"q", timeout=5.0))
+        pending: collections.deque = collections.deque()
+        answered = 0
+        t0 = time.perf_counter()
+        for _ in range(n):
+            if len(pending) >= in_flight:
+                answered += drain(pending.popleft())
+            pending.append(z.get(FLOOR_KEY, payload=b"q", timeout=5.0))
+        while pending:
+            answered += drain(pending.popleft())
+        out.put((answered, time.perf_counter() - t0))
+    finally:
+        z.close()
+
+
+def query_floor_rps(endpoint: str, n: int = 2000, in_flight: int = 16, reply_bytes: int = 6500) -> float:
+    """The bare Zenoh request rate here, requests/s: a queryable on ``endpoint`` (a peer
+    session listening there) answered from the caller's thread through the same pump-thread
+    -> queue path as the job server's, every reply ``reply_bytes`` bytes (6.5 KB ~ a gait
+    BatchAnnounce); the querier is a spawned process (as workers are) with ``in_flight``
+    queries outstanding. No gaitopt message is decoded: this is what the transport and a
+    Python queryable cost, the floor the job server's dispatch rate is measured against."""
+    import multiprocessing as mp
+    import time
+    blob = b"\x00" * int(reply_bytes)
+    inbox: queue.Queue = queue.Queue()
+    with open_session("peer", listen=(endpoint,)) as s:
+        s.serve(FLOOR_KEY, "floor", inbox)
+        ctx = mp.get_context("spawn")
+        out = ctx.Queue()
+        child = ctx.Process(target=_floor_querier, args=(endpoint, n, in_flight, out), name="zenoh-floor")
+        child.start()
+        try:
+            result = None
+            end = time.monotonic() + 120.0
+            while result is None and time.monotonic() < end:
+                try:
+                    inc = inbox.get(timeout=0.05)
+                    inc.reply(blob)
+                    while True:
+                        inbox.get_nowait().reply(blob)
+                except queue.Empty:
+                    pass
+                try:
+                    result = out.get_nowait()
+                except queue.Empty:
+                    if not child.is_alive() and out.empty():
+                        break
+        finally:
+            child.join(timeout=10)
+            if child.is_alive():
+                child.kill()
+                child.join(timeout=5)
+    if result is None:
+        raise RuntimeError("query_floor_rps: the querier process did not report")
+    answered, wall = result
+    if answered < n:
+        raise RuntimeError(f"query_floor_rps: only {answered} of {n} queries were answered")
+    return n / wall

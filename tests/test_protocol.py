@@ -35,6 +35,35 @@ SAMPLES = [
     m.Ack(run_id="run-1", batch_id=7, index=2, status="accepted"),
     m.ErrorReply(reason="unknown run id 'x'"),
 ]
+_R2 = SAMPLES[8]
+SAMPLES += [
+    m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1",
+                  results=(_R2, dataclasses.replace(_R2, index=5, ok=False, reason="fell", cost=2.0))),
+    m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1", results=()),
+    m.AckBatch(run_id="run-1", batch_id=7, acks=(m.Ack(run_id="run-1", batch_id=7, index=2, status="accepted"),
+                                                 m.Ack(run_id="run-1", batch_id=7, index=5, status="late"))),
+]
+
+
+def test_nested_items_are_checked_like_messages():
+    """A ResultBatch item is a whole encoded ResultMsg: its own faults are named with the
+    item's position; an item of another type is refused on both sides."""
+    empty = codec.encode(m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1"))
+    item = codec.encode(SAMPLES[8])
+
+    def batch_of(*raw: bytes) -> bytes:
+        return empty[:-4] + struct.pack("<I", len(raw)) + b"".join(struct.pack("<I", len(r)) + r for r in raw)
+
+    assert len(codec.decode(batch_of(item, item)).results) == 2
+    with pytest.raises(ProtocolError, match=r"ResultBatch.results\[1\]: ResultMsg: 1 trailing bytes"):
+        codec.decode(batch_of(item, item + b"x"))
+    with pytest.raises(ProtocolError, match=r"ResultBatch.results\[0\]: .*expected ResultMsg"):
+        codec.decode(batch_of(codec.encode(SAMPLES[10])))  # an Ack where a ResultMsg belongs
+    with pytest.raises(ProtocolError, match=r"ResultBatch.results\[1\]: truncated"):
+        codec.decode(batch_of(item, item)[:len(empty) + 4 + len(item) + 2])
+    with pytest.raises(ProtocolError, match="expected ResultMsg"):
+        codec.encode(m.ResultBatch(run_id="r", batch_id=1, worker_id="w",
+                                   results=(m.Ack(run_id="r", batch_id=1, index=0, status="x"),)))
 
 
 def _same(a, b) -> bool:
@@ -218,6 +247,13 @@ def test_coordinator_survives_garbage_and_counts_it(tmp_path):
                                                                   eq=np.zeros(3))), "n_eq=1"),
             (keys.result(rid), _patch_f64(codec.encode(dataclasses.replace(res, run_id=rid)),
                                           17.0140173, float("nan")), "must be finite"),
+            # a ResultBatch is refused whole when one item is wrong (nothing of it is taken)
+            (keys.result(rid), codec.encode(m.ResultBatch(run_id=rid, batch_id=0, worker_id="w-1", results=(
+                dataclasses.replace(res, run_id=rid, batch_id=0, index=0),
+                dataclasses.replace(res, run_id=rid, batch_id=0, worker_id="w-2")))), "results[1]: run/batch/worker"),
+            (keys.result(rid), codec.encode(m.ResultBatch(run_id=rid, batch_id=0, worker_id="w-1", results=(
+                dataclasses.replace(res, run_id=rid, batch_id=0, index=0),
+                dataclasses.replace(res, run_id=rid, batch_id=0, index=1, eq=np.zeros(3))))), "results[1]: ResultMsg.eq"),
             (keys.RUN, b"\x00" * 3, "truncated"),
             (keys.batch(rid, 0), codec.encode(m.BatchQuery(run_id=rid, batch_id=5, worker_id="w")),
              "does not match key"),

@@ -26,6 +26,10 @@ from protocol import messages as m
 from protocol.transport import Session, StopFlag, open_session
 
 
+#: s of evaluation after which a worker sends the results it holds even if its lease is not done
+RESULT_FLUSH_S = 0.5
+
+
 @dataclass(frozen=True)
 class WorkerConfig:
     """connect: zenoh endpoints of the coordinator (or a router), e.g. ("tcp/127.0.0.1:7447",).
@@ -245,42 +249,82 @@ class Worker:
 
     def _send(self, res: m.ResultMsg) -> str:
         """Deliver one result; the Ack status, "error" if refused, "gone" if given up."""
+        return self._deliver(res, (m.Ack,))[0]
+
+    def _send_many(self, results: list) -> list[str]:
+        """Deliver the results of (part of) a lease in one ResultBatch (a single result as a
+        plain ResultMsg); one status per result, or ["error"] / ["gone"] for all."""
+        if len(results) == 1:
+            return [self._send(results[0])]
+        rb = m.ResultBatch(run_id=self.run_id, batch_id=results[0].batch_id, worker_id=self.cfg.worker_id,
+                           results=tuple(results))
+        return self._deliver(rb, (m.AckBatch,))
+
+    def _deliver(self, msg, expect: tuple) -> list[str]:
         back = _Backoff(0.05, self.cfg.backoff_max_s)
         failures = 0
+        what = (f"result {msg.batch_id}/{msg.index}" if isinstance(msg, m.ResultMsg)
+                else f"results {msg.batch_id}/{[r.index for r in msg.results][:8]}")
         while True:
-            ack = self._query(keys.result(self.run_id), res, (m.Ack,))
+            ack = self._query(keys.result(self.run_id), msg, expect)
             if isinstance(ack, m.Ack):
-                return ack.status
+                return [ack.status]
+            if isinstance(ack, m.AckBatch):
+                if len(ack.acks) != len(msg.results):
+                    self.log(f"{what}: {len(ack.acks)} acks for {len(msg.results)} results")
+                    return ["error"]
+                return [a.status for a in ack.acks]
             if isinstance(ack, m.ErrorReply):
-                self.log(f"result {res.batch_id}/{res.index} refused: {ack.reason}")
-                return "error"
+                self.log(f"{what} refused: {ack.reason}")
+                return ["error"]
             failures += 1
             # When stopping, try briefly, then hand the job back (its lease will be requeued).
             if self.stop.is_set() and failures >= 3:
-                return "gone"
+                return ["gone"]
             if failures % 10 == 0:  # is the run still there (perhaps resumed)? a new run?
                 info = self._query(keys.RUN, m.RunQuery(worker_id=self.cfg.worker_id),
                                    (m.RunInfo,), timeout=3.0)
                 if isinstance(info, m.RunInfo) and info.run_id != self.run_id:
-                    return "gone"
+                    return ["gone"]
             self.stop.wait(back.next())
 
     def _work(self, lease: m.Lease) -> None:
+        """Evaluate the lease's jobs and return their results together (one ResultBatch per
+        RESULT_FLUSH_S of work at most, so long jobs still report progress, and the lease's
+        deadlines are renewed). A worker error is sent at once, alone, and ends the lease."""
         if not self._fetch_batch(lease.batch_id):
             return  # the jobs come back to the pool when the lease expires
+        pending: list = []
+        since = time.monotonic()
+
+        def flush() -> bool:
+            """Send what is pending; False if the rest of this lease is moot."""
+            nonlocal pending, since
+            if not pending:
+                return True
+            batch, pending = pending, []
+            statuses = self._send_many(batch)
+            since = time.monotonic()
+            ok = [st in ("accepted", "duplicate", "late") for st in statuses]
+            self.jobs_done += sum(st == "accepted" for st in statuses)
+            return len(statuses) == len(batch) and all(ok)
+
         for job in lease.jobs:
             if self.stop.is_set():
+                flush()
                 return  # hand back the rest: our token goes away, the coordinator requeues
             res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id)
-            status = self._send(res)
-            if status in ("accepted", "duplicate", "late"):
-                self.jobs_done += status == "accepted"
-            else:  # unknown batch, refused, requeued, gone: the rest of this lease is moot
-                if m.is_worker_error(res.ok, res.reason):
-                    self.log(f"cannot evaluate batch {lease.batch_id}: {res.reason}")
-                    self.stop.wait(self._error_backoff.next())  # do not spin on a broken batch
+            if m.is_worker_error(res.ok, res.reason):
+                flush()
+                self._send(res)
+                self.log(f"cannot evaluate batch {lease.batch_id}: {res.reason}")
+                self.stop.wait(self._error_backoff.next())  # do not spin on a broken batch
                 return
-        self._error_backoff.reset()
+            pending.append(res)
+            if time.monotonic() - since >= RESULT_FLUSH_S and not flush():
+                return  # unknown batch, refused, requeued, gone: the rest of this lease is moot
+        if flush():
+            self._error_backoff.reset()
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
