@@ -169,35 +169,58 @@ def _full_rollout_cpu(problem, repeats: int = 5) -> float:
     return statistics.median(times)
 
 
-def gradient(workers: int, perturbations: int | None = None, batch_size: int = 1) -> dict:
-    """One gait gradient (1 + n evaluations) with ``workers`` workers and with one."""
+def _full_batch(spec, seq: int, count: int) -> opt.Batch:
+    """``count`` full rollouts at x0 (base evaluations): the denominator of cpu_fraction,
+    measured by the same workers right before the gradient, under the same load."""
+    reqs = tuple(opt.Request(index=i, kind="base") for i in range(count))
+    return opt.Batch(iteration=0, phase="full", base_x=np.asarray(spec.x0, dtype=np.float64),
+                     requests=reqs, seq=seq)
+
+
+def gradient(workers: int, perturbations: int | None = None, batch_size: int | None = None) -> dict:
+    """One gait gradient (1 + n evaluations) with ``workers`` workers and with one.
+
+    cpu_fraction = the workers' CPU for the gradient / ((n + 1) x the CPU of one full rollout),
+    the full rollout's CPU measured by the same workers in the same run (a batch of full
+    rollouts served just before the gradient); restart_step_fraction is the same ratio counted
+    in simulated steps (what exact node-boundary restarts allow for this control layout);
+    coordinator_cpu_fraction = this process's CPU (job server, zenoh threads) / wall during
+    the gradient, i.e. how much of a core the coordinator takes."""
     problem = bench_problem("gait")
     spec = problem.spec
-    full_cpu_s = _full_rollout_cpu(problem)
+    full_cpu_here = _full_rollout_cpu(problem)
+    n = spec.n if perturbations is None else int(perturbations)
+    idx = [i % spec.n for i in range(n)]
+    steps = problem.n_steps
+    step_fraction = (steps + sum(steps - problem.restart_step(v) for v in idx)) / ((n + 1) * steps)
     problem.close()
     del problem
-    n = spec.n if perturbations is None else int(perturbations)
+    batch_size = default_batch_size() if batch_size is None else int(batch_size)
     step = 1e-4
-    out = {"bench": "gradient", "problem": "gait", "workers": workers, "evaluations": n + 1}
+    n_full = 4 * workers
+    out = {"bench": "gradient", "problem": "gait", "workers": workers, "evaluations": n + 1,
+           "batch_size": batch_size}
     pool = _start(workers, "g")
-    walls, cpus, failed, _ = _serve(pool, "gait", spec, [_warmup(spec, workers),
-                                                     _gradient_batch(spec, 1, n, step)],
-                                batch_size, workers)
-    walls = walls[1:]
-    out["wall_s"] = round(walls[0], 3)
-    # the issue's measure: rollout CPU of the gradient over (n + 1) full rollouts' CPU (how
-    # much the snapshot-restart trick saves); and how busy the workers were
-    out["cpu_fraction"] = round(cpus[-1] / ((n + 1) * full_cpu_s), 3)
+    walls, cpus, failed, own = _serve(pool, "gait", spec, [_warmup(spec, workers), _full_batch(spec, 1, n_full),
+                                                          _gradient_batch(spec, 2, n, step)],
+                                      batch_size, workers)
+    full_cpu_s = cpus[1] / n_full
+    out["wall_s"] = round(walls[2], 3)
+    out["cpu_fraction"] = round(cpus[2] / ((n + 1) * full_cpu_s), 3)
+    out["restart_step_fraction"] = round(step_fraction, 3)
     out["full_rollout_cpu_ms"] = round(1e3 * full_cpu_s, 2)
-    out["worker_utilization"] = round(cpus[-1] / (walls[0] * workers), 3)
+    out["full_rollout_cpu_ms_bench_process"] = round(1e3 * full_cpu_here, 2)
+    out["worker_utilization"] = round(cpus[2] / (walls[2] * workers), 3)
+    out["coordinator_cpu_fraction"] = round(own[2] / walls[2], 4)
     out["failed_evaluations"] = len(failed)  # timed all the same; a diverged rollout is data
     if failed:
         out["failed_example"] = failed[0][:200]
     pool1 = _start(1, "g1")
-    walls1, _, _, _ = _serve(pool1, "gait", spec, [_warmup(spec, 1), _gradient_batch(spec, 1, n, step)],
-                          batch_size, 1)
+    walls1, cpus1, _, _ = _serve(pool1, "gait", spec, [_warmup(spec, 1), _gradient_batch(spec, 1, n, step)],
+                                 batch_size, 1)
     out["wall_s_one_worker"] = round(walls1[1], 3)
-    out["speedup"] = round(walls1[1] / walls[0], 3)
+    out["worker_utilization_one_worker"] = round(cpus1[1] / walls1[1], 3)
+    out["speedup"] = round(walls1[1] / walls[2], 3)
     return out
 
 

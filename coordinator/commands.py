@@ -76,7 +76,8 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     g.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="N")
     g.add_argument("--perturbations", type=int, default=None, metavar="K",
                    help="perturbations to evaluate (default: all 810 variables)")
-    g.add_argument("--batch-size", type=int, default=1, help="jobs per lease")
+    g.add_argument("--batch-size", type=int, default=None,
+                   help="jobs per lease (default: a run's default batch_size, 8)")
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=_bench_gradient)
 
