@@ -1,16 +1,22 @@
 """One compiled call per simulation step: the body's forward kinematics, the fused step and the
 generalized contact forces in ONE numba kernel, called through its compiled entry point.
 
-Why (profile of a 0.56 s rollout, us per 1 ms step, 2-core machine, before this module): the
-engine's stepSimulation ~17.5, the fused kernel's arithmetic ~18.5, getJointStates + conversion
-~10, setJointMotorControlArray ~2.6, and ~25 us of Python glue around them: three compiled
-calls per step (chain_kinematics, step_kernel, joint_forces), each typing and unboxing its
-arguments again (~90 ns per array: step_kernel alone takes ~55 arrays), copies of q, qd, pos
-and vel, shape checks, a numpy divergence test every 10 steps. Here the three kernels run as one
-(``step_all``, which calls the unchanged model.fused.step_kernel and model.body_kernels
-functions, so the arithmetic and its order are the same: bitwise the same trajectory as the
-three separate calls), the divergence test is inside it, and ``Stepper`` calls the compiled
-entry point for argument types fixed once (no per-call type dispatch).
+Why: before this module a step made three compiled calls (chain_kinematics through
+Body.contact_kinematics, FusedStep.__call__ -> step_kernel, joint_forces inside Body.step), each
+typing and unboxing its arguments again (~90 ns per array; step_kernel alone takes ~55), plus
+copies of q, qd, pos and vel, shape checks and a numpy divergence test every 10 steps. Here the
+three kernels run as one (``step_all``, which calls the unchanged model.fused.step_kernel and
+model.body_kernels functions, so the arithmetic and its order are the same: bitwise the same
+trajectory, tests/test_stepper.py), the divergence test is inside it, and ``Stepper`` calls the
+compiled entry point for argument types fixed once (no per-call type dispatch). Measured on the
+2-core machine (rollout at x0, CPU us per step, one run each, same load): before read +
+kinematics ~19, kernel ~33, joint forces + motor + engine ~27 (total ~80); after (profile_steps)
+state read ~13, kernel (all three) ~37, motor + engine ~26, glue < 1 (total ~77): about 8-12 %
+off a rollout (rollout / engine floor 6.2 -> 5.4 in paired runs). What remains is the engine
+(~19 us bare for this 23-link chain), PyBullet's Python API (getJointStates ~10 us,
+setJointMotorControlArray ~3 us) and the kernel's arithmetic (the fitted geometry alone 9-25 us,
+more outside the fitted box, where the falling x0 gait spends most of its time); the unboxing of
+the ~60 argument arrays is still ~5 us of the kernel call.
 
 Nothing here imports pybullet: model/body.py reads the state and steps the engine.
 """
