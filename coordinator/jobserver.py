@@ -264,31 +264,34 @@ class JobServer:
             err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
         if err:
             return self._reject(inc, err)
-        self.status.seen(req.worker_id, req.host)
+        inc.reply(self._lease_answer(req.worker_id, req.host, req.max_jobs))
+
+    def _lease_answer(self, worker_id: str, host: str, max_jobs: int) -> bytes:
+        """The encoded Lease or NoWork for a worker that holds nothing and asks for up to
+        ``max_jobs`` jobs (a LeaseRequest, or a ResultBatch's next_jobs)."""
+        self.status.seen(worker_id, host)
         now = time.monotonic()
         if self.cur is not None:
             # A worker asks for work only when it holds none (it runs one lease at a time), so
             # jobs still leased to it never reached it: a lease reply that arrived after its
             # request had timed out (a busy coordinator), or a batch it could not fetch. Requeue
             # them now; renewing them instead kept them in flight for ever (a run stalled so).
-            stale = self.cur.board.worker_lost(req.worker_id)
+            stale = self.cur.board.worker_lost(worker_id)
             if stale:
-                self.log(f"worker {req.worker_id} asks for work while holding jobs {stale[:10]}: "
+                self.log(f"worker {worker_id} asks for work while holding jobs {stale[:10]}: "
                          "their lease never reached it; requeued")
         if self.cur is None:
-            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
-                                                   reason="between batches")))
-        if req.worker_id in self.cur.broken:
-            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
-                                                   reason="this worker failed on this batch")))
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2, reason="between batches"))
+        if worker_id in self.cur.broken:
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
+                                         reason="this worker failed on this batch"))
         # Spread small batches (line search, SOC) over the live workers: no more than an even
         # share of what is queued per lease (never less than one job).
         live = max(1, len(self.status.live_workers()))
         share = -(-self.cur.board.counts()["queued"] // live)
-        idx = self.cur.board.lease(req.worker_id, now, max(1, min(req.max_jobs, self.s.batch_size, share)))
+        idx = self.cur.board.lease(worker_id, now, max(1, min(max_jobs, self.s.batch_size, share)))
         if not idx:
-            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S,
-                                                   reason="all jobs leased")))
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason="all jobs leased"))
         reqs = self.cur.batch.requests
         jobs = tuple(m.Job(index=int(i), kind=reqs[i].kind, var=int(reqs[i].var),
                            step=float(reqs[i].step),
@@ -296,7 +299,7 @@ class JobServer:
                      for i in idx)
         self._update_jobs()
         try:
-            data = codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
+            return codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
                                         iteration=self.cur.batch.iteration,
                                         deadline_s=self.s.lease_timeout_s, jobs=jobs))
         except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
@@ -306,9 +309,7 @@ class JobServer:
                 reason=f"invalid request: {exc}") for i in idx})
             self.log(f"batch {self.cur.batch.seq}: jobs {list(idx)} cannot be encoded ({exc}); "
                      f"answered as failed evaluations")
-            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0,
-                                                   reason="try again")))
-        inc.reply(data)
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0, reason="try again"))
 
     def _on_worker_error(self, inc: Incoming, r: m.ResultMsg) -> None:
         inc.reply(codec.encode(self._take_worker_error(r)))
@@ -377,6 +378,8 @@ class JobServer:
         """A lease's results in one query: all validated first (one bad item refuses the
         batch, nothing taken), then taken in order, journaled with ONE fsync, acked together."""
         err = self._check_run_worker(rb.run_id, rb.worker_id)
+        if not err and rb.next_jobs < 0:
+            err = f"ResultBatch.next_jobs: must be >= 0, got {rb.next_jobs}"
         for i, r in enumerate(rb.results):
             if err:
                 break
@@ -391,7 +394,11 @@ class JobServer:
         acks = [self._take_result(r) for r in rb.results]
         if self.journal is not None and self._pending_journal:
             self._flush_journal()  # durable before the acks
-        inc.reply(codec.encode(m.AckBatch(run_id=self.s.run_id, batch_id=rb.batch_id, acks=tuple(acks))))
+        reply = codec.encode(m.AckBatch(run_id=self.s.run_id, batch_id=rb.batch_id, acks=tuple(acks)))
+        if rb.next_jobs > 0:  # the lease's last results and the next LeaseRequest in one round trip
+            lease = self._lease_answer(rb.worker_id, rb.host, rb.next_jobs)
+            reply = codec.with_lease(reply, lease)
+        inc.reply(reply)
 
     def _flush_journal(self) -> None:
         key, items = self._pending_journal[0][0], [(i, res) for _, i, res in self._pending_journal]

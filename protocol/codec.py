@@ -11,6 +11,7 @@ Layout (little-endian):
         jobs  = u32 count | count x (u32 index | u8 kind | i32 var | f64 step | u8 has_x | [arr])
         results / acks = u32 count | count x (u32 length | an encoded ResultMsg / Ack, header
                 included, decoded and checked like a message of its own)
+        lease? = u32 length (0: none) | an encoded Lease or NoWork
 Nothing may follow the last field.
 
 ``decode`` raises ProtocolError naming the message type and the field for: wrong magic,
@@ -60,8 +61,9 @@ SCHEMA: dict[type, tuple[tuple[str, str], ...]] = {
                   ("reason", "str"), ("cpu_s", "f64")),
     m.Ack: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("status", "str")),
     m.ErrorReply: (("reason", "str"),),
-    m.ResultBatch: (("run_id", "str"), ("batch_id", "int"), ("worker_id", "str"), ("results", "results")),
-    m.AckBatch: (("run_id", "str"), ("batch_id", "int"), ("acks", "acks")),
+    m.ResultBatch: (("run_id", "str"), ("batch_id", "int"), ("worker_id", "str"), ("results", "results"),
+                    ("next_jobs", "int"), ("host", "str")),
+    m.AckBatch: (("run_id", "str"), ("batch_id", "int"), ("acks", "acks"), ("lease", "lease?")),
 }
 _NESTED = {"results": m.ResultMsg, "acks": m.Ack}  # field code -> the message type of its items
 MAX_ITEMS = 1 << 16  # results / acks in one message
@@ -123,6 +125,15 @@ def _put(out: list[bytes], code: str, value, where: str) -> None:
             else:
                 out.append(b"\x01")
                 _put_arr(out, job.x, f"{w}.x")
+    elif code == "lease?":
+        if value is None:
+            out.append(_U32.pack(0))
+        elif type(value) not in (m.Lease, m.NoWork):
+            raise ProtocolError(f"{where}: expected Lease, NoWork or None, got {type(value).__name__}")
+        else:
+            b = encode(value)
+            out.append(_U32.pack(len(b)))
+            out.append(b)
     elif code in _NESTED:
         if len(value) > MAX_ITEMS:
             raise ProtocolError(f"{where}: {len(value)} items exceed {MAX_ITEMS}")
@@ -152,6 +163,18 @@ def encode(msg) -> bytes:
         except struct.error as exc:  # an int out of its wire range
             raise ProtocolError(f"{where}: {exc}") from None
     return b"".join(out)
+
+
+def with_lease(ack_batch: bytes, lease: bytes) -> bytes:
+    """An encoded AckBatch without a lease + an encoded Lease or NoWork -> the encoded AckBatch
+    carrying it, without decoding and encoding the lease again (the job server has it encoded
+    already; ``lease?`` is AckBatch's last field, so it is a splice of the last 4 bytes)."""
+    if len(ack_batch) < _HEADER.size + 4 or _HEADER.unpack_from(ack_batch, 0)[2] != TYPE_IDS[m.AckBatch] \
+            or ack_batch[-4:] != _U32.pack(0):
+        raise ProtocolError("with_lease: not an encoded AckBatch without a lease")
+    if len(lease) < _HEADER.size or _BY_ID.get(_HEADER.unpack_from(lease, 0)[2]) not in (m.Lease, m.NoWork):
+        raise ProtocolError("with_lease: not an encoded Lease or NoWork")
+    return ack_batch[:-4] + _U32.pack(len(lease)) + lease
 
 
 # ----------------------------------------------------------------------------- decoding
@@ -220,6 +243,15 @@ class _Reader:
                 x = self.arr(f"{w}.x") if has_x else None
                 jobs.append(m.Job(index=index, kind=m.JOB_KINDS[kind], var=var, step=step, x=x))
             return tuple(jobs)
+        if code == "lease?":
+            (n,) = self.unpack(_U32, where)
+            if n == 0:
+                return None
+            raw = self.take(n, where)
+            try:
+                return decode(raw, (m.Lease, m.NoWork))
+            except ProtocolError as exc:
+                raise ProtocolError(f"{where}: {exc}") from None
         if code in _NESTED:
             (count,) = self.unpack(_U32, where)
             if count > MAX_ITEMS:

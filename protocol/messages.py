@@ -10,7 +10,8 @@ Flow (workers pull; see protocol/keys.py for the keys):
     LeaseRequest  -> gaitopt/<run>/lease    -> Lease (jobs) | NoWork (retry in s) | ErrorReply
     BatchQuery    -> gaitopt/<run>/batch/<b> -> BatchAnnounce (base x, problem, config) | ErrorReply
     ResultMsg     -> gaitopt/<run>/result   -> Ack (accepted|duplicate|late|unknown) | ErrorReply
-    ResultBatch   -> gaitopt/<run>/result   -> AckBatch (one Ack per result, same order) | ErrorReply
+    ResultBatch   -> gaitopt/<run>/result   -> AckBatch (one Ack per result, same order, and the
+                                               next Lease | NoWork if asked for) | ErrorReply
 
 Status is JSON (a dict), not a binary message: it is for people and scripts.
 """
@@ -179,16 +180,23 @@ class ResultBatch:
     batch_id: int
     worker_id: str
     results: tuple[ResultMsg, ...] = ()
+    #: > 0: these are the last results of the worker's lease and it asks for up to this many
+    #: new jobs in the same round trip (the reply's ``lease``), as a LeaseRequest would
+    next_jobs: int = 0
+    host: str = ""
     VERSION: int = VERSION
 
 
 @dataclass(frozen=True)
 class AckBatch:
-    """The verdicts on a ResultBatch: acks[i] is the Ack of results[i]."""
+    """The verdicts on a ResultBatch: acks[i] is the Ack of results[i]; ``lease`` answers its
+    next_jobs (a Lease or NoWork, exactly what a LeaseRequest would have got; None if none was
+    asked for)."""
 
     run_id: str
     batch_id: int
     acks: tuple[Ack, ...] = ()
+    lease: "Lease | NoWork | None" = None
     VERSION: int = VERSION
 
 

@@ -42,7 +42,25 @@ SAMPLES += [
     m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1", results=()),
     m.AckBatch(run_id="run-1", batch_id=7, acks=(m.Ack(run_id="run-1", batch_id=7, index=2, status="accepted"),
                                                  m.Ack(run_id="run-1", batch_id=7, index=5, status="late"))),
+    m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1", results=(_R2,), next_jobs=8, host="node-a"),
+    m.AckBatch(run_id="run-1", batch_id=7, acks=(), lease=SAMPLES[5]),
+    m.AckBatch(run_id="run-1", batch_id=7, acks=(), lease=SAMPLES[7]),
 ]
+
+
+def test_with_lease_splices_an_encoded_lease():
+    """The job server appends the next lease's bytes to an AckBatch without re-encoding it;
+    the result decodes as the AckBatch carrying that lease."""
+    ack = m.AckBatch(run_id="run-1", batch_id=7, acks=(m.Ack(run_id="run-1", batch_id=7, index=2, status="accepted"),))
+    for lease in (SAMPLES[5], SAMPLES[7]):
+        got = codec.decode(codec.with_lease(codec.encode(ack), codec.encode(lease)))
+        assert _same(got, dataclasses.replace(ack, lease=lease))
+    with pytest.raises(ProtocolError, match="not an encoded AckBatch without a lease"):
+        codec.with_lease(codec.encode(dataclasses.replace(ack, lease=SAMPLES[7])), codec.encode(SAMPLES[7]))
+    with pytest.raises(ProtocolError, match="not an encoded Lease or NoWork"):
+        codec.with_lease(codec.encode(ack), codec.encode(SAMPLES[0]))
+    with pytest.raises(ProtocolError, match="expected Lease, NoWork or None"):
+        codec.encode(dataclasses.replace(ack, lease=SAMPLES[0]))
 
 
 def test_nested_items_are_checked_like_messages():
@@ -51,8 +69,10 @@ def test_nested_items_are_checked_like_messages():
     empty = codec.encode(m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1"))
     item = codec.encode(SAMPLES[8])
 
+    head, tail = empty[:-16], empty[-12:]  # results (u32 0) sit before next_jobs (i64) and host (u32 0)
+
     def batch_of(*raw: bytes) -> bytes:
-        return empty[:-4] + struct.pack("<I", len(raw)) + b"".join(struct.pack("<I", len(r)) + r for r in raw)
+        return head + struct.pack("<I", len(raw)) + b"".join(struct.pack("<I", len(r)) + r for r in raw) + tail
 
     assert len(codec.decode(batch_of(item, item)).results) == 2
     with pytest.raises(ProtocolError, match=r"ResultBatch.results\[1\]: ResultMsg: 1 trailing bytes"):
@@ -60,7 +80,7 @@ def test_nested_items_are_checked_like_messages():
     with pytest.raises(ProtocolError, match=r"ResultBatch.results\[0\]: .*expected ResultMsg"):
         codec.decode(batch_of(codec.encode(SAMPLES[10])))  # an Ack where a ResultMsg belongs
     with pytest.raises(ProtocolError, match=r"ResultBatch.results\[1\]: truncated"):
-        codec.decode(batch_of(item, item)[:len(empty) + 4 + len(item) + 2])
+        codec.decode(batch_of(item, item)[:len(head) + 4 + 4 + len(item) + 4 + 2])
     with pytest.raises(ProtocolError, match="expected ResultMsg"):
         codec.encode(m.ResultBatch(run_id="r", batch_id=1, worker_id="w",
                                    results=(m.Ack(run_id="r", batch_id=1, index=0, status="x"),)))
@@ -74,6 +94,9 @@ def _same(a, b) -> bool:
         va, vb = getattr(a, f.name), getattr(b, f.name)
         if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
             if va is None or vb is None or va.tobytes() != vb.tobytes() or va.shape != vb.shape:
+                return False
+        elif dataclasses.is_dataclass(va):
+            if not _same(va, vb):
                 return False
         elif isinstance(va, tuple):
             if len(va) != len(vb) or not all(_same(x, y) for x, y in zip(va, vb)):

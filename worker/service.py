@@ -249,18 +249,23 @@ class Worker:
 
     def _send(self, res: m.ResultMsg) -> str:
         """Deliver one result; the Ack status, "error" if refused, "gone" if given up."""
-        return self._deliver(res, (m.Ack,))[0]
+        return self._deliver(res, (m.Ack,), [])[0]
 
-    def _send_many(self, results: list) -> list[str]:
-        """Deliver the results of (part of) a lease in one ResultBatch (a single result as a
-        plain ResultMsg); one status per result, or ["error"] / ["gone"] for all."""
-        if len(results) == 1:
-            return [self._send(results[0])]
+    def _send_many(self, results: list, next_jobs: int = 0) -> tuple[list[str], Any]:
+        """Deliver the results of (part of) a lease in one ResultBatch (a single result with no
+        next lease asked for as a plain ResultMsg): (one status per result, or ["error"] /
+        ["gone"] for all; the next Lease or NoWork if ``next_jobs`` > 0 and it came, else None)."""
+        if len(results) == 1 and next_jobs == 0:
+            return [self._send(results[0])], None
         rb = m.ResultBatch(run_id=self.run_id, batch_id=results[0].batch_id, worker_id=self.cfg.worker_id,
-                           results=tuple(results))
-        return self._deliver(rb, (m.AckBatch,))
+                           results=tuple(results), next_jobs=int(next_jobs), host=self.cfg.host)
+        out: list = []
+        statuses = self._deliver(rb, (m.AckBatch,), out)
+        return statuses, (out[0].lease if out else None)
 
-    def _deliver(self, msg, expect: tuple) -> list[str]:
+    def _deliver(self, msg, expect: tuple, replies: list) -> list[str]:
+        """Send ``msg`` until an answer comes (Ack / AckBatch, which is also appended to
+        ``replies``); the statuses, ["error"] if refused, ["gone"] if given up."""
         back = _Backoff(0.05, self.cfg.backoff_max_s)
         failures = 0
         what = (f"result {msg.batch_id}/{msg.index}" if isinstance(msg, m.ResultMsg)
@@ -270,6 +275,7 @@ class Worker:
             if isinstance(ack, m.Ack):
                 return [ack.status]
             if isinstance(ack, m.AckBatch):
+                replies.append(ack)
                 if len(ack.acks) != len(msg.results):
                     self.log(f"{what}: {len(ack.acks)} acks for {len(msg.results)} results")
                     return ["error"]
@@ -288,22 +294,25 @@ class Worker:
                     return ["gone"]
             self.stop.wait(back.next())
 
-    def _work(self, lease: m.Lease) -> None:
+    def _work(self, lease: m.Lease):
         """Evaluate the lease's jobs and return their results together (one ResultBatch per
         RESULT_FLUSH_S of work at most, so long jobs still report progress, and the lease's
-        deadlines are renewed). A worker error is sent at once, alone, and ends the lease."""
+        deadlines are renewed). The last ResultBatch also asks for the next lease (one round
+        trip instead of two); that reply (Lease or NoWork), or None, is returned. A worker
+        error is sent at once, alone, and ends the lease."""
         if not self._fetch_batch(lease.batch_id):
-            return  # the jobs come back to the pool when the lease expires
+            return None  # the jobs come back to the pool when the lease expires
         pending: list = []
         since = time.monotonic()
+        nxt = None
 
-        def flush() -> bool:
+        def flush(last: bool) -> bool:
             """Send what is pending; False if the rest of this lease is moot."""
-            nonlocal pending, since
+            nonlocal pending, since, nxt
             if not pending:
                 return True
             batch, pending = pending, []
-            statuses = self._send_many(batch)
+            statuses, nxt = self._send_many(batch, self.cfg.max_jobs if last else 0)
             since = time.monotonic()
             ok = [st in ("accepted", "duplicate", "late") for st in statuses]
             self.jobs_done += sum(st == "accepted" for st in statuses)
@@ -311,20 +320,21 @@ class Worker:
 
         for job in lease.jobs:
             if self.stop.is_set():
-                flush()
-                return  # hand back the rest: our token goes away, the coordinator requeues
+                flush(False)
+                return None  # hand back the rest: our token goes away, the coordinator requeues
             res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id)
             if m.is_worker_error(res.ok, res.reason):
-                flush()
+                flush(False)
                 self._send(res)
                 self.log(f"cannot evaluate batch {lease.batch_id}: {res.reason}")
                 self.stop.wait(self._error_backoff.next())  # do not spin on a broken batch
-                return
+                return None
             pending.append(res)
-            if time.monotonic() - since >= RESULT_FLUSH_S and not flush():
-                return  # unknown batch, refused, requeued, gone: the rest of this lease is moot
-        if flush():
+            if time.monotonic() - since >= RESULT_FLUSH_S and not flush(False):
+                return None  # unknown batch, refused, requeued, gone: the rest of this lease is moot
+        if flush(not self.stop.is_set()):
             self._error_backoff.reset()
+        return nxt
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
@@ -359,7 +369,12 @@ class Worker:
                 elif isinstance(rep, m.NoWork):
                     self.stop.wait(min(max(rep.retry_s, 0.01), 5.0))
                 elif rep.run_id == self.run_id:
-                    self._work(rep)
+                    # a lease's last results ask for the next lease in the same round trip
+                    nxt = self._work(rep)
+                    while isinstance(nxt, m.Lease) and nxt.run_id == self.run_id and not self.stop.is_set():
+                        nxt = self._work(nxt)
+                    if isinstance(nxt, m.NoWork):
+                        self.stop.wait(min(max(nxt.retry_s, 0.01), 5.0))
         finally:
             self.log(f"stopping ({self.stop.signal_name or 'done'}); {self.jobs_done} jobs accepted",
                      always=self.cfg.verbose or bool(self.stop.signal_name))
