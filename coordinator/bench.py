@@ -54,6 +54,19 @@ def bench_problem(name: str, section=None, where: str = "bench"):
 
 
 @dataclass
+class _Runs:
+    """Per served batch: wall s, workers' CPU s, this process's CPU s (the job server with all
+    its threads), {index: worker CPU s} of each accepted job; and the reasons of the failed
+    evaluations of the last batch."""
+
+    walls: list
+    cpus: list
+    failed: list
+    own: list
+    per_job: list
+
+
+@dataclass
 class _Pool:
     children: list
     endpoint: str
@@ -92,10 +105,8 @@ def _warmup(spec, workers: int) -> opt.Batch:
 
 
 def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers: int,
-           lease_timeout_s: float = 600.0) -> tuple[list[float], list[float], list[str], list[float]]:
-    """Serve ``batches`` (after the workers are up); (wall s per batch, workers' CPU s per
-    batch, reasons of the evaluations of the last batch that failed, this process's CPU s per
-    batch: the job server with all its threads)."""
+           lease_timeout_s: float = 600.0) -> "_Runs":
+    """Serve ``batches`` (after the workers are up); their figures (see _Runs)."""
     from worker.service import stop_workers
     stop = StopFlag()
     try:
@@ -104,7 +115,7 @@ def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers:
                             spec=spec, lease_timeout_s=lease_timeout_s, batch_size=batch_size)
             srv = JobServer(served, session, stop, journal=None, log=lambda t: None)
             _wait_workers(srv, n_workers)
-            walls, cpus, own = [], [], []
+            walls, cpus, own, per_job = [], [], [], []
             failed: list[str] = []
             for b in batches:
                 t0, own0 = time.perf_counter(), time.process_time()
@@ -113,8 +124,9 @@ def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers:
                 walls.append(time.perf_counter() - t0)
                 own.append(time.process_time() - own0)
                 cpus.append(srv.cpu_s - cpu0)
+                per_job.append(dict(srv.job_cpu_s))
                 failed = [r.reason for r in res if not r.ok]  # of the last batch
-            return walls, cpus, failed, own
+            return _Runs(walls, cpus, failed, own, per_job)
     finally:
         stop_workers(pool.children)
 
@@ -140,7 +152,8 @@ def dispatch(workers: int, jobs: int = 2000, rounds: int = 3, batch_size: int | 
     pool = _start(workers, "d")
     batches = [_gradient_batch(spec, 0, 20, 1e-3)]  # warm-up: first lease, batch fetch
     batches += [_gradient_batch(spec, k + 1, jobs - 1, 1e-3) for k in range(rounds)]
-    walls, _, failed, own = _serve(pool, "null", spec, batches, batch_size, workers)
+    runs = _serve(pool, "null", spec, batches, batch_size, workers)
+    walls, failed, own = runs.walls, runs.failed, runs.own
     if failed:
         raise RuntimeError(f"null problem: {len(failed)} evaluations failed, e.g. {failed[0]}")
     floors.append(query_floor_rps(f"tcp/127.0.0.1:{free_port()}", n=floor_requests))
@@ -169,23 +182,35 @@ def _full_rollout_cpu(problem, repeats: int = 5) -> float:
     return statistics.median(times)
 
 
-def _full_batch(spec, seq: int, count: int) -> opt.Batch:
-    """``count`` full rollouts at x0 (base evaluations): the denominator of cpu_fraction,
-    measured by the same workers right before the gradient, under the same load."""
-    reqs = tuple(opt.Request(index=i, kind="base") for i in range(count))
-    return opt.Batch(iteration=0, phase="full", base_x=np.asarray(spec.x0, dtype=np.float64),
-                     requests=reqs, seq=seq)
+FULL_EVERY = 20  # one full rollout (a "base" job at x0) every this many jobs of the timed gradient
+
+
+def _gradient_with_full(spec, seq: int, n_perturb: int, step: float) -> tuple[opt.Batch, list[int]]:
+    """The gradient batch (1 base + n perturbations) with extra full rollouts at x0 spread
+    through it (every FULL_EVERY-th index): they are timed by the same workers at the same
+    moments as the gradient, so cpu_fraction does not depend on how loaded the machine was
+    when. Returns the batch and the indices of the extra full rollouts."""
+    reqs, extra = [opt.Request(index=0, kind="base")], []
+    for i in range(n_perturb):
+        if len(reqs) % FULL_EVERY == 0:
+            extra.append(len(reqs))
+            reqs.append(opt.Request(index=len(reqs), kind="base"))
+        reqs.append(opt.Request(index=len(reqs), kind="perturb", var=i % spec.n, step=step))
+    return opt.Batch(iteration=seq, phase="gradient", base_x=np.asarray(spec.x0, dtype=np.float64),
+                     requests=tuple(reqs), seq=seq), extra
 
 
 def gradient(workers: int, perturbations: int | None = None, batch_size: int | None = None) -> dict:
     """One gait gradient (1 + n evaluations) with ``workers`` workers and with one.
 
-    cpu_fraction = the workers' CPU for the gradient / ((n + 1) x the CPU of one full rollout),
-    the full rollout's CPU measured by the same workers in the same run (a batch of full
-    rollouts served just before the gradient); restart_step_fraction is the same ratio counted
+    cpu_fraction = the workers' CPU for the gradient's 1 + n evaluations / ((n + 1) x the
+    median CPU of one full rollout), the full rollouts (one every FULL_EVERY jobs, at x0) timed
+    by the same workers inside the same batch; restart_step_fraction is the same ratio counted
     in simulated steps (what exact node-boundary restarts allow for this control layout);
-    coordinator_cpu_fraction = this process's CPU (job server, zenoh threads) / wall during
-    the gradient, i.e. how much of a core the coordinator takes."""
+    coordinator_cpu_fraction = this process's CPU (job server, zenoh threads) / wall during the
+    gradient, i.e. how much of a core the coordinator takes. Both runs (N workers, 1 worker)
+    serve the same batch, extra full rollouts included."""
+    import statistics
     problem = bench_problem("gait")
     spec = problem.spec
     full_cpu_here = _full_rollout_cpu(problem)
@@ -197,30 +222,31 @@ def gradient(workers: int, perturbations: int | None = None, batch_size: int | N
     del problem
     batch_size = default_batch_size() if batch_size is None else int(batch_size)
     step = 1e-4
-    n_full = 4 * workers
+    batch, extra = _gradient_with_full(spec, 1, n, step)
     out = {"bench": "gradient", "problem": "gait", "workers": workers, "evaluations": n + 1,
-           "batch_size": batch_size}
+           "extra_full_rollouts": len(extra), "batch_size": batch_size}
     pool = _start(workers, "g")
-    walls, cpus, failed, own = _serve(pool, "gait", spec, [_warmup(spec, workers), _full_batch(spec, 1, n_full),
-                                                          _gradient_batch(spec, 2, n, step)],
-                                      batch_size, workers)
-    full_cpu_s = cpus[1] / n_full
-    out["wall_s"] = round(walls[2], 3)
-    out["cpu_fraction"] = round(cpus[2] / ((n + 1) * full_cpu_s), 3)
+    runs = _serve(pool, "gait", spec, [_warmup(spec, workers), batch], batch_size, workers)
+    jobs = runs.per_job[1]
+    full_cpu_s = statistics.median(jobs[i] for i in extra)
+    extra_set = set(extra)
+    grad_cpu = sum(c for i, c in jobs.items() if i not in extra_set)
+    wall = runs.walls[1]
+    out["wall_s"] = round(wall, 3)
+    out["cpu_fraction"] = round(grad_cpu / ((n + 1) * full_cpu_s), 3)
     out["restart_step_fraction"] = round(step_fraction, 3)
     out["full_rollout_cpu_ms"] = round(1e3 * full_cpu_s, 2)
     out["full_rollout_cpu_ms_bench_process"] = round(1e3 * full_cpu_here, 2)
-    out["worker_utilization"] = round(cpus[2] / (walls[2] * workers), 3)
-    out["coordinator_cpu_fraction"] = round(own[2] / walls[2], 4)
-    out["failed_evaluations"] = len(failed)  # timed all the same; a diverged rollout is data
-    if failed:
-        out["failed_example"] = failed[0][:200]
+    out["worker_utilization"] = round(runs.cpus[1] / (wall * workers), 3)
+    out["coordinator_cpu_fraction"] = round(runs.own[1] / wall, 4)
+    out["failed_evaluations"] = len(runs.failed)  # timed all the same; a diverged rollout is data
+    if runs.failed:
+        out["failed_example"] = runs.failed[0][:200]
     pool1 = _start(1, "g1")
-    walls1, cpus1, _, _ = _serve(pool1, "gait", spec, [_warmup(spec, 1), _gradient_batch(spec, 1, n, step)],
-                                 batch_size, 1)
-    out["wall_s_one_worker"] = round(walls1[1], 3)
-    out["worker_utilization_one_worker"] = round(cpus1[1] / walls1[1], 3)
-    out["speedup"] = round(walls1[1] / walls[2], 3)
+    runs1 = _serve(pool1, "gait", spec, [_warmup(spec, 1), batch], batch_size, 1)
+    out["wall_s_one_worker"] = round(runs1.walls[1], 3)
+    out["worker_utilization_one_worker"] = round(runs1.cpus[1] / runs1.walls[1], 3)
+    out["speedup"] = round(runs1.walls[1] / wall, 3)
     return out
 
 

@@ -75,6 +75,7 @@ class JobServer:
         self.status = Status(run_id=served.run_id, problem=served.problem)
         self.cur: _Current | None = None
         self.cpu_s = 0.0  # workers' CPU time of accepted results, s
+        self.job_cpu_s: dict[int, float] = {}  # index -> worker CPU s of the current batch's accepted results
         self._pending_journal: list = []  # (batch key, index, EvalResult) accepted, not yet journaled
         rid = served.run_id
         session.serve(keys.RUN, "run", self.inbox)
@@ -115,6 +116,7 @@ class JobServer:
         """Lease the jobs of ``batch`` until all are done; their results in index order
         (None if stopped first). ``done_results``: {index: EvalResult} already known."""
         n = len(batch.requests)
+        self.job_cpu_s = {}
         board = JobBoard(self.s.run_id, batch.iteration, batch.seq, n, self.s.lease_timeout_s)
         bad = invalid_requests(batch, self.s.spec)
         if bad:
@@ -428,6 +430,7 @@ class JobServer:
                     self._pending_journal.append((cur.key, r.index, res))
                 self.status.accepted(r.worker_id)
                 self.cpu_s += r.cpu_s
+                self.job_cpu_s[r.index] = r.cpu_s
             elif verdict == "duplicate":
                 self.status.duplicate_results += 1
             elif verdict == "late":
