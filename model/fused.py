@@ -482,16 +482,22 @@ class FusedStep:
         self.lmt, self.arm, self.vmt = np.zeros(n_m), np.zeros(n_arm), np.zeros(n_m)
         self.per_muscle = np.zeros((4, n_m))
         self.lm_next, self.a_next, self.z_next = np.zeros(n_m), np.zeros(n_m), np.zeros((N_POINTS, 2))
+        # step_kernel's arguments after (dt, q, qd, pos, vel, u, lm, a, z): the constants, then
+        # (after lm_next, a_next, z_next) the output and scratch buffers. One place for both
+        # __call__ and model.stepper, which passes them on unchanged (step_kernel(..., *consts,
+        # lm_next, a_next, z_next, *outputs)), so a new parameter needs no change there.
+        self.consts = (self.geo, self.gscratch, self.mc, self.mr, self.cc, self.me, self.lg, self.lig_damping)
+        self.outputs = (self.mo, self.tau, self.forces, self.t_lig, self.rates, self.acc, self.lmt, self.arm,
+                        self.vmt, self.per_muscle)
 
     def __call__(self, q, qd, pos, vel, u, lm, a, z, lm_next=None, a_next=None, z_next=None) -> None:
         """One step. q, qd (23,); pos, vel (10, 3) (any strides); u, lm, a (54,) and z (10, 2)
         float64 C-contiguous. The state after dt goes to lm_next, a_next, z_next if given (they
         must not be lm, a, z), else to the attributes of the same names."""
         step_kernel(self.dt, q, qd, np.ascontiguousarray(pos), np.ascontiguousarray(vel), u, lm, a, z,
-                    self.geo, self.gscratch, self.mc, self.mr, self.cc, self.me, self.lg, self.lig_damping,
+                    *self.consts,
                     self.lm_next if lm_next is None else lm_next, self.a_next if a_next is None else a_next,
-                    self.z_next if z_next is None else z_next, self.mo, self.tau, self.forces, self.t_lig,
-                    self.rates, self.acc, self.lmt, self.arm, self.vmt, self.per_muscle)
+                    self.z_next if z_next is None else z_next, *self.outputs)
 
     def moment_arm_matrix(self) -> np.ndarray:
         """(54, 23) m/rad: the moment arms of the last step as a dense matrix (tests, debugging)."""

@@ -38,8 +38,7 @@ OK, DIVERGED, PELVIS_TORQUE = 0, 1, 2
 def step_all(n, check_every, max_rate, u_hist, q, qd,
              pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
              origin, rot, axis_w, pos, vel, tau_total,
-             dt, geo, gscratch, mc, mr, cc, me, lg, lig_damping,
-             lm, a, z, lm_next, a_next, z_next, mo, tau, forces, t_lig, rates, acc, lmt, arm, vmt, per_muscle):
+             dt, lm, a, z, lm_next, a_next, z_next, tau, forces, consts, outputs):
     """Step ``n`` of model.rollout's loop from the joint state q, qd (23,) [rad, m; rad/s, m/s]
     (gait2354 order) and excitations u_hist[n] (54,).
 
@@ -48,7 +47,9 @@ def step_all(n, check_every, max_rate, u_hist, q, qd,
     2. chain_kinematics: link frames (origin (23, 3) m, rot (23, 3, 3), axis_w (23, 3)) and the
        10 contact points' pos, vel (10, 3) [m, m/s] (model.body_kernels, link tables of Body).
     3. model.fused.step_kernel: muscles, ligaments, contact, metabolics, activation into the
-       fused buffers (mo, tau, forces, t_lig, rates, acc, lm_next, a_next, z_next; see there).
+       fused buffers (lm_next, a_next, z_next and FusedStep.outputs, among them tau (23,) and
+       forces (10, 3), given here again by name; see there). consts / outputs: the tuples
+       FusedStep.consts / FusedStep.outputs, passed on unchanged.
     4. joint_forces: tau_total (23,) [N m, N] = tau + J^T forces, for all 23 joints in gait2354
        order (what Body.step_generalized applies). Returns PELVIS_TORQUE if tau[0:6] != 0.
     5. lm, a, z (54,), (54,), (10, 2) := lm_next, a_next, z_next (the state after dt).
@@ -59,8 +60,7 @@ def step_all(n, check_every, max_rate, u_hist, q, qd,
                 return DIVERGED
     chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
                      origin, rot, axis_w, pos, vel)
-    step_kernel(dt, q, qd, pos, vel, u_hist[n], lm, a, z, geo, gscratch, mc, mr, cc, me, lg, lig_damping,
-                lm_next, a_next, z_next, mo, tau, forces, t_lig, rates, acc, lmt, arm, vmt, per_muscle)
+    step_kernel(dt, q, qd, pos, vel, u_hist[n], lm, a, z, *consts, lm_next, a_next, z_next, *outputs)
     if joint_forces(tau, forces, pos, origin, axis_w, pb_joint, parent, prismatic, cp_link, tau_total):
         return PELVIS_TORQUE
     lm[:] = lm_next
@@ -105,9 +105,7 @@ class Stepper:
         if u_hist.dtype != np.float64 or u_hist.ndim != 2 or not u_hist.flags.c_contiguous:
             raise ValueError("Stepper.bind: u_hist must be a float64 C-contiguous (n_steps, 54) array")
         tail = (self.q, self.qd) + self.tables + self.buffers + (
-            fs.dt, fs.geo, fs.gscratch, fs.mc, fs.mr, fs.cc, fs.me, fs.lg, fs.lig_damping,
-            lm, a, z, fs.lm_next, fs.a_next, fs.z_next, fs.mo, fs.tau, fs.forces, fs.t_lig, fs.rates, fs.acc,
-            fs.lmt, fs.arm, fs.vmt, fs.per_muscle)
+            fs.dt, lm, a, z, fs.lm_next, fs.a_next, fs.z_next, fs.tau, fs.forces, fs.consts, fs.outputs)
         head = (self.check_every, self.max_rate, u_hist)
         if self._entry is None:
             self._entry = compiled_entry(step_all, (0,) + head + tail)
