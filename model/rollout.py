@@ -80,6 +80,7 @@ class Simulator:
         self.basal_w = float(metabolics.basal_rate(self.body.mass, metabolic_params))
         self.lig_index = np.asarray(ligaments.LIGAMENT_COORDS)
         self.fused = None
+        self._stepper = None  # model.stepper.Stepper, built on the first fused run
         if fused:
             from .fused import FusedStep
             self.fused = FusedStep(dt, self.table, self.contact_params, self.metabolic_params, self.masses,
@@ -178,13 +179,19 @@ class Simulator:
 
     def _run_fused(self, state: SimState, u_hist: np.ndarray, stop: int, snapshot_at: frozenset,
                    recorder: "Recorder | None") -> tuple[RunEnd, dict]:
-        """``run`` with steps 2-6 in one compiled call (model.fused). The kernel writes into
-        reused buffers: state arrays are double-buffered (swapped after each step) and copied
-        into every SimState handed out, so snapshots never alias the buffers."""
+        """``run`` with steps 1-6 in ONE compiled call per step (model.stepper.step_all: the
+        body's kinematics, model.fused's step and the generalized contact forces), between one
+        getJointStates and one setJointMotorControlArray + stepSimulation. The state arrays
+        are updated in place by the kernel and copied into every SimState handed out, so
+        snapshots never alias them."""
+        from .stepper import DIVERGED, PELVIS_TORQUE
         body, dt, fs = self.body, self.dt, self.fused
+        if self._stepper is None:
+            from .stepper import Stepper
+            self._stepper = Stepper(fs, body.kernel_tables(), body.kernel_buffers(), CHECK_EVERY, DIVERGED_RATE)
+        stepper = self._stepper
         u_hist = np.ascontiguousarray(u_hist, dtype=np.float64)
         lm, a, bristle = (np.array(x, dtype=np.float64) for x in (state.lm, state.a, state.bristle))
-        lm_next, a_next, z_next = np.empty_like(lm), np.empty_like(a), np.empty_like(bristle)
         acc = fs.acc  # energy (5), ligament penalty, min pelvis height: accumulated by the kernel
         acc[0:5] = state.energy
         acc[5], acc[6] = state.ligament_penalty, state.min_pelvis_height
@@ -194,29 +201,91 @@ class Simulator:
             return SimState(k, lm.copy(), a.copy(), bristle.copy(), acc[0:5].copy(), float(acc[5]), float(acc[6]),
                             acc[7:9].copy())
 
-        tau, forces = fs.tau, fs.forces
+        step = stepper.bind(u_hist, lm, a, bristle)
+        q, qd = stepper.q, stepper.qd
+        _, _, _, pos, _, tau_total = body.kernel_buffers()
+        read, advance = body.read_state_into, body.step_generalized
         snaps: dict = {}
         n = state.step
         while n < stop:
             if n in snapshot_at:
                 snaps[n] = self.snapshot(sim_state(n))
-            q, qd = body.get_state()
-            if n % CHECK_EVERY == 0 and not (np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE):
-                return RunEnd(sim_state(n), q, qd, np.full(3, np.nan), True,
-                              f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
-            pos, vel = body.contact_kinematics()
-            fs(q, qd, pos, vel, u_hist[n], lm, a, bristle, lm_next, a_next, z_next)
+            read(q, qd)
+            a_rec = a.copy() if recorder is not None else None  # the kernel updates a in place
+            code = step(n)
+            if code:
+                if code == DIVERGED:
+                    return RunEnd(sim_state(n), q.copy(), qd.copy(), np.full(3, np.nan), True,
+                                  f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
+                if code == PELVIS_TORQUE:
+                    raise ValueError(f"Simulator: pelvis torques must be 0, got {fs.tau[0:6].tolist()}")
+                raise AssertionError(f"step_all returned {code}")
             if recorder is not None:
-                recorder.add(n * dt, q, qd, u_hist[n], a, fs.muscle_output, pos, forces, fs.rates, fs.t_lig)
-            lm, lm_next = lm_next, lm
-            a, a_next = a_next, a
-            bristle, z_next = z_next, bristle
-            body.step(tau, forces)
+                recorder.add(n * dt, q, qd, u_hist[n], a_rec, fs.muscle_output, pos, fs.forces, fs.rates, fs.t_lig)
+            advance(tau_total)
             n += 1
         q, qd = body.get_state()
         diverged = not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.max(np.abs(qd)) < DIVERGED_RATE)
         com, _ = body.com()
         return RunEnd(sim_state(n), q, qd, com, diverged, "diverged: non-finite final state" if diverged else ""), snaps
+
+
+def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: int) -> dict:
+    """Where a fused rollout's step goes: the loop of Simulator._run_fused from ``state`` to
+    ``stop`` with a CPU timer (time.process_time: on a shared machine a wall clock also counts
+    other processes' time slices) around each part, then the
+    body's bare engine step. Returns us per step: state_read (getJointStates into q, qd),
+    kernel (model.stepper.step_all: kinematics, muscles, contact, metabolics, J^T F),
+    motor_and_engine (setJointMotorControlArray + stepSimulation), engine_bare (stepSimulation
+    alone, same body, model.body.engine_step_cpu_us), python_glue (the rest of the loop: total
+    minus the timed parts and minus the timer's own cost, timer_us, measured here), total. Leaves the body wherever the run ended."""
+    import time as _t
+    from .body import engine_step_cpu_us
+    from .stepper import Stepper
+    if sim.fused is None:
+        raise ValueError("profile_steps: needs a fused Simulator")
+    body = sim.body
+    if sim._stepper is None:
+        sim._stepper = Stepper(sim.fused, body.kernel_tables(), body.kernel_buffers(), CHECK_EVERY, DIVERGED_RATE)
+    sp = sim._stepper
+    lm, a, z = state.lm.copy(), state.a.copy(), state.bristle.copy()
+    step = sp.bind(np.ascontiguousarray(u_hist, dtype=np.float64), lm, a, z)
+    q, qd = sp.q, sp.qd
+    tau_total = body.kernel_buffers()[5]
+    read, advance, clock = body.read_state_into, body.step_generalized, _t.process_time
+    t0 = clock()
+    for _ in range(1000):
+        clock()
+    timer = (clock() - t0) / 1000  # s per clock() read
+    t_read = t_kernel = t_adv = 0.0
+    n = state.step
+    snapshot_at: frozenset = frozenset()
+    t_start = clock()
+    while n < stop:
+        if n in snapshot_at:  # as in the loop (never true here)
+            pass
+        t0 = clock()
+        read(q, qd)
+        t1 = clock()
+        if step(n):
+            break
+        t2 = clock()
+        advance(tau_total)
+        t3 = clock()
+        t_read += t1 - t0
+        t_kernel += t2 - t1
+        t_adv += t3 - t2
+        n += 1
+    total = clock() - t_start
+    k = 1e6 / max(n - state.step, 1)
+    engine = engine_step_cpu_us(body, 560)
+    # each timed part holds ~1 timer read; 4 reads per step in all
+    m = n - state.step
+    t_read, t_kernel, t_adv = (x - m * timer for x in (t_read, t_kernel, t_adv))
+    total -= 4 * m * timer
+    return {"state_read_us": t_read * k, "kernel_us": t_kernel * k, "motor_and_engine_us": t_adv * k,
+            "engine_bare_us": engine, "python_glue_us": (total - t_read - t_kernel - t_adv) * k,
+            "total_us": total * k, "timer_us": 1e6 * timer, "steps": m}
 
 
 class Recorder:
@@ -249,4 +318,4 @@ class Recorder:
             body_names=tuple(self.sim.body.body_names), metadata=dict(metadata or {}))
 
 
-__all__ = ["Simulator", "SimState", "RunEnd", "Recorder"]
+__all__ = ["Simulator", "SimState", "RunEnd", "Recorder", "profile_steps"]
