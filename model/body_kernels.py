@@ -52,6 +52,17 @@ _JIT = dict(cache=True, nogil=False, fastmath=False, error_model="numpy")
 
 
 @numba.njit(**_JIT)
+def rodrigues(x, y, z, angle):
+    """The 9 entries (row-major) of the rotation by ``angle`` [rad] about the unit axis
+    (x, y, z): Rodrigues' formula, as model.kinematics.rot."""
+    cs, sn = np.cos(angle), np.sin(angle)
+    v = 1.0 - cs
+    return (cs + x * x * v, x * y * v - z * sn, x * z * v + y * sn,
+            y * x * v + z * sn, cs + y * y * v, y * z * v - x * sn,
+            z * x * v - y * sn, z * y * v + x * sn, cs + z * z * v)
+
+
+@numba.njit(**_JIT)
 def chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
                      origin, rot, axis_w, pos, vel):
     """Forward kinematics of the link tree and the contact points' world kinematics.
@@ -95,12 +106,7 @@ def chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, c
                 for c in range(3):
                     rot[i, r, c] = Rp[r, c]
         else:
-            # Rodrigues, as model.kinematics.rot
-            cs, sn = np.cos(qj[i]), np.sin(qj[i])
-            v = 1.0 - cs
-            J00, J01, J02 = cs + x * x * v, x * y * v - z * sn, x * z * v + y * sn
-            J10, J11, J12 = y * x * v + z * sn, cs + y * y * v, y * z * v - x * sn
-            J20, J21, J22 = z * x * v - y * sn, z * y * v + x * sn, cs + z * z * v
+            J00, J01, J02, J10, J11, J12, J20, J21, J22 = rodrigues(x, y, z, qj[i])
             for r in range(3):
                 a0, a1, a2 = Rp[r, 0], Rp[r, 1], Rp[r, 2]
                 rot[i, r, 0] = a0 * J00 + a1 * J10 + a2 * J20

@@ -31,6 +31,7 @@ import numba
 import numpy as np
 
 from . import actuators, geometry
+from .body_kernels import rodrigues
 from .gait2354 import COORD_INDEX, N_DOF, N_MUSCLES, bodies_json
 from .splines import SimmSpline
 
@@ -233,10 +234,11 @@ def kernel_tables(blend: float = geometry.CONDITIONAL_BLEND) -> PathKernelTables
 
 
 def kernel_scratch(tabs: PathKernelTables) -> tuple:
-    """Work arrays of ``path_kernel`` (allocated once): body R (12, 3, 3), o (12, 3); record
-    vectors (n_rec, 3) and centres (n_rec, 3); points x (P, 3), dx (P, n_slot_max, 3)... as flat
-    per-point slot arrays dx (P, n_arm, 3) would be wasteful, so dx is (n_pr + P, 3) keyed by
-    point-record pair, plus member lengths (n_members,) and member arm sums (n_arm,)."""
+    """Work arrays of ``path_kernel`` (allocated once): body frames R (12, 3, 3), o (12, 3);
+    dof records' world vectors and centres (n_rec, 3) each; points x (P, 3) and their moving-point
+    derivatives (P, 3); activities and their derivatives (P + 1,) each (the last: the never-active
+    padding point); member lengths (n_members,); weighted member length derivatives per
+    actuator slot (n_arm,); a spare (n_arm,)."""
     nb, P = tabs.b_parent.shape[0], tabs.pt_body.shape[0]
     n_rec, n_arm = tabs.rec_body.shape[0], tabs.arm_muscle.shape[0]
     return (np.zeros((nb, 3, 3)), np.zeros((nb, 3)), np.zeros((n_rec, 3)), np.zeros((n_rec, 3)),
@@ -317,11 +319,7 @@ def path_kernel(q, tabs, scratch, lmt, arm):
             for i in range(3):
                 rw[r, i] = Rt[i, 0] * ax + Rt[i, 1] * ay + Rt[i, 2] * az
                 rc[r, i] = o[b, i]
-            cs, sn = np.cos(q[rot_coord[k]]), np.sin(q[rot_coord[k]])
-            v = 1.0 - cs
-            J00, J01, J02 = cs + ax * ax * v, ax * ay * v - az * sn, ax * az * v + ay * sn
-            J10, J11, J12 = ay * ax * v + az * sn, cs + ay * ay * v, ay * az * v - ax * sn
-            J20, J21, J22 = az * ax * v - ay * sn, az * ay * v + ax * sn, cs + az * az * v
+            J00, J01, J02, J10, J11, J12, J20, J21, J22 = rodrigues(ax, ay, az, q[rot_coord[k]])
             for i in range(3):
                 a0, a1, a2 = Rt[i, 0], Rt[i, 1], Rt[i, 2]
                 Rt[i, 0] = a0 * J00 + a1 * J10 + a2 * J20
