@@ -238,12 +238,12 @@ def kernel_scratch(tabs: PathKernelTables) -> tuple:
     dof records' world vectors and centres (n_rec, 3) each; points x (P, 3) and their moving-point
     derivatives (P, 3); activities and their derivatives (P + 1,) each (the last: the never-active
     padding point); member lengths (n_members,); weighted member length derivatives per
-    actuator slot (n_arm,); a spare (n_arm,)."""
+    actuator slot (n_arm,)."""
     nb, P = tabs.b_parent.shape[0], tabs.pt_body.shape[0]
     n_rec, n_arm = tabs.rec_body.shape[0], tabs.arm_muscle.shape[0]
     return (np.zeros((nb, 3, 3)), np.zeros((nb, 3)), np.zeros((n_rec, 3)), np.zeros((n_rec, 3)),
             np.zeros((P, 3)), np.zeros((P, 3)), np.zeros(P + 1), np.zeros(P + 1),
-            np.zeros(tabs.mem_weight.shape[0]), np.zeros(n_arm), np.zeros(n_arm))
+            np.zeros(tabs.mem_weight.shape[0]), np.zeros(n_arm))
 
 
 @numba.njit(**_JIT)
@@ -280,7 +280,7 @@ def path_kernel(q, tabs, scratch, lmt, arm):
      pt_body, pt_loc, pt_move, pt_move_coord, pt_cond, pt_lo, pt_hi, pr_ptr, pr_rec, pr_slot, pt_move_slot,
      seg_a, seg_b, seg_between, seg_member, mem_weight, mem_actuator, arm_muscle, arm_coord, act_slot0,
      blend) = tabs
-    R, o, rw, rc, x, dmove, s, ds, mlen, marm, _ = scratch
+    R, o, rw, rc, x, dmove, s, ds, mlen, marm = scratch
     nb = b_parent.shape[0]
     Rt = np.empty((3, 3))
     # 1. body frames and dof records
@@ -289,7 +289,7 @@ def path_kernel(q, tabs, scratch, lmt, arm):
         t0, t1, t2 = b_loc[b, 0], b_loc[b, 1], b_loc[b, 2]
         for k in range(b_tr0[b], b_tr0[b] + b_ntr[b]):
             qc = q[tr_coord[k]]
-            if tr_kind[k] == 1:
+            if tr_kind[k] == 1:  # _T_SPLINE
                 f, fd = _spline(tr_spline[k], qc, sp_off, sp_x, sp_y, sp_b, sp_c, sp_d)
             else:
                 f, fd = qc, 1.0
@@ -370,7 +370,6 @@ def path_kernel(q, tabs, scratch, lmt, arm):
         m = seg_member[g]
         wgt = mem_weight[m]
         mlen[m] += prob * ln
-        # actuator lengths accumulate weighted member lengths: done below via mlen
         # derivative of the probability: each factor's activity depends on one coordinate
         if pt_cond[a] >= 0 or pt_cond[b] >= 0 or seg_between[g, 0] < P:
             for f in range(W + 2):
