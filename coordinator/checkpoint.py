@@ -42,10 +42,17 @@ from .optimizer import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
-FORMAT_VERSION = 3  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals
-READABLE_VERSIONS = (1, 2, 3)  # 1 and 2 are migrated on load (radius = max_step; no residuals)
+FORMAT_VERSION = 4  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
+#                    4: per-equality tolerances and the stall test (issue 8 success rule)
+READABLE_VERSIONS = (1, 2, 3, 4)  # 1-3 are migrated on load (radius = max_step; no residuals;
+#                                   no eq_tol, stall test off)
 #: OptState fields added in version 3; a v1/v2 state had no residuals (n_res = 0) and BFGS only.
 _V3_FIELDS = ("n_res", "res_weight", "r", "jac_res", "fd_rp", "fd_rm", "fb_r", "lm")
+#: OptState fields added in version 4; a v1-v3 state judged feasibility by tol_feasibility alone.
+_V4_FIELDS = ("eq_tol", "history_feas", "best_feas", "stall_range")
+#: [optimizer] fields added in version 4 and the values that keep an older run's rule: its
+#: checkpoint resumes as it was started (no stall test, no relative KKT test), bit for bit.
+_V4_CONFIG = {"stall_window": 0, "tol_optimality_rel": 0.0}
 DEFAULT_KEEP = 3
 _NAME = re.compile(r"^ckpt-(\d{6,})-(\d{6,})\.bin$")
 _DTYPES = {"float64": "<f8", "int64": "<i8", "bool": "|b1"}
@@ -156,6 +163,16 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         # v1/v2 -> v3: a problem without residuals; the arrays are empty, lm is unused (BFGS)
         migrated = {k: None for k in _V3_FIELDS}
         want = [w for w in want if w not in migrated]
+    migrated4 = False
+    if version in (1, 2, 3) and not set(_V4_FIELDS) & set(stored):
+        # v1-v3 -> v4: no eq_tol (feasibility by tol_feasibility, as that code did); the new
+        # [optimizer] tests stay off so the run goes on exactly as it was started.
+        migrated4 = True
+        want = [w for w in want if w not in _V4_FIELDS]
+        conf = stored.get("config")
+        if isinstance(conf, dict) and isinstance(conf.get("config"), dict):
+            conf = {"config": {**_V4_CONFIG, **conf["config"]}}
+            stored["config"] = conf
     if sorted(stored) != sorted(want):
         missing = sorted(set(want) - set(stored))
         unknown = sorted(set(stored) - set(want))
@@ -199,6 +216,16 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         kw.update(n_res=0, res_weight=0.0, r=empty(0), jac_res=empty((0, n)),
                   fd_rp=empty((n, 0)), fd_rm=empty((n, 0)), fb_r=empty(0),
                   lm=float(kw["config"].lm_initial))
+    if migrated4:
+        tol = kw["config"].tol_feasibility
+        hist = kw["history"]
+        feas = (hist[:, 2] / tol) if hist.ndim == 2 and hist.shape[0] else np.zeros(0)
+        feas = np.array(feas, dtype=np.float64)
+        feas.setflags(write=False)
+        eq_tol = np.zeros(0)
+        eq_tol.setflags(write=False)
+        kw.update(eq_tol=eq_tol, history_feas=feas, best_feas=float(kw["best_violation"]) / tol,
+                  stall_range=float("nan"))
     extra = header.get("extra", {})
     return OptState(**kw), extra if isinstance(extra, dict) else {}
 

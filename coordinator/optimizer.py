@@ -41,8 +41,8 @@ from model.api import Evaluation, ProblemSpec, perturb
 from model.configtools import ConfigError, doc
 
 from .qp import blas_single_thread
-from .sqp_step import (_alphas, _fd_fresh, _gradient_plan, _max_violation, _ro, _tell_gradient,
-                       _tell_line_search, _tell_soc)
+from .sqp_step import (_alphas, _fd_fresh, _feas_ratio, _feasible, _gradient_plan,
+                       _max_violation, _rel, _ro, _tell_gradient, _tell_line_search, _tell_soc)
 
 PHASES = ("gradient", "line_search", "soc", "done")
 HESSIANS = ("bfgs", "gauss_newton")
@@ -105,6 +105,16 @@ class OptConfig:
         "gauss_newton: lower limit of lm, cost units per x unit squared (default 1e-8)"))
     lm_max: float = field(default=1e8, metadata=doc(
         "gauss_newton: upper limit of lm, cost units per x unit squared (default 1e8)"))
+    stall_window: int = field(default=20, metadata=doc(
+        "stationarity test for noisy finite differences: converged when the last stall_window "
+        "accepted iterates were all feasible (|c_i| within the problem's eq_tol, else "
+        "tol_feasibility) and the cost's max - min over them <= stall_rel_change |cost|, "
+        "accepted iterations; 0 = off (default 20)"))
+    stall_rel_change: float = field(default=1e-3, metadata=doc(
+        "relative cost range of the stall test, 1 (default 1e-3 = 0.1 %)"))
+    tol_optimality_rel: float = field(default=0.0, metadata=doc(
+        "relative KKT test: converged at a feasible point when max |projected Lagrangian "
+        "gradient| <= tol_optimality_rel * max |cost gradient|, 1; 0 = off (default 0)"))
 
     def validate(self) -> None:
         if self.max_iterations < 0:
@@ -133,6 +143,13 @@ class OptConfig:
             raise ConfigError(f"hessian must be one of {', '.join(HESSIANS)}, got {self.hessian!r}")
         if not (0 < self.lm_min <= self.lm_initial <= self.lm_max and math.isfinite(self.lm_max)):
             raise ConfigError("need 0 < lm_min <= lm_initial <= lm_max < inf")
+        if self.stall_window < 0 or (self.stall_window == 1):
+            # one iterate has no range: a window of 1 would stop at the first feasible point
+            raise ConfigError(f"stall_window must be 0 (off) or >= 2, got {self.stall_window}")
+        if not (self.stall_rel_change >= 0 and math.isfinite(self.stall_rel_change)):
+            raise ConfigError(f"stall_rel_change must be finite and >= 0, got {self.stall_rel_change}")
+        if not (0 <= self.tol_optimality_rel < 1):
+            raise ConfigError(f"tol_optimality_rel must be in [0, 1), got {self.tol_optimality_rel}")
 
 
 # ------------------------------------------------------------------------ batch messages
@@ -233,6 +250,10 @@ class OptState:
     r (n_res,): residuals at x; jac_res (n_res, n); fd_rp/fd_rm (n, n_res) at the +/- points;
     fb_r (n_res,); lm: Levenberg-Marquardt damping (hessian "gauss_newton"; B then holds the
     BFGS of the rest of the Lagrangian, without the residual term).
+    eq_tol (n_eq,) or (0,): per-equality tolerances (model.api.ProblemSpec.eq_tol; empty = all
+    tol_feasibility); history_feas (k,): feasibility ratio (``sqp_step._feas_ratio``, <= 1 =
+    feasible) of each history row; best_feas: that ratio at best_x; stall_range: cost max - min
+    over the last stall_window accepted iterates (NaN until the window is full or when off).
     """
 
     config: OptConfig
@@ -310,13 +331,23 @@ class OptState:
     fd_rm: np.ndarray
     fb_r: np.ndarray
     lm: float
+    eq_tol: np.ndarray
+    history_feas: np.ndarray
+    best_feas: float
+    stall_range: float
 
 
 @dataclass(frozen=True, eq=False)
 class OptResult:
     """Scipy-like outcome. status: "converged" | "stopped" | "failed" | "running";
-    reason: "kkt" | "small_step" | "max_iterations" | "line_search" | "base_failed" |
-    "gradient_failed" | "qp_failed" | "" (running)."""
+    reason: "kkt" | "kkt_relative" | "small_step" | "stall" | "max_iterations" | "line_search"
+    | "base_failed" | "gradient_failed" | "qp_failed" | "" (running).
+
+    success is True only when BOTH hold at the returned x: feasible (feasibility_ratio <= 1:
+    every |c_i| <= eq_tol_i, or tol_feasibility without eq_tol, and max(0, -g) <=
+    tol_feasibility) and a stationarity test passed (stationarity_test: one of
+    STATIONARITY_TESTS, with stationarity_value <= stationarity_limit; "" when none passed).
+    """
 
     x: np.ndarray
     cost: float
@@ -333,6 +364,19 @@ class OptResult:
     best_x: np.ndarray
     best_cost: float
     best_violation: float
+    feasibility_ratio: float = math.nan
+    feasible: bool = False
+    stationarity_test: str = ""
+    stationarity_value: float = math.nan
+    stationarity_limit: float = math.nan
+
+
+#: Stationarity tests a converged run can have passed (OptState.reason), and what their value
+#: and limit are: kkt: max |projected Lagrangian gradient| vs tol_optimality (cost units);
+#: kkt_relative: that over max |cost gradient| vs tol_optimality_rel; small_step: max |QP
+#: step| vs tol_step (1 + max |x|) (units of x); stall: cost range over the last stall_window
+#: accepted iterates over |cost| vs stall_rel_change.
+STATIONARITY_TESTS = ("kkt", "kkt_relative", "small_step", "stall")
 
 
 # ---------------------------------------------------------------------------------- init
@@ -357,6 +401,10 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
     if nr < 0 or not (wr >= 0 and math.isfinite(wr)):
         raise ValueError(f"{spec.name}: n_res must be >= 0 and res_weight finite >= 0")
     gn = config.hessian == "gauss_newton"
+    eq_tol = np.asarray(getattr(spec, "eq_tol", np.zeros(0)), dtype=np.float64).reshape(-1)
+    if eq_tol.size and (eq_tol.shape != (me,) or not np.all((eq_tol > 0) & np.isfinite(eq_tol))):
+        raise ValueError(f"{spec.name}: eq_tol must be empty or positive finite with shape "
+                         f"({me},), got shape {eq_tol.shape}")
     return OptState(
         config=config, problem=spec.name, problem_digest=spec.digest, n=n, n_eq=me, n_ineq=mi,
         lower=_ro(lower), upper=_ro(upper), iteration=0, batch_seq=0, phase="gradient",
@@ -371,7 +419,8 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         qp_iterations=0, kkt_optimality=math.inf, kkt_feasibility=math.inf, last_step_norm=0.0,
         last_alpha=0.0, have_best=False, best_x=_ro(x), best_cost=math.inf, best_violation=math.inf,
         history=_ro(z((0, 5))), n_res=nr, res_weight=wr, r=_ro(z(nr)), jac_res=_ro(z((nr, n))),
-        fb_r=_ro(z(nr)), lm=float(config.lm_initial))
+        fb_r=_ro(z(nr)), lm=float(config.lm_initial), eq_tol=_ro(eq_tol), history_feas=_ro(z(0)),
+        best_feas=math.inf, stall_range=math.nan)
 
 
 def _trial_point(st: OptState, alpha: float) -> np.ndarray:
@@ -455,15 +504,42 @@ def _tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
 
 
 # -------------------------------------------------------------------------------- reports
+def stationarity(state: OptState) -> tuple[str, float, float]:
+    """(test, value, limit) of the stationarity test that ended a converged run (see
+    STATIONARITY_TESTS), recomputed from the state; ("", nan, nan) otherwise."""
+    cfg, t = state.config, state.reason
+    if state.status != "converged" or t not in STATIONARITY_TESTS:
+        return "", math.nan, math.nan
+    if t == "kkt":
+        return t, state.kkt_optimality, cfg.tol_optimality
+    if t == "kkt_relative":
+        gmax = float(np.max(np.abs(state.grad), initial=0.0))
+        return t, _rel(state.kkt_optimality, gmax), cfg.tol_optimality_rel
+    if t == "small_step":
+        return (t, float(np.max(np.abs(state.d), initial=0.0)),
+                cfg.tol_step * (1.0 + float(np.max(np.abs(state.x), initial=0.0))))
+    return t, _rel(state.stall_range, state.f), cfg.stall_rel_change
+
+
 def result(state: OptState) -> OptResult:
-    """The outcome so far (final once ``ask`` returns None)."""
+    """The outcome so far (final once ``ask`` returns None). x is the final iterate (best_x is
+    reported beside it); success is judged at that x: feasible there AND a stationarity test
+    passed; a run stopped for any other reason (max_iterations, line search...) never succeeds."""
+    have = state.have_base
+    ratio = _feas_ratio(state, state.c, state.g) if have else math.nan
+    feasible = bool(have and _feasible(state, state.c, state.g))
+    test, value, limit = stationarity(state)
+    passed = bool(test) and value <= limit
     return OptResult(
-        x=state.x, cost=state.f if state.have_base else math.nan,
-        max_violation=_max_violation(state.c, state.g) if state.have_base else math.nan,
-        success=state.status == "converged", status=state.status, reason=state.reason,
+        x=state.x, cost=state.f if have else math.nan,
+        max_violation=_max_violation(state.c, state.g) if have else math.nan,
+        success=state.status == "converged" and feasible and passed, status=state.status,
+        reason=state.reason,
         message=state.message, iterations=state.iteration, evaluations=state.evaluations,
         eq=state.c, ineq=state.g, kkt_optimality=state.kkt_optimality, best_x=state.best_x,
-        best_cost=state.best_cost, best_violation=state.best_violation)
+        best_cost=state.best_cost, best_violation=state.best_violation,
+        feasibility_ratio=ratio, feasible=feasible, stationarity_test=test if passed else "",
+        stationarity_value=value, stationarity_limit=limit)
 
 
 def _num(v: float) -> float | None:
@@ -486,4 +562,6 @@ def summary(state: OptState) -> dict:
         "hessian": state.config.hessian,
         "lm": state.lm if state.config.hessian == "gauss_newton" else None,
         "residual_ss": float(state.r @ state.r) if have and state.n_res else None,
+        "feasibility_ratio": _num(_feas_ratio(state, state.c, state.g)) if have else None,
+        "stall_range": _num(state.stall_range),
     }

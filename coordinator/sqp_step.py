@@ -50,6 +50,34 @@ def _max_violation(c: np.ndarray, g: np.ndarray) -> float:
     return max(float(np.max(np.abs(c), initial=0.0)), float(np.max(-g, initial=0.0)), 0.0)
 
 
+def _feas_ratio(st: OptState, c: np.ndarray, g: np.ndarray) -> float:
+    """max over max_i |c_i| / eq_tol_i (|c_i| / tol_feasibility without eq_tol) and
+    max(0, -g_j) / tol_feasibility: <= 1 means feasible for convergence, in any units."""
+    tol = st.config.tol_feasibility
+    if st.eq_tol.size:
+        ce = float(np.max(np.abs(c) / st.eq_tol, initial=0.0))
+    else:
+        ce = float(np.max(np.abs(c), initial=0.0)) / tol
+    return max(ce, float(np.max(-g, initial=0.0)) / tol, 0.0)
+
+
+def _feasible(st: OptState, c: np.ndarray, g: np.ndarray) -> bool:
+    """Feasible for convergence (and for the best point). Without eq_tol this is exactly the
+    comparison used before eq_tol existed (max violation <= tol_feasibility), so those runs
+    keep their bits; with it, every |c_i| <= eq_tol_i and max(0, -g) <= tol_feasibility."""
+    if not st.eq_tol.size:
+        return _max_violation(c, g) <= st.config.tol_feasibility
+    return _feas_ratio(st, c, g) <= 1.0
+
+
+def _rel(value: float, scale: float) -> float:
+    """value / |scale| for the relative stationarity tests (0/0 = 0, x/0 = inf)."""
+    scale = abs(scale)
+    if scale > 0:
+        return value / scale
+    return 0.0 if value == 0 else np.inf
+
+
 def _viol1(c: np.ndarray, g: np.ndarray) -> float:
     return float(np.sum(np.abs(c)) + np.sum(np.maximum(0.0, -g)))
 
@@ -124,16 +152,22 @@ def _end(st: OptState, status: str, reason: str, message: str, **kw) -> OptState
 
 
 def _update_best(kw: dict, st: OptState, x, f: float, c, g) -> None:
-    """Keep the best point seen: feasible (within tol_feasibility) with lowest cost, else least violation."""
-    tol = st.config.tol_feasibility
+    """Keep the best point seen: feasible (``_feasible``) with lowest cost, else least
+    violation (the feasibility ratio with eq_tol, the max violation without)."""
     v = _max_violation(c, g)
+    q = _feas_ratio(st, c, g)
     have = kw.get("have_best", st.have_best)
     bc, bv = kw.get("best_cost", st.best_cost), kw.get("best_violation", st.best_violation)
+    bq = kw.get("best_feas", st.best_feas)
     if have:
-        better = (v <= tol and f < bc) if bv <= tol else v < bv
+        if st.eq_tol.size:
+            better = (q <= 1.0 and f < bc) if bq <= 1.0 else q < bq
+        else:  # the rule before eq_tol, comparison for comparison
+            tol = st.config.tol_feasibility
+            better = (v <= tol and f < bc) if bv <= tol else v < bv
         if not better:
             return
-    kw.update(have_best=True, best_x=_ro(x), best_cost=float(f), best_violation=v)
+    kw.update(have_best=True, best_x=_ro(x), best_cost=float(f), best_violation=v, best_feas=q)
 
 
 # ------------------------------------------------------------------------- phase handlers
@@ -217,14 +251,24 @@ def _complete_gradient(st: OptState) -> OptState:
     st = _new_direction(st)
     if st.status != "running":
         return st
-    if st.kkt_feasibility <= cfg.tol_feasibility and st.kkt_optimality <= cfg.tol_optimality:
+    feasible = _feasible(st, st.c, st.g)
+    feas_txt = (f"feasibility {st.kkt_feasibility:.3g} <= {cfg.tol_feasibility:g}" if not st.eq_tol.size
+                else f"feasibility ratio {_feas_ratio(st, st.c, st.g):.3g} <= 1 (|c_i| / eq_tol_i)")
+    if feasible and st.kkt_optimality <= cfg.tol_optimality:
         return _end(st, "converged", "kkt",
                     f"KKT conditions met at iteration {st.iteration}: optimality "
-                    f"{st.kkt_optimality:.3g} <= {cfg.tol_optimality:g}, feasibility "
-                    f"{st.kkt_feasibility:.3g} <= {cfg.tol_feasibility:g}")
+                    f"{st.kkt_optimality:.3g} <= {cfg.tol_optimality:g}, {feas_txt}")
+    if cfg.tol_optimality_rel > 0 and feasible:
+        gmax = float(np.max(np.abs(st.grad), initial=0.0))
+        rel = _rel(st.kkt_optimality, gmax)
+        if rel <= cfg.tol_optimality_rel:
+            return _end(st, "converged", "kkt_relative",
+                        f"relative KKT test met at iteration {st.iteration}: optimality "
+                        f"{st.kkt_optimality:.3g} = {rel:.3g} x max |cost gradient| {gmax:.3g} "
+                        f"<= {cfg.tol_optimality_rel:g} x; {feas_txt}")
     dn = float(np.max(np.abs(st.d), initial=0.0))
     if dn <= cfg.tol_step * (1.0 + float(np.max(np.abs(st.x), initial=0.0))):
-        if st.kkt_feasibility <= cfg.tol_feasibility:
+        if feasible:
             return _end(st, "converged", "small_step",
                         f"QP step {dn:.3g} below tol_step at a feasible point (optimality "
                         f"{st.kkt_optimality:.3g})")
@@ -352,14 +396,31 @@ def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g
     sn = float(np.max(np.abs(step), initial=0.0))
     it = st.iteration + 1
     row = np.array([[it, f, _max_violation(c, g), sn, alpha]])
+    history = np.vstack([st.history, row])
+    feas = np.append(st.history_feas, _feas_ratio(st, c, g))
+    w = cfg.stall_window
+    stall_range = float(np.ptp(history[-w:, 1])) if 0 < w <= len(history) else np.nan
+    kw.update(history_feas=_ro(feas), stall_range=stall_range)
     kw.update(x=_ro(xn), have_base=True, f=float(f), c=_ro(c), g=_ro(g), r=_ro(r),
               have_prev=True, s_prev=_ro(step), lag_grad_prev=_ro(lag_prev), iteration=it,
               phase="gradient", ls_round=0, last_step_norm=sn, last_alpha=float(alpha),
-              fb_have=False, history=_ro(np.vstack([st.history, row])),
+              fb_have=False, history=_ro(history),
               **_fd_fresh(st.n, st.n_eq, st.n_ineq, st.n_res))
     if alpha == 1.0 and 0 < st.radius < cfg.max_step:
         kw["radius"] = min(cfg.max_step, st.radius * RADIUS_GROW)  # the model was trusted: widen
     new = dataclasses.replace(st, **kw)
+    # Stationarity for noisy finite differences (issue 8: "cost change < 0.1 % over the last 20
+    # feasible iterations"): the KKT figures of a finite-difference gradient may never get
+    # small, but a cost that no longer moves over a window of feasible iterates is the
+    # practical optimum. Checked before max_iterations: a test that passed is a convergence.
+    if w > 0 and len(history) >= w and bool(np.all(feas[-w:] <= 1.0)) and _feasible(new, c, g):
+        rel = _rel(stall_range, f)
+        if rel <= cfg.stall_rel_change:
+            return _end(new, "converged", "stall",
+                        f"cost stalled at iteration {it}: max - min over the last {w} accepted "
+                        f"iterates {stall_range:.3g} = {rel:.3g} x |cost| <= "
+                        f"{cfg.stall_rel_change:g}, all of them feasible (largest feasibility "
+                        f"ratio {float(np.max(feas[-w:])):.3g} <= 1)")
     if it >= cfg.max_iterations:
         return _end(new, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
     return new
@@ -443,7 +504,7 @@ def _line_search_failed(st: OptState, kw: dict) -> OptState:
         smaller = dataclasses.replace(st, radius=st.radius * RADIUS_SHRINK, b_reset=False, **kw)
         return _new_direction(smaller)
     hint = ("; x is feasible, so this is likely the accuracy limit of the finite-difference "
-            "derivatives" if st.kkt_feasibility <= cfg.tol_feasibility else "")
+            "derivatives" if _feasible(st, st.c, st.g) else "")
     return _end(st, "stopped", "line_search",
                 f"iteration {st.iteration}: line search found no acceptable point "
                 f"({cfg.line_search_rounds} rounds, also after resetting B); "

@@ -38,6 +38,10 @@ class ProblemSpec:
     n_res: int = 0
     res_weight: float = 0.0
     res_names: tuple[str, ...] = ()
+    # Tolerance of each equality (optional, shape (n_eq,), problem units, > 0): the optimizer
+    # counts a point as feasible for convergence when every |c_i| <= eq_tol[i]. Empty: every
+    # equality uses the optimizer's tol_feasibility (the rule before eq_tol existed).
+    eq_tol: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)
