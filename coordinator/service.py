@@ -145,7 +145,18 @@ def _result_doc(problem: str, res: Any) -> dict:
         "cost": float(res.cost) if math.isfinite(res.cost) else None,
         "max_violation": float(res.max_violation) if math.isfinite(res.max_violation) else None,
         "x": [float(v) for v in x], "x_sha256": x_sha256(x),
+        # issue 8's rule: success = feasible at this x (ratio <= 1: every |c_i| within its
+        # tolerance) AND the named stationarity test passed, with its value and limit
+        "feasible": bool(res.feasible),
+        "feasibility_ratio": _fin(res.feasibility_ratio),
+        "stationarity": {"test": res.stationarity_test,
+                         "value": _fin(res.stationarity_value),
+                         "limit": _fin(res.stationarity_limit)},
     }
+
+
+def _fin(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
 
 
 def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,

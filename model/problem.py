@@ -37,6 +37,7 @@ from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, N_MUSCLES
 from .initial_state import InitialState, solve_initial_state
 from .metabolics import MetabolicParams
 from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
+from .terminal import problem_tolerances
 
 TERMS = ("basal", "activation", "maintenance", "shortening", "work")
 
@@ -153,7 +154,10 @@ class GaitProblem:
             name="gait", n=n, n_eq=2 * len(CONSTRAINED_COORDS) + N_MUSCLES, n_ineq=0,
             lower=np.zeros(n), upper=np.ones(n), x0=x0, digest=self._digest(),
             variable_names=tuple(self.layout.names()), eq_names=tuple(constraint_names()),
-            n_res=n_res, res_weight=w_res, res_names=res_names)
+            n_res=n_res, res_weight=w_res, res_names=res_names,
+            # issue 8's tolerances (0.5 deg, 0.05 rad/s, 0.01) in this problem's units: the
+            # optimizer's feasibility for convergence is "periodic enough to be a result"
+            eq_tol=problem_tolerances(constraint_names(), config.velocity_constraint_scale))
         self._nominal: Nominal | None = None
 
     def _digest(self) -> str:

@@ -25,6 +25,24 @@ import numpy as np
 TOLERANCES = {"q": ("deg", 0.5, 180.0 / math.pi), "qd": ("rad/s", 0.05, 1.0), "a": ("1", 0.01, 1.0)}
 
 
+def problem_tolerances(names, velocity_constraint_scale: float = 1.0) -> np.ndarray:
+    """The tolerances above in the units of the gait problem's residuals (rad, rad/s divided
+    by velocity_constraint_scale, 1), one per constraint named ``names`` ("q[..]", "qd[..]",
+    "a[..]"): the ProblemSpec.eq_tol the optimizer judges convergence with, from the same
+    TOLERANCES this module checks exports and reports with."""
+    out = []
+    for name in names:
+        kind = name.split("[", 1)[0]
+        if kind not in TOLERANCES:
+            raise ValueError(f"terminal tolerances: unknown constraint kind in {name!r}")
+        _, tol, f = TOLERANCES[kind]
+        t = tol / f
+        if kind == "qd":  # the problem's rate residuals are divided by the scale
+            t = t / velocity_constraint_scale
+        out.append(t)
+    return np.array(out, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class TerminalRow:
     name: str  # e.g. "q[knee_angle_r]"
