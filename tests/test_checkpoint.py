@@ -1,6 +1,7 @@
 """Checkpoints (exact round trip, corruption detected and skipped) and the journal; bitwise resume."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import struct
@@ -238,14 +239,73 @@ def test_version_2_checkpoint_is_migrated():
     header = json.loads(data[16:16 + hlen])
     payload = data[16 + hlen:-32]
     header["version"] = 2
-    for k in ck._V3_FIELDS:
+    for k in ck._V3_FIELDS + ck._V4_FIELDS:
         del header["fields"][k]
-    for k in ("hessian", "gn_bfgs_rest", "lm_initial", "lm_min", "lm_max"):
+    for k in ("hessian", "gn_bfgs_rest", "lm_initial", "lm_min", "lm_max", *ck._V4_CONFIG):
         del header["fields"]["config"]["config"][k]
     back, _ = ck.decode_state(ck._pack(header, payload), "v2.bin")
     assert back.n_res == 0 and back.r.shape == (0,) and back.jac_res.shape == (0, 4)
-    assert ck.state_digest(back) == ck.state_digest(st)
+    old_rule = dataclasses.replace(st, config=dataclasses.replace(st.config, **ck._V4_CONFIG))
+    assert ck.state_digest(back) == ck.state_digest(old_rule)
     del header["fields"]["radius"]  # a version 1 file lacks both
     header["version"] = 1
     back1, _ = ck.decode_state(ck._pack(header, payload), "v1.bin")
-    assert ck.state_digest(back1) == ck.state_digest(st)
+    assert ck.state_digest(back1) == ck.state_digest(old_rule)
+
+
+def _as_version_3(state: opt.OptState) -> bytes:
+    """The bytes a format-3 program wrote for ``state``: no eq_tol, history_feas, best_feas,
+    stall_range, and an [optimizer] config without stall_window, stall_rel_change and
+    tol_optimality_rel."""
+    data = ck.encode_state(state, {"run_id": "old"})
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    header = json.loads(data[16:16 + hlen])
+    payload = data[16 + hlen:-32]
+    header["version"] = 3
+    for k in ck._V4_FIELDS:
+        del header["fields"][k]
+    for k in ("stall_window", "stall_rel_change", "tol_optimality_rel"):
+        del header["fields"]["config"]["config"][k]
+    return ck._pack(header, payload)
+
+
+def test_version_3_checkpoint_is_migrated_and_resumes_under_its_old_rule():
+    """A format-3 checkpoint (mid-run, with history and a best point) loads with no eq_tol,
+    the feasibility ratios of its history rebuilt from the stored max violations, and the new
+    stationarity tests off (stall_window 0, tol_optimality_rel 0): the resumed run ends with
+    the very bits of a run that never had them."""
+    import dataclasses
+    p = HS071()
+    old_cfg = opt.OptConfig(stall_window=0, line_search_alphas=(1.0, 0.3))
+    st = advance(opt.init(p.spec, dataclasses.replace(old_cfg, stall_window=20)), p, 9)
+    assert st.history.shape[0] >= 2 and st.have_best
+    back, extra = ck.decode_state(_as_version_3(st), "v3.bin")
+    assert extra == {"run_id": "old"}
+    assert back.config == old_cfg and back.config.stall_window == 0
+    assert back.eq_tol.shape == (0,) and np.isnan(back.stall_range)
+    np.testing.assert_array_equal(back.history_feas, st.history[:, 2] / old_cfg.tol_feasibility)
+    assert back.best_feas == st.best_violation / old_cfg.tol_feasibility
+    same_state(back, dataclasses.replace(st, config=old_cfg))  # all other fields bit for bit
+    with pytest.raises(ck.CheckpointError, match="incompatible state fields"):
+        # a v4 file that lacks a v4 field is corrupt, not migrated
+        data = ck.encode_state(st)
+        (hlen,) = struct.unpack("<Q", data[8:16])
+        header = json.loads(data[16:16 + hlen])
+        del header["fields"]["stall_range"]
+        ck.decode_state(ck._pack(header, data[16 + hlen:-32]), "v4.bin")
+    # resumed to the end: the same x as the run under the old rule throughout
+    end_old = advance(opt.init(p.spec, old_cfg), p, 0)
+    while opt.ask(end_old) is not None:
+        end_old = advance(end_old, p, 1)
+    while opt.ask(back) is not None:
+        back = advance(back, p, 1)
+    assert back.x.tobytes() == end_old.x.tobytes() and back.status == "converged"
+
+
+def test_eq_tol_and_stall_state_round_trip():
+    from test_optimizer import DRIFT_CFG, Drift, run
+    st = run(Drift(1e-5, 5e-4), DRIFT_CFG)
+    assert st.reason == "stall" and st.eq_tol.shape == (1,)
+    back, _ = ck.decode_state(ck.encode_state(st))
+    same_state(st, back)
+    assert opt.result(back).success

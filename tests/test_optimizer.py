@@ -12,6 +12,7 @@ from coordinator import optimizer as opt
 from coordinator.qp import solve_qp
 from model.api import Evaluation, ProblemSpec, perturb
 from model.hs071 import F_STAR, HS071, X_STAR
+from model.configtools import ConfigError
 
 
 def run(problem, config=opt.OptConfig(), x0=None, fail=None, max_batches=2000):
@@ -320,3 +321,97 @@ def test_failed_line_search_shrinks_the_trust_box_instead_of_stopping():
     assert shrunk and shrunk[0] == (0.5, 0.125)
     assert r.status == "converged", r.message
     assert abs(r.cost - F_STAR) < 1e-6 * F_STAR
+
+
+# ------------------------------------------------------------- success rule (issue 8)
+class Drift:
+    """f = 1 + slope (x0 + x1) (no minimum inside the box, so the KKT test never passes with
+    slope > tol_optimality), c = x2 + offset with 0 <= x2: |c| can get no smaller than
+    offset (at x2 = 0), which is within eq_tol (1e-3) for offset 5e-4 but far above the default
+    tol_feasibility. max_step 0.01 makes x2 reach 0 only after 5 iterations and x0, x1 drift
+    slowly: slope 1e-5 gives a cost that is feasible and stationary to 0.1 %, slope 1 one that
+    keeps moving."""
+
+    def __init__(self, slope: float, offset: float, eq_tol=(1e-3,)):
+        self.slope, self.offset = slope, offset
+        self.spec = ProblemSpec(name="drift", n=3, n_eq=1, n_ineq=0,
+                                lower=np.array([-5.0, -5.0, 0.0]), upper=np.full(3, 5.0),
+                                x0=np.array([0.0, 0.0, 0.05]), digest="drift",
+                                eq_tol=np.array(eq_tol, dtype=np.float64))
+
+    def evaluate(self, x):
+        return Evaluation(cost=float(1.0 + self.slope * (x[0] + x[1])),
+                          eq=np.array([x[2] + self.offset]), ineq=np.zeros(0))
+
+
+DRIFT_CFG = opt.OptConfig(max_step=0.01, max_iterations=40)
+
+
+def test_stall_test_converges_a_feasible_stationary_run():
+    st = run(Drift(1e-5, 5e-4), DRIFT_CFG)
+    r = opt.result(st)
+    assert st.status == "converged" and st.reason == "stall", st.message
+    assert r.success and r.feasible and r.stationarity_test == "stall"
+    assert r.stationarity_value <= r.stationarity_limit == 1e-3
+    assert r.feasibility_ratio == pytest.approx(0.5)
+    # the window counts feasible iterates only: the first (x2 still > eq_tol) are not in it,
+    # so the test passes later than at iteration stall_window although the cost is flat
+    w = DRIFT_CFG.stall_window
+    assert st.iteration > w and np.all(st.history_feas[-w:] <= 1) and np.any(st.history_feas > 1)
+    assert st.history_feas.shape == (st.iteration,)
+    assert np.ptp(st.history[-w:, 1]) == st.stall_range
+    # the KKT test did not pass (the gradient is 1e-5 > tol_optimality): stall is the reason
+    assert st.kkt_optimality > DRIFT_CFG.tol_optimality
+
+
+def test_without_eq_tol_the_same_run_is_not_feasible_and_not_success():
+    st = run(Drift(1e-5, 5e-4, eq_tol=()), DRIFT_CFG)
+    r = opt.result(st)
+    assert st.reason == "max_iterations" and not r.success and not r.feasible
+    assert r.feasibility_ratio == pytest.approx(5e-4 / DRIFT_CFG.tol_feasibility)
+    assert r.stationarity_test == ""
+
+
+def test_feasible_but_moving_run_is_not_success():
+    st = run(Drift(1.0, 5e-4), DRIFT_CFG)
+    r = opt.result(st)
+    assert r.feasible and np.all(st.history_feas[-20:] <= 1)
+    assert st.status == "stopped" and st.reason == "max_iterations" and not r.success
+    assert st.stall_range > DRIFT_CFG.stall_rel_change * abs(st.f)  # still moving
+    assert r.stationarity_test == ""
+
+
+def test_stationary_but_infeasible_run_is_not_success():
+    st = run(Drift(1e-5, 0.05), DRIFT_CFG)  # |c| >= 0.05 = 50 x eq_tol
+    r = opt.result(st)
+    assert st.stall_range <= DRIFT_CFG.stall_rel_change * abs(st.f)  # the cost does not move
+    assert st.status != "converged" and not r.success and not r.feasible
+    assert r.feasibility_ratio > 49
+
+
+def test_stall_test_off_and_config_checks():
+    st = run(Drift(1e-5, 5e-4), dataclasses.replace(DRIFT_CFG, stall_window=0))
+    assert st.reason == "max_iterations" and not opt.result(st).success
+    assert np.isnan(st.stall_range)
+    for bad in (dict(stall_window=1), dict(stall_window=-1), dict(stall_rel_change=-1.0),
+                dict(tol_optimality_rel=1.0)):
+        with pytest.raises(ConfigError):
+            opt.OptConfig(**bad).validate()
+    p = Drift(1e-5, 5e-4, eq_tol=(1e-3, 1e-3))  # wrong shape
+    with pytest.raises(ValueError, match="eq_tol"):
+        opt.init(p.spec)
+    with pytest.raises(ValueError, match="eq_tol"):
+        opt.init(Drift(1e-5, 5e-4, eq_tol=(0.0,)).spec)
+
+
+def test_relative_kkt_test_and_its_numbers():
+    cfg = opt.OptConfig(tol_optimality=1e-300, tol_optimality_rel=1e-3)
+    st = run(HS071(), cfg)
+    r = opt.result(st)
+    assert st.reason == "kkt_relative" and r.success and r.stationarity_test == "kkt_relative"
+    assert r.stationarity_value == st.kkt_optimality / np.max(np.abs(st.grad)) <= 1e-3
+    ref = opt.result(run(HS071()))  # the plain KKT test, as before
+    assert ref.success and ref.stationarity_test == "kkt"
+    assert ref.stationarity_value == ref.kkt_optimality <= ref.stationarity_limit == 1e-6
+    stopped = opt.result(run(HS071(), opt.OptConfig(max_iterations=3)))
+    assert not stopped.success and stopped.stationarity_test == "" and stopped.reason == "max_iterations"

@@ -92,6 +92,10 @@ def reference(tmp_path_factory):
 def test_two_workers_reach_the_optimum(reference):
     assert reference["problem"] == "hs071"
     assert reference["success"] is True
+    # issue 8's rule in result.json: feasible at x and the stationarity test that passed
+    assert reference["feasible"] is True and reference["feasibility_ratio"] <= 1
+    st = reference["stationarity"]
+    assert st["test"] == "kkt" and st["value"] <= st["limit"] == 1e-6
     assert abs(reference["cost"] - F_STAR) < 1e-6
     assert reference["max_violation"] < 1e-6
     assert len(reference["x"]) == 4 and reference["iterations"] > 0

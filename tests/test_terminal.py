@@ -101,3 +101,28 @@ def test_simulate_out_records_the_exact_residuals(tmp_path, capsys):
     got = np.array(json.loads(traj.metadata["terminal_eq"]))
     np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15)
     assert from_trajectory(traj).source == "residuals recorded with the trajectory"
+
+
+@pytest.mark.parametrize("scale", [1.0, 3.0])
+def test_gait_problem_eq_tol_is_issue_8_in_the_problem_units(scale):
+    """ProblemSpec.eq_tol of the gait problem: 0.5 deg in rad on the 18 angles, 0.05 rad/s
+    divided by velocity_constraint_scale on the 18 rates, 0.01 on the 54 activations; and it is
+    the same rule as the export/report check: residuals just inside eq_tol are met there, just
+    outside are not, row by row."""
+    from model.problem import GaitConfig, GaitProblem
+
+    prob = GaitProblem(GaitConfig(velocity_constraint_scale=scale))
+    tol = prob.spec.eq_tol
+    names = prob.spec.eq_names
+    assert tol.shape == (prob.spec.n_eq,) == (90,)
+    kinds = [n.split("[", 1)[0] for n in names]
+    assert kinds == ["q"] * 18 + ["qd"] * 18 + ["a"] * 54
+    np.testing.assert_allclose(tol[:18], 0.5 * math.pi / 180.0, rtol=1e-15)
+    np.testing.assert_allclose(tol[18:36], 0.05 / scale, rtol=1e-15)
+    np.testing.assert_allclose(tol[36:], 0.01, rtol=1e-15)
+    signs = np.where(np.arange(90) % 2 == 0, 1.0, -1.0)
+    inside = check(names, prob.terminal_eq(0.999 * signs * tol))
+    assert inside.met
+    outside = check(names, prob.terminal_eq(1.001 * signs * tol))
+    assert len(outside.violated()) == 90
+    assert all(1.0 < r.ratio < 1.0011 for r in outside.rows)
