@@ -5,6 +5,15 @@ results, status) and liveliness changes arrive in one queue (protocol.transport 
 there) and are answered from this thread, so no locks are needed and nothing runs inside a
 zenoh callback.
 
+Who may do what (protocol/messages.py, "Binding"): a lease goes only to a worker identity
+(name + hash of its secret key) whose liveliness token is present, one job at a time until
+it has delivered an accepted result; each lease has an unguessable token; batch
+announcements, results and worker errors are accepted only with a token of a lease of that
+batch, and the token (not a name in the payload) says which worker answered. Workers that
+hold nothing and were silent for ``forget_worker_s`` are forgotten; at most MAX_WORKERS are
+tracked. One pump handles at most PUMP_BUDGET queries before the lease timers run again,
+and refusals are logged at most LOG_REFUSALS times per LOG_WINDOW_S, truncated.
+
 Per batch: JobBoard -> leases to workers (``batch_size`` jobs each) -> results validated,
 journaled (fsync) before they are acknowledged -> expired leases and jobs of workers whose
 liveliness token vanished go back to the queue -> every job done: the results in INDEX order.
@@ -12,9 +21,11 @@ The run loop around it (ask, tell, checkpoint, resume) is coordinator/service.py
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import queue
+import secrets
 import sys
 import threading
 import time
@@ -35,6 +46,24 @@ from .status import Status
 STATUS_REFRESH_S = 0.02  # the status snapshot is at most this old while serving
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
 MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, Dask: 3)
+PUMP_BUDGET = 200  # queries handled per pump before the lease timers run again
+LOG_REFUSALS = 20  # refusals logged per LOG_WINDOW_S (the rest are only counted)
+LOG_WINDOW_S = 10.0
+SHOWN_CHARS = 200  # longest piece of a refused message's text that goes into a log line
+
+
+def _shown(text: str) -> str:
+    text = str(text)
+    return text if len(text) <= SHOWN_CHARS else text[:SHOWN_CHARS] + f"... ({len(text)} chars)"
+
+
+@dataclass(frozen=True)
+class _LeaseRec:
+    """What a lease token stands for: the identity it was given to, its batch and jobs."""
+
+    identity: str
+    batch_id: int
+    indices: frozenset
 
 
 @dataclass(frozen=True)
@@ -48,6 +77,8 @@ class Served:
     spec: Any  # model.api.ProblemSpec
     lease_timeout_s: float
     batch_size: int
+    forget_worker_s: float = 60.0
+    max_workers: int = 1024
 
 
 @dataclass
@@ -74,6 +105,10 @@ class JobServer:
         self.status = Status(run_id=served.run_id, problem=served.problem)
         self.cur: _Current | None = None
         self.cpu_s = 0.0  # workers' CPU time of accepted results, s
+        self.tokens: dict[str, _LeaseRec] = {}  # lease token -> lease (this batch and the last)
+        self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
+        self._next_forget = 0.0
+        self.status.max_workers = served.max_workers
         rid = served.run_id
         session.serve(keys.RUN, "run", self.inbox)
         # Status is answered by its own thread from a snapshot, so it answers even while
@@ -126,6 +161,8 @@ class JobServer:
             problem=self.s.problem, problem_digest=self.s.spec.digest,
             problem_config_toml=self.s.problem_toml,
             base_x=np.asarray(batch.base_x, dtype=np.float64), n_jobs=n)
+        prev = None if self.cur is None else self.cur.batch.seq
+        self.tokens = {t: r for t, r in self.tokens.items() if r.batch_id == prev}
         self.cur = _Current(batch=batch, board=board, key=opt.batch_key(batch),
                             announce=codec.encode(ann))
         self.status.iteration, self.status.phase, self.status.batch_id = (
@@ -137,6 +174,7 @@ class JobServer:
             self._update_jobs()
             self._pump(0.05)
             now = time.monotonic()
+            self._forget(now)
             if now >= next_expire:
                 next_expire = now + 0.1
                 expired = board.expire(now)
@@ -154,6 +192,17 @@ class JobServer:
         end = time.monotonic() + seconds
         while time.monotonic() < end and not self.stop.is_set():
             self._pump(min(0.05, end - time.monotonic()))
+            self._forget(time.monotonic())
+
+    def _forget(self, now: float) -> None:
+        """Once a second: forget workers that hold no lease, have no liveliness token and
+        were silent for forget_worker_s."""
+        if now < self._next_forget:
+            return
+        self._next_forget = now + 1.0
+        holding = set() if self.cur is None else {
+            w for w, s in self.cur.board.stats.items() if s.in_flight > 0}
+        self.status.forget(self.s.forget_worker_s, holding)
 
     def _update_jobs(self) -> None:
         st = self.status
@@ -195,19 +244,37 @@ class JobServer:
             if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
                 self.refresh_status()
             return
-        while True:
+        for _ in range(PUMP_BUDGET):
             self._handle(item)
             try:
                 item = self.inbox.get_nowait()
             except queue.Empty:
                 break
+        else:
+            self._handle(item)
         if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
             self.refresh_status()
 
     # ------------------------------------------------------------------ messages
-    def _reject(self, inc: Incoming, reason: str) -> None:
+    def _reject(self, inc: Incoming, reason: str, refused: str | None = None) -> None:
+        """Refuse a query with an ErrorReply; ``refused``: the status.refused counter (a
+        message that lacked a valid token or key) to count it under as well."""
         self.status.rejected_messages += 1
-        self.log(f"rejected message on {inc.key}: {reason}")
+        if refused is not None:
+            self.status.refused[refused] = self.status.refused.get(refused, 0) + 1
+        reason = _shown(reason)
+        now = time.monotonic()
+        start, logged, suppressed = self._log_window
+        if now - start > LOG_WINDOW_S:
+            if suppressed:
+                self.log(f"... and {suppressed} more refused message(s) not logged")
+            start, logged, suppressed = now, 0, 0
+        if logged < LOG_REFUSALS:
+            self.log(f"rejected message on {_shown(inc.key)}: {reason}")
+            logged += 1
+        else:
+            suppressed += 1
+        self._log_window = (start, logged, suppressed)
         self.refresh_status()  # before the reply: whoever was refused sees it counted
         inc.reply(codec.encode(m.ErrorReply(reason=reason)))
 
@@ -216,7 +283,8 @@ class JobServer:
             wid = keys.worker_of_token(item.key)
             if wid is None:
                 return
-            self.status.token(wid, item.alive)
+            if not self.status.token(wid, item.alive):
+                return  # not tracked (MAX_WORKERS unproven workers already)
             self._update_jobs()
             if not item.alive:
                 lost = self.cur.board.worker_lost(wid) if self.cur is not None else []
@@ -258,7 +326,19 @@ class JobServer:
             err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
         if err:
             return self._reject(inc, err)
-        self.status.seen(req.worker_id, req.host)
+        try:
+            ident = keys.worker_identity(req.worker_id, req.worker_key)
+        except ValueError as exc:
+            return self._reject(inc, f"LeaseRequest.worker_key: {exc}", refused="bad_worker_key")
+        w = self.status.workers.get(ident)
+        if w is None or not w.alive:
+            # Leases only to a session that holds its liveliness token (so each identity is
+            # a live session, admitted by the transport's access control).
+            self.status.refused["no_liveliness"] = self.status.refused.get("no_liveliness", 0) + 1
+            return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.1,
+                                                   reason="no liveliness token for this worker yet")))
+        req = dataclasses.replace(req, worker_id=ident)
+        self.status.seen(ident, req.host)
         now = time.monotonic()
         if self.cur is not None:
             # A worker asks for work only when it holds none (it runs one lease at a time), so
@@ -279,7 +359,10 @@ class JobServer:
         # share of what is queued per lease (never less than one job).
         live = max(1, len(self.status.live_workers()))
         share = -(-self.cur.board.counts()["queued"] // live)
-        idx = self.cur.board.lease(req.worker_id, now, max(1, min(req.max_jobs, self.s.batch_size, share)))
+        # A worker that has not delivered an accepted result yet gets one job at a time (so
+        # ever new identities cannot hoard a batch).
+        cap = self.s.batch_size if w.jobs_done > 0 else 1
+        idx = self.cur.board.lease(req.worker_id, now, max(1, min(req.max_jobs, cap, share)))
         if not idx:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S,
                                                    reason="all jobs leased")))
@@ -289,10 +372,13 @@ class JobServer:
                            x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
                      for i in idx)
         self._update_jobs()
+        token = secrets.token_hex(16)
+        self._remember(token, _LeaseRec(req.worker_id, self.cur.batch.seq, frozenset(int(i) for i in idx)))
         try:
             data = codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
                                         iteration=self.cur.batch.iteration,
-                                        deadline_s=self.s.lease_timeout_s, jobs=jobs))
+                                        deadline_s=self.s.lease_timeout_s, jobs=jobs,
+                                        token=token, worker=req.worker_id))
         except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
             spec = self.s.spec
             self.cur.board.restore_results({int(i): EvalResult(
@@ -304,6 +390,35 @@ class JobServer:
                                                    reason="try again")))
         inc.reply(data)
 
+    def _remember(self, token: str, rec: _LeaseRec) -> None:
+        """Keep a lease token (bounded: the oldest of this batch go first past the cap; a
+        result under a forgotten token is refused and its job simply redone)."""
+        cap = 4 * (len(self.cur.batch.requests) + 256)
+        while len(self.tokens) >= cap:
+            self.tokens.pop(next(iter(self.tokens)))
+        self.tokens[token] = rec
+
+    def _lease_of(self, token: str, batch_id: int, index: int | None) -> tuple[_LeaseRec | None, str]:
+        """The lease ``token`` stands for if it is one of batch ``batch_id`` (covering job
+        ``index`` unless None), else None and why."""
+        rec = self.tokens.get(token) if isinstance(token, str) else None
+        if rec is None:
+            return None, "not the token of any lease of this run (a result needs the token of its lease)"
+        if rec.batch_id != batch_id:
+            return None, f"the token is of a lease of batch {rec.batch_id}, not {batch_id}"
+        if index is not None and index not in rec.indices:
+            return None, f"the token's lease does not cover job {index}"
+        return rec, ""
+
+    def _holder_of(self, r: m.ResultMsg, kind: str):
+        """(r with worker_id = the identity its lease token was given to, None), or (None,
+        (reason, refused counter)) when the token is not one of a lease covering the job:
+        who answered is the lease's holder, never the name in the payload."""
+        rec, why = self._lease_of(r.token, r.batch_id, r.index)
+        if rec is None:
+            return None, (f"ResultMsg.token: {why}", kind)
+        return dataclasses.replace(r, worker_id=rec.identity), None
+
     def _on_worker_error(self, inc: Incoming, r: m.ResultMsg) -> None:
         """The worker could not evaluate (see protocol.messages.WORKER_ERROR): its jobs go back
         to the queue for others, it gets no more of this batch, and the job counts a loss
@@ -312,7 +427,6 @@ class JobServer:
         if cur is None or r.batch_id != cur.batch.seq or not 0 <= r.index < len(cur.batch.requests):
             return inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id,
                                                 index=r.index, status="unknown")))
-        self.status.seen(r.worker_id)
         self.status.worker_errors += 1
         first = r.worker_id not in cur.broken
         cur.broken.add(r.worker_id)
@@ -331,6 +445,10 @@ class JobServer:
             return self._reject(inc, err)
         if keys.batch_id_of(inc.key) != q.batch_id:
             return self._reject(inc, f"BatchQuery.batch_id {q.batch_id} does not match key {inc.key}")
+        if self.cur is not None and q.batch_id == self.cur.batch.seq:
+            rec, why = self._lease_of(q.token, q.batch_id, None)
+            if rec is None:
+                return self._reject(inc, f"BatchQuery.token: {why}", refused="batch_without_lease")
         if self.cur is None or q.batch_id != self.cur.batch.seq:
             cur = None if self.cur is None else self.cur.batch.seq
             return inc.reply(codec.encode(m.ErrorReply(
@@ -341,6 +459,9 @@ class JobServer:
         err = self._check_run_worker(r.run_id, r.worker_id)
         spec = self.s.spec
         if not err and m.is_worker_error(r.ok, r.reason):
+            r, why = self._holder_of(r, "worker_error_without_lease")
+            if r is None:
+                return self._reject(inc, why[0], refused=why[1])
             return self._on_worker_error(inc, r)
         if not err:
             if r.eq.shape != (spec.n_eq,):
@@ -356,6 +477,9 @@ class JobServer:
             err = f"ResultMsg.index: {r.index} not in [0, {len(cur.batch.requests)})"
         if err:
             return self._reject(inc, err)
+        r, why = self._holder_of(r, "result_without_lease")
+        if r is None:
+            return self._reject(inc, why[0], refused=why[1])
         self.status.seen(r.worker_id)
         if r.batch_id < cur.batch.seq:  # an earlier batch, already told to the optimizer
             self.status.late_results += 1

@@ -50,6 +50,11 @@ class ServerConfig:
         "newest checkpoint files kept in <run_dir>/checkpoints, count (default 3)"))
     status_interval_s: float = field(default=2.0, metadata=doc(
         "period of the status/progress publication, s (default 2)"))
+    forget_worker_s: float = field(default=60.0, metadata=doc(
+        "a worker without a liveliness token that holds no lease is forgotten after this "
+        "long without a message, s (default 60)"))
+    max_workers: int = field(default=1024, metadata=doc(
+        "most workers tracked at once (beyond it unproven ones are evicted), count (default 1024)"))
 
     def validate(self) -> None:
         if not self.lease_timeout_s > 0:
@@ -58,6 +63,10 @@ class ServerConfig:
             raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.checkpoint_keep < 1:
             raise ConfigError(f"checkpoint_keep must be >= 1, got {self.checkpoint_keep}")
+        if not self.forget_worker_s > 0:
+            raise ConfigError(f"forget_worker_s must be > 0 s, got {self.forget_worker_s}")
+        if self.max_workers < 1:
+            raise ConfigError(f"max_workers must be >= 1, got {self.max_workers}")
         if not self.status_interval_s > 0:
             raise ConfigError(f"status_interval_s must be > 0 s, got {self.status_interval_s}")
         for e in self.listen + self.connect:

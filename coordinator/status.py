@@ -18,13 +18,19 @@ RATE_WINDOW_S = 30.0  # evals_per_s is measured over the last 30 s of accepted r
 
 @dataclass
 class WorkerStat:
-    """What the coordinator knows about one worker (ids come from the worker's messages)."""
+    """What the coordinator knows about one worker. id: its identity (protocol.keys.
+    worker_identity: name + hash of its secret key, the key of its liveliness token)."""
 
     id: str
     host: str = ""
     jobs_done: int = 0
     last_seen: float = 0.0  # unix time, s
-    alive: bool = True  # liveliness token present (or seen recently by message)
+    alive: bool = False  # its liveliness token is present
+
+    @property
+    def name(self) -> str:
+        from protocol.keys import name_of_identity
+        return name_of_identity(self.id)
 
 
 def _num(v: Any) -> float | None:
@@ -60,29 +66,58 @@ class Status:
     lost_workers: int = 0
     evaluations: int = 0
     in_flight_by_worker: dict = field(default_factory=dict)  # worker id -> jobs it holds now
+    refused: dict = field(default_factory=dict)  # why -> messages refused for lack of a valid token/key
+    forgotten_workers: int = 0  # silent workers holding nothing, dropped from `workers`
+    max_workers: int = 1024  # most workers tracked at once
     started: float = field(default_factory=time.time)
     _accepts: collections.deque = field(default_factory=collections.deque)
 
     # ------------------------------------------------------------------ events
     def seen(self, worker_id: str, host: str | None = None, now: float | None = None) -> WorkerStat:
+        """A message from a worker the service has admitted (it holds a lease or a token)."""
         w = self.workers.get(worker_id)
         if w is None:
             w = self.workers[worker_id] = WorkerStat(id=worker_id)
         if host:
-            w.host = host
+            w.host = host[:64]
         w.last_seen = time.time() if now is None else now
-        w.alive = True
         return w
 
-    def token(self, worker_id: str, alive: bool) -> None:
+    def token(self, worker_id: str, alive: bool) -> bool:
+        """A liveliness token appeared or went; False if the worker is not tracked (the
+        table is full of unproven workers: at most ``max_workers``)."""
         w = self.workers.get(worker_id)
         if w is None:
             if not alive:
-                return
+                return False
+            if len(self.workers) >= self.max_workers and not self._evict_one():
+                return False
             w = self.workers[worker_id] = WorkerStat(id=worker_id, last_seen=time.time())
         w.alive = alive
         if not alive:
             self.lost_workers += 1
+        return True
+
+    def _evict_one(self) -> bool:
+        """Make room: drop the longest-silent worker without a token, else the longest-silent
+        one that never delivered a result."""
+        for pick in (lambda w: not w.alive, lambda w: w.jobs_done == 0):
+            cands = [w for w in self.workers.values() if pick(w) and w.id not in self.in_flight_by_worker]
+            if cands:
+                del self.workers[min(cands, key=lambda w: w.last_seen).id]
+                self.forgotten_workers += 1
+                return True
+        return False
+
+    def forget(self, after_s: float, holding: set, now: float | None = None) -> int:
+        """Drop workers without a token, holding no lease, silent for ``after_s``; how many."""
+        now = time.time() if now is None else now
+        gone = [w.id for w in self.workers.values()
+                if not w.alive and w.id not in holding and now - w.last_seen > after_s]
+        for wid in gone:
+            del self.workers[wid]
+        self.forgotten_workers += len(gone)
+        return len(gone)
 
     def accepted(self, worker_id: str, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
@@ -126,7 +161,7 @@ class Status:
             "evals_per_s": round(rate, 3),
             "eta_s": None if eta is None else round(eta, 2),
             "workers": [
-                {"id": w.id, "host": w.host, "jobs_done": w.jobs_done,
+                {"id": w.name, "identity": w.id, "host": w.host, "jobs_done": w.jobs_done,
                  "in_flight": int(self.in_flight_by_worker.get(w.id, 0)),
                  "last_seen": round(w.last_seen, 3), "alive": w.alive}
                 for w in sorted(self.workers.values(), key=lambda w: w.id)
@@ -140,6 +175,8 @@ class Status:
             "unknown_results": self.unknown_results,
             "expired_leases": self.expired_leases,
             "lost_workers": self.lost_workers,
+            "forgotten_workers": self.forgotten_workers,
+            "refused": dict(sorted(self.refused.items())),
             "uptime_s": round(time.time() - self.started, 3),
             "time": round(time.time(), 3),
         }
@@ -170,7 +207,9 @@ def format_table(doc: dict) -> str:
         + (f"   at {time.strftime('%H:%M:%S', time.localtime(ck['time']))}" if ck.get("time") else ""),
         f"messages   rejected {doc.get('rejected_messages', 0)}   duplicate {doc.get('duplicate_results', 0)}"
         f"   late {doc.get('late_results', 0)}   expired leases {doc.get('expired_leases', 0)}",
-        f"workers    {doc.get('live_workers', 0)} live",
+        f"workers    {doc.get('live_workers', 0)} live"
+        + (f"   refused {sum(doc['refused'].values())} without a valid lease/key "
+           f"({', '.join(f'{k} {v}' for k, v in doc['refused'].items())})" if doc.get("refused") else ""),
     ]
     workers = doc.get("workers") or []
     if workers:

@@ -11,6 +11,10 @@ Layout (little-endian):
         jobs  = u32 count | count x (u32 index | u8 kind | i32 var | f64 step | u8 has_x | [arr])
 Nothing may follow the last field.
 
+Limits (both directions; an attacker's input is bounded before anything else reads it): a
+message is at most MAX_MESSAGE bytes; a string at most MAX_STR bytes (MAX_STR_FIELD for the
+few longer fields); an array at most MAX_ARRAY floats; a lease at most MAX_JOBS jobs.
+
 ``decode`` raises ProtocolError naming the message type and the field for: wrong magic,
 version or type, truncated data, trailing bytes, an invalid enum or bool, non-finite numbers,
 bad utf-8. Checks that need context (run id, batch, array sizes against the problem) belong
@@ -31,7 +35,11 @@ _U32 = struct.Struct("<I")
 _I64 = struct.Struct("<q")
 _F64 = struct.Struct("<d")
 _JOB = struct.Struct("<IBid")
-MAX_ARRAY = 1 << 24  # floats; far above any problem (gait: 810), guards absurd counts
+MAX_ARRAY = 1 << 20  # floats; far above any problem (gait: 810), guards absurd counts
+MAX_JOBS = 1 << 16  # jobs in one Lease (the coordinator sends batch_size, default 8)
+MAX_STR = 256  # bytes of a string field (ids, names, tokens, states)
+MAX_STR_FIELD = {"problem_config_toml": 1 << 20, "reason": 2048}  # bytes, longer fields
+MAX_MESSAGE = 32 << 20  # bytes of one encoded message
 
 # Stable wire ids: never renumber, only append.
 TYPE_IDS: dict[type, int] = {
@@ -43,18 +51,18 @@ _BY_ID = {v: k for k, v in TYPE_IDS.items()}
 SCHEMA: dict[type, tuple[tuple[str, str], ...]] = {
     m.RunQuery: (("worker_id", "str"),),
     m.RunInfo: (("run_id", "str"), ("problem", "str"), ("state", "str")),
-    m.BatchQuery: (("run_id", "str"), ("batch_id", "int"), ("worker_id", "str")),
+    m.BatchQuery: (("run_id", "str"), ("batch_id", "int"), ("worker_id", "str"), ("token", "str")),
     m.BatchAnnounce: (("run_id", "str"), ("iteration", "int"), ("batch_id", "int"),
                       ("phase", "str"), ("problem", "str"), ("problem_digest", "str"),
                       ("problem_config_toml", "str"), ("base_x", "arr"), ("n_jobs", "int")),
     m.LeaseRequest: (("run_id", "str"), ("worker_id", "str"), ("host", "str"),
-                     ("max_jobs", "int"), ("known_batch", "int")),
+                     ("max_jobs", "int"), ("known_batch", "int"), ("worker_key", "str")),
     m.Lease: (("run_id", "str"), ("batch_id", "int"), ("iteration", "int"),
-              ("deadline_s", "f64"), ("jobs", "jobs")),
+              ("deadline_s", "f64"), ("jobs", "jobs"), ("token", "str"), ("worker", "str")),
     m.NoWork: (("run_id", "str"), ("retry_s", "f64"), ("reason", "str")),
     m.ResultMsg: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("worker_id", "str"),
                   ("cost", "f64"), ("eq", "arr"), ("ineq", "arr"), ("ok", "bool"),
-                  ("reason", "str"), ("cpu_s", "f64")),
+                  ("reason", "str"), ("cpu_s", "f64"), ("token", "str")),
     m.Ack: (("run_id", "str"), ("batch_id", "int"), ("index", "int"), ("status", "str")),
     m.ErrorReply: (("reason", "str"),),
 }
@@ -66,6 +74,10 @@ class ProtocolError(ValueError):
 
 def _name(cls: type) -> str:
     return cls.__name__
+
+
+def _str_limit(where: str) -> int:
+    return MAX_STR_FIELD.get(where.rsplit(".", 1)[-1], MAX_STR)
 
 
 # ----------------------------------------------------------------------------- encoding
@@ -86,6 +98,9 @@ def _put(out: list[bytes], code: str, value, where: str) -> None:
         if not isinstance(value, str):
             raise ProtocolError(f"{where}: expected str, got {type(value).__name__}")
         b = value.encode("utf-8")
+        limit = _str_limit(where)
+        if len(b) > limit:
+            raise ProtocolError(f"{where}: {len(b)} bytes exceeds the limit of {limit}")
         out.append(_U32.pack(len(b)))
         out.append(b)
     elif code == "int":
@@ -102,6 +117,8 @@ def _put(out: list[bytes], code: str, value, where: str) -> None:
     elif code == "arr":
         _put_arr(out, value, where)
     elif code == "jobs":
+        if len(value) > MAX_JOBS:
+            raise ProtocolError(f"{where}: {len(value)} jobs exceeds {MAX_JOBS}")
         out.append(_U32.pack(len(value)))
         for i, job in enumerate(value):
             w = f"{where}[{i}]"
@@ -134,7 +151,10 @@ def encode(msg) -> bytes:
             _put(out, code, getattr(msg, fname), where)
         except struct.error as exc:  # an int out of its wire range
             raise ProtocolError(f"{where}: {exc}") from None
-    return b"".join(out)
+    data = b"".join(out)
+    if len(data) > MAX_MESSAGE:
+        raise ProtocolError(f"{_name(cls)}: {len(data)} bytes exceeds the limit of {MAX_MESSAGE}")
+    return data
 
 
 # ----------------------------------------------------------------------------- decoding
@@ -166,6 +186,9 @@ class _Reader:
     def field(self, code: str, where: str):
         if code == "str":
             (n,) = self.unpack(_U32, where)
+            limit = _str_limit(where)
+            if n > limit:
+                raise ProtocolError(f"{where}: {n} bytes exceeds the limit of {limit}")
             raw = self.take(n, where)
             try:
                 return raw.decode("utf-8")
@@ -187,8 +210,8 @@ class _Reader:
             return self.arr(where)
         if code == "jobs":
             (count,) = self.unpack(_U32, where)
-            if count > MAX_ARRAY:
-                raise ProtocolError(f"{where}: job count {count} exceeds {MAX_ARRAY}")
+            if count > MAX_JOBS:
+                raise ProtocolError(f"{where}: job count {count} exceeds {MAX_JOBS}")
             jobs = []
             for i in range(count):
                 w = f"{where}[{i}]"
@@ -211,6 +234,8 @@ def decode(data: bytes, expect: type | tuple[type, ...] | None = None):
     is not of the type(s) ``expect``."""
     if not isinstance(data, (bytes, bytearray)):
         raise ProtocolError(f"decode: expected bytes, got {type(data).__name__}")
+    if len(data) > MAX_MESSAGE:
+        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {MAX_MESSAGE}")
     data = bytes(data)
     if len(data) < _HEADER.size:
         raise ProtocolError(f"header: truncated ({len(data)} bytes, need {_HEADER.size})")

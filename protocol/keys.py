@@ -13,6 +13,7 @@ a work queue, so jobs are never put on a key several workers answer).
 """
 from __future__ import annotations
 
+import hashlib
 import re
 
 ROOT = "gaitopt"
@@ -26,8 +27,29 @@ _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 def check_id(value: str, what: str) -> str:
     """``value`` if it can be one chunk of a key expression (no '/', '*', '$', '?', '#')."""
     if not isinstance(value, str) or not _ID.match(value):
-        raise ValueError(f"{what} {value!r}: must be 1-128 chars of A-Z a-z 0-9 _ . -")
+        shown = repr(value[:40]) + ("..." if len(value) > 40 else "") if isinstance(value, str) \
+            else type(value).__name__
+        raise ValueError(f"{what} {shown}: must be 1-128 chars of A-Z a-z 0-9 _ . -")
     return value
+
+
+_KEY = re.compile(r"^[0-9a-f]{32,64}$")
+
+
+def worker_identity(worker_id: str, worker_key: str) -> str:
+    """The name the coordinator knows a worker by: its (public) id, a dot, and 12 hex digits
+    of sha256 of its secret per-process key (32-64 lower-case hex digits). ValueError if
+    either is malformed. The worker declares its liveliness token under this identity."""
+    check_id(worker_id, "worker id")
+    if not isinstance(worker_key, str) or not _KEY.match(worker_key):
+        raise ValueError("worker key: must be 32-64 lower-case hex digits")
+    return f"{worker_id[:100]}.{hashlib.sha256(worker_key.encode()).hexdigest()[:12]}"
+
+
+def name_of_identity(identity: str) -> str:
+    """The worker id part of a worker identity (the whole string if it is not one)."""
+    head, dot, tail = identity.rpartition(".")
+    return head if dot and len(tail) == 12 else identity
 
 
 def status(run_id: str) -> str:

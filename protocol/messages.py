@@ -11,6 +11,13 @@ Flow (workers pull; see protocol/keys.py for the keys):
     BatchQuery    -> gaitopt/<run>/batch/<b> -> BatchAnnounce (base x, problem, config) | ErrorReply
     ResultMsg     -> gaitopt/<run>/result   -> Ack (accepted|duplicate|late|unknown) | ErrorReply
 
+Binding (VERSION 2): a worker makes a secret ``worker_key`` per process and sends it only in
+its LeaseRequest; the coordinator names the worker ``keys.worker_identity(worker_id,
+worker_key)`` (the name plus a hash of the key), so knowing a worker's public name is not
+enough to speak for it. Each Lease carries an unguessable ``token`` that travels only in the
+reply to the session that asked; a BatchQuery, a ResultMsg or a worker error is accepted only
+with the token of a lease of that batch (and, for a result, one that covers its index).
+
 Status is JSON (a dict), not a binary message: it is for people and scripts.
 """
 from __future__ import annotations
@@ -19,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VERSION = 1
+VERSION = 2  # 2: lease tokens and worker keys (results are bound to the lease they answer)
 
 JOB_KINDS = ("base", "perturb", "point")
 
@@ -53,6 +60,7 @@ class BatchQuery:
     run_id: str
     batch_id: int
     worker_id: str
+    token: str = ""  # the token of a lease of this batch
     VERSION: int = VERSION
 
 
@@ -80,13 +88,15 @@ class BatchAnnounce:
 @dataclass(frozen=True)
 class LeaseRequest:
     """A worker asks for up to ``max_jobs`` jobs; ``known_batch`` is the batch id whose
-    announcement it holds (-1: none)."""
+    announcement it holds (-1: none). worker_key: the worker process's secret (16-64 hex
+    chars, made once per process, sent nowhere else)."""
 
     run_id: str
     worker_id: str
     host: str
     max_jobs: int
     known_batch: int = -1
+    worker_key: str = ""
     VERSION: int = VERSION
 
 
@@ -104,13 +114,17 @@ class Job:
 
 @dataclass(frozen=True)
 class Lease:
-    """Jobs leased to one worker until ``deadline_s`` seconds after the coordinator sent it."""
+    """Jobs leased to one worker until ``deadline_s`` seconds after the coordinator sent it.
+    token: unguessable; every ResultMsg for these jobs must carry it. worker: the identity
+    the coordinator knows the worker by (keys.worker_identity)."""
 
     run_id: str
     batch_id: int
     iteration: int
     deadline_s: float
     jobs: tuple[Job, ...] = ()
+    token: str = ""
+    worker: str = ""
     VERSION: int = VERSION
 
 
@@ -141,6 +155,7 @@ class ResultMsg:
     ok: bool
     reason: str
     cpu_s: float
+    token: str = ""  # the token of the Lease that handed out this job
     VERSION: int = VERSION
 
 

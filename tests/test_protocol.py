@@ -69,7 +69,7 @@ def test_every_message_type_is_sampled():
 def test_header_layout_is_explicit():
     data = codec.encode(m.ErrorReply(reason="hi"))
     # magic, version u16 LE, type u8, then u32 length + utf-8
-    assert data == b"GOPT" + struct.pack("<HB", 1, 10) + struct.pack("<I", 2) + b"hi"
+    assert data == b"GOPT" + struct.pack("<HB", m.VERSION, 10) + struct.pack("<I", 2) + b"hi"
 
 
 def test_arrays_travel_as_little_endian_float64():
@@ -150,12 +150,13 @@ def test_wrong_array_size_is_refused():
 
 def test_invalid_enum_bool_and_utf8():
     lease = bytearray(codec.encode(m.Lease("r", 1, 0, 1.0, (m.Job(0, "base"),))))
-    kind_at = len(lease) - 1 - 8 - 4 - 1  # ... u8 kind | i32 var | f64 step | u8 has_x
+    # ... u8 kind | i32 var | f64 step | u8 has_x | token "" (u32) | worker "" (u32)
+    kind_at = len(lease) - 1 - 8 - 4 - 1 - 4 - 4
     lease[kind_at] = 9
     with pytest.raises(ProtocolError, match=r"Lease\.jobs\[0\]\.kind: unknown job kind code 9"):
         codec.decode(bytes(lease))
     res = bytearray(codec.encode(SAMPLES[9]))
-    ok_at = len(res) - 8 - 4 - len(b"diverged: NaN") - 1
+    ok_at = len(res) - 4 - 8 - 4 - len(b"diverged: NaN") - 1  # ... ok | reason | cpu_s | token ""
     assert res[ok_at] == 0
     res[ok_at] = 2
     with pytest.raises(ProtocolError, match=r"ResultMsg\.ok: bool byte must be 0 or 1"):

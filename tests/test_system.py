@@ -274,7 +274,11 @@ def test_lease_whose_reply_was_lost_is_requeued(tmp_path, procs, reference):
     client = StatusClient(f"tcp/127.0.0.1:{port}")
     try:
         doc = _status_until(client, lambda d: d.get("run_id"), "a run id", procs)
-        ask = codec.encode(m.LeaseRequest(run_id=doc["run_id"], worker_id="ghost", host="test", max_jobs=1))
+        from protocol import keys
+        wkey = "ab" * 16
+        client.session.token(keys.worker_token(doc["run_id"], keys.worker_identity("ghost", wkey)))
+        ask = codec.encode(m.LeaseRequest(run_id=doc["run_id"], worker_id="ghost", host="test",
+                                          max_jobs=1, worker_key=wkey))
         key = f"gaitopt/{doc['run_id']}/lease"
 
         def lease():
@@ -452,12 +456,13 @@ def test_a_job_that_loses_three_workers_is_answered_as_failed(tmp_path, procs):
     try:
         rid = _status_until(client, lambda d: d["state"] == "waiting", "waiting", procs)["run_id"]
         for k in range(3):
-            wid = f"fake{k}"
-            tok = client.session.token(keys.worker_token(rid, wid))
-            _status_until(client, lambda d: any(w["id"] == wid and w["alive"] for w in d["workers"]),
-                          f"{wid} seen", procs)
+            wid, wkey = f"fake{k}", f"{k:032x}"
+            ident = keys.worker_identity(wid, wkey)
+            tok = client.session.token(keys.worker_token(rid, ident))
+            _status_until(client, lambda d: any(w["identity"] == ident and w["alive"]
+                                                for w in d["workers"]), f"{wid} seen", procs)
             rep = client.request(keys.lease(rid), codec.encode(m.LeaseRequest(
-                run_id=rid, worker_id=wid, host="test", max_jobs=1)))
+                run_id=rid, worker_id=wid, host="test", max_jobs=1, worker_key=wkey)))
             lease = codec.decode(rep.data, m.Lease)
             assert [j.index for j in lease.jobs] == [0]  # the lowest queued job, again
             client.session.undeclare(tok)

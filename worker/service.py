@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import secrets
 import socket
 import sys
 import time
@@ -71,7 +72,7 @@ class _BatchCtx:
     nominal_done: bool = False
 
 
-def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.ResultMsg:
+def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str, token: str = "") -> m.ResultMsg:
     """Evaluate one job; never raises (failures become ok=False with the reason)."""
     t0 = time.process_time()
     spec = getattr(ctx.problem, "spec", None)
@@ -84,7 +85,7 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
         return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
                            worker_id=worker_id, cost=0.0, eq=np.zeros(n_eq),
                            ineq=np.zeros(n_ineq), ok=False, reason=text[:500],
-                           cpu_s=max(0.0, time.process_time() - t0))
+                           cpu_s=max(0.0, time.process_time() - t0), token=token)
 
     if ctx.problem is None:
         return fail(ctx.error)
@@ -125,7 +126,8 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
         return fail("non-finite evaluation", worker_error=False)
     return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
                        worker_id=worker_id, cost=cost, eq=eq, ineq=ineq, ok=True,
-                       reason=ev.reason or "", cpu_s=max(0.0, time.process_time() - t0))
+                       reason=(ev.reason or "")[:500], cpu_s=max(0.0, time.process_time() - t0),
+                       token=token)
 
 
 class Worker:
@@ -134,6 +136,10 @@ class Worker:
     def __init__(self, config: WorkerConfig, stop: StopFlag, problem_factory=None):
         keys.check_id(config.worker_id, "worker id")
         self.cfg = config
+        # This process's secret: sent only in lease requests; the coordinator knows us by
+        # the identity derived from it (protocol/messages.py, "Binding").
+        self.key = secrets.token_hex(16)
+        self.identity = keys.worker_identity(config.worker_id, self.key)
         # (name, section, where) -> Problem; model.registry.make_problem unless a benchmark
         # substitutes its own (a module-level function, so spawned children can import it).
         self.problem_factory = problem_factory
@@ -192,7 +198,7 @@ class Worker:
         if info.run_id != self.run_id:
             self._forget_run()
             self.run_id = info.run_id
-            self.token = self.session.token(keys.worker_token(self.run_id, self.cfg.worker_id))
+            self.token = self.session.token(keys.worker_token(self.run_id, self.identity))
             self.log(f"serving run {self.run_id} (problem {info.problem}, state {info.state})")
         return True
 
@@ -223,13 +229,14 @@ class Worker:
         self.problems[key] = problem
         return problem, ""
 
-    def _fetch_batch(self, batch_id: int) -> bool:
+    def _fetch_batch(self, batch_id: int, token: str) -> bool:
         if self.ctx is not None and self.ctx.announce.batch_id == batch_id:
             return True
         for _ in range(3):
             ann = self._query(keys.batch(self.run_id, batch_id),
                               m.BatchQuery(run_id=self.run_id, batch_id=batch_id,
-                                           worker_id=self.cfg.worker_id), (m.BatchAnnounce,))
+                                           worker_id=self.cfg.worker_id, token=token),
+                              (m.BatchAnnounce,))
             if isinstance(ann, m.BatchAnnounce) and ann.batch_id == batch_id:
                 problem, err = self._problem(ann)
                 if err:
@@ -266,12 +273,12 @@ class Worker:
             self.stop.wait(back.next())
 
     def _work(self, lease: m.Lease) -> None:
-        if not self._fetch_batch(lease.batch_id):
+        if not self._fetch_batch(lease.batch_id, lease.token):
             return  # the jobs come back to the pool when the lease expires
         for job in lease.jobs:
             if self.stop.is_set():
                 return  # hand back the rest: our token goes away, the coordinator requeues
-            res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id)
+            res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id, lease.token)
             status = self._send(res)
             if status in ("accepted", "duplicate", "late"):
                 self.jobs_done += status == "accepted"
@@ -297,7 +304,8 @@ class Worker:
                     back.reset()
                 req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id,
                                      host=self.cfg.host, max_jobs=self.cfg.max_jobs,
-                                     known_batch=self.ctx.announce.batch_id if self.ctx else -1)
+                                     known_batch=self.ctx.announce.batch_id if self.ctx else -1,
+                                     worker_key=self.key)
                 rep = self._query(keys.lease(self.run_id), req, (m.Lease, m.NoWork))
                 if rep is None:  # coordinator gone or restarting: wait, then look again
                     failures += 1
