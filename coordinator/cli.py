@@ -18,7 +18,8 @@ def build_parser() -> argparse.ArgumentParser:
     from model import output_cli
     from worker import cli as worker_cli
     from coordinator import commands as coordinator_cli
-    for mod in (model_cli, output_cli, worker_cli, coordinator_cli):
+    from protocol import site_cli
+    for mod in (model_cli, output_cli, worker_cli, coordinator_cli, site_cli):
         mod.register(sub)
     bench = sub.add_parser("bench", help="speed benchmarks (CPU time and throughput)")
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")

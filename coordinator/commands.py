@@ -26,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue the run in --run-dir from its latest valid checkpoint")
     p.add_argument("--eval-delay", type=float, metavar="S",
                    help="hs071 only: artificial delay per evaluation, s (timing, not numbers)")
+    _security_args(p)
     p.set_defaults(func=_coordinator)
 
     s = sub.add_parser("status", help="print the status of a running coordinator")
@@ -34,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--run", metavar="RUN_ID", help="a particular run (default: whichever answers)")
     s.add_argument("--json", action="store_true", help="print the status document as JSON")
     s.add_argument("--timeout", type=float, default=5.0, metavar="S", help="query timeout, s")
+    _security_args(s, role="admin")
     s.set_defaults(func=_status)
 
     r = sub.add_parser("router", help="a zenoh router in Python (when zenohd is not at hand)",
@@ -43,6 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="other routers to connect to (repeatable)")
+    _security_args(r, role="router")
     r.set_defaults(func=_router)
 
     pr = sub.add_parser("problems", help="list the problems a worker can evaluate")
@@ -60,6 +63,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="coordinator endpoint (default: a free port on 127.0.0.1)")
     so.add_argument("--quiet", action="store_true", help="no progress lines")
     so.set_defaults(func=_solve)
+
+
+def _security_args(p: argparse.ArgumentParser, role: str = "coordinator") -> None:
+    p.add_argument("--site", type=Path, metavar="DIR",
+                   help=f"site directory (`gaitopt site init`): TLS with the {role} certificate "
+                        "and access control; endpoints must then be tls/ (default $GAITOPT_SITE)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow plain tcp/ endpoints on non-loopback addresses (unauthenticated)")
 
 
 def register_bench(bench_sub: argparse._SubParsersAction) -> None:
@@ -84,7 +95,8 @@ def _coordinator(args: argparse.Namespace) -> int:
     from .service import CoordinatorOptions, RunFailed, run_coordinator
     opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
                               listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
-                              resume=args.resume, eval_delay_s=args.eval_delay)
+                              resume=args.resume, eval_delay_s=args.eval_delay,
+                              site=args.site, insecure=args.insecure)
     try:
         return run_coordinator(opts)
     except RunFailed as exc:
@@ -92,12 +104,19 @@ def _coordinator(args: argparse.Namespace) -> int:
         return 1
 
 
-def fetch_status(connect: str, run: str | None = None, timeout: float = 5.0) -> tuple[dict | None, str]:
-    """(status document, "") from the coordinator reachable at ``connect``, or (None, reason)."""
+def fetch_status(connect: str, run: str | None = None, timeout: float = 5.0, site_dir=None,
+                 insecure: bool = False) -> tuple[dict | None, str]:
+    """(status document, "") from the coordinator reachable at ``connect``, or (None, reason);
+    with a site, over TLS with the admin certificate."""
     from protocol import keys
-    from protocol.transport import open_session
+    from protocol import site as site_mod
+    site = site_mod.resolve(site_dir)
     try:
-        session = open_session("client", connect=(connect,))
+        session = site_mod.open_role_session("admin", "client", connect=(connect,), site=site,
+                                             insecure=insecure,
+                                             warn=lambda t: print(t, file=sys.stderr))
+    except site_mod.SiteError:
+        raise
     except Exception as exc:  # unreachable endpoint
         return None, f"cannot connect to {connect}: {exc}"
     with session:
@@ -113,7 +132,7 @@ def fetch_status(connect: str, run: str | None = None, timeout: float = 5.0) -> 
 
 def _status(args: argparse.Namespace) -> int:
     from .status import format_table
-    doc, why = fetch_status(args.connect, args.run, args.timeout)
+    doc, why = fetch_status(args.connect, args.run, args.timeout, args.site, args.insecure)
     if doc is None:
         print(f"gaitopt status: {why}", file=sys.stderr)
         return 1
@@ -122,11 +141,17 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
-    from protocol.transport import StopFlag, open_session
+    from protocol import site as site_mod
+    from protocol.transport import StopFlag
     stop = StopFlag()
-    listen = tuple(args.listen or ("tcp/0.0.0.0:7447",))
+    site = site_mod.resolve(args.site)
+    listen = tuple(args.listen or ((f"{'tls' if site else 'tcp'}/0.0.0.0:7447"),))
     try:
-        session = open_session("router", listen=listen, connect=tuple(args.connect or ()))
+        session = site_mod.open_role_session("router", "router", listen, tuple(args.connect or ()),
+                                             site, args.insecure,
+                                             warn=lambda t: print(t, file=sys.stderr))
+    except site_mod.SiteError:
+        raise
     except Exception as exc:
         print(f"gaitopt router: cannot start on {', '.join(listen)}: {exc}", file=sys.stderr)
         return 1

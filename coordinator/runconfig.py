@@ -38,6 +38,9 @@ TIMING_ONLY = ("server.*", "hs071.eval_delay_s")
 class ServerConfig:
     """Job server settings (TOML section [server])."""
 
+    site: str = field(default="", metadata=doc(
+        "site directory (certificates, access control; `gaitopt site init`), \"\" = none "
+        "unless --site or $GAITOPT_SITE gives one (default \"\")"))
     listen: tuple[str, ...] = field(default=("tcp/127.0.0.1:7447",), metadata=doc(
         "Zenoh endpoints the coordinator listens on (default [\"tcp/127.0.0.1:7447\"])"))
     connect: tuple[str, ...] = field(default=(), metadata=doc(

@@ -29,7 +29,8 @@ import numpy as np
 
 from model.configtools import ConfigError, dumps_toml
 from protocol import keys
-from protocol.transport import StopFlag, open_session
+from protocol import site as site_mod
+from protocol.transport import StopFlag
 
 from model.registry import make_problem
 
@@ -69,6 +70,8 @@ class CoordinatorOptions:
     resume: bool = False
     eval_delay_s: float | None = None
     linger_s: float = 0.5
+    site: Path | None = None  # --site (else [server] site, else $GAITOPT_SITE)
+    insecure: bool = False  # --insecure: plain TCP on a network address
 
 
 def _problem_section(cfg: Any) -> dict:
@@ -177,8 +180,12 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     server_cfg = cfg.server
     listen = tuple(opts.listen) if opts.listen else tuple(getattr(server_cfg, "listen", ()) or ())
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
+    site = site_mod.resolve(opts.site or getattr(server_cfg, "site", "") or None)
     try:
-        session = open_session("peer", listen=listen, connect=connect)
+        session = site_mod.open_role_session("coordinator", "peer", listen, connect, site,
+                                             opts.insecure, warn=log)
+    except site_mod.SiteError:
+        raise
     except Exception as exc:  # e.g. the port is taken
         raise RunFailed(f"cannot open the zenoh session (listen {', '.join(listen) or '-'}, "
                         f"connect {', '.join(connect) or '-'}): {exc}") from None
@@ -203,6 +210,8 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         st.optimizer = opt.summary(state)
         srv.refresh_status()
         log(f"run {run_id}: problem {cfg.problem}, listening on {', '.join(listen) or '-'}"
+            + (f", site {site.dir} (TLS, access control {'on' if site.config.access_control else 'OFF'})"
+               if site else "")
             + (f", connected to {', '.join(connect)}" if connect else ""))
         first = True
         try:

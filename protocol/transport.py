@@ -20,7 +20,7 @@ import queue
 import signal
 import threading
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import zenoh
 
@@ -111,8 +111,10 @@ class StopFlag:
 
 
 def make_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
-                lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
-    """A zenoh Config: mode peer|client|router, explicit endpoints, no multicast scouting."""
+                lease_ms: int = DEFAULT_LEASE_MS,
+                settings: Mapping[str, Any] | None = None) -> zenoh.Config:
+    """A zenoh Config: mode peer|client|router, explicit endpoints, no multicast scouting;
+    ``settings``: more config keys -> JSON values (TLS, access control: protocol/site.py)."""
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
     conf = zenoh.Config()
@@ -122,6 +124,8 @@ def make_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = 
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
+    for key, value in (settings or {}).items():
+        conf.insert_json5(key, json.dumps(value))
     # A client's open() fails at once when its endpoint is unreachable (the caller retries
     # with backoff, interruptibly); once open, zenoh reconnects by itself after a restart.
     return conf
@@ -262,9 +266,10 @@ class Session:
 
 
 def open_session(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
-                 lease_ms: int = DEFAULT_LEASE_MS) -> Session:
+                 lease_ms: int = DEFAULT_LEASE_MS,
+                 settings: Mapping[str, Any] | None = None) -> Session:
     """Open a zenoh session (see make_config); use as ``with open_session(...) as s:``."""
     # zenoh's own log goes to stdout, which must stay clean for --json output; our code
     # reports every failure itself. RUST_LOG=error (or info, debug) turns it back on.
     zenoh.init_log_from_env_or("off")
-    return Session(zenoh.open(make_config(mode, listen, connect, lease_ms)))
+    return Session(zenoh.open(make_config(mode, listen, connect, lease_ms, settings)))

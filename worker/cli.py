@@ -20,6 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-jobs", type=int, default=64, metavar="K",
                    help="jobs asked per lease (the coordinator caps it at its batch_size; default 64)")
     p.add_argument("--verbose", action="store_true", help="log connection attempts and shutdown")
+    p.add_argument("--site", default=None, metavar="DIR",
+                   help="site directory (`gaitopt site init`): TLS with the worker certificate "
+                        "and access control; endpoints must then be tls/ (default $GAITOPT_SITE)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow plain tcp/ endpoints on non-loopback addresses (unauthenticated)")
     p.set_defaults(func=_run)
 
 
@@ -37,6 +42,12 @@ def _run(args: argparse.Namespace) -> int:
         keys.check_id(wid, "--id")
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    from protocol import site as site_mod
+    site = site_mod.resolve(args.site)  # a bad site or endpoint fails here, before any spawn
+    if site is not None:
+        site.check("worker")
+    site_mod.check_endpoints(tuple(args.connect), site, args.insecure)
     cfg = WorkerConfig(connect=tuple(args.connect), worker_id=wid, host=socket.gethostname(),
-                       max_jobs=args.max_jobs, verbose=args.verbose)
+                       max_jobs=args.max_jobs, verbose=args.verbose,
+                       site=str(site.dir) if site else "", insecure=args.insecure)
     return run_pool(cfg, args.processes)

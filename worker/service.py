@@ -24,7 +24,8 @@ import numpy as np
 
 from protocol import codec, keys
 from protocol import messages as m
-from protocol.transport import Session, StopFlag, open_session
+from protocol import site as site_mod
+from protocol.transport import Session, StopFlag
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,8 @@ class WorkerConfig:
     request_timeout_s: float = 10.0
     backoff_max_s: float = 2.0
     verbose: bool = False
+    site: str = ""  # site directory: TLS with the worker certificate + access control
+    insecure: bool = False  # allow plain tcp/ on a non-loopback address
 
 
 def default_worker_id(suffix: str = "") -> str:
@@ -140,6 +143,8 @@ class Worker:
         # the identity derived from it (protocol/messages.py, "Binding").
         self.key = secrets.token_hex(16)
         self.identity = keys.worker_identity(config.worker_id, self.key)
+        self.site = site_mod.resolve(config.site or None)
+        site_mod.check_endpoints(config.connect, self.site, config.insecure)  # fail at start
         # (name, section, where) -> Problem; model.registry.make_problem unless a benchmark
         # substitutes its own (a module-level function, so spawned children can import it).
         self.problem_factory = problem_factory
@@ -162,7 +167,10 @@ class Worker:
         attempts = 0
         while not self.stop.is_set():
             try:
-                self.session = open_session("client", connect=self.cfg.connect)
+                self.session = site_mod.open_role_session(
+                    "worker", "client", connect=self.cfg.connect, site=self.site,
+                    insecure=self.cfg.insecure,
+                    warn=lambda t: self.log(t, always=attempts == 0))
                 if attempts:
                     self.log(f"connected to {', '.join(self.cfg.connect)}", always=attempts > 1)
                 return True

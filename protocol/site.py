@@ -1,0 +1,262 @@
+"""A gaitopt site: the private CA, the certificates and the access control every party uses.
+
+A site directory (made by `gaitopt site init DIR`, see protocol/pki.py) holds ``site.toml``
+(SiteConfig below), ``ca.pem`` and a certificate + key per role: coordinator, router, worker,
+admin. A process opens its zenoh session for one role (``session_settings``):
+
+* transport: TLS with mutual certificates (``transport/link/tls/*`` in zenoh 1.x): every
+  link is encrypted, and both ends must show a certificate signed by the site CA; a
+  client checks that the listener's certificate names the host it dialled;
+* access control (``access_control`` in zenoh 1.x, subjects matched by the certificate's
+  common name), default deny. The coordinator accepts queries on the work keys only from
+  workers (and routers), status queries only from admins, liveliness tokens only from
+  workers; it answers nothing else and accepts no declarations of queryables from anyone.
+  A worker sends its queries only to, and takes replies only from, a coordinator or router
+  certificate (a stolen worker certificate cannot pose as the coordinator).
+
+Plain TCP (``check_endpoints``): a ``tcp/`` endpoint is the explicit choice of an
+unauthenticated, unencrypted link. It is allowed on a loopback address with a warning; on
+any other address only with ``--insecure``; never mixed with a site (use ``tls/``).
+"""
+from __future__ import annotations
+
+import ipaddress
+import os
+import stat
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from model.configtools import ConfigError, doc, from_mapping, load_toml
+
+from . import keys
+from .pki import COMMON_NAMES, ROLES
+
+SITE_FILE = "site.toml"
+ENV_SITE = "GAITOPT_SITE"  # default for --site
+
+# Key expressions of the run's protocol, by who asks (protocol/keys.py).
+WORK_KEYS = (keys.RUN, f"{keys.ROOT}/*/lease", f"{keys.ROOT}/*/result", f"{keys.ROOT}/*/batch/*")
+STATUS_KEYS = (keys.RUN, keys.STATUS_ANY, keys.STATUS_ALL_RUNS)
+TOKEN_KEYS = (f"{keys.ROOT}/*/workers/*",)
+ALL_KEYS = (f"{keys.ROOT}/**",)
+
+
+class SiteError(ConfigError):
+    """The site directory or an endpoint choice is unusable; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    """The [site] table of DIR/site.toml."""
+
+    name: str = field(default="gaitopt", metadata=doc(
+        "a label for people (default \"gaitopt\")"))
+    ca_certificate: str = field(default="ca.pem", metadata=doc(
+        "the site CA certificate, relative to the site directory (default \"ca.pem\")"))
+    access_control: bool = field(default=True, metadata=doc(
+        "zenoh access control by certificate common name, default deny (default true)"))
+    verify_names: bool = field(default=True, metadata=doc(
+        "a client checks the listener's certificate names the host it dialled (default true)"))
+
+
+@dataclass(frozen=True)
+class Site:
+    """A loaded site directory."""
+
+    dir: Path
+    config: SiteConfig
+
+    def cert(self, role: str) -> tuple[Path, Path]:
+        return self.dir / f"{role}.pem", self.dir / f"{role}.key"
+
+    def check(self, role: str) -> None:
+        """SiteError unless the CA and the role's certificate and key are there, and the key
+        is readable by its owner only."""
+        if role not in ROLES:
+            raise SiteError(f"unknown site role {role!r} (one of {', '.join(ROLES)})")
+        ca = self.dir / self.config.ca_certificate
+        pem, key = self.cert(role)
+        for p in (ca, pem, key):
+            if not p.is_file():
+                raise SiteError(f"site {self.dir}: {p.name} is missing (the {role} needs "
+                                f"{ca.name}, {pem.name} and {key.name}; see `gaitopt site init`)")
+        mode = stat.S_IMODE(os.stat(key).st_mode)
+        if mode & 0o077:
+            raise SiteError(f"site {self.dir}: {key.name} is readable by group/others "
+                            f"(mode {mode:o}); run chmod 600 {key}")
+
+
+def write_site_file(site_dir: Path, name: str) -> Path:
+    p = Path(site_dir) / SITE_FILE
+    p.write_text("# gaitopt site (made by `gaitopt site init`); see README, site administration\n"
+                 "[site]\n"
+                 f"name = \"{name}\"\n"
+                 "ca_certificate = \"ca.pem\"\n"
+                 "access_control = true\n"
+                 "verify_names = true\n")
+    return p
+
+
+def load_site(site_dir: str | Path) -> Site:
+    """Read DIR/site.toml; SiteError if the directory is not a site."""
+    d = Path(site_dir).expanduser()
+    f = d / SITE_FILE
+    if not f.is_file():
+        raise SiteError(f"{d} is not a gaitopt site ({SITE_FILE} not found; make one with "
+                        f"`gaitopt site init {d}`)")
+    data = load_toml(f)
+    unknown = set(data) - {"site"}
+    if unknown:
+        raise SiteError(f"{f}: unknown table(s) {', '.join(sorted(unknown))} (only [site])")
+    return Site(dir=d.resolve(), config=from_mapping(SiteConfig, data.get("site", {}), f"{f} [site]"))
+
+
+# ------------------------------------------------------------------------ endpoint policy
+def _host_of(endpoint: str) -> str:
+    addr = endpoint.split("/", 1)[1] if "/" in endpoint else endpoint
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
+    if addr.startswith("["):
+        return addr[1:addr.find("]")]
+    return addr.rsplit(":", 1)[0]
+
+
+def is_loopback(endpoint: str) -> bool:
+    host = _host_of(endpoint)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_endpoints(endpoints: Sequence[str], site: Site | None, insecure: bool) -> list[str]:
+    """Warnings to print for ``endpoints``; SiteError for a choice that is refused (module doc)."""
+    warnings = []
+    for e in endpoints:
+        proto = e.split("/", 1)[0] if "/" in e else ""
+        if proto == "tls":
+            if site is None:
+                raise SiteError(f"endpoint {e}: tls needs a site (--site DIR or {ENV_SITE})")
+            continue
+        if site is not None and not insecure:
+            raise SiteError(f"endpoint {e}: a site is configured, so links must be tls/ "
+                            f"(e.g. tls/{e.split('/', 1)[-1]}); plain {proto or '?'} would bypass it")
+        if is_loopback(e):
+            warnings.append(f"WARNING: {e} is plain {proto}: no encryption, no authentication; "
+                            f"anyone on this host can join the run (use a site and tls/ endpoints)")
+        elif insecure:
+            warnings.append(f"WARNING: --insecure: {e} is plain {proto} on a network address: "
+                            f"anyone who reaches it can read and change the run")
+        else:
+            raise SiteError(f"endpoint {e}: plain {proto or '?'} on a non-loopback address is "
+                            f"refused (anyone who reaches it could join, read and change the run); "
+                            f"use a site with tls/ endpoints, or pass --insecure")
+    return warnings
+
+
+# ------------------------------------------------------------------------ zenoh settings
+def _rule(rid: str, messages: Sequence[str], flow: str, key_exprs: Sequence[str]) -> dict:
+    return {"id": rid, "messages": list(messages), "flows": [flow], "permission": "allow",
+            "key_exprs": list(key_exprs)}
+
+
+def access_control(role: str) -> dict:
+    """The zenoh 1.x ``access_control`` table for a session of ``role`` (default deny)."""
+    cn = COMMON_NAMES
+    rules: list[dict] = []
+    policies: list[tuple[str, list[str]]] = []  # (subject, rule ids)
+
+    def allow(subject: str, rid: str, messages, flow, key_exprs) -> None:
+        rules.append(_rule(rid, messages, flow, key_exprs))
+        for s, ids in policies:
+            if s == subject:
+                ids.append(rid)
+                return
+        policies.append((subject, [rid]))
+
+    if role == "coordinator":
+        for who in ("worker", "router"):
+            allow(who, f"{who}-queries-in", ["query"], "ingress", WORK_KEYS)
+            allow(who, f"{who}-replies-out", ["reply"], "egress", WORK_KEYS)
+            allow(who, f"{who}-tokens-in", ["liveliness_token"], "ingress", TOKEN_KEYS)
+        allow("admin", "admin-queries-in", ["query"], "ingress", STATUS_KEYS)
+        allow("admin", "admin-replies-out", ["reply"], "egress", STATUS_KEYS)
+        allow("router", "router-status-in", ["query"], "ingress", STATUS_KEYS)
+        allow("router", "router-status-out", ["reply"], "egress", STATUS_KEYS)
+        allow("router", "router-declare-out", ["declare_queryable", "declare_liveliness_subscriber",
+                                               "liveliness_query"], "egress", ALL_KEYS)
+    elif role == "worker":
+        for who in ("coordinator", "router"):
+            allow(who, f"{who}-queries-out", ["query"], "egress", WORK_KEYS)
+            allow(who, f"{who}-replies-in", ["reply"], "ingress", WORK_KEYS)
+            allow(who, f"{who}-tokens-out", ["liveliness_token"], "egress", TOKEN_KEYS)
+    elif role == "admin":
+        for who in ("coordinator", "router"):
+            allow(who, f"{who}-queries-out", ["query"], "egress", STATUS_KEYS)
+            allow(who, f"{who}-replies-in", ["reply"], "ingress", STATUS_KEYS)
+    elif role == "router":
+        allow("worker", "worker-queries-in", ["query"], "ingress", WORK_KEYS)
+        allow("worker", "worker-replies-out", ["reply"], "egress", WORK_KEYS)
+        allow("worker", "worker-tokens-in", ["liveliness_token"], "ingress", TOKEN_KEYS)
+        allow("worker", "worker-declares-out", ["declare_queryable"], "egress", ALL_KEYS)
+        allow("admin", "admin-queries-in", ["query"], "ingress", STATUS_KEYS)
+        allow("admin", "admin-replies-out", ["reply"], "egress", STATUS_KEYS)
+        allow("admin", "admin-declares-out", ["declare_queryable"], "egress", ALL_KEYS)
+        allow("coordinator", "coord-queries-out", ["query"], "egress", ALL_KEYS)
+        allow("coordinator", "coord-replies-in", ["reply"], "ingress", ALL_KEYS)
+        allow("coordinator", "coord-tokens-out", ["liveliness_token"], "egress", TOKEN_KEYS)
+        allow("coordinator", "coord-declares-in", ["declare_queryable", "declare_liveliness_subscriber",
+                                                   "liveliness_query"], "ingress", ALL_KEYS)
+        allow("router", "router-all", ["query", "reply", "liveliness_token", "declare_queryable",
+                                       "declare_liveliness_subscriber", "liveliness_query"],
+              "ingress", ALL_KEYS)
+        allow("router", "router-all-out", ["query", "reply", "liveliness_token", "declare_queryable",
+                                           "declare_liveliness_subscriber", "liveliness_query"],
+              "egress", ALL_KEYS)
+    else:
+        raise SiteError(f"unknown site role {role!r}")
+    subjects = sorted({s for s, _ in policies})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": s, "cert_common_names": [cn[s]]} for s in subjects],
+        "policies": [{"id": f"{s}-policy", "subjects": [s], "rules": ids} for s, ids in policies],
+    }
+
+
+def session_settings(site: Site, role: str) -> dict[str, Any]:
+    """zenoh config key -> JSON value for a session of ``role`` (TLS and access control)."""
+    site.check(role)
+    pem, key = site.cert(role)
+    out: dict[str, Any] = {"transport/link/tls": {
+        "root_ca_certificate": str(site.dir / site.config.ca_certificate),
+        "listen_certificate": str(pem), "listen_private_key": str(key),
+        "connect_certificate": str(pem), "connect_private_key": str(key),
+        "enable_mtls": True,
+        "verify_name_on_connect": bool(site.config.verify_names),
+    }}
+    if site.config.access_control:
+        out["access_control"] = access_control(role)
+    return out
+
+
+def resolve(site_dir: str | Path | None) -> Site | None:
+    """The site of --site DIR, else of $GAITOPT_SITE, else None."""
+    d = site_dir if site_dir else os.environ.get(ENV_SITE, "")
+    return load_site(d) if d else None
+
+
+def open_role_session(role: str, mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
+                      site: Site | None = None, insecure: bool = False, warn=None):
+    """Open the zenoh session of ``role`` (protocol.transport.open_session) after the
+    endpoint policy: TLS + access control with a site, plain TCP only as check_endpoints
+    allows (its warnings go to ``warn``). SiteError for a refused choice."""
+    from .transport import open_session
+    for text in check_endpoints(tuple(listen) + tuple(connect), site, insecure):
+        if warn is not None:
+            warn(text)
+    settings = session_settings(site, role) if site is not None else None
+    return open_session(mode, listen=listen, connect=connect, settings=settings)
