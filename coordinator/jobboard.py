@@ -106,17 +106,20 @@ class JobBoard:
             self._stat(w).in_flight -= 1
 
     # -------------------------------------------------------------------- transitions
-    def lease(self, worker_id: str, now: float, max_jobs: int) -> list[int]:
+    def lease(self, worker_id: str, now: float, max_jobs: int,
+              take_from: frozenset = frozenset()) -> list[int]:
         """Hand out up to ``max_jobs`` jobs: queued ones first (lowest index first), then jobs
-        whose lease deadline has passed (reassigned, lowest index first; never to the worker
-        that already holds them). Each gets the deadline now + lease_timeout_s."""
+        whose lease deadline has passed or whose holder is in ``take_from`` (reassigned,
+        lowest index first; never to the worker that already holds them). Each gets the
+        deadline now + lease_timeout_s."""
         st = self._seen(worker_id, now)
         if max_jobs <= 0:
             return []
         picked = sorted(self._queued)[:max_jobs]
         if len(picked) < max_jobs:
             overdue = sorted(i for i, t in self._deadline.items()
-                             if t <= now and self._holder[i] != worker_id)
+                             if (t <= now or self._holder[i] in take_from)
+                             and self._holder[i] != worker_id)
             picked += overdue[:max_jobs - len(picked)]
         for i in picked:
             if i in self._holder:

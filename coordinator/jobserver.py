@@ -142,6 +142,9 @@ class JobServer:
 
     def close(self) -> None:
         self._closed.set()
+        if self._log_window[2]:
+            self.log(f"... and {self._log_window[2]} more refused message(s) not logged")
+            self._log_window = (0.0, 0, 0)
 
     # ------------------------------------------------------------------ serving one batch
     def serve_batch(self, batch: Any, done_results: dict | None = None) -> list | None:
@@ -361,8 +364,14 @@ class JobServer:
         share = -(-self.cur.board.counts()["queued"] // live)
         # A worker that has not delivered an accepted result yet gets one job at a time (so
         # ever new identities cannot hoard a batch).
+        # A proven worker that finds the queue empty takes over jobs held by unproven ones
+        # (the first result wins; honest duplicates are harmless): hoarders only delay a
+        # batch until some worker has proven itself.
         cap = self.s.batch_size if w.jobs_done > 0 else 1
-        idx = self.cur.board.lease(req.worker_id, now, max(1, min(req.max_jobs, cap, share)))
+        unproven = frozenset() if w.jobs_done == 0 else frozenset(
+            h for h, s in self.cur.board.stats.items() if s.in_flight > 0 and self._unproven(h))
+        idx = self.cur.board.lease(req.worker_id, now, max(1, min(req.max_jobs, cap, share)),
+                                   take_from=unproven)
         if not idx:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S,
                                                    reason="all jobs leased")))
@@ -389,6 +398,10 @@ class JobServer:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0,
                                                    reason="try again")))
         inc.reply(data)
+
+    def _unproven(self, identity: str) -> bool:
+        w = self.status.workers.get(identity)
+        return w is None or w.jobs_done == 0
 
     def _remember(self, token: str, rec: _LeaseRec) -> None:
         """Keep a lease token (bounded: the oldest of this batch go first past the cap; a

@@ -1,0 +1,304 @@
+"""Security of a run (issue: nobody outside the run can join it, read it or change its
+result). Real processes and real zenoh sessions on 127.0.0.1 only: a coordinator with TLS
+(mutual certificates from `gaitopt site init`) and access control, honest workers, and
+attackers in this test process that open their own sessions with no certificate, a foreign
+CA's, an admin's or a worker's. Each attack must get nothing accepted, the run must end
+with the plain-TCP reference x_sha256, and status must count what was refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import secrets
+import signal
+import stat
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from helpers_proc import (GAITOPT, Procs, free_port, read_result, wait_exit, wait_for,
+                          write_hs071_config)
+from protocol import codec, keys
+from protocol import messages as m
+from protocol import site as site_mod
+from protocol.transport import open_session
+
+pytestmark = pytest.mark.slow
+
+
+def _init_site(path) -> site_mod.Site:
+    out = subprocess.run([str(GAITOPT), "site", "init", str(path)], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return site_mod.load_site(path)
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    return _init_site(tmp_path_factory.mktemp("site") / "site")
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path / "logs")
+    yield p
+    p.kill_all()
+
+
+class Peer:
+    """A session of this test process with ``role``'s certificate (None: a TLS client with
+    the CA but no certificate of its own)."""
+
+    def __init__(self, site: site_mod.Site, role: str | None, endpoint: str):
+        if role is None:
+            settings = {"transport/link/tls": {"root_ca_certificate": str(site.dir / "ca.pem")}}
+        else:
+            settings = site_mod.session_settings(site, role)
+        self.session = open_session("client", connect=(endpoint,), settings=settings)
+
+    def ask(self, key: str, msg, timeout: float = 5.0):
+        """The decoded reply to ``msg`` on ``key``, or None when nothing answered."""
+        rep = self.session.request(key, msg if isinstance(msg, bytes) else codec.encode(msg), timeout)
+        return None if rep.data is None else codec.decode(rep.data)
+
+    def status(self) -> dict | None:
+        rep = self.session.request(keys.STATUS_ANY, b"", 3.0)
+        return None if rep.data is None else json.loads(rep.data)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def _run(tmp_path, procs, tag: str, n_workers: int, site=None, extra=()) -> dict:
+    port = free_port()
+    proto, site_args = ("tls", ["--site", str(site.dir)]) if site else ("tcp", [])
+    ep = f"{proto}/127.0.0.1:{port}"
+    cfg = write_hs071_config(tmp_path / f"{tag}.toml", batch_size=1)
+    coord = procs.start(f"coord-{tag}", "coordinator", "--config", str(cfg), "--run-dir",
+                        str(tmp_path / f"run-{tag}"), "--listen", ep, *site_args, *extra)
+    workers = [procs.start(f"w{tag}{i}", "worker", "--connect", ep, "--id", f"w{tag}{i}", *site_args)
+               for i in range(n_workers)]
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    for w in workers:
+        w.send_signal(signal.SIGTERM)
+    for w in workers:
+        assert wait_exit(w, procs=procs) == 0, procs.logs()
+    return read_result(tmp_path / f"run-{tag}")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """Plain TCP on loopback, 1 coordinator + 2 workers: the bits every secured run must give."""
+    tmp = tmp_path_factory.mktemp("ref")
+    procs = Procs(tmp / "logs")
+    try:
+        return _run(tmp, procs, "ref", 2)
+    finally:
+        procs.kill_all()
+
+
+# ------------------------------------------------------------------------------ site files
+def test_site_init_keys_are_private_and_it_refuses_to_overwrite(site, tmp_path):
+    assert stat.S_IMODE(os.stat(site.dir).st_mode) == 0o700
+    for role in ("coordinator", "router", "worker", "admin"):
+        pem, key = site.cert(role)
+        assert stat.S_IMODE(os.stat(key).st_mode) == 0o600, key
+        subj = subprocess.run(["openssl", "x509", "-in", str(pem), "-noout", "-subject"],
+                              capture_output=True, text=True, check=True).stdout
+        assert f"gaitopt-{role}" in subj
+        ok = subprocess.run(["openssl", "verify", "-CAfile", str(site.dir / "ca.pem"), str(pem)],
+                            capture_output=True, text=True)
+        assert ok.returncode == 0, ok.stderr
+    assert stat.S_IMODE(os.stat(site.dir / "ca.key").st_mode) == 0o600
+    again = subprocess.run([str(GAITOPT), "site", "init", str(site.dir)], capture_output=True,
+                           text=True, timeout=60)
+    assert again.returncode == 2 and "refusing to overwrite" in again.stderr
+    # a key readable by others is refused with the fix in the message
+    bad = _init_site(tmp_path / "loose")
+    os.chmod(bad.cert("worker")[1], 0o644)
+    with pytest.raises(site_mod.SiteError, match="chmod 600"):
+        site_mod.session_settings(bad, "worker")
+    zd = (site.dir / "zenohd.json5").read_text()
+    conf = json.loads(zd[zd.index("{"):])
+    assert conf["access_control"]["default_permission"] == "deny"
+    assert "rest" not in conf["plugins"] and conf["adminspace"]["enabled"] is False
+    assert conf["listen"]["endpoints"][0].startswith("tls/")
+
+
+def test_endpoint_policy(site):
+    warn = site_mod.check_endpoints(["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:1"], None, False)
+    assert len(warn) == 3 and all("plain tcp" in w for w in warn)
+    for ep in ("tcp/0.0.0.0:7447", "tcp/10.1.2.3:7447", "tcp/[::]:7447", "tcp/node1:7447"):
+        with pytest.raises(site_mod.SiteError, match="--insecure"):
+            site_mod.check_endpoints([ep], None, False)
+        assert "--insecure" in site_mod.check_endpoints([ep], None, True)[0]
+    with pytest.raises(site_mod.SiteError, match="tls needs a site"):
+        site_mod.check_endpoints(["tls/127.0.0.1:7447"], None, False)
+    with pytest.raises(site_mod.SiteError, match="must be tls/"):
+        site_mod.check_endpoints(["tcp/127.0.0.1:7447"], site, False)
+    assert site_mod.check_endpoints(["tls/0.0.0.0:7447"], site, False) == []
+    out = subprocess.run([str(GAITOPT), "worker", "--connect", "tcp/10.1.2.3:7447"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--insecure" in out.stderr
+
+
+def test_access_control_tables_deny_by_default():
+    for role in ("coordinator", "worker", "admin", "router"):
+        acl = site_mod.access_control(role)
+        assert acl["enabled"] is True and acl["default_permission"] == "deny"
+        assert all(r["permission"] == "allow" for r in acl["rules"])
+        ids = {r["id"] for r in acl["rules"]}
+        assert ids == {i for p in acl["policies"] for i in p["rules"]}
+    coord = site_mod.access_control("coordinator")
+    by_id = {r["id"]: r for r in coord["rules"]}
+    subjects = {s["id"]: s["cert_common_names"] for s in coord["subjects"]}
+    # nobody may declare a queryable on, or put into, the coordinator's keys
+    for p in coord["policies"]:
+        for rid in p["rules"]:
+            r = by_id[rid]
+            if "ingress" in r["flows"]:
+                assert not {"declare_queryable", "put", "delete"} & set(r["messages"]), r
+    assert subjects["admin"] == ["gaitopt-admin"] and "admin-queries-in" in by_id
+    assert set(by_id["admin-queries-in"]["key_exprs"]) == set(site_mod.STATUS_KEYS)
+
+
+# ------------------------------------------------------------------------------ runs
+def test_tls_run_gives_the_plain_tcp_bits(tmp_path, procs, site, reference):
+    res = _run(tmp_path, procs, "tls", 2, site=site)
+    assert res["x_sha256"] == reference["x_sha256"]
+    assert res["evaluations"] == reference["evaluations"]
+    assert res["server"]["refused"] == {} and res["server"]["rejected_messages"] == 0
+
+
+def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, reference):
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1, lease_timeout_s=30.0)
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir",
+                        str(tmp_path / "run"), "--listen", ep, "--site", str(site.dir),
+                        "--eval-delay", "0.05")
+    admin = wait_for(lambda: _try(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    mallory = Peer(site, "worker", ep)  # an insider: a valid worker certificate, no lease
+    guest = Peer(site, "admin", ep)  # a valid certificate of the wrong role
+    try:
+        doc = wait_for(lambda: (d := admin.status()) and d["state"] == "waiting" and d,
+                       "state waiting", procs=procs)
+        rid = doc["run_id"]
+
+        # (5) no certificate, a foreign CA's certificate, plain TCP: no session at all
+        with pytest.raises(Exception):
+            Peer(site, None, ep)
+        foreign = _init_site(tmp_path / "foreign")
+        with pytest.raises(Exception):
+            Peer(foreign, "worker", ep)
+        with pytest.raises(Exception):
+            open_session("client", connect=(f"tcp/127.0.0.1:{port}",))
+        # (5) a certificate of the wrong role reads and sends nothing on the work keys, and a
+        # worker certificate reads no status
+        lease_req = m.LeaseRequest(run_id=rid, worker_id="g", host="h", max_jobs=8,
+                                   worker_key=secrets.token_hex(16))
+        assert guest.ask(keys.lease(rid), lease_req, 2.0) is None
+        assert guest.ask(keys.batch(rid, 0), m.BatchQuery(run_id=rid, batch_id=0, worker_id="g"), 2.0) is None
+        assert mallory.status() is None
+        # (5) without a lease token the batch (current x, problem config) is not handed out
+        rep = mallory.ask(keys.batch(rid, 0), m.BatchQuery(run_id=rid, batch_id=0, worker_id="m"))
+        assert isinstance(rep, m.ErrorReply) and "token" in rep.reason
+
+        # (4) lease requests under ever new names without a liveliness token get nothing
+        for k in range(20):
+            rep = mallory.ask(keys.lease(rid), dataclasses.replace(
+                lease_req, worker_id=f"ghost{k}", worker_key=secrets.token_hex(16)))
+            assert isinstance(rep, m.NoWork) and "liveliness" in rep.reason, rep
+        # (4) hoarders with tokens: one job each while unproven, never answered
+        hoarded = []
+        for k in range(3):
+            wkey = secrets.token_hex(16)
+            mallory.session.token(keys.worker_token(rid, keys.worker_identity(f"hoard{k}", wkey)))
+            req = dataclasses.replace(lease_req, worker_id=f"hoard{k}", worker_key=wkey)
+            lease = wait_for(lambda: isinstance(r := mallory.ask(keys.lease(rid), req), m.Lease) and r,
+                             f"a lease for hoard{k}", procs=procs)
+            assert len(lease.jobs) == 1  # probation: one job at a time
+            hoarded.append(lease)
+        # (4) an absurd string is refused by the codec and never reaches status or the log
+        huge = dataclasses.replace(lease_req, host="H" * 262144)
+        with pytest.raises(codec.ProtocolError, match="exceeds the limit"):
+            codec.encode(huge)  # our own side never sends it
+        raw = _encode_unchecked(huge)
+        rep = mallory.ask(keys.lease(rid), raw)
+        assert isinstance(rep, m.ErrorReply) and "exceeds the limit" in rep.reason and len(rep.reason) < 300
+
+        # an honest worker joins; the hoarded jobs are taken over once it has proven itself
+        w = procs.start("wA", "worker", "--connect", ep, "--site", str(site.dir), "--id", "wA")
+        doc = wait_for(lambda: (d := admin.status()) and any(
+            x["id"] == "wA" and x["jobs_done"] > 0 for x in d["workers"]) and d, "wA working", procs=procs)
+        honest = next(x for x in doc["workers"] if x["id"] == "wA")
+        batch = doc["batch_id"]
+
+        # (2) results under the honest worker's name and identity, without its lease token
+        forged = m.ResultMsg(run_id=rid, batch_id=batch, index=0, worker_id=honest["identity"],
+                             cost=0.0, eq=np.zeros(1), ineq=np.zeros(1), ok=True, reason="",
+                             cpu_s=0.0, token=secrets.token_hex(16))
+        for wid in ("wA", honest["identity"]):
+            rep = mallory.ask(keys.result(rid), dataclasses.replace(forged, worker_id=wid))
+            assert isinstance(rep, m.ErrorReply) and "token" in rep.reason, rep
+        # (2) a hoarder's real token does not cover another job
+        other = next(i for i in range(4) if i != hoarded[0].jobs[0].index)
+        rep = mallory.ask(keys.result(rid), dataclasses.replace(
+            forged, batch_id=hoarded[0].batch_id, index=other, token=hoarded[0].token))
+        assert isinstance(rep, m.ErrorReply), rep
+        # (3) forged worker errors under invented names and under the honest worker's
+        for wid in ("inv1", "inv2", "inv3", "wA"):
+            rep = mallory.ask(keys.result(rid), dataclasses.replace(
+                forged, worker_id=wid, ok=False, reason=m.WORKER_ERROR + "forged"))
+            assert isinstance(rep, m.ErrorReply) and "token" in rep.reason, rep
+        # (4) a flood of garbage queries does not stop the main loop for long
+        t0 = time.monotonic()
+        replies = [mallory.session._z.get(keys.result(rid), payload=b"GOPT" + bytes(40), timeout=30.0)
+                   for _ in range(1500)]
+        for r in replies:
+            for _ in r:
+                pass
+        flood_s = time.monotonic() - t0
+
+        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
+        w.send_signal(signal.SIGTERM)
+        assert wait_exit(w, procs=procs) == 0
+    finally:
+        for p in (admin, mallory, guest):
+            if p is not None:
+                p.close()
+    res = read_result(tmp_path / "run")
+    assert res["x_sha256"] == reference["x_sha256"]
+    srv = res["server"]
+    assert srv["worker_errors"] == 0  # no forged worker error was taken
+    refused = srv["refused"]
+    assert refused["no_liveliness"] >= 20
+    assert refused["result_without_lease"] >= 3
+    assert refused["worker_error_without_lease"] == 4
+    assert refused["batch_without_lease"] >= 1
+    assert srv["rejected_messages"] >= 1500 + 3 + 4 + 1 + 1
+    log = procs.log_of(coord)
+    assert "more refused message(s) not logged" in log and "HHHHHHHHHH" not in log
+    assert len(log) < 100_000
+    print(f"1500 garbage queries answered in {flood_s:.2f} s")
+    assert flood_s < 30
+
+
+def _try(fn):
+    try:
+        return fn()
+    except Exception:
+        return None
+
+
+def _encode_unchecked(msg) -> bytes:
+    """Encode ``msg`` as a hostile peer would: without this side's length limits."""
+    saved = codec.MAX_STR
+    codec.MAX_STR = 1 << 30
+    try:
+        return codec.encode(msg)
+    finally:
+        codec.MAX_STR = saved
