@@ -302,3 +302,42 @@ def _encode_unchecked(msg) -> bytes:
         return codec.encode(msg)
     finally:
         codec.MAX_STR = saved
+
+
+def test_shipped_secure_zenohd_config_is_the_generated_one():
+    """deploy/zenohd/zenohd-secure.json5 must not drift from what `site init` writes."""
+    from pathlib import Path
+    from protocol.site_cli import zenohd_text
+    shipped = Path(__file__).resolve().parents[1] / "deploy" / "zenohd" / "zenohd-secure.json5"
+    assert shipped.read_text() == zenohd_text(Path("/etc/gaitopt/site"))
+
+
+def test_tls_through_a_router_gives_the_same_bits(tmp_path, procs, site, reference):
+    """Coordinator and workers each connect over TLS to `gaitopt router --site` (the
+    router's access control is the one in zenohd.json5): same bits; an admin reads status
+    through it, a worker certificate does not."""
+    rport, cport = free_port(), free_port()
+    rep = f"tls/127.0.0.1:{rport}"
+    s = ["--site", str(site.dir)]
+    router = procs.start("router", "router", "--listen", rep, *s)
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
+                        "--listen", f"tls/127.0.0.1:{cport}", "--connect", rep, *s)
+    admin = wait_for(lambda: _try(lambda: Peer(site, "admin", rep)), "an admin session", procs=procs)
+    try:
+        wait_for(lambda: (d := admin.status()) and d["state"] == "waiting", "status through the router",
+                 procs=procs)
+        mallory = Peer(site, "worker", rep)
+        try:
+            assert mallory.status() is None
+        finally:
+            mallory.close()
+        workers = [procs.start(f"w{i}", "worker", "--connect", rep, "--id", f"w{i}", *s) for i in range(2)]
+        assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    finally:
+        admin.close()
+    assert read_result(tmp_path / "run")["x_sha256"] == reference["x_sha256"]
+    for p in workers + [router]:
+        p.send_signal(signal.SIGTERM)
+    for p in workers + [router]:
+        assert wait_exit(p, procs=procs) == 0, procs.logs()
