@@ -59,6 +59,7 @@ class JobBoard:
         self._deadline: dict[int, float] = {}  # index -> lease deadline
         self._past: dict[int, set[str]] = {i: set() for i in range(n_jobs)}  # every leaseholder
         self._done_by: dict[int, str] = {}
+        self._exclude: dict[int, frozenset] = {}  # index -> workers it must not be leased to
         self._results: dict[int, EvalResult] = {}
         self.stats: dict[str, WorkerStats] = {}
         self.reassignments = 0
@@ -115,11 +116,12 @@ class JobBoard:
         st = self._seen(worker_id, now)
         if max_jobs <= 0:
             return []
-        picked = sorted(self._queued)[:max_jobs]
+        ex = self._exclude
+        picked = [i for i in sorted(self._queued) if worker_id not in ex.get(i, ())][:max_jobs]
         if len(picked) < max_jobs:
             overdue = sorted(i for i, t in self._deadline.items()
                              if (t <= now or self._holder[i] in take_from)
-                             and self._holder[i] != worker_id)
+                             and self._holder[i] != worker_id and worker_id not in ex.get(i, ()))
             picked += overdue[:max_jobs - len(picked)]
         for i in picked:
             if i in self._holder:
@@ -159,6 +161,21 @@ class JobBoard:
         self._results[index] = result
         st.jobs_done += 1
         return "accepted"
+
+    def is_done(self, index: int) -> bool:
+        return index in self._done_by
+
+    def is_queued(self, index: int) -> bool:
+        return index in self._queued
+
+    def requeue(self, index: int, exclude: frozenset = frozenset()) -> None:
+        """Put a job that is not done back in the queue, never to be leased to ``exclude``
+        (a second opinion: coordinator/verify.py)."""
+        if index in self._done_by:
+            return
+        self._release(index)
+        self._queued.add(index)
+        self._exclude[index] = frozenset(exclude)
 
     def expire(self, now: float) -> list[int]:
         """Leases whose deadline has passed go back to the queue; returns their indices. The

@@ -25,7 +25,6 @@ import dataclasses
 import json
 import math
 import queue
-import secrets
 import sys
 import threading
 import time
@@ -40,8 +39,11 @@ from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag
 
 from . import optimizer as opt
 from .jobboard import JobBoard
+from .leasetokens import LeaseTokens
 from .optimizer import EvalResult
 from .status import Status
+from .verification import VerifyingServer
+from .verify import Verifier
 
 STATUS_REFRESH_S = 0.02  # the status snapshot is at most this old while serving
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
@@ -58,15 +60,6 @@ def _shown(text: str) -> str:
 
 
 @dataclass(frozen=True)
-class _LeaseRec:
-    """What a lease token stands for: the identity it was given to, its batch and jobs."""
-
-    identity: str
-    batch_id: int
-    indices: frozenset
-
-
-@dataclass(frozen=True)
 class Served:
     """What the service serves: the run id, the problem (name, digest, config TOML text), its
     spec (sizes for validation) and the job server settings."""
@@ -79,6 +72,10 @@ class Served:
     batch_size: int
     forget_worker_s: float = 60.0
     max_workers: int = 1024
+    seed: int = 0
+    verify_fraction: float = 0.0
+    verify_tolerance: float = 0.0
+    verify_wait_s: float = 2.0
 
 
 @dataclass
@@ -89,9 +86,11 @@ class _Current:
     announce: bytes  # encoded BatchAnnounce
     losses: dict = field(default_factory=dict)  # index -> workers lost while holding it
     broken: set = field(default_factory=set)  # workers that reported a worker error on this batch
+    verifier: Any = None  # coordinator.verify.Verifier of this batch
+    alone_since: dict = field(default_factory=dict)  # index -> since when no other worker could check it
 
 
-class JobServer:
+class JobServer(VerifyingServer):
     """Serves batches to workers over one zenoh session; owns the status counters."""
 
     def __init__(self, served: Served, session: Session, stop: StopFlag, journal: Any = None,
@@ -105,7 +104,8 @@ class JobServer:
         self.status = Status(run_id=served.run_id, problem=served.problem)
         self.cur: _Current | None = None
         self.cpu_s = 0.0  # workers' CPU time of accepted results, s
-        self.tokens: dict[str, _LeaseRec] = {}  # lease token -> lease (this batch and the last)
+        self.tokens = LeaseTokens()  # lease token -> lease (this batch and the last)
+        self.barred: set[str] = set()  # identities whose answers other workers contradicted
         self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
         self._next_forget = 0.0
         self.status.max_workers = served.max_workers
@@ -165,9 +165,11 @@ class JobServer:
             problem_config_toml=self.s.problem_toml,
             base_x=np.asarray(batch.base_x, dtype=np.float64), n_jobs=n)
         prev = None if self.cur is None else self.cur.batch.seq
-        self.tokens = {t: r for t, r in self.tokens.items() if r.batch_id == prev}
+        self.tokens.keep_only(prev)
         self.cur = _Current(batch=batch, board=board, key=opt.batch_key(batch),
-                            announce=codec.encode(ann))
+                            announce=codec.encode(ann),
+                            verifier=Verifier(self.s.seed, batch.seq, n, self.s.verify_fraction,
+                                              self.s.verify_tolerance))
         self.status.iteration, self.status.phase, self.status.batch_id = (
             batch.iteration, batch.phase, batch.seq)
         next_expire = 0.0
@@ -180,6 +182,7 @@ class JobServer:
             self._forget(now)
             if now >= next_expire:
                 next_expire = now + 0.1
+                self._settle_unverifiable()
                 expired = board.expire(now)
                 if expired:
                     self.status.expired_leases += len(expired)
@@ -355,6 +358,9 @@ class JobServer:
         if self.cur is None:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
                                                    reason="between batches")))
+        if req.worker_id in self.barred:
+            return self._reject(inc, "this worker is barred: its answers were contradicted by "
+                                     "two other workers", refused="barred")
         if req.worker_id in self.cur.broken:
             return inc.reply(codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
                                                    reason="this worker failed on this batch")))
@@ -381,8 +387,8 @@ class JobServer:
                            x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
                      for i in idx)
         self._update_jobs()
-        token = secrets.token_hex(16)
-        self._remember(token, _LeaseRec(req.worker_id, self.cur.batch.seq, frozenset(int(i) for i in idx)))
+        token = self.tokens.issue(req.worker_id, self.cur.batch.seq, idx,
+                                  cap=4 * (len(self.cur.batch.requests) + 256))
         try:
             data = codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
                                         iteration=self.cur.batch.iteration,
@@ -399,35 +405,11 @@ class JobServer:
                                                    reason="try again")))
         inc.reply(data)
 
-    def _unproven(self, identity: str) -> bool:
-        w = self.status.workers.get(identity)
-        return w is None or w.jobs_done == 0
-
-    def _remember(self, token: str, rec: _LeaseRec) -> None:
-        """Keep a lease token (bounded: the oldest of this batch go first past the cap; a
-        result under a forgotten token is refused and its job simply redone)."""
-        cap = 4 * (len(self.cur.batch.requests) + 256)
-        while len(self.tokens) >= cap:
-            self.tokens.pop(next(iter(self.tokens)))
-        self.tokens[token] = rec
-
-    def _lease_of(self, token: str, batch_id: int, index: int | None) -> tuple[_LeaseRec | None, str]:
-        """The lease ``token`` stands for if it is one of batch ``batch_id`` (covering job
-        ``index`` unless None), else None and why."""
-        rec = self.tokens.get(token) if isinstance(token, str) else None
-        if rec is None:
-            return None, "not the token of any lease of this run (a result needs the token of its lease)"
-        if rec.batch_id != batch_id:
-            return None, f"the token is of a lease of batch {rec.batch_id}, not {batch_id}"
-        if index is not None and index not in rec.indices:
-            return None, f"the token's lease does not cover job {index}"
-        return rec, ""
-
     def _holder_of(self, r: m.ResultMsg, kind: str):
         """(r with worker_id = the identity its lease token was given to, None), or (None,
         (reason, refused counter)) when the token is not one of a lease covering the job:
         who answered is the lease's holder, never the name in the payload."""
-        rec, why = self._lease_of(r.token, r.batch_id, r.index)
+        rec, why = self.tokens.lookup(r.token, r.batch_id, r.index)
         if rec is None:
             return None, (f"ResultMsg.token: {why}", kind)
         return dataclasses.replace(r, worker_id=rec.identity), None
@@ -459,7 +441,7 @@ class JobServer:
         if keys.batch_id_of(inc.key) != q.batch_id:
             return self._reject(inc, f"BatchQuery.batch_id {q.batch_id} does not match key {inc.key}")
         if self.cur is not None and q.batch_id == self.cur.batch.seq:
-            rec, why = self._lease_of(q.token, q.batch_id, None)
+            rec, why = self.tokens.lookup(q.token, q.batch_id, None)
             if rec is None:
                 return self._reject(inc, f"BatchQuery.token: {why}", refused="batch_without_lease")
         if self.cur is None or q.batch_id != self.cur.batch.seq:
@@ -493,6 +475,8 @@ class JobServer:
         r, why = self._holder_of(r, "result_without_lease")
         if r is None:
             return self._reject(inc, why[0], refused=why[1])
+        if r.worker_id in self.barred:
+            return self._reject(inc, "this worker is barred", refused="barred")
         self.status.seen(r.worker_id)
         if r.batch_id < cur.batch.seq:  # an earlier batch, already told to the optimizer
             self.status.late_results += 1
@@ -500,6 +484,12 @@ class JobServer:
         else:
             res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason)
             now = time.monotonic()
+            if r.index in cur.verifier.chosen and not cur.board.is_done(r.index):
+                res = self._second_opinion(r, res, now)
+                if res is None:  # asked another worker; this one is thanked and moves on
+                    self._update_jobs()
+                    return inc.reply(codec.encode(m.Ack(run_id=self.s.run_id, batch_id=r.batch_id,
+                                                        index=r.index, status="accepted")))
             verdict = cur.board.complete(r.index, r.worker_id, res, now)
             if verdict in ("accepted", "duplicate", "late"):
                 # Progress is a sign of life: the deadlines of the worker's other leased jobs

@@ -56,6 +56,15 @@ class ServerConfig:
     forget_worker_s: float = field(default=60.0, metadata=doc(
         "a worker without a liveliness token that holds no lease is forgotten after this "
         "long without a message, s (default 60)"))
+    verify_fraction: float = field(default=0.05, metadata=doc(
+        "fraction of each batch's jobs (seeded by the run seed) answered only when two "
+        "workers agree; a contradicted worker is barred, fraction 0..1 (default 0.05)"))
+    verify_tolerance: float = field(default=0.0, metadata=doc(
+        "relative tolerance of that comparison, 0 = bitwise equal (measured: rollouts are), "
+        "1 (default 0)"))
+    verify_wait_s: float = field(default=2.0, metadata=doc(
+        "a job chosen for verification whose one answer no other worker could check for "
+        "this long is answered with it (counted as unverified), s (default 2)"))
     max_workers: int = field(default=1024, metadata=doc(
         "most workers tracked at once (beyond it unproven ones are evicted), count (default 1024)"))
 
@@ -68,6 +77,12 @@ class ServerConfig:
             raise ConfigError(f"checkpoint_keep must be >= 1, got {self.checkpoint_keep}")
         if not self.forget_worker_s > 0:
             raise ConfigError(f"forget_worker_s must be > 0 s, got {self.forget_worker_s}")
+        if not 0.0 <= self.verify_fraction <= 1.0:
+            raise ConfigError(f"verify_fraction must be in [0, 1], got {self.verify_fraction}")
+        if not self.verify_wait_s >= 0.0:
+            raise ConfigError(f"verify_wait_s must be >= 0 s, got {self.verify_wait_s}")
+        if not self.verify_tolerance >= 0.0:
+            raise ConfigError(f"verify_tolerance must be >= 0, got {self.verify_tolerance}")
         if self.max_workers < 1:
             raise ConfigError(f"max_workers must be >= 1, got {self.max_workers}")
         if not self.status_interval_s > 0:

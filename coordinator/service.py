@@ -199,7 +199,10 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                         spec=spec, lease_timeout_s=float(server_cfg.lease_timeout_s),
                         batch_size=int(server_cfg.batch_size),
                         forget_worker_s=float(server_cfg.forget_worker_s),
-                        max_workers=int(server_cfg.max_workers))
+                        max_workers=int(server_cfg.max_workers), seed=int(cfg.seed),
+                        verify_fraction=float(server_cfg.verify_fraction),
+                        verify_tolerance=float(server_cfg.verify_tolerance),
+                        verify_wait_s=float(server_cfg.verify_wait_s))
         journal = checkpoint.Journal(run_dir)
         ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
                                     metadata={"run_id": run_id, "problem": cfg.problem,
@@ -258,7 +261,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                 doc["server"] = {k: st.document()[k] for k in (
                     "run_id", "rejected_messages", "duplicate_results", "late_results",
                     "unknown_results", "expired_leases", "lost_workers", "worker_errors",
-                    "refused", "forgotten_workers")}
+                    "refused", "forgotten_workers", "verification")}
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
                 on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
                 st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")

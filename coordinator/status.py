@@ -68,6 +68,10 @@ class Status:
     in_flight_by_worker: dict = field(default_factory=dict)  # worker id -> jobs it holds now
     refused: dict = field(default_factory=dict)  # why -> messages refused for lack of a valid token/key
     forgotten_workers: int = 0  # silent workers holding nothing, dropped from `workers`
+    verified_jobs: int = 0  # jobs answered only once two workers agreed
+    verify_mismatches: int = 0  # answers that disagreed with the agreed one
+    unverified_jobs: int = 0  # chosen jobs answered once because no other worker could
+    barred_workers: list = field(default_factory=list)  # identities whose answers were contradicted
     max_workers: int = 1024  # most workers tracked at once
     started: float = field(default_factory=time.time)
     _accepts: collections.deque = field(default_factory=collections.deque)
@@ -176,6 +180,9 @@ class Status:
             "expired_leases": self.expired_leases,
             "lost_workers": self.lost_workers,
             "forgotten_workers": self.forgotten_workers,
+            "verification": {"verified_jobs": self.verified_jobs, "mismatches": self.verify_mismatches,
+                             "unverified_jobs": self.unverified_jobs,
+                             "barred_workers": list(self.barred_workers)},
             "refused": dict(sorted(self.refused.items())),
             "uptime_s": round(time.time() - self.started, 3),
             "time": round(time.time(), 3),

@@ -1,0 +1,76 @@
+"""The job server's side of redundant evaluation (coordinator/verify.py keeps the answers).
+
+A mixin of JobServer (coordinator/jobserver.py): it reads and changes the server's current
+batch (``cur``: board, verifier), ``status``, ``barred``, ``journal`` and ``log``. Also says
+which workers are still unproven (no accepted result yet): they get one job per lease, and a
+proven worker may take over their jobs.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from protocol import messages as m
+
+from .optimizer import EvalResult
+
+
+class VerifyingServer:
+    def _unproven(self, identity: str) -> bool:
+        w = self.status.workers.get(identity)
+        return w is None or w.jobs_done == 0
+
+    def _second_opinion(self, r: m.ResultMsg, res: EvalResult, now: float) -> EvalResult | None:
+        """An answer to a job chosen for verification: the agreed answer once two workers
+        agree (liars barred), or None after requeueing the job for another worker."""
+        cur = self.cur
+        v = cur.verifier.offer(r.index, r.worker_id, res)
+        if v.action == "again":
+            cur.board.requeue(r.index, v.exclude)
+            cur.board.renew(r.worker_id, now)
+            return None
+        if v.action == "failed":
+            self.log(f"batch {cur.batch.seq} job {r.index}: no two of {len(v.exclude)} answers agree; "
+                     "answered as failed")
+            spec = self.s.spec
+            return EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
+                              reason="unverifiable: no two workers gave the same answer")
+        self.status.verified_jobs += 1
+        for liar in v.liars:
+            self.status.verify_mismatches += 1
+            self._bar(liar, f"batch {cur.batch.seq} job {r.index}")
+        return v.result
+
+    def _bar(self, identity: str, where: str) -> None:
+        if identity in self.barred:
+            return
+        self.barred.add(identity)
+        self.status.barred_workers.append(identity)
+        lost = self.cur.board.worker_lost(identity) if self.cur is not None else []
+        self.log(f"worker {identity} barred: its answer to {where} was contradicted by two other "
+                 f"workers; its jobs {lost[:10]} are requeued")
+
+    def _settle_unverifiable(self) -> None:
+        """A chosen job with one answer, queued, that no other able worker could take for
+        verify_wait_s (a one-worker run): the answer stands, counted as unverified."""
+        cur = self.cur
+        if cur is None or not cur.verifier.answers:
+            return
+        able = {w.id for w in self.status.live_workers()} - self.barred
+        now = time.monotonic()
+        for i in list(cur.verifier.answers):
+            if not cur.board.is_queued(i) or able - cur.verifier.answered_by(i):
+                cur.alone_since.pop(i, None)
+                continue
+            if now - cur.alone_since.setdefault(i, now) < self.s.verify_wait_s:
+                continue
+            got = cur.verifier.give_up(i)
+            if got is None:
+                continue
+            ident, res = got
+            if cur.board.complete(i, ident, res, time.monotonic()) == "accepted":
+                if self.journal is not None:
+                    self.journal.append(cur.key, i, res)
+                self.status.accepted(ident)
+                self.status.unverified_jobs += 1

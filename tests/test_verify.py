@@ -1,0 +1,64 @@
+"""Redundant evaluation bookkeeping (coordinator/verify.py) and lease tokens
+(coordinator/leasetokens.py): pure state, no processes."""
+from __future__ import annotations
+
+import numpy as np
+
+from coordinator.leasetokens import LeaseTokens
+from coordinator.optimizer import EvalResult
+from coordinator.verify import MAX_ANSWERS, Verifier, same
+
+
+def _r(cost, eq=(0.0,), ok=True):
+    return EvalResult(cost=cost, eq=np.array(eq), ineq=np.zeros(1), ok=ok, reason="")
+
+
+def test_same_is_bitwise_unless_a_tolerance_is_given():
+    a = _r(1.0)
+    assert same(a, _r(1.0)) and not same(a, _r(np.nextafter(1.0, 2.0)))
+    assert same(a, _r(np.nextafter(1.0, 2.0)), tolerance=1e-12)
+    assert not same(a, _r(1.0, ok=False)) and not same(a, _r(1.0, eq=(0.0, 0.0)))
+    assert same(_r(0.0, eq=(0.0,)), _r(0.0, eq=(-0.0,))) is False  # bits, not values
+
+
+def test_the_choice_is_seeded_and_the_fraction_holds():
+    a = Verifier(seed=3, batch_seq=7, n_jobs=2000, fraction=0.05)
+    b = Verifier(seed=3, batch_seq=7, n_jobs=2000, fraction=0.05)
+    c = Verifier(seed=3, batch_seq=8, n_jobs=2000, fraction=0.05)
+    assert a.chosen == b.chosen != c.chosen
+    assert 60 <= len(a.chosen) <= 140
+    assert Verifier(0, 0, 10, 0.0).chosen == frozenset()
+    assert Verifier(0, 0, 10, 1.0).chosen == frozenset(range(10))
+
+
+def test_two_agreeing_answers_decide_and_the_liar_is_named():
+    v = Verifier(0, 0, 4, 1.0)
+    assert v.offer(0, "liar", _r(0.0)).action == "again"
+    again = v.offer(0, "liar", _r(0.0))  # the same worker twice is not a second opinion
+    assert again.action == "again" and again.exclude == {"liar"}
+    second = v.offer(0, "honest1", _r(16.0))
+    assert second.action == "again" and second.exclude == {"liar", "honest1"}
+    third = v.offer(0, "honest2", _r(16.0))
+    assert third.action == "done" and third.result.cost == 16.0 and third.liars == ("liar",)
+    assert v.offer(1, "a", _r(5.0)).action == "again"
+    ident, res = v.give_up(1)
+    assert ident == "a" and res.cost == 5.0 and 1 not in v.answers
+    assert v.give_up(1) is None
+    for k in range(MAX_ANSWERS - 1):
+        assert v.offer(2, f"w{k}", _r(float(k))).action == "again"
+    assert v.offer(2, "last", _r(99.0)).action == "failed"
+
+
+def test_lease_tokens_bind_batch_and_jobs():
+    t = LeaseTokens()
+    tok = t.issue("w.abc", 3, [1, 2], cap=10)
+    assert len(tok) == 32 and tok != t.issue("w.abc", 3, [1, 2], cap=10)
+    assert t.lookup(tok, 3, 2)[0].identity == "w.abc"
+    assert t.lookup(tok, 3, 0)[0] is None and "does not cover" in t.lookup(tok, 3, 0)[1]
+    assert t.lookup(tok, 4, 1)[0] is None and t.lookup("nope", 3, 1)[0] is None
+    assert t.lookup(None, 3, 1)[0] is None
+    for _ in range(20):
+        t.issue("x", 3, [0], cap=5)
+    assert len(t) == 5 and t.lookup(tok, 3, 1)[0] is None  # the oldest went first
+    t.keep_only(2)
+    assert len(t) == 0
