@@ -214,6 +214,9 @@ def format_table(doc: dict) -> str:
         + (f"   at {time.strftime('%H:%M:%S', time.localtime(ck['time']))}" if ck.get("time") else ""),
         f"messages   rejected {doc.get('rejected_messages', 0)}   duplicate {doc.get('duplicate_results', 0)}"
         f"   late {doc.get('late_results', 0)}   expired leases {doc.get('expired_leases', 0)}",
+        *([f"verify     verified {v.get('verified_jobs', 0)}   mismatches {v.get('mismatches', 0)}"
+           f"   unverified {v.get('unverified_jobs', 0)}   barred {', '.join(v.get('barred_workers') or []) or '-'}"]
+          if (v := doc.get("verification") or {}) else []),
         f"workers    {doc.get('live_workers', 0)} live"
         + (f"   refused {sum(doc['refused'].values())} without a valid lease/key "
            f"({', '.join(f'{k} {v}' for k, v in doc['refused'].items())})" if doc.get("refused") else ""),

@@ -53,11 +53,15 @@ class VerifyingServer:
 
     def _settle_unverifiable(self) -> None:
         """A chosen job with one answer, queued, that no other able worker could take for
-        verify_wait_s (a one-worker run): the answer stands, counted as unverified."""
+        verify_wait_s (a one-worker run): the answer stands, counted as unverified. Able:
+        live, not barred, not among its answerers, and heard from within verify_wait_s."""
         cur = self.cur
         if cur is None or not cur.verifier.answers:
             return
-        able = {w.id for w in self.status.live_workers()} - self.barred
+        # able: live, not barred, and asking (a token holder that never asks for work, a
+        # hoarder say, must not keep a job waiting for ever)
+        recent = time.time() - max(1.0, self.s.verify_wait_s)
+        able = {w.id for w in self.status.live_workers() if w.last_seen >= recent} - self.barred
         now = time.monotonic()
         for i in list(cur.verifier.answers):
             if not cur.board.is_queued(i) or able - cur.verifier.answered_by(i):

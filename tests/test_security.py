@@ -145,6 +145,22 @@ def test_endpoint_policy(site):
     assert out.returncode == 2 and "--insecure" in out.stderr
 
 
+def test_status_forgets_silent_workers_and_stays_bounded():
+    from coordinator.status import Status
+    st = Status(run_id="r", problem="hs071", max_workers=4)
+    for k in range(10):
+        st.token(f"w{k}.{k:012x}", True)
+    assert len(st.workers) == 4 and st.forgotten_workers == 6  # unproven ones evicted
+    st.token("w9.000000000009", False)
+    st.workers["w9.000000000009"].last_seen -= 100
+    assert st.forget(60.0, holding=set()) == 1 and "w9.000000000009" not in st.workers
+    st.token("w8.000000000008", False)
+    st.workers["w8.000000000008"].last_seen -= 100
+    assert st.forget(60.0, holding={"w8.000000000008"}) == 0  # it still holds a lease
+    st.seen("w7.000000000007", host="H" * 100000)
+    assert len(st.workers["w7.000000000007"].host) == 64
+
+
 def test_access_control_tables_deny_by_default():
     for role in ("coordinator", "worker", "admin", "router"):
         acl = site_mod.access_control(role)
@@ -235,6 +251,9 @@ def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, reference):
         doc = wait_for(lambda: (d := admin.status()) and any(
             x["id"] == "wA" and x["jobs_done"] > 0 for x in d["workers"]) and d, "wA working", procs=procs)
         honest = next(x for x in doc["workers"] if x["id"] == "wA")
+        # (4) names without a session never become workers; the document stays small
+        assert {x["id"] for x in doc["workers"]} <= {"wA", "hoard0", "hoard1", "hoard2"}
+        assert len(json.dumps(doc)) < 20_000
         batch = doc["batch_id"]
 
         # (2) results under the honest worker's name and identity, without its lease token
