@@ -62,3 +62,34 @@ def test_lease_tokens_bind_batch_and_jobs():
     assert len(t) == 5 and t.lookup(tok, 3, 1)[0] is None  # the oldest went first
     t.keep_only(2)
     assert len(t) == 0
+
+
+_BITS = """
+import hashlib, numpy as np
+from model.registry import make_problem
+p = make_problem("gait")
+rng = np.random.default_rng(1)
+h = hashlib.sha256()
+for k in range(3):
+    x = np.clip(p.spec.x0 + 0.02 * k * rng.standard_normal(p.spec.n), 0.0, 1.0)
+    ev = p.evaluate(x)
+    for part in (np.float64(ev.cost), np.asarray(ev.eq, "<f8"), np.asarray(ev.ineq, "<f8")):
+        h.update(part.tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_gait_rollouts_are_bitwise_equal_across_processes():
+    """Why verify_tolerance defaults to 0: the same gait evaluations (x0 and two perturbed
+    points) give the same bits in separate processes with 1 and 2 BLAS threads."""
+    import os
+    import subprocess
+    import sys
+    out = []
+    for threads in ("1", "2"):
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)
+        p = subprocess.run([sys.executable, "-c", _BITS], capture_output=True, text=True,
+                           timeout=300, env=env)
+        assert p.returncode == 0, p.stderr
+        out.append(p.stdout.strip().splitlines()[-1])
+    assert len(out[0]) == 64 and out[0] == out[1]
