@@ -454,3 +454,39 @@ def test_verification_with_one_worker_keeps_the_bits(tmp_path, procs, reference)
     assert res["x_sha256"] == reference["x_sha256"]
     ver = res["server"]["verification"]
     assert ver["unverified_jobs"] > 0 and ver["barred_workers"] == [] and ver["mismatches"] == 0
+
+
+def _hijack_probe(tmp_path, procs, site) -> tuple[int, object]:
+    """A worker-certificate peer declares queryables on every run key; a worker and an admin
+    then ask the coordinator as usual. (queries the hijacker received, RunInfo the worker got)."""
+    import queue
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    procs.start("coord", "coordinator", "--problem", "hs071", "--run-dir", str(tmp_path / "run"),
+                "--listen", ep, "--site", str(site.dir))
+    admin = wait_for(lambda: _try(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    thief, honest = Peer(site, "worker", ep), Peer(site, "worker", ep)
+    try:
+        rid = wait_for(lambda: (d := admin.status()) and d.get("run_id"), "a run id", procs=procs)
+        stolen: queue.Queue = queue.Queue()
+        for key in (keys.RUN, keys.STATUS_ANY, keys.lease(rid), keys.result(rid), keys.batch_all(rid)):
+            thief.session.serve(key, "thief", stolen)
+        time.sleep(1.0)  # let the declarations propagate (they are refused, or routed)
+        infos = []
+        for _ in range(20):
+            infos.append(honest.ask(keys.RUN, m.RunQuery(worker_id="h")))
+            assert admin.status() is not None
+        got = 0
+        while not stolen.empty():
+            stolen.get().reply(b"evil")
+            got += 1
+        return got, infos
+    finally:
+        for p in (admin, thief, honest):
+            p.close()
+
+
+def test_nobody_but_the_coordinator_answers_the_run(tmp_path, procs, site):
+    got, infos = _hijack_probe(tmp_path, procs, site)
+    assert got == 0  # the coordinator's access control refused the thief's queryables
+    assert all(isinstance(i, m.RunInfo) for i in infos)
