@@ -10,9 +10,11 @@ Who may do what (protocol/messages.py, "Binding"): a lease goes only to a worker
 it has delivered an accepted result; each lease has an unguessable token; batch
 announcements, results and worker errors are accepted only with a token of a lease of that
 batch, and the token (not a name in the payload) says which worker answered. Workers that
-hold nothing and were silent for ``forget_worker_s`` are forgotten; at most MAX_WORKERS are
-tracked. One pump handles at most PUMP_BUDGET queries before the lease timers run again,
-and refusals are logged at most LOG_REFUSALS times per LOG_WINDOW_S, truncated.
+hold nothing and were silent for ``forget_worker_s`` are forgotten; at most ``max_workers``
+are tracked. One pump handles at most PUMP_BUDGET queries before the lease timers run again,
+and refusals are logged at most LOG_REFUSALS times per LOG_WINDOW_S, truncated. A seeded
+fraction of each batch is answered only when two workers agree (coordinator/verify.py,
+verification.py); a contradicted worker is barred.
 
 Per batch: JobBoard -> leases to workers (``batch_size`` jobs each) -> results validated,
 journaled (fsync) before they are acknowledged -> expired leases and jobs of workers whose
