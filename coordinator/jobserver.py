@@ -5,6 +5,20 @@ results, status) and liveliness changes arrive in one queue (protocol.transport 
 there) and are answered from this thread, so no locks are needed and nothing runs inside a
 zenoh callback.
 
+Who may do what (protocol/messages.py, "Binding"): a lease goes only to a worker identity
+(name + hash of its secret key) whose liveliness token is present, one job at a time until
+it has delivered an accepted result; each lease has an unguessable token; batch
+announcements, results and worker errors are accepted only with a token of a lease of that
+batch, and the token (not a name in the payload) says which worker answered. The same for a
+ResultBatch: every item needs the token of a lease covering its job, all of one identity,
+else the whole batch is refused (and counted); its piggybacked next lease goes to that
+identity, with a new token, only in the reply. Workers that
+hold nothing and were silent for ``forget_worker_s`` are forgotten; at most ``max_workers``
+are tracked. One pump handles at most PUMP_BUDGET queries before the lease timers run again,
+and refusals are logged at most LOG_REFUSALS times per LOG_WINDOW_S, truncated. A seeded
+fraction of each batch is answered only when two workers agree (coordinator/verify.py,
+verification.py); a contradicted worker is barred.
+
 Per batch: JobBoard -> leases to workers (``batch_size`` jobs each) -> results (one query per
 result, or a worker's results of a lease in one ResultBatch) validated, journaled (one fsync per
 query) before they are acknowledged -> expired leases and jobs of workers whose
@@ -13,6 +27,7 @@ The run loop around it (ask, tell, checkpoint, resume) is coordinator/service.py
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import queue
@@ -30,12 +45,24 @@ from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag
 
 from . import optimizer as opt
 from .jobboard import JobBoard
+from .leasetokens import LeaseTokens
 from .optimizer import EvalResult
 from .status import Status
+from .verification import VerifyingServer
+from .verify import Verifier
 
 STATUS_REFRESH_S = 0.02  # the status snapshot is at most this old while serving
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
 MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, Dask: 3)
+PUMP_BUDGET = 200  # queries handled per pump before the lease timers run again
+LOG_REFUSALS = 20  # refusals logged per LOG_WINDOW_S (the rest are only counted)
+LOG_WINDOW_S = 10.0
+SHOWN_CHARS = 200  # longest piece of a refused message's text that goes into a log line
+
+
+def _shown(text: str) -> str:
+    text = str(text)
+    return text if len(text) <= SHOWN_CHARS else text[:SHOWN_CHARS] + f"... ({len(text)} chars)"
 
 
 @dataclass(frozen=True)
@@ -49,6 +76,12 @@ class Served:
     spec: Any  # model.api.ProblemSpec
     lease_timeout_s: float
     batch_size: int
+    forget_worker_s: float = 60.0
+    max_workers: int = 1024
+    seed: int = 0
+    verify_fraction: float = 0.0
+    verify_tolerance: float = 0.0
+    verify_wait_s: float = 2.0
 
 
 @dataclass
@@ -59,9 +92,11 @@ class _Current:
     announce: bytes  # encoded BatchAnnounce
     losses: dict = field(default_factory=dict)  # index -> workers lost while holding it
     broken: set = field(default_factory=set)  # workers that reported a worker error on this batch
+    verifier: Any = None  # coordinator.verify.Verifier of this batch
+    alone_since: dict = field(default_factory=dict)  # index -> since when no other worker could check it
 
 
-class JobServer:
+class JobServer(VerifyingServer):
     """Serves batches to workers over one zenoh session; owns the status counters."""
 
     def __init__(self, served: Served, session: Session, stop: StopFlag, journal: Any = None,
@@ -77,6 +112,11 @@ class JobServer:
         self.cpu_s = 0.0  # workers' CPU time of accepted results, s
         self.job_cpu_s: dict[int, float] = {}  # index -> worker CPU s of the current batch's accepted results
         self._pending_journal: list = []  # (batch key, index, EvalResult) accepted, not yet journaled
+        self.tokens = LeaseTokens()  # lease token -> lease (this batch and the last)
+        self.barred: set[str] = set()  # identities whose answers other workers contradicted
+        self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
+        self._next_forget = 0.0
+        self.status.max_workers = served.max_workers
         rid = served.run_id
         session.serve(keys.RUN, "run", self.inbox)
         # Status is answered by its own thread from a snapshot, so it answers even while
@@ -110,6 +150,9 @@ class JobServer:
 
     def close(self) -> None:
         self._closed.set()
+        if self._log_window[2]:
+            self.log(f"... and {self._log_window[2]} more refused message(s) not logged")
+            self._log_window = (0.0, 0, 0)
 
     # ------------------------------------------------------------------ serving one batch
     def serve_batch(self, batch: Any, done_results: dict | None = None) -> list | None:
@@ -130,8 +173,12 @@ class JobServer:
             problem=self.s.problem, problem_digest=self.s.spec.digest,
             problem_config_toml=self.s.problem_toml,
             base_x=np.asarray(batch.base_x, dtype=np.float64), n_jobs=n)
+        prev = None if self.cur is None else self.cur.batch.seq
+        self.tokens.keep_only(prev)
         self.cur = _Current(batch=batch, board=board, key=opt.batch_key(batch),
-                            announce=codec.encode(ann))
+                            announce=codec.encode(ann),
+                            verifier=Verifier(self.s.seed, batch.seq, n, self.s.verify_fraction,
+                                              self.s.verify_tolerance))
         self.status.iteration, self.status.phase, self.status.batch_id = (
             batch.iteration, batch.phase, batch.seq)
         next_expire = 0.0
@@ -141,8 +188,10 @@ class JobServer:
             self._update_jobs()
             self._pump(0.05)
             now = time.monotonic()
+            self._forget(now)
             if now >= next_expire:
                 next_expire = now + 0.1
+                self._settle_unverifiable()
                 expired = board.expire(now)
                 if expired:
                     self.status.expired_leases += len(expired)
@@ -158,6 +207,17 @@ class JobServer:
         end = time.monotonic() + seconds
         while time.monotonic() < end and not self.stop.is_set():
             self._pump(min(0.05, end - time.monotonic()))
+            self._forget(time.monotonic())
+
+    def _forget(self, now: float) -> None:
+        """Once a second: forget workers that hold no lease, have no liveliness token and
+        were silent for forget_worker_s."""
+        if now < self._next_forget:
+            return
+        self._next_forget = now + 1.0
+        holding = set() if self.cur is None else {
+            w for w, s in self.cur.board.stats.items() if s.in_flight > 0}
+        self.status.forget(self.s.forget_worker_s, holding)
 
     def _update_jobs(self) -> None:
         st = self.status
@@ -199,19 +259,37 @@ class JobServer:
             if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
                 self.refresh_status()
             return
-        while True:
+        for _ in range(PUMP_BUDGET):
             self._handle(item)
             try:
                 item = self.inbox.get_nowait()
             except queue.Empty:
                 break
+        else:
+            self._handle(item)
         if time.monotonic() - self._snap_at >= STATUS_REFRESH_S:
             self.refresh_status()
 
     # ------------------------------------------------------------------ messages
-    def _reject(self, inc: Incoming, reason: str) -> None:
+    def _reject(self, inc: Incoming, reason: str, refused: str | None = None) -> None:
+        """Refuse a query with an ErrorReply; ``refused``: the status.refused counter (a
+        message that lacked a valid token or key) to count it under as well."""
         self.status.rejected_messages += 1
-        self.log(f"rejected message on {inc.key}: {reason}")
+        if refused is not None:
+            self.status.refused[refused] = self.status.refused.get(refused, 0) + 1
+        reason = _shown(reason)
+        now = time.monotonic()
+        start, logged, suppressed = self._log_window
+        if now - start > LOG_WINDOW_S:
+            if suppressed:
+                self.log(f"... and {suppressed} more refused message(s) not logged")
+            start, logged, suppressed = now, 0, 0
+        if logged < LOG_REFUSALS:
+            self.log(f"rejected message on {_shown(inc.key)}: {reason}")
+            logged += 1
+        else:
+            suppressed += 1
+        self._log_window = (start, logged, suppressed)
         self.refresh_status()  # before the reply: whoever was refused sees it counted
         inc.reply(codec.encode(m.ErrorReply(reason=reason)))
 
@@ -220,7 +298,8 @@ class JobServer:
             wid = keys.worker_of_token(item.key)
             if wid is None:
                 return
-            self.status.token(wid, item.alive)
+            if not self.status.token(wid, item.alive):
+                return  # not tracked (MAX_WORKERS unproven workers already)
             self._update_jobs()
             if not item.alive:
                 lost = self.cur.board.worker_lost(wid) if self.cur is not None else []
@@ -266,11 +345,29 @@ class JobServer:
             err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
         if err:
             return self._reject(inc, err)
-        inc.reply(self._lease_answer(req.worker_id, req.host, req.max_jobs))
+        try:
+            ident = keys.worker_identity(req.worker_id, req.worker_key)
+        except ValueError as exc:
+            return self._reject(inc, f"LeaseRequest.worker_key: {exc}", refused="bad_worker_key")
+        if ident in self.barred:
+            return self._reject(inc, "this worker is barred: its answers were contradicted by "
+                                     "two other workers", refused="barred")
+        inc.reply(self._lease_answer(ident, req.host, req.max_jobs))
 
     def _lease_answer(self, worker_id: str, host: str, max_jobs: int) -> bytes:
-        """The encoded Lease or NoWork for a worker that holds nothing and asks for up to
-        ``max_jobs`` jobs (a LeaseRequest, or a ResultBatch's next_jobs)."""
+        """The encoded Lease or NoWork for worker identity ``worker_id`` (keys.worker_identity:
+        proven by its key in a LeaseRequest, or by its lease tokens in a ResultBatch asking for
+        next_jobs) that holds nothing and asks for up to ``max_jobs`` jobs. The Lease carries a
+        new token; it must go only into the reply to the query that asked."""
+        w = self.status.workers.get(worker_id)
+        if w is None or not w.alive:
+            # Leases only to a session that holds its liveliness token (so each identity is
+            # a live session, admitted by the transport's access control).
+            self.status.refused["no_liveliness"] = self.status.refused.get("no_liveliness", 0) + 1
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.1,
+                                         reason="no liveliness token for this worker yet"))
+        if worker_id in self.barred:  # (a LeaseRequest of a barred worker is refused before)
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0, reason="this worker is barred"))
         self.status.seen(worker_id, host)
         now = time.monotonic()
         if self.cur is not None:
@@ -291,7 +388,16 @@ class JobServer:
         # share of what is queued per lease (never less than one job).
         live = max(1, len(self.status.live_workers()))
         share = -(-self.cur.board.counts()["queued"] // live)
-        idx = self.cur.board.lease(worker_id, now, max(1, min(max_jobs, self.s.batch_size, share)))
+        # A worker that has not delivered an accepted result yet gets one job at a time (so
+        # ever new identities cannot hoard a batch).
+        # A proven worker that finds the queue empty takes over jobs held by unproven ones
+        # (the first result wins; honest duplicates are harmless): hoarders only delay a
+        # batch until some worker has proven itself.
+        cap = self.s.batch_size if w.jobs_done > 0 else 1
+        unproven = frozenset() if w.jobs_done == 0 else frozenset(
+            h for h, s in self.cur.board.stats.items() if s.in_flight > 0 and self._unproven(h))
+        idx = self.cur.board.lease(worker_id, now, max(1, min(max_jobs, cap, share)),
+                                   take_from=unproven)
         if not idx:
             return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason="all jobs leased"))
         reqs = self.cur.batch.requests
@@ -300,10 +406,13 @@ class JobServer:
                            x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
                      for i in idx)
         self._update_jobs()
+        token = self.tokens.issue(worker_id, self.cur.batch.seq, idx,
+                                  cap=4 * (len(self.cur.batch.requests) + 256))
         try:
             return codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
                                         iteration=self.cur.batch.iteration,
-                                        deadline_s=self.s.lease_timeout_s, jobs=jobs))
+                                        deadline_s=self.s.lease_timeout_s, jobs=jobs,
+                                        token=token, worker=worker_id))
         except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
             spec = self.s.spec
             self.cur.board.restore_results({int(i): EvalResult(
@@ -313,8 +422,14 @@ class JobServer:
                      f"answered as failed evaluations")
             return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0, reason="try again"))
 
-    def _on_worker_error(self, inc: Incoming, r: m.ResultMsg) -> None:
-        inc.reply(codec.encode(self._take_worker_error(r)))
+    def _holder_of(self, r: m.ResultMsg, kind: str):
+        """(r with worker_id = the identity its lease token was given to, None), or (None,
+        (reason, refused counter)) when the token is not one of a lease covering the job:
+        who answered is the lease's holder, never the name in the payload."""
+        rec, why = self.tokens.lookup(r.token, r.batch_id, r.index)
+        if rec is None:
+            return None, (f"ResultMsg.token: {why}", kind)
+        return dataclasses.replace(r, worker_id=rec.identity), None
 
     def _take_worker_error(self, r: m.ResultMsg) -> m.Ack:
         """The worker could not evaluate (see protocol.messages.WORKER_ERROR): its jobs go back
@@ -323,7 +438,6 @@ class JobServer:
         cur = self.cur
         if cur is None or r.batch_id != cur.batch.seq or not 0 <= r.index < len(cur.batch.requests):
             return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status="unknown")
-        self.status.seen(r.worker_id)
         self.status.worker_errors += 1
         first = r.worker_id not in cur.broken
         cur.broken.add(r.worker_id)
@@ -341,6 +455,10 @@ class JobServer:
             return self._reject(inc, err)
         if keys.batch_id_of(inc.key) != q.batch_id:
             return self._reject(inc, f"BatchQuery.batch_id {q.batch_id} does not match key {inc.key}")
+        if self.cur is not None and q.batch_id == self.cur.batch.seq:
+            rec, why = self.tokens.lookup(q.token, q.batch_id, None)
+            if rec is None:
+                return self._reject(inc, f"BatchQuery.token: {why}", refused="batch_without_lease")
         if self.cur is None or q.batch_id != self.cur.batch.seq:
             cur = None if self.cur is None else self.cur.batch.seq
             return inc.reply(codec.encode(m.ErrorReply(
@@ -373,6 +491,12 @@ class JobServer:
         err = self._result_error(r)
         if err:
             return self._reject(inc, err)
+        r, why = self._holder_of(r, "worker_error_without_lease" if m.is_worker_error(r.ok, r.reason)
+                                 else "result_without_lease")
+        if r is None:
+            return self._reject(inc, why[0], refused=why[1])
+        if r.worker_id in self.barred and not m.is_worker_error(r.ok, r.reason):
+            return self._reject(inc, "this worker is barred", refused="barred")
         ack = self._take_result(r)
         if self.journal is not None and self._pending_journal:
             self._flush_journal()  # durable before the ack
@@ -380,10 +504,16 @@ class JobServer:
 
     def _on_result_batch(self, inc: Incoming, rb: m.ResultBatch) -> None:
         """A lease's results in one query: all validated first (one bad item refuses the
-        batch, nothing taken), then taken in order, journaled with ONE fsync, acked together."""
+        batch, nothing taken), then taken in order, journaled with ONE fsync, acked together.
+        Every item must carry the token of a lease covering its job, and all tokens must be of
+        one identity: the sender (never the name in the payload). A batch with a missing or
+        wrong token is refused as a whole and counted (status.refused
+        "result_without_lease"); next_jobs is then not answered either."""
         err = self._check_run_worker(rb.run_id, rb.worker_id)
         if not err and rb.next_jobs < 0:
             err = f"ResultBatch.next_jobs: must be >= 0, got {rb.next_jobs}"
+        if not err and rb.next_jobs > 0 and not rb.results:
+            err = "ResultBatch.next_jobs: asks for work without results (use a LeaseRequest)"
         for i, r in enumerate(rb.results):
             if err:
                 break
@@ -395,12 +525,26 @@ class JobServer:
                 err = f"ResultBatch.results[{i}]: {e}" if e else ""
         if err:
             return self._reject(inc, err)
-        acks = [self._take_result(r) for r in rb.results]
+        bound, ident = [], None
+        for i, r in enumerate(rb.results):
+            b, why = self._holder_of(r, "result_without_lease")
+            if b is None:
+                return self._reject(inc, f"ResultBatch.results[{i}]: {why[0]}", refused=why[1])
+            if ident is not None and b.worker_id != ident:
+                return self._reject(inc, f"ResultBatch.results[{i}].token: a lease of another worker "
+                                         "(all results of a batch must be the sender's)",
+                                    refused="result_without_lease")
+            ident = b.worker_id
+            bound.append(b)
+        if ident is not None and ident in self.barred and not all(
+                m.is_worker_error(r.ok, r.reason) for r in bound):
+            return self._reject(inc, "this worker is barred", refused="barred")
+        acks = [self._take_result(r) for r in bound]
         if self.journal is not None and self._pending_journal:
             self._flush_journal()  # durable before the acks
         reply = codec.encode(m.AckBatch(run_id=self.s.run_id, batch_id=rb.batch_id, acks=tuple(acks)))
         if rb.next_jobs > 0:  # the lease's last results and the next LeaseRequest in one round trip
-            lease = self._lease_answer(rb.worker_id, rb.host, rb.next_jobs)
+            lease = self._lease_answer(ident, rb.host, rb.next_jobs)
             reply = codec.with_lease(reply, lease)
         inc.reply(reply)
 
@@ -410,8 +554,9 @@ class JobServer:
         self.journal.append_many(key, items)
 
     def _take_result(self, r: m.ResultMsg) -> m.Ack:
-        """Take one validated result (see _result_error); the Ack to send. Accepted results
-        are queued for the journal (the caller flushes before it acks)."""
+        """Take one validated result whose worker_id is its lease's holder (see _result_error,
+        _holder_of); the Ack to send. Accepted results are queued for the journal (the caller
+        flushes before it acks)."""
         if m.is_worker_error(r.ok, r.reason):
             return self._take_worker_error(r)
         cur = self.cur
@@ -423,6 +568,12 @@ class JobServer:
             res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason,
                              res=r.res if r.ok else np.zeros(0))
             now = time.monotonic()
+            if r.index in cur.verifier.chosen and not cur.board.is_done(r.index):
+                res = self._second_opinion(r, res, now)
+                if res is None:  # asked another worker; this one is thanked and moves on
+                    self._update_jobs()
+                    return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
+                                 status="accepted")
             verdict = cur.board.complete(r.index, r.worker_id, res, now)
             if verdict in ("accepted", "duplicate", "late"):
                 # Progress is a sign of life: the deadlines of the worker's other leased jobs

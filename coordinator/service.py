@@ -30,7 +30,8 @@ import numpy as np
 
 from model.configtools import ConfigError, dumps_toml
 from protocol import keys
-from protocol.transport import StopFlag, open_session
+from protocol import site as site_mod
+from protocol.transport import StopFlag
 
 from model.registry import make_problem
 
@@ -71,6 +72,8 @@ class CoordinatorOptions:
     eval_delay_s: float | None = None
     linger_s: float = 0.5
     x0_from: str | None = None  # overrides the config's x0_from (frozen into config.toml)
+    site: Path | None = None  # --site (else [server] site, else $GAITOPT_SITE)
+    insecure: bool = False  # --insecure: plain TCP on a network address
 
 
 def _problem_section(cfg: Any) -> dict:
@@ -195,8 +198,12 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     server_cfg = cfg.server
     listen = tuple(opts.listen) if opts.listen else tuple(getattr(server_cfg, "listen", ()) or ())
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
+    site = site_mod.resolve(opts.site or getattr(server_cfg, "site", "") or None)
     try:
-        session = open_session("peer", listen=listen, connect=connect)
+        session = site_mod.open_role_session("coordinator", "peer", listen, connect, site,
+                                             opts.insecure, warn=log)
+    except site_mod.SiteError:
+        raise
     except Exception as exc:  # e.g. the port is taken
         raise RunFailed(f"cannot open the zenoh session (listen {', '.join(listen) or '-'}, "
                         f"connect {', '.join(connect) or '-'}): {exc}") from None
@@ -211,7 +218,12 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         run_id = _run_id(run_dir)
         served = Served(run_id=run_id, problem=cfg.problem, problem_toml=dumps_toml(section),
                         spec=spec, lease_timeout_s=float(server_cfg.lease_timeout_s),
-                        batch_size=int(server_cfg.batch_size))
+                        batch_size=int(server_cfg.batch_size),
+                        forget_worker_s=float(server_cfg.forget_worker_s),
+                        max_workers=int(server_cfg.max_workers), seed=int(cfg.seed),
+                        verify_fraction=float(server_cfg.verify_fraction),
+                        verify_tolerance=float(server_cfg.verify_tolerance),
+                        verify_wait_s=float(server_cfg.verify_wait_s))
         journal = checkpoint.Journal(run_dir)
         ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
                                     metadata={"run_id": run_id, "problem": cfg.problem,
@@ -222,6 +234,8 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         st.optimizer = opt.summary(state)
         srv.refresh_status()
         log(f"run {run_id}: problem {cfg.problem}, listening on {', '.join(listen) or '-'}"
+            + (f", site {site.dir} (TLS, access control {'on' if site.config.access_control else 'OFF'})"
+               if site else "")
             + (f", connected to {', '.join(connect)}" if connect else ""))
         first = True
         try:
@@ -267,7 +281,8 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                 doc = _result_doc(cfg.problem, res)
                 doc["server"] = {k: st.document()[k] for k in (
                     "run_id", "rejected_messages", "duplicate_results", "late_results",
-                    "unknown_results", "expired_leases", "lost_workers", "worker_errors")}
+                    "unknown_results", "expired_leases", "lost_workers", "worker_errors",
+                    "refused", "forgotten_workers", "verification")}
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
                 on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
                 st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")
