@@ -39,8 +39,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("router", help="a zenoh router in Python (when zenohd is not at hand)",
                        description="Routes between coordinators and workers of several sites; "
                                    "they --connect to it. Runs until SIGTERM/SIGINT (exit 0).")
+    r.add_argument("--config", type=Path, metavar="FILE",
+                   help="a zenohd config file (JSON5/YAML, e.g. deploy/zenohd/zenohd.json5): "
+                        "the same router settings zenohd would use; --listen/--connect "
+                        "replace its endpoints")
     r.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
+                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447, or the "
+                        "config file's)")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="other routers to connect to (repeatable)")
     r.set_defaults(func=_router)
@@ -122,11 +127,27 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
-    from protocol.transport import StopFlag, open_session
+    from model.configtools import ConfigError
+    from protocol.transport import StopFlag, open_router_from_file, open_session, router_config_from_file
     stop = StopFlag()
-    listen = tuple(args.listen or ("tcp/0.0.0.0:7447",))
+    if args.config is not None:
+        if not args.config.is_file():
+            raise ConfigError(f"router config {args.config} does not exist")
+        try:
+            conf = router_config_from_file(args.config, tuple(args.listen or ()), tuple(args.connect or ()))
+        except Exception as exc:  # zenoh names the bad key and the ones it expected
+            raise ConfigError(f"router config {args.config}: {exc}") from None
+        eps = json.loads(conf.get_json("listen/endpoints"))
+        if isinstance(eps, dict):  # per-mode form {router: [...], peer: [...]}
+            eps = eps.get("router", ())
+        listen = tuple(eps)
+    else:
+        listen = tuple(args.listen or ("tcp/0.0.0.0:7447",))
     try:
-        session = open_session("router", listen=listen, connect=tuple(args.connect or ()))
+        if args.config is not None:
+            session = open_router_from_file(args.config, tuple(args.listen or ()), tuple(args.connect or ()))
+        else:
+            session = open_session("router", listen=listen, connect=tuple(args.connect or ()))
     except Exception as exc:
         print(f"gaitopt router: cannot start on {', '.join(listen)}: {exc}", file=sys.stderr)
         return 1

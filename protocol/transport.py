@@ -261,6 +261,32 @@ class Session:
             t.join(timeout=2.0)
 
 
+def router_config_from_file(path: str, listen: Sequence[str] = (),
+                            connect: Sequence[str] = ()) -> zenoh.Config:
+    """A router Config read from a zenohd config file (JSON5 or YAML; the same file zenohd
+    takes with -c, e.g. deploy/zenohd/zenohd.json5). zenoh checks every key against its 1.x
+    schema (an unknown key is an error naming the expected ones); ``mode`` must be "router".
+    Non-empty ``listen``/``connect`` replace the file's endpoints. Plugins (REST, storages)
+    are zenohd's: a Python router ignores that section."""
+    conf = zenoh.Config.from_file(str(path))
+    mode = json.loads(conf.get_json("mode"))
+    if mode != "router":
+        raise ValueError(f"{path}: mode is {mode!r}; a router config needs mode: \"router\"")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def open_router_from_file(path: str, listen: Sequence[str] = (),
+                          connect: Sequence[str] = ()) -> Session:
+    """Open a router session from a zenohd config file (see router_config_from_file)."""
+    conf = router_config_from_file(path, listen, connect)
+    zenoh.init_log_from_env_or("off")
+    return Session(zenoh.open(conf))
+
+
 def open_session(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
                  lease_ms: int = DEFAULT_LEASE_MS) -> Session:
     """Open a zenoh session (see make_config); use as ``with open_session(...) as s:``."""

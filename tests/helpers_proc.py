@@ -29,11 +29,14 @@ class Procs:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
-    def start(self, name: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, *args: str, prefix: tuple[str, ...] = (),
+              program: str | None = None) -> subprocess.Popen:
+        """Start ``program`` (default: .venv/bin/gaitopt) with ``args``; ``prefix`` goes before
+        it (e.g. ``ip netns exec NS``, which execs the program: same pid)."""
         log = self.log_dir / f"{name}.log"
         fh = open(log, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        p = subprocess.Popen([str(GAITOPT), *args], stdout=fh, stderr=subprocess.STDOUT,
+        p = subprocess.Popen([*prefix, program or str(GAITOPT), *args], stdout=fh, stderr=subprocess.STDOUT,
                              cwd=str(REPO), env=env, start_new_session=True)
         fh.close()
         self.procs.append((name, p, log))
