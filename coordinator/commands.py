@@ -24,6 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="zenoh router/peer endpoint to connect to as well (repeatable)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --run-dir from its latest valid checkpoint")
+    p.add_argument("--start-or-resume", action="store_true",
+                   help="for services and batch jobs: --resume when --run-dir already holds a "
+                        "run (its config.toml), else start it from --config/--problem (a "
+                        "resumed run's --config must agree with the frozen one)")
     p.add_argument("--eval-delay", type=float, metavar="S",
                    help="hs071 only: artificial delay per evaluation, s (timing, not numbers)")
     p.set_defaults(func=_coordinator)
@@ -86,10 +90,18 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
 
 
 def _coordinator(args: argparse.Namespace) -> int:
+    from model.configtools import ConfigError
     from .service import CoordinatorOptions, RunFailed, run_coordinator
+    resume = args.resume
+    if args.start_or_resume:
+        if args.resume:
+            raise ConfigError("give --resume or --start-or-resume, not both")
+        resume = (args.run_dir / "config.toml").exists()
+        print(f"[coordinator] --start-or-resume: {'resuming the run in' if resume else 'starting a new run in'} "
+              f"{args.run_dir}", file=sys.stderr, flush=True)
     opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
                               listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
-                              resume=args.resume, eval_delay_s=args.eval_delay)
+                              resume=resume, eval_delay_s=args.eval_delay)
     try:
         return run_coordinator(opts)
     except RunFailed as exc:

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Sets up a virtual environment (first run only) and runs the whole test suite.
+# Sets up a virtual environment (first run only), the system tools some tests use
+# (deploy/test-deps.sh), and runs the whole test suite.
 # pytest's exit code 5 ("no tests ran") is turned into a failure on purpose.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./deploy/setup.sh
+./deploy/test-deps.sh
 . .venv/bin/activate
 set +e
 python -m pytest -q "$@"

@@ -30,12 +30,12 @@ class Procs:
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
     def start(self, name: str, *args: str, prefix: tuple[str, ...] = (),
-              program: str | None = None) -> subprocess.Popen:
+              program: str | None = None, extra_env: dict | None = None) -> subprocess.Popen:
         """Start ``program`` (default: .venv/bin/gaitopt) with ``args``; ``prefix`` goes before
         it (e.g. ``ip netns exec NS``, which execs the program: same pid)."""
         log = self.log_dir / f"{name}.log"
         fh = open(log, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
         p = subprocess.Popen([*prefix, program or str(GAITOPT), *args], stdout=fh, stderr=subprocess.STDOUT,
                              cwd=str(REPO), env=env, start_new_session=True)
         fh.close()

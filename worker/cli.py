@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 
 
@@ -14,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="zenoh endpoint of the coordinator or a router, e.g. tcp/127.0.0.1:7447 "
                         "(repeatable)")
     p.add_argument("--processes", type=int, default=1, metavar="N",
-                   help="number of worker processes (spawned, each with its own session; default 1)")
+                   help="number of worker processes (spawned, each with its own session; "
+                        "default 1; 0 = one per CPU this process may run on)")
     p.add_argument("--id", default=None, metavar="NAME",
                    help="worker id (default host-pid; with --processes N, NAME-0 .. NAME-N-1)")
     p.add_argument("--max-jobs", type=int, default=64, metavar="K",
@@ -28,8 +30,10 @@ def _run(args: argparse.Namespace) -> int:
     from protocol import keys
     from worker.service import WorkerConfig, default_worker_id, run_pool
 
+    if args.processes == 0:  # one per usable CPU (honours taskset, cgroup cpusets, Slurm)
+        args.processes = len(os.sched_getaffinity(0))
     if args.processes < 1:
-        raise ConfigError(f"--processes must be >= 1, got {args.processes}")
+        raise ConfigError(f"--processes must be >= 1 (or 0 = one per CPU), got {args.processes}")
     if args.max_jobs < 1:
         raise ConfigError(f"--max-jobs must be >= 1, got {args.max_jobs}")
     wid = args.id or default_worker_id()
