@@ -1,7 +1,8 @@
 """Several hosts on one machine: network namespaces joined by veth links (tests/netns_hosts.py).
 
-The "hub" host runs the router (zenohd with deploy/zenohd/zenohd.json5 when zenohd is
-installed, else `gaitopt router --config` with the same file) and the coordinator; hosts a and
+The "hub" host runs the router (once zenohd with deploy/zenohd/zenohd.json5, skipped with
+the reason when zenohd is not installed; once `gaitopt router --config` with the same file,
+the fallback that always runs) and the coordinator; hosts a and
 b each run `gaitopt worker --processes 2` connecting to the hub's address on their link. The
 hs071 solve runs end to end while host b's link is cut (link down) and restored: the result
 must have the same x_sha256 as a plain loopback run, and b's workers must rejoin and get work.
@@ -59,17 +60,17 @@ def _loopback_reference(tmp_path, procs: Procs, cfg) -> str:
     return read_result(tmp_path / "ref")["x_sha256"]
 
 
-def _start_router(procs: Procs, hosts: Hosts) -> str:
+def _start_router(procs: Procs, hosts: Hosts, kind: str) -> str:
     """The router in the hub namespace, from the shipped config; returns which one."""
-    zenohd, why = find_zenohd()
-    if zenohd:
-        procs.start("router", "-c", str(ZENOHD_CONFIG), prefix=tuple(hosts.exec_prefix(hosts.hub)),
-                    program=zenohd)
+    hub = tuple(hosts.exec_prefix(hosts.hub))
+    if kind == "zenohd":
+        zenohd, why = find_zenohd()
+        if zenohd is None:
+            pytest.skip(f"{why} (the Python-router case of this test ran instead)")
+        procs.start("router", "-c", str(ZENOHD_CONFIG), prefix=hub, program=zenohd)
         return f"zenohd ({zenohd})"
-    print(f"\n[multihost] {why}: using the Python router `gaitopt router --config` instead")
-    procs.start("router", "router", "--config", str(ZENOHD_CONFIG),
-                prefix=tuple(hosts.exec_prefix(hosts.hub)))
-    return "gaitopt router (Python)"
+    procs.start("router", "router", "--config", str(ZENOHD_CONFIG), prefix=hub)
+    return "gaitopt router --config (Python)"
 
 
 def _hub_status(hosts: Hosts) -> dict | None:
@@ -86,11 +87,11 @@ def _workers_of(doc: dict, host: str) -> list[dict]:
     return [w for w in doc["workers"] if w["id"].startswith(f"host{host}-")]
 
 
-def test_two_worker_hosts_and_a_cut_link(tmp_path, procs, hosts):
+@pytest.mark.parametrize("router_kind", ["zenohd", "python"])
+def test_two_worker_hosts_and_a_cut_link(tmp_path, procs, hosts, router_kind):
     cfg = write_hs071_config(tmp_path / "run.toml", lease_timeout_s=30.0, batch_size=1)
+    router = _start_router(procs, hosts, router_kind)
     reference = _loopback_reference(tmp_path, procs, cfg)
-
-    router = _start_router(procs, hosts)
     hub = tuple(hosts.exec_prefix(hosts.hub))
     run_dir = tmp_path / "run"
     # the coordinator connects to the router on its own host; it also listens (loopback only,

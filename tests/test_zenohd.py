@@ -1,0 +1,102 @@
+"""The shipped router config (deploy/zenohd/zenohd.json5) and the routers that read it.
+
+- zenoh's own 1.x config schema accepts every key of the file (checked by the Python
+  binding, which validates the same struct zenohd does); a misspelt key is refused with a
+  clear error by `gaitopt router --config` (and, when it is installed, by zenohd);
+- a solve through zenohd (when installed; the skip says how to build it) and through the
+  Python router, both with the shipped file, ends with the same x_sha256 as without a router.
+"""
+from __future__ import annotations
+
+import signal
+import subprocess
+
+import pytest
+
+from helpers_proc import GAITOPT, Procs, free_port, read_result, wait_exit, write_hs071_config
+from zenohd_bin import ZENOHD_CONFIG, find_zenohd
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path / "logs")
+    yield p
+    p.kill_all()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ref")
+    cfg = write_hs071_config(tmp / "run.toml", batch_size=1)
+    out = subprocess.run([str(GAITOPT), "solve", "--config", str(cfg), "--workers", "2",
+                          "--run-dir", str(tmp / "run"), "--quiet"], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    return cfg, read_result(tmp / "run")["x_sha256"]
+
+
+def test_shipped_config_passes_zenoh_schema():
+    from protocol.transport import router_config_from_file
+    import json
+    conf = router_config_from_file(str(ZENOHD_CONFIG))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 2000  # = DEFAULT_LEASE_MS
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+def test_misspelt_key_is_refused(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text(ZENOHD_CONFIG.read_text().replace("keep_alive:", "keepalive:"))
+    out = subprocess.run([str(GAITOPT), "router", "--config", str(bad), "--listen",
+                          f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out
+    assert "keepalive" in out.stderr and "keep_alive" in out.stderr, out.stderr  # names both
+    peer = tmp_path / "peer.json5"
+    peer.write_text(ZENOHD_CONFIG.read_text().replace('mode: "router"', 'mode: "peer"'))
+    out = subprocess.run([str(GAITOPT), "router", "--config", str(peer)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 2 and "router" in out.stderr, out.stderr
+    zenohd, _ = find_zenohd()
+    if zenohd:  # zenohd refuses it too (it panics with a non-zero exit)
+        out = subprocess.run([zenohd, "-c", str(bad), "-l", f"tcp/127.0.0.1:{free_port()}"],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode != 0 and "keepalive" in out.stdout + out.stderr
+
+
+def _solve_through(procs: Procs, tmp_path, cfg, router_argv: list[str], program: str | None) -> dict:
+    rport = int(router_argv[-1].rsplit(":", 1)[1])
+    router = procs.start("router", *router_argv, program=program)
+    coord = procs.start("coord", "coordinator", "--run-dir", str(tmp_path / "run"), "--config", str(cfg),
+                        "--connect", f"tcp/127.0.0.1:{rport}", "--listen", f"tcp/127.0.0.1:{free_port()}")
+    workers = [procs.start(f"w{i}", "worker", "--connect", f"tcp/127.0.0.1:{rport}", "--id", f"w{i}")
+               for i in range(2)]
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    for p in workers:
+        p.send_signal(signal.SIGTERM)
+    # zenohd stops on SIGINT (upstream's unit: KillSignal=SIGINT), gaitopt router on SIGTERM
+    router.send_signal(signal.SIGINT if program else signal.SIGTERM)
+    for p in workers:
+        assert wait_exit(p, procs=procs) == 0, procs.logs()
+    # zenohd dies of the SIGINT (no handler; systemd counts its KillSignal as a clean stop)
+    assert wait_exit(router, procs=procs) in ((0, -signal.SIGINT) if program else (0,)), procs.logs()
+    return read_result(tmp_path / "run")
+
+
+def test_solve_through_zenohd(tmp_path, procs, reference):
+    zenohd, why = find_zenohd()
+    if zenohd is None:
+        pytest.skip(why + " (the Python-router test below covers the fallback)")
+    cfg, ref = reference
+    res = _solve_through(procs, tmp_path, cfg,
+                         ["-c", str(ZENOHD_CONFIG), "-l", f"tcp/127.0.0.1:{free_port()}"], zenohd)
+    assert res["x_sha256"] == ref
+    assert "Zenoh can be reached at: tcp/127.0.0.1" in procs.logs()  # zenohd's own log line
+
+
+def test_solve_through_python_router_with_the_same_config(tmp_path, procs, reference):
+    cfg, ref = reference
+    res = _solve_through(procs, tmp_path, cfg, ["router", "--config", str(ZENOHD_CONFIG),
+                                                 "--listen", f"tcp/127.0.0.1:{free_port()}"], None)
+    assert res["x_sha256"] == ref
