@@ -44,11 +44,21 @@ echo "[gaitopt.sbatch] job $SLURM_JOB_ID (restart ${SLURM_RESTART_COUNT:-0}) on 
      "coordinator on $head_node ($listen), ${SLURM_NTASKS:-1} workers -> $connect, run $run_dir"
 
 coord_pid="" workers_pid="" stopping=0
+stop_workers() {
+    # SIGTERM to the workers' step: each hands back its job and exits 0 (a SIGTERM to srun
+    # itself would make it SIGKILL them)
+    local steps
+    steps=$(squeue -h -s -j "$SLURM_JOB_ID" -o %i 2>/dev/null | grep -E "^$SLURM_JOB_ID\.[0-9]+$" || true)
+    # shellcheck disable=SC2086
+    if [ -z "$steps" ] || ! scancel --signal=TERM $steps 2>/dev/null; then
+        [ -n "$workers_pid" ] && kill -TERM "$workers_pid" 2>/dev/null
+    fi
+}
 stop_all() {  # SIGTERM: time limit (--signal) or scancel
     stopping=1
     echo "[gaitopt.sbatch] SIGTERM: stopping the coordinator (checkpoint on disk) and the workers"
     [ -n "$coord_pid" ] && kill -TERM "$coord_pid" 2>/dev/null
-    [ -n "$workers_pid" ] && kill -TERM "$workers_pid" 2>/dev/null
+    stop_workers
 }
 trap stop_all TERM INT
 
@@ -69,15 +79,7 @@ wait "$coord_pid"; rc=$?
 while kill -0 "$coord_pid" 2>/dev/null; do
     wait "$coord_pid"; rc=$?
 done
-# Workers: SIGTERM to their step (each hands back its job and exits 0); a SIGTERM to srun
-# itself would make it SIGKILL them.
-steps=$(squeue -h -s -j "$SLURM_JOB_ID" -o %i 2>/dev/null | grep -E "^$SLURM_JOB_ID\.[0-9]+$" || true)
-if [ -n "$steps" ]; then
-    # shellcheck disable=SC2086
-    scancel --signal=TERM $steps 2>/dev/null || kill -TERM "$workers_pid" 2>/dev/null
-else
-    kill -TERM "$workers_pid" 2>/dev/null
-fi
+stop_workers
 wait "$workers_pid" 2>/dev/null
 
 if [ -f "$run_dir/result.json" ]; then
