@@ -5,8 +5,12 @@
 #   deploy/install.sh --worker coord.example.org # this host's CPUs work for that coordinator
 #   deploy/install.sh --router                   # this host runs zenohd (built by deploy/zenohd/build.sh)
 #   deploy/install.sh --units-only DIR           # only write the unit files (paths filled in) to DIR
+#   deploy/install.sh --uninstall [--purge]      # stop + remove units, code, venv, zenohd binary;
+#                                                # --purge: also runs, config, users
 # Paths (defaults): --prefix /opt/gaitopt --state-dir /var/lib/gaitopt --cache-dir
 #   /var/cache/gaitopt --etc-dir /etc/gaitopt --zenohd-bin /usr/local/bin/zenohd
+#   --python /usr/bin/python3 (the venv's interpreter: one the gaitopt user can run, so not
+#   one under root's home such as a pyenv's) --user gaitopt --unit-dir /etc/systemd/system
 #
 # Roles can be combined. What it does, each step idempotent (safe to run again to upgrade):
 #   1. system user and group `gaitopt` (and `zenohd` with --router), no login shell;
@@ -23,7 +27,7 @@ repo="$(cd "$(dirname "$0")/.." && pwd)"
 
 prefix=/opt/gaitopt state=/var/lib/gaitopt cache=/var/cache/gaitopt etc=/etc/gaitopt
 unitdir=/etc/systemd/system zenohd_bin=/usr/local/bin/zenohd
-units_only="" coordinator=0 router=0 start=1 workers=()
+units_only="" coordinator=0 router=0 start=1 workers=() python="" uninstall=0 purge=0 user=gaitopt
 
 usage() { awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit "${1:-0}"; }
 die() { echo "deploy/install.sh: $*" >&2; exit 2; }
@@ -34,12 +38,17 @@ while [ $# -gt 0 ]; do
                   workers+=("$2"); shift ;;
         --router) router=1 ;;
         --no-start) start=0 ;;
+        --uninstall) uninstall=1 ;;
+        --purge) purge=1 ;;
         --units-only) [ $# -ge 2 ] || die "--units-only needs a directory"; units_only="$2"; shift ;;
         --prefix) prefix="$2"; shift ;;
         --state-dir) state="$2"; shift ;;
         --cache-dir) cache="$2"; shift ;;
         --etc-dir) etc="$2"; shift ;;
         --zenohd-bin) zenohd_bin="$2"; shift ;;
+        --python) python="$2"; shift ;;
+        --user) user="$2"; shift ;;
+        --unit-dir) unitdir="$2"; shift ;;
         -h|--help) usage 0 ;;
         *) echo "deploy/install.sh: unknown option $1" >&2; usage 2 ;;
     esac
@@ -53,7 +62,8 @@ done
 render() {  # render UNIT_FILE > OUT
     sed -e "s#/opt/gaitopt#$prefix#g" -e "s#/var/lib/gaitopt#$state#g" \
         -e "s#/var/cache/gaitopt#$cache#g" -e "s#/etc/gaitopt#$etc#g" \
-        -e "s#/usr/local/bin/zenohd#$zenohd_bin#g" "$1"
+        -e "s#/usr/local/bin/zenohd#$zenohd_bin#g" \
+        -e "s#^User=gaitopt\$#User=$user#" -e "s#^Group=gaitopt\$#Group=$user#" "$1"
 }
 write_units() {  # write_units DIR
     mkdir -p "$1"
@@ -69,18 +79,51 @@ if [ -n "$units_only" ]; then
 fi
 
 [ "$(id -u)" -eq 0 ] || die "run as root (it adds a system user, writes $prefix, $state and $unitdir)"
+
+if [ $uninstall -eq 1 ]; then
+    had_router=0; [ -f "$unitdir/zenohd.service" ] && had_router=1
+    if [ -d /run/systemd/system ] && [ "$unitdir" = /etc/systemd/system ]; then
+        systemctl disable --now gaitopt-coordinator.service 2>/dev/null || true
+        [ $had_router -eq 1 ] && { systemctl disable --now zenohd.service 2>/dev/null || true; }
+        for u in $(systemctl list-units --all --plain --no-legend 'gaitopt-worker@*' | awk '{print $1}'); do
+            systemctl disable --now "$u" || true
+        done
+    fi
+    rm -f "$unitdir/gaitopt-coordinator.service" "$unitdir/gaitopt-worker@.service" "$unitdir/zenohd.service"
+    if [ -d /run/systemd/system ] && [ "$unitdir" = /etc/systemd/system ]; then systemctl daemon-reload; fi
+    rm -rf "$prefix"
+    [ $had_router -eq 1 ] && rm -f "$zenohd_bin"  # only the zenohd that --router installed
+    if [ $purge -eq 1 ]; then
+        rm -rf "$state" "$cache" "$etc"
+        getent passwd "$user" >/dev/null && userdel "$user"
+        if [ $had_router -eq 1 ]; then
+            rm -rf /etc/zenohd /var/lib/zenohd
+            getent passwd zenohd >/dev/null && userdel zenohd
+        fi
+        echo "removed gaitopt: code, venv, units, runs ($state), config ($etc), user $user" >&2
+    else
+        echo "removed gaitopt's code, venv and units; kept runs in $state and config in $etc (--purge removes them)" >&2
+    fi
+    exit 0
+fi
 [ $coordinator -eq 1 ] || [ $router -eq 1 ] || [ ${#workers[@]} -gt 0 ] \
     || die "nothing to do: give --coordinator, --worker HOST and/or --router (or --units-only DIR)"
-command -v python3 >/dev/null || die "python3 (>= 3.11, with venv) is needed: apt-get install python3-venv"
+if [ -z "$python" ]; then
+    python=/usr/bin/python3
+    [ -x "$python" ] || python=$(command -v python3 || true)
+fi
+[ -n "$python" ] && [ -x "$python" ] || die "python3 (>= 3.11, with venv) is needed: apt-get install python3-venv"
+"$python" -c 'import sys, venv; sys.exit(sys.version_info < (3, 11))' \
+    || die "$python is not Python >= 3.11 with the venv module (apt-get install python3-venv, or --python)"
 
 echo "1. users" >&2
-if ! getent passwd gaitopt >/dev/null; then
-    useradd --system --user-group --home-dir "$state" --no-create-home --shell /usr/sbin/nologin gaitopt
+if ! getent passwd "$user" >/dev/null; then
+    useradd --system --user-group --home-dir "$state" --no-create-home --shell /usr/sbin/nologin "$user"
 fi
 
 echo "2. directories" >&2
 install -d -m 0755 "$prefix" "$etc"
-install -d -m 0750 -o gaitopt -g gaitopt "$state" "$cache"
+install -d -m 0750 -o "$user" -g "$user" "$state" "$cache"
 
 echo "3. code and venv in $prefix" >&2
 rm -rf "$prefix/src.new"
@@ -88,13 +131,19 @@ mkdir -p "$prefix/src.new"
 tar -C "$repo" --exclude=./.venv --exclude=./runs --exclude=./.git --exclude='__pycache__' \
     --exclude='*.egg-info' -cf - . | tar -C "$prefix/src.new" -xf -
 rm -rf "$prefix/src" && mv "$prefix/src.new" "$prefix/src"
-[ -x "$prefix/.venv/bin/python" ] || python3 -m venv "$prefix/.venv"
+if [ -x "$prefix/.venv/bin/python" ] && ! runuser -u "$user" -- "$prefix/.venv/bin/python" -c '' 2>/dev/null; then
+    echo "   $prefix/.venv is not runnable by user $user: making it anew" >&2
+    rm -rf "$prefix/.venv"
+fi
+[ -x "$prefix/.venv/bin/python" ] || "$python" -m venv "$prefix/.venv"
 if ! { "$prefix/.venv/bin/python" -m pip install --upgrade pip \
        && "$prefix/.venv/bin/python" -m pip install --upgrade "$prefix/src"; } > "$prefix/install.log" 2>&1; then
     tail -n 30 "$prefix/install.log" >&2
     die "pip install into $prefix/.venv failed (log: $prefix/install.log)"
 fi
-"$prefix/.venv/bin/gaitopt" problems >/dev/null || die "$prefix/.venv/bin/gaitopt does not run"
+# the services run as $user: check as them (an interpreter under a 0700 home fails here)
+runuser -u "$user" -- "$prefix/.venv/bin/gaitopt" problems >/dev/null \
+    || die "$prefix/.venv/bin/gaitopt does not run as user $user (interpreter: $python; try --python)"
 
 echo "4. configuration in $etc" >&2
 if [ $coordinator -eq 1 ] && [ ! -f "$etc/run.toml" ]; then
@@ -118,7 +167,7 @@ fi
 
 echo "5. systemd units in $unitdir" >&2
 write_units "$unitdir"
-if [ -d /run/systemd/system ]; then
+if [ -d /run/systemd/system ] && [ "$unitdir" = /etc/systemd/system ]; then
     systemctl daemon-reload
     now=(); [ $start -eq 1 ] && now=(--now)
     [ $router -eq 1 ] && systemctl enable "${now[@]}" zenohd.service
@@ -126,5 +175,5 @@ if [ -d /run/systemd/system ]; then
     for w in "${workers[@]}"; do systemctl enable "${now[@]}" "gaitopt-worker@$w.service"; done
     echo "done. Watch the run: $prefix/.venv/bin/gaitopt status --connect tcp/COORDINATOR:7447" >&2
 else
-    echo "   systemd is not running here (no /run/systemd/system): units installed, not enabled" >&2
+    echo "   units written, not enabled (systemd not running here, or --unit-dir elsewhere)" >&2
 fi

@@ -11,11 +11,8 @@ itself here: that is the one thing not exercised.
 from __future__ import annotations
 
 import os
-import re
-import shlex
 import shutil
 import signal
-import socket
 import subprocess
 from pathlib import Path
 
@@ -23,6 +20,7 @@ import pytest
 
 from helpers_proc import (REPO, Procs, StatusClient, free_port, read_result, wait_exit, wait_for,
                           write_hs071_config)
+from unit_exec import exec_start, unit_service
 from zenohd_bin import find_zenohd
 
 ANALYZE = shutil.which("systemd-analyze")
@@ -82,59 +80,6 @@ def test_verify_catches_a_broken_unit(tmp_path):
     assert "KillSignl" in said and "no-such-gaitopt" in said, said
 
 
-# --- running the units' command lines the way systemd expands them -------------------------
-
-def _unit_service(path: Path) -> dict[str, list[str]]:
-    """[Service] key -> values (in order) of a unit file."""
-    out: dict[str, list[str]] = {}
-    section = None
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if not line or line.startswith(("#", ";")):
-            continue
-        if line.startswith("["):
-            section = line
-            continue
-        if section == "[Service]":
-            k, _, v = line.partition("=")
-            out.setdefault(k, []).append(v)
-    return out
-
-
-def _environment(svc: dict[str, list[str]]) -> dict[str, str]:
-    env: dict[str, str] = {}
-    for v in svc.get("Environment", []):
-        for assign in shlex.split(v):  # Environment="A=b c" D=e
-            k, _, val = assign.partition("=")
-            env[k] = val
-    for v in svc.get("EnvironmentFile", []):
-        p = Path(v.lstrip("-"))
-        if not p.exists():
-            assert v.startswith("-"), f"EnvironmentFile {p} missing and not optional"
-            continue
-        for line in p.read_text().splitlines():
-            if line.strip() and not line.lstrip().startswith("#"):
-                k, _, val = line.partition("=")
-                env[k.strip()] = val.strip().strip('"')
-    return env
-
-
-def _exec_start(svc: dict[str, list[str]], instance: str = "") -> tuple[list[str], dict[str, str]]:
-    """ExecStart as argv, with systemd's specifiers (%i %l %%) and variables ($X: split into
-    words; ${X}: one word, also inside a word) expanded."""
-    env = _environment(svc)
-    (line,) = svc["ExecStart"]
-    line = line.replace("%i", instance).replace("%l", socket.gethostname().split(".")[0]).replace("%%", "%")
-    argv: list[str] = []
-    for word in line.split():
-        m = re.fullmatch(r"\$([A-Za-z_][A-Za-z0-9_]*)", word)
-        if m:
-            argv += env.get(m.group(1), "").split()
-            continue
-        argv.append(re.sub(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}", lambda mm: env.get(mm.group(1), ""), word))
-    return argv, env
-
-
 @pytest.fixture
 def procs(tmp_path):
     p = Procs(tmp_path / "logs")
@@ -151,8 +96,8 @@ def test_units_command_lines_start_stop_and_resume(tmp_path, procs):
         f"# test\nGAITOPT_COORDINATOR_ARGS=--listen tcp/127.0.0.1:{port} --eval-delay 0.1\n")
     (etc / "worker.env").write_text(f"GAITOPT_PORT={port}\nGAITOPT_PROCESSES=0\n")
 
-    coord_argv, coord_env = _exec_start(_unit_service(units / "gaitopt-coordinator.service"))
-    worker_argv, worker_env = _exec_start(_unit_service(units / "gaitopt-worker@.service"), "127.0.0.1")
+    coord_argv, coord_env = exec_start(unit_service(units / "gaitopt-coordinator.service"))
+    worker_argv, worker_env = exec_start(unit_service(units / "gaitopt-worker@.service"), "127.0.0.1")
     assert coord_argv[0] == str(REPO / ".venv" / "bin" / "gaitopt")
     assert f"tcp/127.0.0.1:{port}" in worker_argv and "--processes" in worker_argv
 
