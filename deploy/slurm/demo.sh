@@ -5,8 +5,15 @@
 # Everything stays on 127.0.0.1. Needs a running cluster whose nodes can run this checkout's
 # .venv (deploy/slurm/setup-single-node.sh makes one here).
 #
-#   deploy/slurm/demo.sh [WORK_DIR]      # exit 0 = same x_sha256; prints what it did
+#   deploy/slurm/demo.sh [WORK_DIR]      # exit 0 = same x_sha256; prints what it did (~1 min)
+#   deploy/slurm/demo.sh --time-limit [WORK_DIR]
+#       instead: one job with a 1-minute time limit (--signal=B:TERM@50) and
+#       GAITOPT_REQUEUE_ON_TIMEOUT=1 on a run that needs more than one minute: it is stopped
+#       by the time-limit signal, requeues itself and resumes until the run is done (~3 min;
+#       slurmctld sends the signal at its next periodic check, up to ~30 s late)
 set -euo pipefail
+time_limit=0
+if [ "${1:-}" = "--time-limit" ]; then time_limit=1; shift; fi
 repo="$(cd "$(dirname "$0")/../.." && pwd)"
 work="${1:-$(mktemp -d /tmp/gaitopt-slurm-demo.XXXXXX)}"
 mkdir -p "$work"
@@ -55,6 +62,27 @@ wait_gone() {  # until job $1 has left the queue
     done
     echo "demo.sh: job $1 still queued after 120 s" >&2; exit 1
 }
+
+if [ $time_limit -eq 1 ]; then
+    export GAITOPT_REQUEUE_ON_TIMEOUT=1 GAITOPT_COORDINATOR_EXTRA="--eval-delay 1.5"
+    job=$(sbatch --parsable --ntasks=2 --time=1 --signal=B:TERM@50 --chdir="$work" \
+          --output="$work/slurm-%j.out" "$repo/deploy/slurm/gaitopt.sbatch" "$work/run" "$work/run.toml")
+    say "sbatch --time=1 --signal=B:TERM@50 (GAITOPT_REQUEUE_ON_TIMEOUT=1): job $job"
+    for _ in $(seq 1200); do [ -f "$work/run/result.json" ] && break; sleep 0.5; done
+    wait_gone "$job"
+    out="$work/slurm-$job.out"
+    [ -f "$work/run/result.json" ] || { echo "demo.sh: no result in 10 min" >&2; cat "$out" >&2; exit 1; }
+    got=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["x_sha256"])' "$work/run/result.json")
+    stops=$(grep -c "SIGTERM: stopping" "$out" || true)
+    requeues=$(grep -c "requeueing job" "$out" || true)
+    say "time-limit stops: $stops, self-requeues: $requeues, resumes: $(grep -c 'resuming from' "$out" || true)"
+    say "slurm run x_sha256 $got; took $(( $(date +%s) - t0 )) s; outputs in $work"
+    if [ "$got" != "$ref" ] || [ "$requeues" -lt 1 ]; then
+        echo "demo.sh: FAILED (x_sha256 differs, or the job never requeued itself)" >&2; cat "$out" >&2; exit 1
+    fi
+    say "same x_sha256 as the uninterrupted run"
+    exit 0
+fi
 
 job=$(submit)
 say "sbatch: job $job"
