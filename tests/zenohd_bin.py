@@ -35,4 +35,4 @@ def find_zenohd() -> tuple[str | None, str]:
     why = f"zenohd {version} is not installed (looked at $GAITOPT_ZENOHD, PATH, {cache / version / 'bin'})"
     if seen:
         why += f"; other versions found: {', '.join(seen)}"
-    return None, why + "; build it with deploy/zenohd/build.sh (about 5-10 min on 2 cores)"
+    return None, why + "; build it with deploy/zenohd/build.sh (once; 14 min measured on a busy 2-core machine)"

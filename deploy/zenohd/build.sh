@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Build zenohd (the Eclipse Zenoh router) from its crates.io source with cargo, and cache
 # the binary outside the repository. zenohd has no pip or Debian package; this is the way
-# that works with only crates.io reachable. It takes about 5-10 minutes on 2 cores (once).
+# that works with only crates.io reachable. It takes a while, once: 14 min measured here on a
+# 2-core machine that was busy with other work (the issue quoted ~5 min on an idle one).
 #
 #   deploy/zenohd/build.sh            # build if not cached; prints the binary's path
 #   deploy/zenohd/build.sh --path     # print the cached binary's path, exit 1 if not built
