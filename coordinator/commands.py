@@ -24,6 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="zenoh router/peer endpoint to connect to as well (repeatable)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --run-dir from its latest valid checkpoint")
+    p.add_argument("--start-or-resume", action="store_true",
+                   help="for services and batch jobs: --resume when --run-dir already holds a "
+                        "run (its config.toml), else start it from --config/--problem (a "
+                        "resumed run's --config must agree with the frozen one)")
     p.add_argument("--eval-delay", type=float, metavar="S",
                    help="hs071 only: artificial delay per evaluation, s (timing, not numbers)")
     p.add_argument("--x0-from", metavar="PATH", help="start from another run's result.json "
@@ -43,8 +47,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("router", help="a zenoh router in Python (when zenohd is not at hand)",
                        description="Routes between coordinators and workers of several sites; "
                                    "they --connect to it. Runs until SIGTERM/SIGINT (exit 0).")
+    r.add_argument("--config", type=Path, metavar="FILE",
+                   help="a zenohd config file (JSON5/YAML, e.g. deploy/zenohd/zenohd.json5): "
+                        "the same router settings zenohd would use; --listen/--connect "
+                        "replace its endpoints")
     r.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
+                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447, or the "
+                        "config file's)")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="other routers to connect to (repeatable)")
     _security_args(r, role="router")
@@ -98,10 +107,18 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
 
 
 def _coordinator(args: argparse.Namespace) -> int:
+    from model.configtools import ConfigError
     from .service import CoordinatorOptions, RunFailed, run_coordinator
+    resume = args.resume
+    if args.start_or_resume:
+        if args.resume:
+            raise ConfigError("give --resume or --start-or-resume, not both")
+        resume = (args.run_dir / "config.toml").exists()
+        print(f"[coordinator] --start-or-resume: {'resuming the run in' if resume else 'starting a new run in'} "
+              f"{args.run_dir}", file=sys.stderr, flush=True)
     opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
                               listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
-                              resume=args.resume, eval_delay_s=args.eval_delay,
+                              resume=resume, eval_delay_s=args.eval_delay,
                               x0_from=args.x0_from, site=args.site, insecure=args.insecure)
     try:
         return run_coordinator(opts)
@@ -147,15 +164,42 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
+    from model.configtools import ConfigError
     from protocol import site as site_mod
-    from protocol.transport import StopFlag
+    from protocol.transport import StopFlag, open_router_from_file, router_config_from_file
     stop = StopFlag()
     site = site_mod.resolve(args.site)
-    listen = tuple(args.listen or ((f"{'tls' if site else 'tcp'}/0.0.0.0:7447"),))
+    connect = tuple(args.connect or ())
+    if args.config is not None:
+        if not args.config.is_file():
+            raise ConfigError(f"router config {args.config} does not exist")
+        # with a site, its TLS and the router's access control go into the file's settings
+        # (a site's own zenohd.json5 holds the same already)
+        settings = site_mod.session_settings(site, "router") if site is not None else None
+        try:
+            conf = router_config_from_file(args.config, tuple(args.listen or ()), connect, settings)
+        except Exception as exc:  # zenoh names the bad key and the ones it expected
+            raise ConfigError(f"router config {args.config}: {exc}") from None
+
+        def endpoints(key: str) -> tuple:
+            eps = json.loads(conf.get_json(key))
+            if isinstance(eps, dict):  # per-mode form {router: [...], peer: [...]}
+                eps = eps.get("router", ())
+            return tuple(eps or ())
+        listen = endpoints("listen/endpoints")
+        # the same endpoint policy as without a file: plain tcp on a network address only
+        # with --insecure, tls only with a site
+        for text in site_mod.check_endpoints(listen + endpoints("connect/endpoints"), site, args.insecure):
+            print(text, file=sys.stderr)
+    else:
+        listen = tuple(args.listen or ((f"{'tls' if site else 'tcp'}/0.0.0.0:7447"),))
     try:
-        session = site_mod.open_role_session("router", "router", listen, tuple(args.connect or ()),
-                                             site, args.insecure,
-                                             warn=lambda t: print(t, file=sys.stderr))
+        if args.config is not None:
+            session = open_router_from_file(args.config, tuple(args.listen or ()), connect, settings)
+        else:
+            session = site_mod.open_role_session("router", "router", listen, connect,
+                                                 site, args.insecure,
+                                                 warn=lambda t: print(t, file=sys.stderr))
     except site_mod.SiteError:
         raise
     except Exception as exc:

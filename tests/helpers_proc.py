@@ -29,11 +29,14 @@ class Procs:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
-    def start(self, name: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, *args: str, prefix: tuple[str, ...] = (),
+              program: str | None = None, extra_env: dict | None = None) -> subprocess.Popen:
+        """Start ``program`` (default: .venv/bin/gaitopt) with ``args``; ``prefix`` goes before
+        it (e.g. ``ip netns exec NS``, which execs the program: same pid)."""
         log = self.log_dir / f"{name}.log"
         fh = open(log, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        p = subprocess.Popen([str(GAITOPT), *args], stdout=fh, stderr=subprocess.STDOUT,
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
+        p = subprocess.Popen([*prefix, program or str(GAITOPT), *args], stdout=fh, stderr=subprocess.STDOUT,
                              cwd=str(REPO), env=env, start_new_session=True)
         fh.close()
         self.procs.append((name, p, log))
@@ -92,16 +95,22 @@ def wait_exit(p: subprocess.Popen, timeout: float = DEADLINE_S, procs: Procs | N
 class StatusClient:
     """A zenoh client session of the test process, to query a coordinator's status."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, site_dir: Path | None = None):
+        """``site_dir``: a site (gaitopt site init) whose admin certificate the session shows
+        (TLS endpoints); None: plain TCP."""
         from protocol.transport import open_session
         self.endpoint = endpoint
         self.session = None
         self._open = open_session
+        self.settings = None
+        if site_dir is not None:
+            from protocol import site as site_mod
+            self.settings = site_mod.session_settings(site_mod.load_site(site_dir), "admin")
 
     def _ensure(self) -> bool:
         if self.session is None:
             try:
-                self.session = self._open("client", connect=(self.endpoint,))
+                self.session = self._open("client", connect=(self.endpoint,), settings=self.settings)
             except Exception:
                 return False
         return True
@@ -122,6 +131,16 @@ class StatusClient:
         if self.session is not None:
             self.session.close()
             self.session = None
+
+
+def init_site(path: Path, *hosts: str) -> Path:
+    """`gaitopt site init PATH --host H...` (a private CA and every role's certificate)."""
+    args = [str(GAITOPT), "site", "init", str(path)]
+    for h in hosts:
+        args += ["--host", h]
+    out = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return path
 
 
 def read_result(run_dir: Path) -> dict:
