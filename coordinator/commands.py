@@ -24,10 +24,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="zenoh router/peer endpoint to connect to as well (repeatable)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --run-dir from its latest valid checkpoint")
+    p.add_argument("--start-or-resume", action="store_true",
+                   help="for services and batch jobs: --resume when --run-dir already holds a "
+                        "run (its config.toml), else start it from --config/--problem (a "
+                        "resumed run's --config must agree with the frozen one)")
     p.add_argument("--eval-delay", type=float, metavar="S",
                    help="hs071 only: artificial delay per evaluation, s (timing, not numbers)")
     p.add_argument("--x0-from", metavar="PATH", help="start from another run's result.json "
                    "(or RUN_DIR, or a .npy of the controls); overrides the config's x0_from")
+    _security_args(p)
     p.set_defaults(func=_coordinator)
 
     s = sub.add_parser("status", help="print the status of a running coordinator")
@@ -36,15 +41,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--run", metavar="RUN_ID", help="a particular run (default: whichever answers)")
     s.add_argument("--json", action="store_true", help="print the status document as JSON")
     s.add_argument("--timeout", type=float, default=5.0, metavar="S", help="query timeout, s")
+    _security_args(s, role="admin")
     s.set_defaults(func=_status)
 
     r = sub.add_parser("router", help="a zenoh router in Python (when zenohd is not at hand)",
                        description="Routes between coordinators and workers of several sites; "
                                    "they --connect to it. Runs until SIGTERM/SIGINT (exit 0).")
+    r.add_argument("--config", type=Path, metavar="FILE",
+                   help="a zenohd config file (JSON5/YAML, e.g. deploy/zenohd/zenohd.json5): "
+                        "the same router settings zenohd would use; --listen/--connect "
+                        "replace its endpoints")
     r.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
+                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447, or the "
+                        "config file's)")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="other routers to connect to (repeatable)")
+    _security_args(r, role="router")
     r.set_defaults(func=_router)
 
     pr = sub.add_parser("problems", help="list the problems a worker can evaluate")
@@ -64,6 +76,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     so.add_argument("--x0-from", metavar="PATH", help="start from another run's result.json "
                     "(or RUN_DIR, or a .npy of the controls); overrides the config's x0_from")
     so.set_defaults(func=_solve)
+
+
+def _security_args(p: argparse.ArgumentParser, role: str = "coordinator") -> None:
+    p.add_argument("--site", type=Path, metavar="DIR",
+                   help=f"site directory (`gaitopt site init`): TLS with the {role} certificate "
+                        "and access control; endpoints must then be tls/ (default $GAITOPT_SITE)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow plain tcp/ endpoints on non-loopback addresses (unauthenticated)")
 
 
 def register_bench(bench_sub: argparse._SubParsersAction) -> None:
@@ -87,11 +107,19 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
 
 
 def _coordinator(args: argparse.Namespace) -> int:
+    from model.configtools import ConfigError
     from .service import CoordinatorOptions, RunFailed, run_coordinator
+    resume = args.resume
+    if args.start_or_resume:
+        if args.resume:
+            raise ConfigError("give --resume or --start-or-resume, not both")
+        resume = (args.run_dir / "config.toml").exists()
+        print(f"[coordinator] --start-or-resume: {'resuming the run in' if resume else 'starting a new run in'} "
+              f"{args.run_dir}", file=sys.stderr, flush=True)
     opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
                               listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
-                              resume=args.resume, eval_delay_s=args.eval_delay,
-                              x0_from=args.x0_from)
+                              resume=resume, eval_delay_s=args.eval_delay,
+                              x0_from=args.x0_from, site=args.site, insecure=args.insecure)
     try:
         return run_coordinator(opts)
     except RunFailed as exc:
@@ -99,12 +127,19 @@ def _coordinator(args: argparse.Namespace) -> int:
         return 1
 
 
-def fetch_status(connect: str, run: str | None = None, timeout: float = 5.0) -> tuple[dict | None, str]:
-    """(status document, "") from the coordinator reachable at ``connect``, or (None, reason)."""
+def fetch_status(connect: str, run: str | None = None, timeout: float = 5.0, site_dir=None,
+                 insecure: bool = False) -> tuple[dict | None, str]:
+    """(status document, "") from the coordinator reachable at ``connect``, or (None, reason);
+    with a site, over TLS with the admin certificate."""
     from protocol import keys
-    from protocol.transport import open_session
+    from protocol import site as site_mod
+    site = site_mod.resolve(site_dir)
     try:
-        session = open_session("client", connect=(connect,))
+        session = site_mod.open_role_session("admin", "client", connect=(connect,), site=site,
+                                             insecure=insecure,
+                                             warn=lambda t: print(t, file=sys.stderr))
+    except site_mod.SiteError:
+        raise
     except Exception as exc:  # unreachable endpoint
         return None, f"cannot connect to {connect}: {exc}"
     with session:
@@ -120,7 +155,7 @@ def fetch_status(connect: str, run: str | None = None, timeout: float = 5.0) -> 
 
 def _status(args: argparse.Namespace) -> int:
     from .status import format_table
-    doc, why = fetch_status(args.connect, args.run, args.timeout)
+    doc, why = fetch_status(args.connect, args.run, args.timeout, args.site, args.insecure)
     if doc is None:
         print(f"gaitopt status: {why}", file=sys.stderr)
         return 1
@@ -129,11 +164,44 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
-    from protocol.transport import StopFlag, open_session
+    from model.configtools import ConfigError
+    from protocol import site as site_mod
+    from protocol.transport import StopFlag, open_router_from_file, router_config_from_file
     stop = StopFlag()
-    listen = tuple(args.listen or ("tcp/0.0.0.0:7447",))
+    site = site_mod.resolve(args.site)
+    connect = tuple(args.connect or ())
+    if args.config is not None:
+        if not args.config.is_file():
+            raise ConfigError(f"router config {args.config} does not exist")
+        # with a site, its TLS and the router's access control go into the file's settings
+        # (a site's own zenohd.json5 holds the same already)
+        settings = site_mod.session_settings(site, "router") if site is not None else None
+        try:
+            conf = router_config_from_file(args.config, tuple(args.listen or ()), connect, settings)
+        except Exception as exc:  # zenoh names the bad key and the ones it expected
+            raise ConfigError(f"router config {args.config}: {exc}") from None
+
+        def endpoints(key: str) -> tuple:
+            eps = json.loads(conf.get_json(key))
+            if isinstance(eps, dict):  # per-mode form {router: [...], peer: [...]}
+                eps = eps.get("router", ())
+            return tuple(eps or ())
+        listen = endpoints("listen/endpoints")
+        # the same endpoint policy as without a file: plain tcp on a network address only
+        # with --insecure, tls only with a site
+        for text in site_mod.check_endpoints(listen + endpoints("connect/endpoints"), site, args.insecure):
+            print(text, file=sys.stderr)
+    else:
+        listen = tuple(args.listen or ((f"{'tls' if site else 'tcp'}/0.0.0.0:7447"),))
     try:
-        session = open_session("router", listen=listen, connect=tuple(args.connect or ()))
+        if args.config is not None:
+            session = open_router_from_file(args.config, tuple(args.listen or ()), connect, settings)
+        else:
+            session = site_mod.open_role_session("router", "router", listen, connect,
+                                                 site, args.insecure,
+                                                 warn=lambda t: print(t, file=sys.stderr))
+    except site_mod.SiteError:
+        raise
     except Exception as exc:
         print(f"gaitopt router: cannot start on {', '.join(listen)}: {exc}", file=sys.stderr)
         return 1

@@ -39,6 +39,9 @@ TIMING_ONLY = ("server.*", "hs071.eval_delay_s")
 class ServerConfig:
     """Job server settings (TOML section [server])."""
 
+    site: str = field(default="", metadata=doc(
+        "site directory (certificates, access control; `gaitopt site init`), \"\" = none "
+        "unless --site or $GAITOPT_SITE gives one (default \"\")"))
     listen: tuple[str, ...] = field(default=("tcp/127.0.0.1:7447",), metadata=doc(
         "Zenoh endpoints the coordinator listens on (default [\"tcp/127.0.0.1:7447\"])"))
     connect: tuple[str, ...] = field(default=(), metadata=doc(
@@ -51,6 +54,20 @@ class ServerConfig:
         "newest checkpoint files kept in <run_dir>/checkpoints, count (default 3)"))
     status_interval_s: float = field(default=2.0, metadata=doc(
         "period of the status/progress publication, s (default 2)"))
+    forget_worker_s: float = field(default=60.0, metadata=doc(
+        "a worker without a liveliness token that holds no lease is forgotten after this "
+        "long without a message, s (default 60)"))
+    verify_fraction: float = field(default=0.05, metadata=doc(
+        "fraction of each batch's jobs (seeded by the run seed) answered only when two "
+        "workers agree; a contradicted worker is barred, fraction 0..1 (default 0.05)"))
+    verify_tolerance: float = field(default=0.0, metadata=doc(
+        "relative tolerance of that comparison, 0 = bitwise equal (measured: rollouts are), "
+        "1 (default 0)"))
+    verify_wait_s: float = field(default=2.0, metadata=doc(
+        "a job chosen for verification whose one answer no other worker could check for "
+        "this long is answered with it (counted as unverified), s (default 2)"))
+    max_workers: int = field(default=1024, metadata=doc(
+        "most workers tracked at once (beyond it unproven ones are evicted), count (default 1024)"))
 
     def validate(self) -> None:
         if not self.lease_timeout_s > 0:
@@ -59,6 +76,16 @@ class ServerConfig:
             raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.checkpoint_keep < 1:
             raise ConfigError(f"checkpoint_keep must be >= 1, got {self.checkpoint_keep}")
+        if not self.forget_worker_s > 0:
+            raise ConfigError(f"forget_worker_s must be > 0 s, got {self.forget_worker_s}")
+        if not 0.0 <= self.verify_fraction <= 1.0:
+            raise ConfigError(f"verify_fraction must be in [0, 1], got {self.verify_fraction}")
+        if not self.verify_wait_s >= 0.0:
+            raise ConfigError(f"verify_wait_s must be >= 0 s, got {self.verify_wait_s}")
+        if not self.verify_tolerance >= 0.0:
+            raise ConfigError(f"verify_tolerance must be >= 0, got {self.verify_tolerance}")
+        if self.max_workers < 1:
+            raise ConfigError(f"max_workers must be >= 1, got {self.max_workers}")
         if not self.status_interval_s > 0:
             raise ConfigError(f"status_interval_s must be > 0 s, got {self.status_interval_s}")
         for e in self.listen + self.connect:

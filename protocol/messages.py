@@ -13,6 +13,18 @@ Flow (workers pull; see protocol/keys.py for the keys):
     ResultBatch   -> gaitopt/<run>/result   -> AckBatch (one Ack per result, same order, and the
                                                next Lease | NoWork if asked for) | ErrorReply
 
+Binding (since VERSION 3; lease tokens were introduced as "2" beside ResultMsg.res, also
+"2"): a worker makes a secret ``worker_key`` per process and sends it only in its
+LeaseRequest; the coordinator names the worker ``keys.worker_identity(worker_id,
+worker_key)`` (the name plus a hash of the key), so knowing a worker's public name is not
+enough to speak for it. Each Lease carries an unguessable ``token`` that travels only in the
+reply to the session that asked; a BatchQuery, a ResultMsg or a worker error is accepted only
+with the token of a lease of that batch (and, for a result, one that covers its index). The
+same holds for every item of a ResultBatch: each carries the token of the lease that covers
+its job, all of them tokens of ONE identity (the sender), or the whole ResultBatch is
+refused; its next_jobs is a lease request of that identity (no key: its tokens prove it), and
+the next Lease, with its own new token, travels only in the AckBatch replying to it.
+
 Status is JSON (a dict), not a binary message: it is for people and scripts.
 """
 from __future__ import annotations
@@ -21,7 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VERSION = 2  # 2: ResultMsg.res (least-squares residuals; empty for problems without)
+VERSION = 3  # 2 was spoken by two lines of development (ResultMsg.res / lease tokens); 3 = both:
+#            residual arrays and lease tokens, also on every result of a ResultBatch
 
 JOB_KINDS = ("base", "perturb", "point")
 
@@ -55,6 +68,7 @@ class BatchQuery:
     run_id: str
     batch_id: int
     worker_id: str
+    token: str = ""  # the token of a lease of this batch
     VERSION: int = VERSION
 
 
@@ -82,13 +96,15 @@ class BatchAnnounce:
 @dataclass(frozen=True)
 class LeaseRequest:
     """A worker asks for up to ``max_jobs`` jobs; ``known_batch`` is the batch id whose
-    announcement it holds (-1: none)."""
+    announcement it holds (-1: none). worker_key: the worker process's secret (16-64 hex
+    chars, made once per process, sent nowhere else)."""
 
     run_id: str
     worker_id: str
     host: str
     max_jobs: int
     known_batch: int = -1
+    worker_key: str = ""
     VERSION: int = VERSION
 
 
@@ -106,13 +122,17 @@ class Job:
 
 @dataclass(frozen=True)
 class Lease:
-    """Jobs leased to one worker until ``deadline_s`` seconds after the coordinator sent it."""
+    """Jobs leased to one worker until ``deadline_s`` seconds after the coordinator sent it.
+    token: unguessable; every ResultMsg for these jobs must carry it. worker: the identity
+    the coordinator knows the worker by (keys.worker_identity)."""
 
     run_id: str
     batch_id: int
     iteration: int
     deadline_s: float
     jobs: tuple[Job, ...] = ()
+    token: str = ""
+    worker: str = ""
     VERSION: int = VERSION
 
 
@@ -145,6 +165,7 @@ class ResultMsg:
     reason: str
     cpu_s: float
     res: np.ndarray = field(default_factory=_empty)
+    token: str = ""  # the token of the Lease that handed out this job (also inside a ResultBatch)
     VERSION: int = VERSION
 
 
@@ -175,8 +196,10 @@ class Ack:
 class ResultBatch:
     """Several results of one worker for one batch in one query: a worker returns the results
     of a lease together (as the coordinator leases jobs together), so a lease of k jobs costs
-    2 round trips instead of k + 1. Every item must carry this run_id, batch_id and worker_id;
-    the coordinator validates all before taking any (a refusal refuses the whole batch)."""
+    2 round trips instead of k + 1. Every item must carry this run_id, batch_id and worker_id
+    and the token of the lease covering its index (all tokens of one worker identity: the
+    sender); the coordinator validates all before taking any (a refusal refuses the whole
+    batch)."""
 
     run_id: str
     batch_id: int

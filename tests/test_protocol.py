@@ -49,6 +49,13 @@ SAMPLES += [
     m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1", results=(_R2,), next_jobs=8, host="node-a"),
     m.AckBatch(run_id="run-1", batch_id=7, acks=(), lease=SAMPLES[5]),
     m.AckBatch(run_id="run-1", batch_id=7, acks=(), lease=SAMPLES[7]),
+    # version 3: residuals and lease tokens together, on single results and inside batches,
+    # and a piggybacked lease that carries its token and the worker's identity
+    m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1",
+                  results=(dataclasses.replace(SAMPLES[12], token="0f" * 16),
+                           dataclasses.replace(_R2, index=5, token="a1" * 16)), next_jobs=2, host="node-a"),
+    m.AckBatch(run_id="run-1", batch_id=7, acks=(m.Ack(run_id="run-1", batch_id=7, index=4, status="accepted"),),
+               lease=dataclasses.replace(SAMPLES[5], token="5e" * 16, worker="w-1.0123456789abcdef")),
 ]
 
 
@@ -206,13 +213,14 @@ def test_wrong_array_size_is_refused():
 
 def test_invalid_enum_bool_and_utf8():
     lease = bytearray(codec.encode(m.Lease("r", 1, 0, 1.0, (m.Job(0, "base"),))))
-    kind_at = len(lease) - 1 - 8 - 4 - 1  # ... u8 kind | i32 var | f64 step | u8 has_x
+    # ... u8 kind | i32 var | f64 step | u8 has_x | token "" (u32) | worker "" (u32)
+    kind_at = len(lease) - 1 - 8 - 4 - 1 - 4 - 4
     lease[kind_at] = 9
     with pytest.raises(ProtocolError, match=r"Lease\.jobs\[0\]\.kind: unknown job kind code 9"):
         codec.decode(bytes(lease))
     res = bytearray(codec.encode(SAMPLES[9]))
-    # from the end: res (u32 count 0, no values), cpu_s f64, reason (u32 + bytes), ok u8
-    ok_at = len(res) - 4 - 8 - 4 - len(b"diverged: NaN") - 1
+    # from the end: token "" (u32 0), res (u32 count 0, no values), cpu_s f64, reason (u32 + bytes), ok u8
+    ok_at = len(res) - 4 - 4 - 8 - 4 - len(b"diverged: NaN") - 1
     assert res[ok_at] == 0
     res[ok_at] = 2
     with pytest.raises(ProtocolError, match=r"ResultMsg\.ok: bool byte must be 0 or 1"):

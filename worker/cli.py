@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 
 
@@ -14,12 +15,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="zenoh endpoint of the coordinator or a router, e.g. tcp/127.0.0.1:7447 "
                         "(repeatable)")
     p.add_argument("--processes", type=int, default=1, metavar="N",
-                   help="number of worker processes (spawned, each with its own session; default 1)")
+                   help="number of worker processes (spawned, each with its own session; "
+                        "default 1; 0 = one per CPU this process may run on)")
     p.add_argument("--id", default=None, metavar="NAME",
                    help="worker id (default host-pid; with --processes N, NAME-0 .. NAME-N-1)")
     p.add_argument("--max-jobs", type=int, default=64, metavar="K",
                    help="jobs asked per lease (the coordinator caps it at its batch_size; default 64)")
     p.add_argument("--verbose", action="store_true", help="log connection attempts and shutdown")
+    p.add_argument("--site", default=None, metavar="DIR",
+                   help="site directory (`gaitopt site init`): TLS with the worker certificate "
+                        "and access control; endpoints must then be tls/ (default $GAITOPT_SITE)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow plain tcp/ endpoints on non-loopback addresses (unauthenticated)")
     p.set_defaults(func=_run)
 
 
@@ -28,8 +35,10 @@ def _run(args: argparse.Namespace) -> int:
     from protocol import keys
     from worker.service import WorkerConfig, default_worker_id, run_pool
 
+    if args.processes == 0:  # one per usable CPU (honours taskset, cgroup cpusets, Slurm)
+        args.processes = len(os.sched_getaffinity(0))
     if args.processes < 1:
-        raise ConfigError(f"--processes must be >= 1, got {args.processes}")
+        raise ConfigError(f"--processes must be >= 1 (or 0 = one per CPU), got {args.processes}")
     if args.max_jobs < 1:
         raise ConfigError(f"--max-jobs must be >= 1, got {args.max_jobs}")
     wid = args.id or default_worker_id()
@@ -37,6 +46,12 @@ def _run(args: argparse.Namespace) -> int:
         keys.check_id(wid, "--id")
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    from protocol import site as site_mod
+    site = site_mod.resolve(args.site)  # a bad site or endpoint fails here, before any spawn
+    if site is not None:
+        site.check("worker")
+    site_mod.check_endpoints(tuple(args.connect), site, args.insecure)
     cfg = WorkerConfig(connect=tuple(args.connect), worker_id=wid, host=socket.gethostname(),
-                       max_jobs=args.max_jobs, verbose=args.verbose)
+                       max_jobs=args.max_jobs, verbose=args.verbose,
+                       site=str(site.dir) if site else "", insecure=args.insecure)
     return run_pool(cfg, args.processes)

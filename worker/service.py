@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import secrets
 import socket
 import sys
 import time
@@ -23,7 +24,8 @@ import numpy as np
 
 from protocol import codec, keys
 from protocol import messages as m
-from protocol.transport import Session, StopFlag, open_session
+from protocol import site as site_mod
+from protocol.transport import Session, StopFlag
 
 
 #: s of evaluation after which a worker sends the results it holds even if its lease is not done
@@ -44,6 +46,8 @@ class WorkerConfig:
     request_timeout_s: float = 10.0
     backoff_max_s: float = 2.0
     verbose: bool = False
+    site: str = ""  # site directory: TLS with the worker certificate + access control
+    insecure: bool = False  # allow plain tcp/ on a non-loopback address
 
 
 def default_worker_id(suffix: str = "") -> str:
@@ -75,7 +79,7 @@ class _BatchCtx:
     nominal_done: bool = False
 
 
-def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.ResultMsg:
+def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str, token: str = "") -> m.ResultMsg:
     """Evaluate one job; never raises (failures become ok=False with the reason)."""
     t0 = time.process_time()
     spec = getattr(ctx.problem, "spec", None)
@@ -88,7 +92,7 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
         return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
                            worker_id=worker_id, cost=0.0, eq=np.zeros(n_eq),
                            ineq=np.zeros(n_ineq), ok=False, reason=text[:500],
-                           cpu_s=max(0.0, time.process_time() - t0))
+                           cpu_s=max(0.0, time.process_time() - t0), token=token)
 
     if ctx.problem is None:
         return fail(ctx.error)
@@ -134,7 +138,8 @@ def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str) -> m.Res
         return fail("non-finite evaluation", worker_error=False)
     return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
                        worker_id=worker_id, cost=cost, eq=eq, ineq=ineq, ok=True,
-                       reason=ev.reason or "", cpu_s=max(0.0, time.process_time() - t0), res=res)
+                       reason=(ev.reason or "")[:500], cpu_s=max(0.0, time.process_time() - t0),
+                       res=res, token=token)
 
 
 class Worker:
@@ -143,6 +148,12 @@ class Worker:
     def __init__(self, config: WorkerConfig, stop: StopFlag, problem_factory=None):
         keys.check_id(config.worker_id, "worker id")
         self.cfg = config
+        # This process's secret: sent only in lease requests; the coordinator knows us by
+        # the identity derived from it (protocol/messages.py, "Binding").
+        self.key = secrets.token_hex(16)
+        self.identity = keys.worker_identity(config.worker_id, self.key)
+        self.site = site_mod.resolve(config.site or None)
+        site_mod.check_endpoints(config.connect, self.site, config.insecure)  # fail at start
         # (name, section, where) -> Problem; model.registry.make_problem unless a benchmark
         # substitutes its own (a module-level function, so spawned children can import it).
         self.problem_factory = problem_factory
@@ -165,7 +176,10 @@ class Worker:
         attempts = 0
         while not self.stop.is_set():
             try:
-                self.session = open_session("client", connect=self.cfg.connect)
+                self.session = site_mod.open_role_session(
+                    "worker", "client", connect=self.cfg.connect, site=self.site,
+                    insecure=self.cfg.insecure,
+                    warn=lambda t: self.log(t, always=attempts == 0))
                 if attempts:
                     self.log(f"connected to {', '.join(self.cfg.connect)}", always=attempts > 1)
                 return True
@@ -201,7 +215,7 @@ class Worker:
         if info.run_id != self.run_id:
             self._forget_run()
             self.run_id = info.run_id
-            self.token = self.session.token(keys.worker_token(self.run_id, self.cfg.worker_id))
+            self.token = self.session.token(keys.worker_token(self.run_id, self.identity))
             self.log(f"serving run {self.run_id} (problem {info.problem}, state {info.state})")
         return True
 
@@ -232,13 +246,14 @@ class Worker:
         self.problems[key] = problem
         return problem, ""
 
-    def _fetch_batch(self, batch_id: int) -> bool:
+    def _fetch_batch(self, batch_id: int, token: str) -> bool:
         if self.ctx is not None and self.ctx.announce.batch_id == batch_id:
             return True
         for _ in range(3):
             ann = self._query(keys.batch(self.run_id, batch_id),
                               m.BatchQuery(run_id=self.run_id, batch_id=batch_id,
-                                           worker_id=self.cfg.worker_id), (m.BatchAnnounce,))
+                                           worker_id=self.cfg.worker_id, token=token),
+                              (m.BatchAnnounce,))
             if isinstance(ann, m.BatchAnnounce) and ann.batch_id == batch_id:
                 problem, err = self._problem(ann)
                 if err:
@@ -303,9 +318,10 @@ class Worker:
         """Evaluate the lease's jobs and return their results together (one ResultBatch per
         RESULT_FLUSH_S of work at most, so long jobs still report progress, and the lease's
         deadlines are renewed). The last ResultBatch also asks for the next lease (one round
-        trip instead of two); that reply (Lease or NoWork), or None, is returned. A worker
+        trip instead of two); that reply (Lease or NoWork), or None, is returned. Every result
+        carries the lease's token (the coordinator refuses a batch without it). A worker
         error is sent at once, alone, and ends the lease."""
-        if not self._fetch_batch(lease.batch_id):
+        if not self._fetch_batch(lease.batch_id, lease.token):
             return None  # the jobs come back to the pool when the lease expires
         pending: list = []
         since = time.monotonic()
@@ -327,7 +343,7 @@ class Worker:
             if self.stop.is_set():
                 flush(False)
                 return None  # hand back the rest: our token goes away, the coordinator requeues
-            res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id)
+            res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id, lease.token)
             if m.is_worker_error(res.ok, res.reason):
                 flush(False)
                 self._send(res)
@@ -356,7 +372,8 @@ class Worker:
                     back.reset()
                 req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id,
                                      host=self.cfg.host, max_jobs=self.cfg.max_jobs,
-                                     known_batch=self.ctx.announce.batch_id if self.ctx else -1)
+                                     known_batch=self.ctx.announce.batch_id if self.ctx else -1,
+                                     worker_key=self.key)
                 rep = self._query(keys.lease(self.run_id), req, (m.Lease, m.NoWork))
                 if rep is None:  # coordinator gone or restarting: wait, then look again
                     failures += 1
