@@ -30,14 +30,16 @@ class Procs:
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
     def start(self, name: str, *args: str, prefix: tuple[str, ...] = (),
-              program: str | None = None, extra_env: dict | None = None) -> subprocess.Popen:
+              program: str | None = None, extra_env: dict | None = None,
+              cwd: str | os.PathLike | None = None) -> subprocess.Popen:
         """Start ``program`` (default: .venv/bin/gaitopt) with ``args``; ``prefix`` goes before
-        it (e.g. ``ip netns exec NS``, which execs the program: same pid)."""
+        it (e.g. ``ip netns exec NS``, which execs the program: same pid); ``cwd`` defaults to
+        the checkout (a service user may not be able to enter it: pass its own directory)."""
         log = self.log_dir / f"{name}.log"
         fh = open(log, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
         p = subprocess.Popen([*prefix, program or str(GAITOPT), *args], stdout=fh, stderr=subprocess.STDOUT,
-                             cwd=str(REPO), env=env, start_new_session=True)
+                             cwd=str(cwd or REPO), env=env, start_new_session=True)
         fh.close()
         self.procs.append((name, p, log))
         return p

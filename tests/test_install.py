@@ -92,8 +92,13 @@ def test_install_run_upgrade_resume_uninstall(tmp_path, procs, installed):
                       "--run-dir", str(tmp_path / "ref"), "--quiet")
     assert wait_exit(ref, procs=procs) == 0, procs.logs()
 
+    # as systemd does, in the unit's WorkingDirectory: the service user cannot enter the
+    # checkout when it lies under a 0700 directory (a fresh clone in a mkdtemp dir: the
+    # workers' spawned processes chdir to their parent's cwd and died of EACCES)
+    workdir = unit_service(units / "gaitopt-coordinator.service")["WorkingDirectory"][0]
+
     def start(name, argv, env):
-        return procs.start(name, *argv[1:], program=argv[0], prefix=as_user, extra_env=env)
+        return procs.start(name, *argv[1:], program=argv[0], prefix=as_user, extra_env=env, cwd=workdir)
 
     coord = start("coord-1", coord_argv, coord_env)
     workers = start("workers", worker_argv, worker_env)
