@@ -50,7 +50,7 @@ TRACKED_DEFAULT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation",
                    "lumbar_extension", "lumbar_bending")
 #: Fields added for the staged (tracking -> predictive) solves, with the values that give the
 #: paper's problem; at these values they are left out of the digest (unchanged problem, same id).
-STAGE_DEFAULTS = {"tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
+STAGE_DEFAULTS = {"feasibility_weight": 0.0, "tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
                   "tracking_coordinates": TRACKED_DEFAULT, "tracking_samples": 14,
                   "velocity_constraint_scale": 1.0}
 
@@ -71,6 +71,9 @@ class GaitConfig:
     fall_height_m: float = field(default=0.70, metadata=doc("pelvis height below which the body counts as fallen, m (default 0.70)"))
     x0_excitation: float = field(default=0.05, metadata=doc("default initial guess of every excitation node, 1 (default 0.05)"))
     x0_activation: float = field(default=0.05, metadata=doc("default initial guess of every initial activation, 1 (default 0.05)"))
+    feasibility_weight: float = field(default=0.0, metadata=doc(
+        "weight of the squared (scaled) terminal constraints as least-squares residuals, the "
+        "constraints themselves dropped: a feasibility-restoration stage, 1/unit^2 (default 0 = off)"))
     tracking_weight: float = field(default=0.0, metadata=doc(
         "homotopy weight of the reference-tracking term, 1 (default 0 = the paper's problem)"))
     tracking_scale: float = field(default=1.0e4, metadata=doc(
@@ -109,8 +112,12 @@ class GaitConfig:
                 raise ConfigError(f"{name} must be finite and >= 0, got {v}")
         if not (self.tracking_scale > 0 and np.isfinite(self.tracking_scale)):
             raise ConfigError(f"tracking_scale must be > 0, got {self.tracking_scale}")
-        if self.tracking_weight == 0 and self.predictive_weight == 0:
-            raise ConfigError("tracking_weight and predictive_weight are both 0: nothing to minimise")
+        if not (self.feasibility_weight >= 0 and np.isfinite(self.feasibility_weight)):
+            raise ConfigError(f"feasibility_weight must be finite and >= 0, got {self.feasibility_weight}")
+        if self.feasibility_weight > 0 and self.tracking_weight > 0:
+            raise ConfigError("feasibility_weight and tracking_weight cannot both be > 0 (one residual weight)")
+        if self.tracking_weight == 0 and self.predictive_weight == 0 and self.feasibility_weight == 0:
+            raise ConfigError("tracking_weight, predictive_weight and feasibility_weight are all 0: nothing to minimise")
         if not 1 <= self.tracking_samples <= self.duration_s / self.dt_s:
             raise ConfigError(f"tracking_samples must be in [1, steps], got {self.tracking_samples}")
         bad = [c for c in self.tracking_coordinates if c not in COORDINATES]
@@ -150,14 +157,20 @@ class GaitProblem:
             res_names = tuple(f"{c}@{k * config.dt_s:.3f}s" for k in steps
                               for c in config.tracking_coordinates)
         self._track_idx = np.array([COORDINATES.index(c) for c in config.tracking_coordinates])
+        names, n_eq = tuple(constraint_names()), 2 * len(CONSTRAINED_COORDS) + N_MUSCLES
+        eq_tol = problem_tolerances(constraint_names(), config.velocity_constraint_scale)
+        self.feasibility = config.feasibility_weight > 0
+        if self.feasibility:  # the 90 constraints become the residuals (Gauss-Newton on them)
+            n_res, w_res, res_names = n_eq, config.feasibility_weight, names
+            names, n_eq, eq_tol = (), 0, np.zeros(0)
         self.spec = ProblemSpec(
-            name="gait", n=n, n_eq=2 * len(CONSTRAINED_COORDS) + N_MUSCLES, n_ineq=0,
+            name="gait", n=n, n_eq=n_eq, n_ineq=0,
             lower=np.zeros(n), upper=np.ones(n), x0=x0, digest=self._digest(),
-            variable_names=tuple(self.layout.names()), eq_names=tuple(constraint_names()),
+            variable_names=tuple(self.layout.names()), eq_names=names,
             n_res=n_res, res_weight=w_res, res_names=res_names,
             # issue 8's tolerances (0.5 deg, 0.05 rad/s, 0.01) in this problem's units: the
             # optimizer's feasibility for convergence is "periodic enough to be a result"
-            eq_tol=problem_tolerances(constraint_names(), config.velocity_constraint_scale))
+            eq_tol=eq_tol)
         self._nominal: Nominal | None = None
 
     def _digest(self) -> str:
@@ -228,9 +241,15 @@ class GaitProblem:
             extra = {"paper_cost": float(cost), "tracking_cost": track,
                      "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(res * res))))}
             cost = self.config.predictive_weight * cost + track
+        elif self.feasibility:
+            res, eq = eq, np.zeros(0)
+            feas = self.spec.res_weight * float(res @ res)
+            extra = {"paper_cost": float(cost), "feasibility_cost": feas,
+                     "max_violation_scaled": float(np.max(np.abs(res)))}
+            cost = self.config.predictive_weight * cost + feas
         elif self.config.predictive_weight != 1.0:
             cost = self.config.predictive_weight * cost
-        if not (np.isfinite(cost) and np.all(np.isfinite(eq))):
+        if not (np.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(res))):
             return failed(self.spec, "diverged: non-finite cost or constraints", {"fell": 1.0})
         fell = st.min_pelvis_height < self.config.fall_height_m
         info = {f"metabolic_{k}_J": float(v) for k, v in zip(TERMS, st.energy)}

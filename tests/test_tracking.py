@@ -108,3 +108,23 @@ def test_config_checks():
     cfg = from_mapping(GaitConfig, {"tracking_weight": 1.0, "tracking_coordinates": ["knee_angle_r"]})
     assert cfg.tracking_coordinates == ("knee_angle_r",)
     assert dataclasses.replace(cfg, tracking_weight=0.0).tracking_weight == 0.0
+
+
+def test_feasibility_stage_turns_the_constraints_into_residuals():
+    """[gait] feasibility_weight > 0: no equality constraints, the 90 (scaled) terminal
+    constraints are the least-squares residuals, cost = predictive * paper + w |c|^2."""
+    import numpy as np
+    from model.problem import GaitConfig, GaitProblem
+    base = GaitProblem(GaitConfig(velocity_constraint_scale=3.0))
+    feas = GaitProblem(GaitConfig(velocity_constraint_scale=3.0, feasibility_weight=2.0, predictive_weight=0.0))
+    try:
+        x = base.spec.x0
+        a, b = base.evaluate(x), feas.evaluate(x)
+        assert feas.spec.n_eq == 0 and feas.spec.n_res == 90 and feas.spec.res_weight == 2.0
+        assert b.eq.size == 0 and np.array_equal(b.res, a.eq)
+        assert b.cost == 2.0 * float(a.eq @ a.eq)
+        assert base.spec.digest != feas.spec.digest
+        assert GaitProblem(GaitConfig()).spec.digest == GaitProblem(GaitConfig(feasibility_weight=0.0)).spec.digest
+    finally:
+        base.close()
+        feas.close()
