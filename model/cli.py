@@ -87,7 +87,8 @@ def cmd_guess(args) -> int:
     out = {"out": str(args.out), "samples": int(len(g.t)),
            "reserve_rms_nm": float(np.sqrt(np.mean(g.residual[:, 6:] ** 2))),
            "grf_vertical_bw_median": float(np.median(g.grf[:, :, 1].sum(axis=1) / bw)),
-           "replay": {"ok": ev.ok, "cost": ev.cost, "max_violation": float(np.max(np.abs(ev.eq))),
+           "replay": {"ok": ev.ok, "cost": ev.cost,
+                      "max_violation": float(np.max(np.abs(prob.constraints_of(ev)), initial=0.0)),
                       "min_pelvis_height_m": ev.info.get("min_pelvis_height_m"), "fell": ev.reason == "fell"}}
     print(json.dumps(out) if args.json else
           f"wrote {args.out}: reserve torques {out['reserve_rms_nm']:.1f} N m RMS; replayed open loop: cost "
@@ -135,10 +136,11 @@ def cmd_simulate(args) -> int:
     # positive and negative muscle work, J per half cycle (work = their sum; the cost uses work)
     metabolic["work_positive"] = ev.info.get("metabolic_work_positive_J", float("nan"))
     metabolic["work_negative"] = ev.info.get("metabolic_work_negative_J", float("nan"))
+    c = prob.constraints_of(ev)  # the 90 terminal constraints (residuals in a feasibility stage)
     out = {
-        "ok": ev.ok, "cost": ev.cost, "constraint_norm": float(np.linalg.norm(ev.eq)),
-        "max_violation": float(np.max(np.abs(ev.eq))) if ev.eq.size else 0.0,
-        "constraints": [float(v) for v in ev.eq], "metabolic": metabolic,
+        "ok": ev.ok, "cost": ev.cost, "constraint_norm": float(np.linalg.norm(c)),
+        "max_violation": float(np.max(np.abs(c), initial=0.0)),
+        "constraints": [float(v) for v in c], "metabolic": metabolic,
         "distance_m": ev.info.get("distance_m", float("nan")), "speed_m_s": ev.info.get("speed_m_s", float("nan")),
         "ligament_penalty": ev.info.get("ligament_penalty", float("nan")),
         "fell": bool(ev.info.get("fell", 1.0) > 0.5) or not ev.ok, "reason": ev.reason,

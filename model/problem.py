@@ -265,6 +265,11 @@ class GaitProblem:
         return Evaluation(cost=float(cost), eq=eq, ineq=np.zeros(0), ok=True,
                           reason="fell" if fell else "", info=info, res=res)
 
+    def constraints_of(self, ev: Evaluation) -> np.ndarray:
+        """(90,) the terminal constraints of an evaluation in this problem's scaling: its
+        equalities, or its residuals in a feasibility stage (where they replace them)."""
+        return np.asarray(ev.res if self.feasibility else ev.eq, dtype=np.float64)
+
     def terminal_eq(self, eq: np.ndarray) -> np.ndarray:
         """The constraint residuals in the paper's units (rad, rad/s, 1): undoes
         velocity_constraint_scale."""

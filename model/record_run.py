@@ -14,6 +14,7 @@ import numpy as np
 from .configtools import ConfigError, load_toml
 from .gait2354 import MODEL_VERSION
 from .registry import make_problem
+from .symmetry import constraint_names
 
 
 def record_run(run_dir: str | Path, git_commit: str = "unknown") -> Path | None:
@@ -41,17 +42,18 @@ def record_run(run_dir: str | Path, git_commit: str = "unknown") -> Path | None:
         ev, traj = problem.simulate(x)
     finally:
         problem.close()
+    c = problem.constraints_of(ev)
     meta = {
         "config": cfg_path.read_text(), "model_version": MODEL_VERSION, "git_commit": git_commit,
-        "cost": repr(ev.cost), "constraint_violation": repr(float(np.max(np.abs(ev.eq)))),
+        "cost": repr(ev.cost), "constraint_violation": repr(float(np.max(np.abs(c), initial=0.0))),
         **{k: repr(float(ev.info[k])) for k in ("paper_cost", "tracking_cost", "tracking_rms_deg")
            if k in ev.info},
         "iterations": str(result.get("iterations", "")), "x_sha256": str(result.get("x_sha256", "")),
         "source": "result.json of the run",
         # the exact terminal residuals (rad, rad/s, 1), so export/report can say whether the
         # half cycle is periodic without re-simulating (model/terminal.py)
-        "terminal_eq": json.dumps([float(v) for v in problem.terminal_eq(ev.eq)]),
-        "terminal_names": json.dumps(list(problem.spec.eq_names)),
+        "terminal_eq": json.dumps([float(v) for v in problem.terminal_eq(c)]),
+        "terminal_names": json.dumps(constraint_names()),
     }
     out = run_dir / "best.mcap"
     tmp = run_dir / "best.mcap.tmp"
