@@ -216,17 +216,10 @@ def member_lengths(q, knee: str = MUSCLE_KNEE, blend: float = CONDITIONAL_BLEND)
     return np.bincount(t.seg_member, weights=used * seg, minlength=t.n_members)
 
 
-@lru_cache(maxsize=None)
-def _member_weights() -> tuple[np.ndarray, np.ndarray]:
-    ms = actuators.members()
-    return np.array([m.actuator for m in ms], dtype=np.intp), np.array([m.weight for m in ms])
-
-
 def path_length(q, knee: str = MUSCLE_KNEE, blend: float = CONDITIONAL_BLEND) -> np.ndarray:
     """(54,) m: actuator lengths at posture q (23,) [rad, m], the Fmax-weighted means of their
     members' path lengths (model.actuators); ``blend`` as in ``point_activity``."""
-    act, w = _member_weights()
-    return np.bincount(act, weights=w * member_lengths(q, knee, blend), minlength=N_MUSCLES)
+    return actuators.lumped(member_lengths(q, knee, blend))
 
 
 def moment_arms_numeric(q, coords=None, knee: str = MUSCLE_KNEE, step: float = FD_STEP,

@@ -250,7 +250,7 @@ class GaitProblem:
         elif self.config.predictive_weight != 1.0:
             cost = self.config.predictive_weight * cost
         if not (np.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(res))):
-            return failed(self.spec, "diverged: non-finite cost or constraints", {"fell": 1.0})
+            return failed(self.spec, "diverged: non-finite cost, constraints or residuals", {"fell": 1.0})
         fell = st.min_pelvis_height < self.config.fall_height_m
         info = {f"metabolic_{k}_J": float(v) for k, v in zip(TERMS, st.energy)}
         # the cost's work term is the net work (positive + negative), model.metabolics (E4)
@@ -260,8 +260,6 @@ class GaitProblem:
                     ligament_penalty=float(st.ligament_penalty), cost_per_m=total / d_eff,
                     fell=1.0 if fell else 0.0, min_pelvis_height_m=float(st.min_pelvis_height))
         info.update(extra)
-        if self.tracking is not None and not np.all(np.isfinite(res)):
-            return failed(self.spec, "diverged: non-finite tracking residuals", {"fell": 1.0})
         return Evaluation(cost=float(cost), eq=eq, ineq=np.zeros(0), ok=True,
                           reason="fell" if fell else "", info=info, res=res)
 
