@@ -223,6 +223,22 @@ def _tell_gradient(st: OptState, batch: Batch, results, usable, kw: dict) -> Opt
     return _complete_gradient(st)
 
 
+def _exact_residual_gradient(st: OptState, grad: np.ndarray, den: np.ndarray, r0: np.ndarray,
+                             jac_res: np.ndarray) -> np.ndarray:
+    """grad (n,) with the least-squares part's difference quotient replaced by 2 w J_r^T r.
+
+    Why: the forward quotient of w r^T r is exactly 2 w J_i . r + w h_i |J_i|^2 (J_i the
+    quotient of the residuals themselves), a bias that is always positive and grows with the
+    residuals' curvature. Measured on the walking feasibility stage (90 residuals, weight 100,
+    h = 1e-5): |bias| 157 against |2 w J^T r| 113, cosine -0.55 between the quotient gradient
+    and the true one, so the line search was handed an uphill direction and stalled. The
+    chain rule through the residuals' own Jacobian has no such term; the rest of the cost
+    keeps its quotient. den (n,), r0 (n, n_res): the base points of the quotients."""
+    rp = st.fd_rp
+    quotient = st.res_weight * (np.einsum("ij,ij->i", rp, rp) - np.einsum("ij,ij->i", r0, r0)) / den
+    return grad - quotient + 2.0 * st.res_weight * (jac_res.T @ st.r)
+
+
 def _complete_gradient(st: OptState) -> OptState:
     """All perturbations are in: derivatives, BFGS update, QP step, KKT test."""
     cfg = st.config
@@ -239,6 +255,8 @@ def _complete_gradient(st: OptState) -> OptState:
     B = np.array(st.B)
     updates = st.bfgs_updates
     gn = _gauss_newton(st)
+    if gn and st.n_res:
+        grad = _exact_residual_gradient(st, grad, den, r0, jac_res)
     if st.have_prev and (not gn or cfg.gn_bfgs_rest):
         # Gauss-Newton: B models only the rest of the Lagrangian, so the residual term's
         # gradient is taken out of y (it is in the Hessian exactly, as 2 w J_r^T J_r).

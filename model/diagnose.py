@@ -48,7 +48,7 @@ def step_band(problem, x: np.ndarray, columns, steps=STEPS) -> dict:
     ev0 = nom.evaluation
     if not ev0.ok:
         raise ValueError(f"the base point does not evaluate: {ev0.reason}")
-    f0 = np.concatenate([[ev0.cost], problem.terminal_eq(ev0.eq)])
+    f0 = np.concatenate([[ev0.cost], problem.terminal_eq(problem.constraints_of(ev0))])
     out = []
     for i in columns:
         D = []
@@ -59,7 +59,7 @@ def step_band(problem, x: np.ndarray, columns, steps=STEPS) -> dict:
                 D.append(None)
                 continue
             hs = (x[i] + s) - x[i]  # the step actually taken, exact in floats
-            D.append((np.concatenate([[ev.cost], problem.terminal_eq(ev.eq)]) - f0) / hs)
+            D.append((np.concatenate([[ev.cost], problem.terminal_eq(problem.constraints_of(ev))]) - f0) / hs)
         rel = []
         for a, b in zip(D[:-1], D[1:]):
             if a is None or b is None:
@@ -84,19 +84,19 @@ def step_band(problem, x: np.ndarray, columns, steps=STEPS) -> dict:
                     "eq_norm_quotients": [None if d is None else float(np.linalg.norm(d[1:])) for d in D],
                     "noise_estimate": eps})
     return {"steps": list(steps), "columns": out, "cost": float(ev0.cost),
-            "max_violation": float(np.max(np.abs(problem.terminal_eq(ev0.eq))))}
+            "max_violation": float(np.max(np.abs(problem.terminal_eq(problem.constraints_of(ev0)))))}
 
 
 def constraint_jacobian(problem, x: np.ndarray, h: float = 1e-4) -> np.ndarray:
     """(n_eq, n) forward-difference Jacobian of the constraints in the paper's units."""
     nom = problem.nominal(x)
-    c0 = problem.terminal_eq(nom.evaluation.eq)
-    J = np.empty((problem.spec.n_eq, problem.spec.n))
+    c0 = problem.terminal_eq(problem.constraints_of(nom.evaluation))
+    J = np.empty((len(c0), problem.spec.n))
     for i in range(problem.spec.n):
         s = _signed(x, i, h)
         ev = problem.evaluate_perturbed(nom, i, s)
         hs = (x[i] + s) - x[i]
-        J[:, i] = (problem.terminal_eq(ev.eq) - c0) / hs if ev.ok else np.nan
+        J[:, i] = (problem.terminal_eq(problem.constraints_of(ev)) - c0) / hs if ev.ok else np.nan
     return J
 
 

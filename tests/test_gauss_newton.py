@@ -74,3 +74,31 @@ def test_registry_and_config_check():
     from model.configtools import ConfigError
     with pytest.raises(ConfigError, match="hessian"):
         opt.OptConfig(hessian="newton").validate()
+
+
+def test_gauss_newton_gradient_has_no_forward_difference_bias():
+    """The forward quotient of w r^T r carries w h |J_i|^2 on top of the gradient; the
+    Gauss-Newton option takes the least-squares part through the residuals' Jacobian instead,
+    so even a coarse forward step gives the analytic gradient 2 w s_i^2 (x_i - t_i) here
+    (residuals linear in x: their quotients are exact), while BFGS keeps the biased quotient."""
+    p = LsqSphere(LsqConfig(n=8, weight=50.0, spread=0.5))
+    h = 1e-2
+    cfg = dataclasses.replace(GN, central=False, fd_step=h, max_iterations=1)
+    x0 = p.spec.x0
+    r0 = np.asarray(p.evaluate(x0).res)  # (8,) residuals at the start
+    for hessian, biased in (("gauss_newton", False), ("bfgs", True)):
+        st = opt.init(p.spec, dataclasses.replace(cfg, hessian=hessian))
+        while True:  # the base point, then the gradient batch
+            b = opt.ask(st)
+            st = opt.tell(st, [opt.EvalResult.from_evaluation(p.evaluate(r.point(b.base_x)))
+                               for r in b.requests])
+            if st.grad.any():
+                break
+        J = st.jac_res  # exact: the residuals are linear
+        exact = 2.0 * p.spec.res_weight * (J.T @ r0)
+        err = np.abs(st.grad - exact)
+        if biased:
+            # the bias of each component is w h_i |J_i|^2 (> 0), h_i = the step actually taken
+            assert np.all(err > 0.5 * 50.0 * h * np.min(np.sum(J ** 2, axis=0)))
+        else:
+            np.testing.assert_allclose(st.grad, exact, rtol=1e-9, atol=1e-9)
