@@ -38,7 +38,7 @@ import numpy as np
 
 from model.configtools import ConfigError, from_mapping, to_mapping
 
-from .optimizer import EvalResult, OptConfig, OptState, batch_key
+from .sqp import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"

@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 from typing import Mapping
 
-from .optimizer import EvalResult
+from .sqp import EvalResult
 
 JOURNAL_WORKER = "<journal>"
 

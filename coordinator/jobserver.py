@@ -43,10 +43,10 @@ from protocol import codec, keys
 from protocol import messages as m
 from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag
 
-from . import optimizer as opt
+from . import sqp as opt
 from .jobboard import JobBoard
 from .leasetokens import LeaseTokens
-from .optimizer import EvalResult
+from .sqp import EvalResult
 from .status import Status
 from .verification import VerifyingServer
 from .verify import Verifier

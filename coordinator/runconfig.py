@@ -30,7 +30,7 @@ from typing import Any, Mapping
 from model.configtools import ConfigError, doc, dumps_toml, from_mapping, load_toml, to_mapping
 from model.registry import PROBLEMS
 
-from .optimizer import OptConfig
+from .sqp import OptConfig
 
 TIMING_ONLY = ("server.*", "hs071.eval_delay_s")
 

@@ -37,7 +37,7 @@ from model.registry import make_problem
 
 from . import checkpoint, iterlog, runconfig
 from .checkpoint import atomic_write
-from . import optimizer as opt
+from . import sqp as opt
 # The job server moved to jobserver.py; these names stay importable from here.
 from .jobserver import (MAX_LOSSES, NO_WORK_RETRY_S, STATUS_REFRESH_S,  # noqa: F401
                         JobServer, Served, invalid_requests)

@@ -13,7 +13,7 @@ import numpy as np
 
 from protocol import messages as m
 
-from .optimizer import EvalResult
+from .sqp import EvalResult
 
 
 class VerifyingServer:

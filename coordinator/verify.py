@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .optimizer import EvalResult
+from .sqp import EvalResult
 
 MAX_ANSWERS = 5  # distinct answers to one job without two agreeing: answered as failed
 

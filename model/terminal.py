@@ -6,7 +6,7 @@ their rates, 0.01 on the 54 activations. The gait problem's residuals are in rad
 so ``ratio`` > 1 means "not met".
 
 Where the residuals come from, best first:
-1. the recording's metadata ``terminal_eq`` (JSON list, written by model/record_run.py from the
+1. the recording's metadata ``terminal_eq`` (JSON list, written by model/io/record_run.py from the
    problem's own evaluation at the recorded x): exact;
 2. otherwise computed from the samples: the rollout recorder keeps start-of-step samples, so
    the state at t0 + T is the last sample advanced by its rate over the missing step (angles;

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from coordinator import checkpoint as ck
-from coordinator import optimizer as opt
+from coordinator import sqp as opt
 from coordinator.jobboard import JobBoard
 from model.hs071 import HS071
 
@@ -203,7 +203,7 @@ def test_version_1_checkpoint_is_migrated():
     import struct
 
     from coordinator import checkpoint as ck
-    from coordinator import optimizer as opt
+    from coordinator import sqp as opt
     from model.hs071 import HS071
 
     st = opt.init(HS071().spec, opt.OptConfig(max_step=0.3))
@@ -230,7 +230,7 @@ def test_version_2_checkpoint_is_migrated():
     import struct
 
     from coordinator import checkpoint as ck
-    from coordinator import optimizer as opt
+    from coordinator import sqp as opt
     from model.hs071 import HS071
 
     st = opt.init(HS071().spec, opt.OptConfig(max_step=0.3))

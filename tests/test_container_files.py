@@ -23,7 +23,7 @@ def test_containerfile_copies_every_package():
 
 
 def test_compose_commands_parse():
-    from coordinator.cli import build_parser
+    from deploy.cli import build_parser
     text = (DIR / "compose.yaml").read_text()
     services = text.split("\nservices:\n", 1)[1].split("\nvolumes:\n", 1)[0]
     commands = {}

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from coordinator.cli import main as gaitopt_main
+from deploy.cli import main as gaitopt_main
 from model.diagnose import constraint_jacobian, singular_values, step_band
 from model.problem import GaitConfig, GaitProblem
 

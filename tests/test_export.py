@@ -1,4 +1,4 @@
-"""model/opensim_export: mirror rules (checked against joint geometry), full cycle, file formats."""
+"""model/io/opensim_export: mirror rules (checked against joint geometry), full cycle, file formats."""
 from __future__ import annotations
 
 import shutil
@@ -7,12 +7,12 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from coordinator.cli import main as gaitopt_main
+from deploy.cli import main as gaitopt_main
 from model import gait2354
-from model.opensim_export import (GRF_LABELS, coordinate_mirror, export_opensim, full_cycle,
+from model.io.opensim_export import (GRF_LABELS, coordinate_mirror, export_opensim, full_cycle,
                                   half_cycle_duration,
                                   grf_table, mirror_trajectory, read_storage)
-from model.record import synthetic_half_cycle, write_trajectory_mcap
+from model.io.record import synthetic_half_cycle, write_trajectory_mcap
 
 S = np.diag([1.0, 1.0, -1.0])  # reflection through the sagittal (X-Y) plane
 
@@ -188,7 +188,7 @@ def test_start_of_step_samples_make_a_gapless_cycle(half):
 
 
 def test_coverage_warning(half):
-    from model.opensim_export import coverage_warning
+    from model.io.opensim_export import coverage_warning
 
     assert coverage_warning(half) == ""
     assert coverage_warning(_recorder_style(half)) == ""

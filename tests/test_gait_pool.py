@@ -15,7 +15,7 @@ import pytest
 
 from helpers_proc import Procs, free_port, read_result, wait_exit
 
-from coordinator import optimizer as opt
+from coordinator import sqp as opt
 from coordinator.runconfig import load_run_config
 from model.problem import GaitConfig, GaitProblem
 
@@ -79,7 +79,7 @@ def test_pool_gradient_step_equals_serial(tmp_path):
 def test_solve_writes_best_trajectory(tmp_path):
     """`gaitopt solve` on the gait problem ends with RUN_DIR/best.mcap of the result's x."""
     from helpers_proc import GAITOPT  # noqa: F401  (the same console script the services use)
-    from model.record import read_trajectory_mcap
+    from model.io.record import read_trajectory_mcap
 
     path = tmp_path / "gait.toml"
     path.write_text(CONFIG)

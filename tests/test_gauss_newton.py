@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from coordinator import checkpoint as ck
-from coordinator import optimizer as opt
+from coordinator import sqp as opt
 from model.lsq import LsqConfig, LsqSphere
 from model.registry import make_problem
 from tests.test_optimizer import fingerprint, run

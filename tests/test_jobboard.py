@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from coordinator.jobboard import JobBoard
-from coordinator.optimizer import EvalResult
+from coordinator.sqp import EvalResult
 
 
 def res(v: float) -> EvalResult:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from coordinator import optimizer as opt
-from coordinator.qp import solve_qp
+from coordinator import sqp as opt
+from coordinator.sqp.qp import solve_qp
 from model.api import Evaluation, ProblemSpec, perturb
 from model.hs071 import F_STAR, HS071, X_STAR
 from model.configtools import ConfigError
@@ -259,7 +259,7 @@ THREADS_SCRIPT = """
 import hashlib, sys
 import numpy as np
 sys.path.insert(0, {root!r})
-from coordinator import optimizer as opt
+from coordinator import sqp as opt
 from model.api import Evaluation, ProblemSpec
 n, me = 810, 90
 rng = np.random.default_rng(5)
@@ -285,7 +285,7 @@ def test_bits_do_not_depend_on_the_blas_thread_count():
     import sys
     from pathlib import Path
 
-    from coordinator.qp import _blas_controls
+    from coordinator.sqp.qp import _blas_controls
     assert _blas_controls(), "no OpenBLAS thread control found (numpy/scipy wheels bundle OpenBLAS)"
     code = THREADS_SCRIPT.format(root=str(Path(__file__).resolve().parents[1]))
     out = []

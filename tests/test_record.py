@@ -1,4 +1,4 @@
-"""model/record: Trajectory -> MCAP -> Trajectory is exact; Foxglove layouts; truncation."""
+"""model/io/record: Trajectory -> MCAP -> Trajectory is exact; Foxglove layouts; truncation."""
 from __future__ import annotations
 
 import argparse
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from model import gait2354, output_cli
-from model.record import (MAP_FROM_WORLD, read_trajectory_mcap, synthetic_half_cycle,
+from model.io.record import (MAP_FROM_WORLD, read_trajectory_mcap, synthetic_half_cycle,
                           write_trajectory_mcap)
-from protocol import mcapio as mio
+from protocol import mcap as mio
 
 META = {"git_commit": "0123abcd", "config": '{"dt": 0.001}', "cost": "3.25",
         "constraint_violation": "1e-3"}

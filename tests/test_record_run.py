@@ -6,7 +6,7 @@ import sys
 import numpy as np
 
 from model.problem import GaitConfig, GaitProblem
-from model.record import read_trajectory_mcap
+from model.io.record import read_trajectory_mcap
 
 CONFIG = 'problem = "gait"\n[gait]\nduration_s = 0.12\nnodes = 4\n'
 
@@ -21,7 +21,7 @@ def test_record_run_writes_best_mcap(tmp_path):
         prob.close()
     (tmp_path / "config.toml").write_text(CONFIG)
     (tmp_path / "result.json").write_text(json.dumps({"problem": "gait", "x": list(x), "iterations": 1}))
-    out = subprocess.run([sys.executable, "-m", "coordinator.cli", "record", str(tmp_path)],
+    out = subprocess.run([sys.executable, "-m", "deploy.cli", "record", str(tmp_path)],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     traj = read_trajectory_mcap(str(tmp_path / "best.mcap"))
@@ -38,7 +38,7 @@ def test_record_run_writes_best_mcap(tmp_path):
 
 def test_record_run_reports_a_missing_result(tmp_path):
     (tmp_path / "config.toml").write_text(CONFIG)
-    out = subprocess.run([sys.executable, "-m", "coordinator.cli", "record", str(tmp_path)],
+    out = subprocess.run([sys.executable, "-m", "deploy.cli", "record", str(tmp_path)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert "result.json" in out.stderr and "no result" in out.stderr

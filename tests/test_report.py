@@ -1,4 +1,4 @@
-"""model/report: figures exist, Table 1 numbers, heel-strike alignment, reference mirroring."""
+"""model/io/report: figures exist, Table 1 numbers, heel-strike alignment, reference mirroring."""
 from __future__ import annotations
 
 import csv
@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from coordinator.cli import main as gaitopt_main
+from deploy.cli import main as gaitopt_main
 from model import gait2354
-from model.record import G, synthetic_half_cycle, write_trajectory_mcap
-from model.report import (FALLBACK_OTO_PERCENT, HS_THRESHOLD_BW, PAPER_TABLE1, TERMS,
+from model.io.record import G, synthetic_half_cycle, write_trajectory_mcap
+from model.io.report import (FALLBACK_OTO_PERCENT, HS_THRESHOLD_BW, PAPER_TABLE1, TERMS,
                           cycle_of, energy_table, make_report, reference_cycle)
 
 FIGS = ("fig4_pelvis.png", "fig5_back.png", "fig6_hip.png", "fig7_knee_ankle.png",
@@ -136,7 +136,7 @@ def test_table1_reports_positive_and_negative_work(half, tmp_path):
     """The work split comes from the recording's metadata (J per half cycle, written by
     GaitProblem.simulate) and is doubled like every row; it adds up to the work row when the
     metadata are consistent with the rates (148 W x 0.56 s = 82.88 J per half cycle)."""
-    from model.report import SPLIT_TERMS, write_table1
+    from model.io.report import SPLIT_TERMS, write_table1
     md = {**half.metadata, "metabolic_work_positive_J": repr(100.0), "metabolic_work_negative_J": repr(-17.12)}
     e = energy_table(replace(half, metadata=md))
     assert e.work_split == pytest.approx([200.0, -34.24], rel=1e-15)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from coordinator import runconfig as rc
-from coordinator.optimizer import OptConfig
+from coordinator.sqp import OptConfig
 from model.configtools import ConfigError
 
 

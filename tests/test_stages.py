@@ -191,7 +191,7 @@ def test_gait_tracking_stage_through_workers_equals_serial(tmp_path, procs):
 
 
 def opt_run(prob, config):
-    from coordinator import optimizer as opt
+    from coordinator import sqp as opt
     st = opt.init(prob.spec, config)
     while (batch := opt.ask(st)) is not None:
         st = opt.tell(st, [opt.EvalResult.from_evaluation(prob.evaluate(r.point(batch.base_x)))

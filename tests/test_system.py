@@ -480,7 +480,7 @@ def test_a_job_that_loses_three_workers_is_answered_as_failed(tmp_path, procs):
 
 def test_unsendable_requests_become_failed_evaluations():
     import numpy as np
-    from coordinator import optimizer as o
+    from coordinator import sqp as o
     from coordinator.service import invalid_requests
     from model.registry import make_problem
     spec = make_problem("hs071").spec

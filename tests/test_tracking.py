@@ -136,7 +136,7 @@ def test_feasibility_stage_run_records_and_reports_its_constraints(tmp_path):
     import json
     import numpy as np
     from model.problem import GaitConfig, GaitProblem
-    from model.record_run import record_run
+    from model.io.record_run import record_run
     cfg = tmp_path / "config.toml"
     cfg.write_text('problem = "gait"\n[gait]\nfeasibility_weight = 100.0\npredictive_weight = 0.0\n'
                    'velocity_constraint_scale = 3.0\n')
@@ -149,7 +149,7 @@ def test_feasibility_stage_run_records_and_reports_its_constraints(tmp_path):
     (tmp_path / "result.json").write_text(json.dumps({"problem": "gait", "x": x.tolist(), "iterations": 0}))
     out = record_run(str(tmp_path), "test")
     assert out is not None and c.size == 90
-    from model.record import read_trajectory_mcap
+    from model.io.record import read_trajectory_mcap
     meta = read_trajectory_mcap(out).metadata
     assert len(json.loads(meta["terminal_eq"])) == 90
     assert float(meta["constraint_violation"]) == float(np.max(np.abs(c)))

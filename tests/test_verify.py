@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from coordinator.leasetokens import LeaseTokens
-from coordinator.optimizer import EvalResult
+from coordinator.sqp import EvalResult
 from coordinator.verify import MAX_ANSWERS, Verifier, same
 
 

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .configtools import ConfigError, load_toml
-from .gait2354 import MODEL_VERSION
-from .registry import make_problem
-from .symmetry import constraint_names
+from model.configtools import ConfigError, load_toml
+from model.gait2354 import MODEL_VERSION
+from model.registry import make_problem
+from model.symmetry import constraint_names
 
 
 def record_run(run_dir: str | Path, git_commit: str = "unknown") -> Path | None:

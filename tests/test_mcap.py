@@ -1,4 +1,4 @@
-"""protocol/mcapio: exact JSON round trip, determinism, truncation tolerance, Foxglove layouts."""
+"""protocol/mcap: exact JSON round trip, determinism, truncation tolerance, Foxglove layouts."""
 from __future__ import annotations
 
 import math
@@ -6,7 +6,7 @@ import math
 import pytest
 from mcap.reader import make_reader
 
-from protocol import mcapio as mio
+from protocol import mcap as mio
 
 TRICKY = [0.1, 1.0 / 3.0, 1e-300, 5e-324, -2.5e17, 123456789.123456789, -0.0, 2.0 ** -40]
 

@@ -10,14 +10,14 @@ RECOVER_HINT = "recover with `mcap recover {f} -o FIXED.mcap` or `gaitopt inspec
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from protocol import mcapio
+    from protocol import mcap
 
     try:
-        scan = mcapio.scan_mcap(args.file)
+        scan = mcap.scan_mcap(args.file)
     except (OSError, ValueError) as exc:
         print(f"gaitopt inspect: {exc}", file=sys.stderr)
         return 2
-    info = mcapio.summarize(scan)
+    info = mcap.summarize(scan)
     info["file"] = args.file
     if args.recover:
         if not args.out:
@@ -28,7 +28,7 @@ def _inspect(args: argparse.Namespace) -> int:
             print("gaitopt inspect: refusing to overwrite the input; give another OUT",
                   file=sys.stderr)
             return 2
-        n = mcapio.rewrite(scan, args.out)
+        n = mcap.rewrite(scan, args.out)
         info["recovered"] = {"out": args.out, "messages": n}
     elif args.out:
         print("gaitopt inspect: a second path is only used with --recover", file=sys.stderr)
@@ -71,7 +71,7 @@ def _print_info(info: dict) -> None:
 
 
 def _load(src: str, cmd: str):
-    from model.opensim_export import coverage_warning, load_trajectory
+    from .opensim_export import coverage_warning, load_trajectory
 
     try:
         traj = load_trajectory(src)
@@ -102,7 +102,7 @@ def _terminal(traj, cmd: str):
 
 
 def _export(args: argparse.Namespace) -> int:
-    from model.opensim_export import export_opensim
+    from .opensim_export import export_opensim
     from model.terminal import write_check
 
     traj = _load(args.source, "export")
@@ -122,7 +122,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from model.report import make_report
+    from .report import make_report
 
     traj = _load(args.source, "report")
     if traj is None:

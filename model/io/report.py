@@ -2,7 +2,7 @@
 full gait cycle) and Table 1 (metabolic energy by term), from a simulated half cycle.
 
 Full cycle: the half cycle (left toe-off -> right toe-off) plus its mirror (see
-model/opensim_export.py). Percent of cycle has 0 % at RIGHT heel strike, found as the rising
+model/io/opensim_export.py). Percent of cycle has 0 % at RIGHT heel strike, found as the rising
 crossing of the right vertical ground force through 5 % of body weight that follows the
 longest unloaded stretch (the swing), interpolated between samples. If no crossing exists the
 fallback shift puts left toe-off (the start of the simulation) at 12 % of the cycle, the usual
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from model import gait2354
-from model.opensim_export import coordinate_mirror, end_gap, full_cycle, half_cycle_duration
-from model.record import G
+from .opensim_export import coordinate_mirror, end_gap, full_cycle, half_cycle_duration
+from .record import G
 from model.trajectory import METABOLIC_TERMS, Trajectory
 
 HS_THRESHOLD_BW = 0.05  # fraction of body weight for heel strike detection
@@ -44,7 +44,7 @@ SPLIT_TERMS = ("work_positive", "work_negative")
 #: the 24 leg actuators in the caption's order (model.actuators). The 27 panels are the model's
 #: own actuators, so each can be put beside the paper's panel of the same name.
 def _fig9_groups() -> tuple[tuple[str, tuple[str, ...]], ...]:
-    from .actuators import LEG_GROUPS, TRUNK_GROUPS
+    from model.actuators import LEG_GROUPS, TRUNK_GROUPS
     return tuple((g, (f"{g}_r",)) for g, _ in TRUNK_GROUPS) + tuple((g, (f"{g}_r",)) for g, _ in LEG_GROUPS)
 
 

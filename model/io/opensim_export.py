@@ -39,7 +39,7 @@ from dataclasses import replace
 import numpy as np
 
 from model import gait2354
-from model.record import center_of_pressure, read_trajectory_mcap
+from .record import center_of_pressure, read_trajectory_mcap
 from model.gait2354 import mirror_name
 from model.symmetry import NEGATED_ON_MIRROR
 from model.trajectory import Trajectory

@@ -9,7 +9,7 @@ Method (Nocedal & Wright, Numerical Optimization 2006, chapter 18, "line-search 
 * QP subproblem in elastic (S-l1-QP, Fletcher 1985) form, always feasible:
       min grad^T d + 1/2 d^T B d + nu (sum v + sum w + sum t)
       s.t. c + Jc d = v - w,  g + Jg d + t >= 0,  lower - x <= d <= upper - x,  v, w, t >= 0
-  solved by the interior-point method of ``coordinator.qp``; nu grows x10 while the elastic
+  solved by the interior-point method of ``coordinator.sqp.qp``; nu grows x10 while the elastic
   variables are needed (up to ``penalty_max_increases`` times);
 * L1 merit phi = f + nu (||c||_1 + ||max(0, -g)||_1) with an Armijo test
   phi(x + alpha d) <= phi(x) + armijo * alpha * D, D = grad^T d - nu (viol_1(x) - viol_1 of the
@@ -23,7 +23,7 @@ Method (Nocedal & Wright, Numerical Optimization 2006, chapter 18, "line-search 
   built by ``model.api.perturb`` so the worker computes the very same bits.
 
 The phase handlers behind ``tell`` (gradient assembly, BFGS update, QP direction, line search
-and second-order correction) live in ``coordinator.sqp_step``.
+and second-order correction) live in ``coordinator.sqp.step``.
 
 The state is a frozen dataclass of read-only float64/int64/bool arrays and scalars: ``ask`` and
 ``tell`` never modify it; ``tell`` returns a new one. No randomness is used anywhere.
@@ -41,7 +41,7 @@ from model.api import Evaluation, ProblemSpec, perturb
 from model.configtools import ConfigError, doc
 
 from .qp import blas_single_thread
-from .sqp_step import (_alphas, _fd_fresh, _feas_ratio, _feasible, _gradient_plan,
+from .step import (_alphas, _fd_fresh, _feas_ratio, _feasible, _gradient_plan,
                        _max_violation, _rel, _ro, _tell_gradient, _tell_line_search, _tell_soc)
 
 PHASES = ("gradient", "line_search", "soc", "done")
@@ -251,7 +251,7 @@ class OptState:
     fb_r (n_res,); lm: Levenberg-Marquardt damping (hessian "gauss_newton"; B then holds the
     BFGS of the rest of the Lagrangian, without the residual term).
     eq_tol (n_eq,) or (0,): per-equality tolerances (model.api.ProblemSpec.eq_tol; empty = all
-    tol_feasibility); history_feas (k,): feasibility ratio (``sqp_step._feas_ratio``, <= 1 =
+    tol_feasibility); history_feas (k,): feasibility ratio (``step._feas_ratio``, <= 1 =
     feasible) of each history row; best_feas: that ratio at best_x; stall_range: cost max - min
     over the last stall_window accepted iterates (NaN until the window is full or when off).
     """

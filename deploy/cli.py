@@ -14,17 +14,20 @@ from model.configtools import ConfigError
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gaitopt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    from model import cli as model_cli
-    from model import diagnose, output_cli
-    from worker import cli as worker_cli
     from coordinator import commands as coordinator_cli
+    from model import diagnose
+    from model.io import cli as model_cli
+    from model.io import output_cli
     from protocol import site_cli
-    for mod in (model_cli, output_cli, diagnose, worker_cli, coordinator_cli, site_cli):
+    from worker import cli as worker_cli
+
+    from . import commands as deploy_cli
+    for mod in (model_cli, output_cli, diagnose, worker_cli, coordinator_cli, deploy_cli, site_cli):
         mod.register(sub)
     bench = sub.add_parser("bench", help="speed benchmarks (CPU time and throughput)")
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
     model_cli.register_bench(bench_sub)
-    coordinator_cli.register_bench(bench_sub)
+    deploy_cli.register_bench(bench_sub)
     return parser
 
 

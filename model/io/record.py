@@ -37,7 +37,7 @@ import numpy as np
 
 from model import gait2354
 from model.trajectory import METABOLIC_TERMS, Trajectory
-from protocol import mcapio as mio
+from protocol import mcap as mio
 
 FORMAT = "gaitopt-trajectory/1"
 G = 9.80665  # m/s^2, gait2354 gravity (data/GAIT2354_SUMMARY.md)

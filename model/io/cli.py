@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .actuators import MUSCLE_SET
-from .configtools import ConfigError, load_toml
+from model.actuators import MUSCLE_SET
+from model.configtools import ConfigError, load_toml
 
 
 def _gait_config(path: str | None):
-    from .configtools import from_mapping
-    from .problem import GaitConfig
+    from model.configtools import from_mapping
+    from model.problem import GaitConfig
     if not path:
         return GaitConfig()
     data = load_toml(path)
@@ -42,9 +42,9 @@ def load_controls(path: str, n: int) -> np.ndarray:
 def muscle_rows() -> list[dict]:
     """One row per actuator: name, members, parameters, crossed coordinates and the moment
     arms r = -dL/dq [m] at the default posture (all coordinates 0), from the exact paths."""
-    from . import actuators, gait2354 as g
-    from .geometry import muscle_coordinates
-    from .paths import ExactGeometry
+    from model import actuators, gait2354 as g
+    from model.geometry import muscle_coordinates
+    from model.paths import ExactGeometry
     table = g.muscle_table()
     _, arms = ExactGeometry().evaluate(np.zeros(g.N_DOF))
     rows = []
@@ -74,8 +74,8 @@ def cmd_muscles(args) -> int:
 
 def cmd_guess(args) -> int:
     """Static optimisation along the measured half cycle -> an .npy of the 810 controls."""
-    from .initial_guess import static_guess
-    from .problem import GaitProblem
+    from model.initial_guess import static_guess
+    from model.problem import GaitProblem
     prob = GaitProblem(_gait_config(args.config))
     try:
         g = static_guess(prob, n_samples=args.samples)
@@ -98,8 +98,8 @@ def cmd_guess(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from . import gait2354 as g
-    from .problem import GaitProblem
+    from model import gait2354 as g
+    from model.problem import GaitProblem
     cfg = _gait_config(args.config)
     prob = GaitProblem(cfg)
     info = {
@@ -121,8 +121,8 @@ def cmd_info(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from . import gait2354 as g
-    from .problem import GaitProblem
+    from model import gait2354 as g
+    from model.problem import GaitProblem
     cfg = _gait_config(args.config)
     prob = GaitProblem(cfg)
     x = load_controls(args.controls, prob.spec.n) if args.controls else prob.spec.x0
@@ -170,7 +170,7 @@ def cmd_simulate(args) -> int:
 
 
 def _cfg_dict(cfg) -> dict:
-    from .configtools import to_mapping
+    from model.configtools import to_mapping
     return to_mapping(cfg)
 
 
@@ -178,7 +178,7 @@ def _git_commit() -> str:
     """HEAD of the checkout gaitopt runs from, or 'unknown' (not a git checkout)."""
     import subprocess
     try:
-        here = Path(__file__).resolve().parent.parent
+        here = Path(__file__).resolve().parents[2]
         return subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=5).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
@@ -192,9 +192,9 @@ def bench_rollout(config=None, repeats: int = 7, peer: str | None = None) -> dic
     drift of the machine's speed hits both), and a per-step profile. floor_ratio = median
     rollout / median floor; engine_floor_ms is that median (engine_floor_ms_min: the tool's own
     best-of figure). peer="opensim": also OpenSim's forward simulation (model.peer)."""
-    from .body import EngineFloor
-    from .problem import GaitConfig, GaitProblem
-    from .rollout import profile_steps
+    from model.body import EngineFloor
+    from model.problem import GaitConfig, GaitProblem
+    from model.rollout import profile_steps
     prob = GaitProblem(config or GaitConfig())
     x = prob.spec.x0
     prob.evaluate(x)  # warm-up: builds the body and solves the initial state
@@ -231,7 +231,7 @@ def bench_rollout(config=None, repeats: int = 7, peer: str | None = None) -> dic
     }
     prob.close()
     if peer is not None:
-        from .peer import peer_forward_cpu_s
+        from model.peer import peer_forward_cpu_s
         pr = peer_forward_cpu_s(peer, prob.config.duration_s)
         out["peer"] = pr
         if pr.get("cpu_s"):

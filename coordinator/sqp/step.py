@@ -1,8 +1,8 @@
-"""The SQP phase handlers behind ``coordinator.optimizer.tell``: finite-difference planning
+"""The SQP phase handlers behind ``coordinator.sqp.optimizer.tell``: finite-difference planning
 and gradient assembly, the damped BFGS update, the elastic QP direction with its KKT figures,
 and acceptance of line-search / second-order-corrected trial points.
 
-Split out of ``coordinator.optimizer`` (which keeps the public types and init/ask/tell/result/
+Split out of ``coordinator.sqp.optimizer`` (which keeps the public types and init/ask/tell/result/
 summary; the method is described in its module docstring) to keep modules small; the code is
 moved unchanged. Every function here is pure: it takes an ``OptState`` and returns a new one
 (or plain values); ``kw`` dicts collect field updates for ``dataclasses.replace``.
@@ -18,7 +18,7 @@ from model.api import perturb
 
 from .qp import solve_qp
 
-if TYPE_CHECKING:  # annotations only: coordinator.optimizer imports this module
+if TYPE_CHECKING:  # annotations only: coordinator.sqp.optimizer imports this module
     from .optimizer import Batch, EvalResult, OptConfig, OptState
 
 

@@ -19,9 +19,10 @@ import numpy as np
 from model.api import Evaluation, ProblemSpec, perturb
 from protocol.transport import StopFlag, open_session
 
-from . import optimizer as opt
-from .service import JobServer, Served
-from .solve import free_port
+from coordinator import sqp as opt
+from coordinator.service import JobServer, Served
+
+from .local import free_port
 
 NULL_N = 16
 
@@ -133,7 +134,7 @@ def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers:
 
 def default_batch_size() -> int:
     """Jobs per lease of a run that does not set it (coordinator.runconfig's default)."""
-    from .runconfig import ServerConfig
+    from coordinator.runconfig import ServerConfig
     return int(ServerConfig().batch_size)
 
 
