@@ -43,13 +43,6 @@ def hosts():
     h.destroy()
 
 
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path / "logs")
-    yield p
-    p.kill_all()
-
-
 def _loopback_reference(tmp_path, procs: Procs, cfg) -> str:
     """x_sha256 of the same config solved on loopback by 1 coordinator + 2 workers."""
     port = free_port()

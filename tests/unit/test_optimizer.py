@@ -287,7 +287,7 @@ def test_bits_do_not_depend_on_the_blas_thread_count():
 
     from coordinator.sqp.qp import _blas_controls
     assert _blas_controls(), "no OpenBLAS thread control found (numpy/scipy wheels bundle OpenBLAS)"
-    code = THREADS_SCRIPT.format(root=str(Path(__file__).resolve().parents[1]))
+    code = THREADS_SCRIPT.format(root=str(Path(__file__).resolve().parents[2]))
     out = []
     for threads in ("1", "2"):
         env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)

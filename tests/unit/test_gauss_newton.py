@@ -11,7 +11,7 @@ from coordinator import checkpoint as ck
 from coordinator import sqp as opt
 from model.lsq import LsqConfig, LsqSphere
 from model.registry import make_problem
-from tests.test_optimizer import fingerprint, run
+from test_optimizer import fingerprint, run
 
 GN = opt.OptConfig(hessian="gauss_newton", max_iterations=100, tol_optimality=1e-6,
                    tol_feasibility=1e-8, central=True, fd_step=1e-6)

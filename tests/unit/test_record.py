@@ -8,7 +8,8 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from model import gait2354, output_cli
+from model import gait2354
+from model.io import output_cli
 from model.io.record import (MAP_FROM_WORLD, read_trajectory_mcap, synthetic_half_cycle,
                           write_trajectory_mcap)
 from protocol import mcap as mio

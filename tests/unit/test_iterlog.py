@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from coordinator.iterlog import ITERATION_TOPIC, IterationLog, read_iterations
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def rec(i):

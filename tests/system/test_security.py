@@ -41,13 +41,6 @@ def site(tmp_path_factory):
     return _init_site(tmp_path_factory.mktemp("site") / "site")
 
 
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path / "logs")
-    yield p
-    p.kill_all()
-
-
 class Peer:
     """A session of this test process with ``role``'s certificate (None: a TLS client with
     the CA but no certificate of its own)."""
@@ -417,7 +410,7 @@ def test_shipped_secure_zenohd_config_is_the_generated_one():
     """deploy/zenohd/zenohd-secure.json5 must not drift from what `site init` writes."""
     from pathlib import Path
     from protocol.site_cli import zenohd_text
-    shipped = Path(__file__).resolve().parents[1] / "deploy" / "zenohd" / "zenohd-secure.json5"
+    shipped = Path(__file__).resolve().parents[2] / "deploy" / "zenohd" / "zenohd-secure.json5"
     assert shipped.read_text() == zenohd_text(Path("/etc/gaitopt/site"))
 
 

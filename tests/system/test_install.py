@@ -27,13 +27,6 @@ INSTALL = REPO / "deploy" / "install.sh"
 
 
 @pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path / "logs")
-    yield p
-    p.kill_all()
-
-
-@pytest.fixture
 def installed(tmp_path):
     if os.geteuid() != 0:
         pytest.skip("deploy/install.sh adds a system user and must run as root")

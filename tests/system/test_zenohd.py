@@ -19,13 +19,6 @@ from zenohd_bin import ZENOHD_CONFIG, find_zenohd
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path / "logs")
-    yield p
-    p.kill_all()
-
-
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ref")

@@ -80,13 +80,6 @@ def test_verify_catches_a_broken_unit(tmp_path):
     assert "KillSignl" in said and "no-such-gaitopt" in said, said
 
 
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path / "logs")
-    yield p
-    p.kill_all()
-
-
 def test_units_default_to_the_site_and_tls():
     """As shipped, the units speak TLS with the site in /etc/gaitopt/site; plain TCP is only
     an opt-in of the env files (--insecure), never the default."""

@@ -8,7 +8,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ZENOHD_CONFIG = REPO / "deploy" / "zenohd" / "zenohd.json5"
 
 

@@ -29,13 +29,6 @@ REQUIRED = ("run_id", "problem", "state", "iteration", "cost", "max_violation", 
             "rejected_messages")
 
 
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path / "logs")
-    yield p
-    p.kill_all()
-
-
 def _coordinator(procs: Procs, name: str, run_dir, port: int, *extra: str):
     return procs.start(name, "coordinator", "--run-dir", str(run_dir),
                        "--listen", f"tcp/127.0.0.1:{port}", *extra)

@@ -31,13 +31,6 @@ weight = 5.0
 """
 
 
-@pytest.fixture
-def procs(tmp_path):
-    p = Procs(tmp_path / "logs")
-    yield p
-    p.kill_all()
-
-
 def _write(tmp_path, name, spread=0.5, x0=""):
     p = tmp_path / name
     p.write_text(CONFIG.format(spread=spread, x0=x0))
