@@ -115,6 +115,10 @@ class OptConfig:
     tol_optimality_rel: float = field(default=0.0, metadata=doc(
         "relative KKT test: converged at a feasible point when max |projected Lagrangian "
         "gradient| <= tol_optimality_rel * max |cost gradient|, 1; 0 = off (default 0)"))
+    res_target: float = field(default=0.0, metadata=doc(
+        "residual target: converged when an accepted iterate has every |r_i| <= res_target, "
+        "residual units (a gait feasibility stage's residuals are in units of their "
+        "tolerances, so 0.5 = half the tolerance); 0 = off (default 0)"))
 
     def validate(self) -> None:
         if self.max_iterations < 0:
@@ -129,6 +133,8 @@ class OptConfig:
         a = self.line_search_alphas
         if not a or any(not (0 < x <= 1) for x in a) or any(a[i] <= a[i + 1] for i in range(len(a) - 1)):
             raise ConfigError(f"line_search_alphas must be decreasing values in (0, 1], got {a}")
+        if not (self.res_target >= 0 and math.isfinite(self.res_target)):
+            raise ConfigError(f"res_target must be finite and >= 0, got {self.res_target}")
         if self.line_search_rounds < 1:
             raise ConfigError(f"line_search_rounds must be >= 1, got {self.line_search_rounds}")
         if not 0 < self.armijo < 0.5:
@@ -340,7 +346,7 @@ class OptState:
 @dataclass(frozen=True, eq=False)
 class OptResult:
     """Scipy-like outcome. status: "converged" | "stopped" | "failed" | "running";
-    reason: "kkt" | "kkt_relative" | "small_step" | "stall" | "max_iterations" | "line_search"
+    reason: "kkt" | "kkt_relative" | "small_step" | "stall" | "residual_target" | "max_iterations" | "line_search"
     | "base_failed" | "gradient_failed" | "qp_failed" | "" (running).
 
     success is True only when BOTH hold at the returned x: feasible (feasibility_ratio <= 1:
@@ -375,8 +381,10 @@ class OptResult:
 #: and limit are: kkt: max |projected Lagrangian gradient| vs tol_optimality (cost units);
 #: kkt_relative: that over max |cost gradient| vs tol_optimality_rel; small_step: max |QP
 #: step| vs tol_step (1 + max |x|) (units of x); stall: cost range over the last stall_window
-#: accepted iterates over |cost| vs stall_rel_change.
-STATIONARITY_TESTS = ("kkt", "kkt_relative", "small_step", "stall")
+#: accepted iterates over |cost| vs stall_rel_change; residual_target (a goal met, not a
+#: stationarity: feasibility stages, whose optimum is any point with residuals this small):
+#: max |r_i| vs res_target.
+STATIONARITY_TESTS = ("kkt", "kkt_relative", "small_step", "stall", "residual_target")
 
 
 # ---------------------------------------------------------------------------------- init
@@ -518,6 +526,8 @@ def stationarity(state: OptState) -> tuple[str, float, float]:
     if t == "small_step":
         return (t, float(np.max(np.abs(state.d), initial=0.0)),
                 cfg.tol_step * (1.0 + float(np.max(np.abs(state.x), initial=0.0))))
+    if t == "residual_target":
+        return t, float(np.max(np.abs(state.r), initial=0.0)), cfg.res_target
     return t, _rel(state.stall_range, state.f), cfg.stall_rel_change
 
 

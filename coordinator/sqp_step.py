@@ -439,6 +439,11 @@ def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g
                         f"iterates {stall_range:.3g} = {rel:.3g} x |cost| <= "
                         f"{cfg.stall_rel_change:g}, all of them feasible (largest feasibility "
                         f"ratio {float(np.max(feas[-w:])):.3g} <= 1)")
+    rmax = float(np.max(np.abs(r), initial=0.0))
+    if cfg.res_target > 0 and st.n_res and rmax <= cfg.res_target and _feasible(new, c, g):
+        return _end(new, "converged", "residual_target",
+                    f"residual target met at iteration {it}: max |r_i| {rmax:.3g} <= "
+                    f"res_target {cfg.res_target:g}")
     if it >= cfg.max_iterations:
         return _end(new, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
     return new

@@ -72,8 +72,9 @@ class GaitConfig:
     x0_excitation: float = field(default=0.05, metadata=doc("default initial guess of every excitation node, 1 (default 0.05)"))
     x0_activation: float = field(default=0.05, metadata=doc("default initial guess of every initial activation, 1 (default 0.05)"))
     feasibility_weight: float = field(default=0.0, metadata=doc(
-        "weight of the squared (scaled) terminal constraints as least-squares residuals, the "
-        "constraints themselves dropped: a feasibility-restoration stage, 1/unit^2 (default 0 = off)"))
+        "weight of the squared terminal constraints, each in units of its tolerance (0.5 deg, "
+        "0.05 rad/s, 0.01), as least-squares residuals, the constraints themselves dropped: a "
+        "feasibility-restoration stage, 1 (default 0 = off)"))
     tracking_weight: float = field(default=0.0, metadata=doc(
         "homotopy weight of the reference-tracking term, 1 (default 0 = the paper's problem)"))
     tracking_scale: float = field(default=1.0e4, metadata=doc(
@@ -160,7 +161,10 @@ class GaitProblem:
         names, n_eq = tuple(constraint_names()), 2 * len(CONSTRAINED_COORDS) + N_MUSCLES
         eq_tol = problem_tolerances(constraint_names(), config.velocity_constraint_scale)
         self.feasibility = config.feasibility_weight > 0
-        if self.feasibility:  # the 90 constraints become the residuals (Gauss-Newton on them)
+        # the 90 constraints become the residuals (Gauss-Newton on them), each divided by its
+        # tolerance: |r_i| <= 1 is "met", so one number ([optimizer] res_target) ends the stage
+        self._res_unit = eq_tol
+        if self.feasibility:
             n_res, w_res, res_names = n_eq, config.feasibility_weight, names
             names, n_eq, eq_tol = (), 0, np.zeros(0)
         self.spec = ProblemSpec(
@@ -181,6 +185,8 @@ class GaitProblem:
         for k, v in STAGE_DEFAULTS.items():  # the paper's problem keeps the digest it always had
             if getattr(self.config, k) == v:
                 cfg.pop(k, None)
+        if self.config.feasibility_weight > 0:  # residuals in tolerance units since d9a0361+1
+            cfg["feasibility_residuals"] = "per-tolerance"
         blob = json.dumps({"problem": "gait", "config": cfg, "model": MODEL_VERSION,
                            "data": hashlib.sha256(data).hexdigest()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
@@ -242,10 +248,10 @@ class GaitProblem:
                      "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(res * res))))}
             cost = self.config.predictive_weight * cost + track
         elif self.feasibility:
-            res, eq = eq, np.zeros(0)
+            res, eq = eq / self._res_unit, np.zeros(0)
             feas = self.spec.res_weight * float(res @ res)
             extra = {"paper_cost": float(cost), "feasibility_cost": feas,
-                     "max_violation_scaled": float(np.max(np.abs(res)))}
+                     "max_violation_ratio": float(np.max(np.abs(res)))}
             cost = self.config.predictive_weight * cost + feas
         elif self.config.predictive_weight != 1.0:
             cost = self.config.predictive_weight * cost
@@ -266,7 +272,9 @@ class GaitProblem:
     def constraints_of(self, ev: Evaluation) -> np.ndarray:
         """(90,) the terminal constraints of an evaluation in this problem's scaling: its
         equalities, or its residuals in a feasibility stage (where they replace them)."""
-        return np.asarray(ev.res if self.feasibility else ev.eq, dtype=np.float64)
+        if self.feasibility:
+            return np.asarray(ev.res, dtype=np.float64) * self._res_unit
+        return np.asarray(ev.eq, dtype=np.float64)
 
     def terminal_eq(self, eq: np.ndarray) -> np.ndarray:
         """The constraint residuals in the paper's units (rad, rad/s, 1): undoes

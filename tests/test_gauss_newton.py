@@ -102,3 +102,26 @@ def test_gauss_newton_gradient_has_no_forward_difference_bias():
             assert np.all(err > 0.5 * 50.0 * h * np.min(np.sum(J ** 2, axis=0)))
         else:
             np.testing.assert_allclose(st.grad, exact, rtol=1e-9, atol=1e-9)
+
+
+def test_residual_target_ends_a_least_squares_run_as_soon_as_it_is_met():
+    """[optimizer] res_target: the run ends converged ("residual_target") at the first accepted
+    iterate whose residuals are all within it, and its result says which test passed; off (0),
+    the same run goes on to the KKT point."""
+    p = LsqSphere(LsqConfig(n=10))
+    # without target: the answer; its residuals are |x* - t| (t has |t| = 1.2, x* on the sphere)
+    full = run(p, GN)
+    assert full.status == "converged" and full.reason != "residual_target"
+    r_star = float(np.max(np.abs(full.r)))
+    target = 1.5 * r_star
+    # a looser feasibility tolerance lets an iterate before the last one count (it must be
+    # feasible too: the target is "done" only for a point that is a result)
+    st = run(p, dataclasses.replace(GN, res_target=target, tol_feasibility=1e-3))
+    res = opt.result(st)
+    assert st.status == "converged" and st.reason == "residual_target", st.message
+    assert float(np.max(np.abs(st.r))) <= target < float(np.max(np.abs(p.evaluate(p.spec.x0).res)))
+    assert st.iteration < full.iteration
+    assert res.success and res.stationarity_test == "residual_target"
+    assert res.stationarity_limit == target
+    with pytest.raises(Exception, match="res_target"):
+        dataclasses.replace(GN, res_target=-1.0).validate()

@@ -111,8 +111,10 @@ def test_config_checks():
 
 
 def test_feasibility_stage_turns_the_constraints_into_residuals():
-    """[gait] feasibility_weight > 0: no equality constraints, the 90 (scaled) terminal
-    constraints are the least-squares residuals, cost = predictive * paper + w |c|^2."""
+    """[gait] feasibility_weight > 0: no equality constraints, the 90 terminal constraints
+    divided by their tolerances (model.terminal: 0.5 deg, 0.05 rad/s, 0.01) are the
+    least-squares residuals, cost = predictive * paper + w |c / tol|^2; constraints_of gives
+    the constraints back in the problem's units."""
     import numpy as np
     from model.problem import GaitConfig, GaitProblem
     base = GaitProblem(GaitConfig(velocity_constraint_scale=3.0))
@@ -121,8 +123,15 @@ def test_feasibility_stage_turns_the_constraints_into_residuals():
         x = base.spec.x0
         a, b = base.evaluate(x), feas.evaluate(x)
         assert feas.spec.n_eq == 0 and feas.spec.n_res == 90 and feas.spec.res_weight == 2.0
-        assert b.eq.size == 0 and np.array_equal(b.res, a.eq)
-        assert b.cost == 2.0 * float(a.eq @ a.eq)
+        tol = base.spec.eq_tol
+        # tolerances by hand: angles 0.5 deg in rad, rates 0.05 rad/s over the scale 3, activations 0.01
+        np.testing.assert_allclose(tol[:18], np.radians(0.5), rtol=1e-15)
+        np.testing.assert_allclose(tol[18:36], 0.05 / 3.0, rtol=1e-15)
+        np.testing.assert_allclose(tol[36:], 0.01, rtol=1e-15)
+        assert b.eq.size == 0 and np.array_equal(b.res, a.eq / tol)
+        assert b.cost == 2.0 * float(b.res @ b.res)
+        np.testing.assert_allclose(feas.constraints_of(b), a.eq, rtol=1e-15, atol=0)
+        assert b.info["max_violation_ratio"] == float(np.max(np.abs(a.eq) / tol))
         assert base.spec.digest != feas.spec.digest
         assert GaitProblem(GaitConfig()).spec.digest == GaitProblem(GaitConfig(feasibility_weight=0.0)).spec.digest
     finally:
