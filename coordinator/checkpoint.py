@@ -42,10 +42,11 @@ from .optimizer import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
-FORMAT_VERSION = 4  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
-#                    4: per-equality tolerances and the stall test (issue 8 success rule)
-READABLE_VERSIONS = (1, 2, 3, 4)  # 1-3 are migrated on load (radius = max_step; no residuals;
-#                                   no eq_tol, stall test off)
+FORMAT_VERSION = 5  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
+#                    4: per-equality tolerances and the stall test (issue 8 success rule);
+#                    5: Broyden steps between finite-difference gradients (broyden_count)
+READABLE_VERSIONS = (1, 2, 3, 4, 5)  # 1-4 are migrated on load (radius = max_step; no
+#                                   residuals; no eq_tol, stall test off; no Broyden steps)
 #: OptState fields added in version 3; a v1/v2 state had no residuals (n_res = 0) and BFGS only.
 _V3_FIELDS = ("n_res", "res_weight", "r", "jac_res", "fd_rp", "fd_rm", "fb_r", "lm")
 #: OptState fields added in version 4; a v1-v3 state judged feasibility by tol_feasibility alone.
@@ -173,6 +174,9 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         if isinstance(conf, dict) and isinstance(conf.get("config"), dict):
             conf = {"config": {**_V4_CONFIG, **conf["config"]}}
             stored["config"] = conf
+    if version <= 4 and "broyden_count" not in stored:
+        # v1-v4 -> v5: there were no Broyden steps (the [optimizer] default 0 keeps it so)
+        stored["broyden_count"] = 0
     if sorted(stored) != sorted(want):
         missing = sorted(set(want) - set(stored))
         unknown = sorted(set(stored) - set(want))

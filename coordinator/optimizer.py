@@ -115,6 +115,12 @@ class OptConfig:
     tol_optimality_rel: float = field(default=0.0, metadata=doc(
         "relative KKT test: converged at a feasible point when max |projected Lagrangian "
         "gradient| <= tol_optimality_rel * max |cost gradient|, 1; 0 = off (default 0)"))
+    broyden_steps: int = field(default=0, metadata=doc(
+        "gauss_newton: after a step accepted on finite-difference derivatives, up to this many "
+        "more steps on Jacobians updated by Broyden's rank-one formula (3 evaluations instead "
+        "of n + 1); a failed line search on them refreshes by finite differences; for problems "
+        "whose cost is all residuals (the rest's gradient stays that of the last refresh), "
+        "count; 0 = off (default 0)"))
     res_target: float = field(default=0.0, metadata=doc(
         "residual target: converged when an accepted iterate has every |r_i| <= res_target, "
         "residual units (a gait feasibility stage's residuals are in units of their "
@@ -133,6 +139,10 @@ class OptConfig:
         a = self.line_search_alphas
         if not a or any(not (0 < x <= 1) for x in a) or any(a[i] <= a[i + 1] for i in range(len(a) - 1)):
             raise ConfigError(f"line_search_alphas must be decreasing values in (0, 1], got {a}")
+        if not 0 <= self.broyden_steps <= 1000:
+            raise ConfigError(f"broyden_steps must be in [0, 1000], got {self.broyden_steps}")
+        if self.broyden_steps and self.hessian != "gauss_newton":
+            raise ConfigError("broyden_steps needs hessian = \"gauss_newton\"")
         if not (self.res_target >= 0 and math.isfinite(self.res_target)):
             raise ConfigError(f"res_target must be finite and >= 0, got {self.res_target}")
         if self.line_search_rounds < 1:
@@ -260,6 +270,8 @@ class OptState:
     tol_feasibility); history_feas (k,): feasibility ratio (``sqp_step._feas_ratio``, <= 1 =
     feasible) of each history row; best_feas: that ratio at best_x; stall_range: cost max - min
     over the last stall_window accepted iterates (NaN until the window is full or when off).
+    broyden_count: accepted steps since the last finite-difference gradient whose Jacobians
+    were Broyden updates (OptConfig.broyden_steps; 0 when the derivatives are fresh).
     """
 
     config: OptConfig
@@ -341,6 +353,7 @@ class OptState:
     history_feas: np.ndarray
     best_feas: float
     stall_range: float
+    broyden_count: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -428,7 +441,7 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         last_alpha=0.0, have_best=False, best_x=_ro(x), best_cost=math.inf, best_violation=math.inf,
         history=_ro(z((0, 5))), n_res=nr, res_weight=wr, r=_ro(z(nr)), jac_res=_ro(z((nr, n))),
         fb_r=_ro(z(nr)), lm=float(config.lm_initial), eq_tol=_ro(eq_tol), history_feas=_ro(z(0)),
-        best_feas=math.inf, stall_range=math.nan)
+        best_feas=math.inf, stall_range=math.nan, broyden_count=0)
 
 
 def _trial_point(st: OptState, alpha: float) -> np.ndarray:

@@ -265,7 +265,8 @@ def _complete_gradient(st: OptState) -> OptState:
         B, did = _damped_bfgs(B, st.s_prev, y, cfg.bfgs_damping, first=(updates == 0))
         updates += int(did)
     st = dataclasses.replace(st, grad=_ro(grad), jac_eq=_ro(jac_eq), jac_ineq=_ro(jac_ineq),
-                             jac_res=_ro(jac_res), B=_ro(B), bfgs_updates=updates, b_reset=False)
+                             jac_res=_ro(jac_res), B=_ro(B), bfgs_updates=updates, b_reset=False,
+                             broyden_count=0)
     st = _new_direction(st)
     if st.status != "running":
         return st
@@ -446,7 +447,34 @@ def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g
                     f"res_target {cfg.res_target:g}")
     if it >= cfg.max_iterations:
         return _end(new, "stopped", "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
+    if _gauss_newton(st) and st.broyden_count < cfg.broyden_steps:
+        return _broyden_direction(st, new)
     return new
+
+
+def _broyden_direction(old: OptState, new: OptState) -> OptState:
+    """The next direction at new.x without a finite-difference gradient: each Jacobian J gets
+    Broyden's rank-one update J + (dF - J s) s^T / (s^T s) (Broyden 1965, Math. Comp. 19:577;
+    Nocedal & Wright 2006, Eq. 11.27), s = new.x - old.x, dF the change of the residuals /
+    constraints along s, so that J s = dF holds exactly; the gradient is the rest's gradient
+    of the last refresh plus 2 w J_r^T r. Why: in the walking feasibility stage a step is
+    limited by the nonlinearity of the rollout (the linear model fails beyond |d| ~ 0.1), not
+    by the accuracy of J, and a refresh costs n + 1 = 811 rollouts against 3 for a step."""
+    s = np.asarray(new.x - old.x)
+    ss = float(s @ s)
+    if not ss > 0.0:
+        return new  # no move: the finite-difference gradient it was going to take anyway
+
+    def update(J, d_f):
+        return _ro(J + np.outer(d_f - J @ s, s) / ss)
+
+    jac_res = update(old.jac_res, new.r - old.r)
+    rest = old.grad - _res_grad(old, old.jac_res, old.r)
+    st = dataclasses.replace(
+        new, jac_res=jac_res, jac_eq=update(old.jac_eq, new.c - old.c),
+        jac_ineq=update(old.jac_ineq, new.g - old.g),
+        grad=_ro(rest + _res_grad(old, jac_res, new.r)), broyden_count=old.broyden_count + 1)
+    return _new_direction(st)
 
 
 def _acceptable(st: OptState, alpha: float, r: EvalResult) -> bool:
@@ -505,8 +533,13 @@ def _tell_soc(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState
 
 
 def _line_search_failed(st: OptState, kw: dict) -> OptState:
-    """No acceptable point in this round: next round, else one restart with B reset, else stop."""
+    """No acceptable point in this round: next round, else one restart with B reset, else stop.
+    On Broyden-updated Jacobians the first failed round sends for fresh finite differences at
+    the same x instead (their model is the one that failed, not the point)."""
     cfg = st.config
+    if st.broyden_count > 0:
+        return dataclasses.replace(st, phase="gradient", ls_round=0, broyden_count=0,
+                                   **_fd_fresh(st.n, st.n_eq, st.n_ineq, st.n_res), **kw)
     if st.ls_round + 1 < cfg.line_search_rounds:
         return dataclasses.replace(st, phase="line_search", ls_round=st.ls_round + 1, **kw)
     if not st.b_reset:

@@ -125,3 +125,64 @@ def test_residual_target_ends_a_least_squares_run_as_soon_as_it_is_met():
     assert res.stationarity_limit == target
     with pytest.raises(Exception, match="res_target"):
         dataclasses.replace(GN, res_target=-1.0).validate()
+
+
+class _Rosenbrock:
+    """Extended Rosenbrock as least squares (More, Garbow & Hillstrom 1981, problem 21):
+    r_2i = 10 (x_2i+1 - x_2i^2), r_2i+1 = 1 - x_2i; minimum 0 at x = 1. No constraints, cost =
+    r^T r: the kind of problem a feasibility stage is."""
+
+    def __init__(self, n: int = 20):
+        from model.api import ProblemSpec
+        x0 = np.tile([-1.2, 1.0], n // 2)
+        self.spec = ProblemSpec(name="rosenbrock", n=n, n_eq=0, n_ineq=0, lower=np.full(n, -5.0),
+                                upper=np.full(n, 5.0), x0=x0, digest="rosenbrock", n_res=n,
+                                res_weight=1.0)
+
+    def evaluate(self, x):
+        from model.api import Evaluation
+        x = np.asarray(x, dtype=np.float64)
+        r = np.empty(self.spec.n)
+        r[0::2] = 10.0 * (x[1::2] - x[0::2] ** 2)
+        r[1::2] = 1.0 - x[0::2]
+        return Evaluation(cost=float(r @ r), eq=np.zeros(0), ineq=np.zeros(0), res=r)
+
+
+ROSEN = opt.OptConfig(hessian="gauss_newton", max_iterations=200, fd_step=1e-7, lm_initial=1e-3,
+                      res_target=1e-6, stall_window=0)
+
+
+def test_broyden_steps_reach_the_same_answer_with_fewer_evaluations():
+    """[optimizer] broyden_steps: between finite-difference gradients (n + 1 = 21 evaluations
+    each) the Jacobian is Broyden-updated, so a least-squares problem reaches the target on
+    fewer evaluations; the answer is the problem's (x = 1)."""
+    p = _Rosenbrock(20)
+    plain = run(p, ROSEN)
+    fast = run(p, dataclasses.replace(ROSEN, broyden_steps=4))
+    for st in (plain, fast):
+        assert st.status == "converged" and st.reason == "residual_target", st.message
+        np.testing.assert_allclose(st.x, 1.0, atol=1e-5)
+    assert fast.evaluations < plain.evaluations, (fast.evaluations, plain.evaluations)
+    with pytest.raises(Exception, match="gauss_newton"):
+        dataclasses.replace(ROSEN, hessian="bfgs", broyden_steps=2).validate()
+
+
+def test_broyden_state_is_deterministic_and_checkpointed():
+    """A run with Broyden steps is bitwise repeatable, and a state caught between refreshes
+    (broyden_count > 0) survives encode/decode bit for bit."""
+    p = _Rosenbrock(6)
+    cfg = dataclasses.replace(ROSEN, broyden_steps=3)
+    assert fingerprint(run(p, cfg)) == fingerprint(run(p, cfg))
+    st = opt.init(p.spec, cfg)
+    seen = False
+    for _ in range(60):
+        batch = opt.ask(st)
+        if batch is None:
+            break
+        st = opt.tell(st, [opt.EvalResult.from_evaluation(p.evaluate(r.point(batch.base_x)))
+                           for r in batch.requests])
+        if st.broyden_count > 0:
+            seen = True
+            back, _ = ck.decode_state(ck.encode_state(st))
+            assert fingerprint(back) == fingerprint(st)
+    assert seen
