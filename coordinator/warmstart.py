@@ -3,6 +3,8 @@ can be chained in stages (tracking -> lower tracking weights -> the paper's prob
 
 Sources (``x0_from`` in the run config, or ``--x0-from``):
 * ``RUN_DIR/result.json`` (or RUN_DIR itself): its ``x``; the result's problem must match;
+* an interrupted ``RUN_DIR`` (no result.json yet): the current iterate ``x`` of its newest
+  usable checkpoint, so a stage stopped by hand can go on under another config;
 * ``FILE.npy``: a float64 vector of the problem's n controls (e.g. results/walking/controls.npy).
 
 The start point is recorded in the new run directory as ``x0.npy`` (the exact bits) and
@@ -21,16 +23,36 @@ import numpy as np
 
 from model.configtools import ConfigError
 
-from .checkpoint import atomic_write
+from .checkpoint import CheckpointError, atomic_write, load_latest
 
 
 def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def _from_checkpoint(run_dir: Path, spec) -> tuple[np.ndarray, dict]:
+    try:
+        ck = load_latest(run_dir)
+    except CheckpointError as exc:
+        raise ConfigError(f"x0_from: {run_dir} has no result.json and {exc}") from None
+    st = ck.state
+    if st.problem != spec.name or st.n != spec.n:
+        raise ConfigError(f"x0_from: {ck.path} is a checkpoint of problem {st.problem!r} with "
+                          f"n = {st.n}; this run solves {spec.name!r} with n = {spec.n}")
+    x = np.array(st.x, dtype=np.float64)
+    if not np.all(np.isfinite(x)):
+        raise ConfigError(f"x0_from: {ck.path} holds a non-finite x")
+    info = {"source": str(ck.path), "source_sha256": _sha(ck.path.read_bytes()),
+            "cost": st.f, "iterations": st.iteration, "status": f"interrupted ({st.status})",
+            "x0_sha256": _sha(np.ascontiguousarray(x, dtype="<f8").tobytes())}
+    return x, info
+
+
 def load_x0(source: str | Path, spec) -> tuple[np.ndarray, dict]:
     """(x0 (n,), description) from ``source``; ConfigError naming the file when unusable."""
     p = Path(source)
+    if p.is_dir() and not (p / "result.json").exists() and (p / "checkpoints").is_dir():
+        return _from_checkpoint(p, spec)
     if p.is_dir():
         p = p / "result.json"
     if not p.is_file():
