@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from coordinator import checkpoint as ck
-from coordinator import optimizer as opt
+from coordinator import sqp as opt
 from coordinator.warmstart import load_x0
 from model.configtools import ConfigError
 from model.lsq import LsqConfig, LsqSphere
