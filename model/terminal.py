@@ -5,16 +5,11 @@ their rates, 0.01 on the 54 activations. The gait problem's residuals are in rad
 (model/problem.py); here they are converted to deg, rad/s and 1 and divided by the tolerance,
 so ``ratio`` > 1 means "not met".
 
-Where the residuals come from, best first:
-1. the recording's metadata ``terminal_eq`` (JSON list, written by model/io/record_run.py from the
-   problem's own evaluation at the recorded x): exact;
-2. otherwise computed from the samples: the rollout recorder keeps start-of-step samples, so
-   the state at t0 + T is the last sample advanced by its rate over the missing step (angles;
-   rates and activations are taken from the last sample), which is an estimate and says so.
+The check of a recorded half cycle (where its residuals come from, file output) is
+model/io/terminal_check.py.
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 
@@ -96,13 +91,10 @@ class TerminalCheck:
                           "ratio": r.ratio} for r in self.rows]}
 
 
-def check(names, eq) -> TerminalCheck:
+def check(names, eq, source: str = "residuals of the problem's evaluation") -> TerminalCheck:
     """TerminalCheck of residuals ``eq`` (problem units: rad, rad/s, 1) named ``names``
-    (model.symmetry.constraint_names() form: "q[..]", "qd[..]", "a[..]")."""
-    return _check(names, eq, "residuals of the problem's evaluation")
-
-
-def _check(names, eq, source: str) -> TerminalCheck:
+    (model.symmetry.constraint_names() form: "q[..]", "qd[..]", "a[..]"); ``source`` says
+    where they come from."""
     eq = np.asarray(eq, dtype=np.float64).reshape(-1)
     if len(names) != eq.size:
         raise ValueError(f"terminal check: {len(names)} names but {eq.size} residuals")
@@ -115,36 +107,3 @@ def _check(names, eq, source: str) -> TerminalCheck:
         rows.append(TerminalRow(name, v * f, unit, tol, abs(v * f) / tol))
     rows.sort(key=lambda r: (-r.ratio, r.name))
     return TerminalCheck(tuple(rows), source)
-
-
-def from_trajectory(traj) -> TerminalCheck:
-    """The check of a recorded half cycle (see the module doc for where the numbers come from)."""
-    from .gait2354 import MUSCLE_MIRROR
-    from .opensim_export import end_gap
-    from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
-
-    names = constraint_names()
-    md = traj.metadata
-    if "terminal_eq" in md:
-        eq = np.asarray(json.loads(md["terminal_eq"]), dtype=np.float64)
-        stored = json.loads(md.get("terminal_names", "null")) or names
-        return _check(stored, eq, "residuals recorded with the trajectory")
-    _, gap, includes_end = end_gap(traj)
-    c = np.array(CONSTRAINED_COORDS)
-    q_end = traj.q[-1] + (0.0 if includes_end else gap) * traj.qd[-1]
-    eq = np.concatenate([q_end[c] - mirror_coordinates(traj.q[0])[c],
-                         traj.qd[-1][c] - mirror_coordinates(traj.qd[0])[c],
-                         traj.activation[-1] - traj.activation[0][MUSCLE_MIRROR]])
-    src = "the end state taken from the recording" if includes_end else \
-        f"estimated from the recording's last sample ({gap * 1e3:.3g} ms before the end)"
-    return _check(names, eq, src)
-
-
-def write_check(chk: TerminalCheck, outdir: str) -> str:
-    """terminal_constraints.json in outdir (every residual in the tolerances' units)."""
-    import os
-    path = os.path.join(outdir, "terminal_constraints.json")
-    with open(path, "w") as f:
-        json.dump(chk.to_json(), f, indent=1)
-        f.write("\n")
-    return path

@@ -89,7 +89,7 @@ def _load(src: str, cmd: str):
 
 def _terminal(traj, cmd: str):
     """The terminal-constraint check of a recording, told on stderr when not met."""
-    from model.terminal import from_trajectory
+    from .terminal_check import from_trajectory
 
     try:
         chk = from_trajectory(traj)
@@ -103,7 +103,7 @@ def _terminal(traj, cmd: str):
 
 def _export(args: argparse.Namespace) -> int:
     from .opensim_export import export_opensim
-    from model.terminal import write_check
+    from .terminal_check import write_check
 
     traj = _load(args.source, "export")
     if traj is None:

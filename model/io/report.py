@@ -320,7 +320,7 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
     """Write fig4..fig9 PNGs, table1.csv/md and terminal_constraints.json into outdir. Returns
     {"files", "table", "table_text", "cycle", "terminal"}. When the terminal constraints are
     not met, every figure title and table1.md say so (the full cycle is then not a gait cycle)."""
-    from model.terminal import from_trajectory, write_check
+    from .terminal_check import from_trajectory, write_check
 
     plt = _plt()
     os.makedirs(outdir, exist_ok=True)

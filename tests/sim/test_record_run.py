@@ -30,7 +30,7 @@ def test_record_run_writes_best_mcap(tmp_path):
     assert traj.metadata["half_cycle_s"] == "0.12"
     # the exact terminal residuals travel with the recording, for export/report's check
     assert json.loads(traj.metadata["terminal_eq"]) == [float(v) for v in ev.eq]
-    from model.terminal import from_trajectory
+    from model.io.terminal_check import from_trajectory
     chk = from_trajectory(traj)
     assert chk.source == "residuals recorded with the trajectory" and not chk.met
     np.testing.assert_allclose(traj.excitation[0], prob.layout.split(x)[0][0])

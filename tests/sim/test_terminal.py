@@ -12,7 +12,8 @@ from deploy.cli import main as gaitopt_main
 from model.io.opensim_export import read_storage
 from model.io.record import synthetic_half_cycle, write_trajectory_mcap
 from model.symmetry import constraint_names
-from model.terminal import check, from_trajectory
+from model.io.terminal_check import from_trajectory
+from model.terminal import check
 
 
 @pytest.fixture(scope="module")
