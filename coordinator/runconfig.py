@@ -9,9 +9,9 @@ the problem sections.
     [hs071]                    # passed to model.registry.make_problem("hs071", ...)
     [gait]                     # passed to model.registry.make_problem("gait", ...)
 
-Problem sections are checked against their config dataclass when it can be imported (unknown
-keys and bad types name the file and the key) and stored with every default filled in, so the
-frozen copy of a run (``run_config_to_toml``) is explicit.
+Problem sections are checked against their config dataclass (``model.registry.config_class``:
+unknown keys and bad types name the file and the key) and stored with every default filled
+in, so the frozen copy of a run (``run_config_to_toml``) is explicit.
 
 Resume rule (``check_resume_compatible``): everything that changes the numbers of a run must be
 identical. Allowed to differ are only the keys of ``TIMING_ONLY`` (they change when and where
@@ -28,7 +28,7 @@ from types import MappingProxyType
 from typing import Any, Mapping
 
 from model.configtools import ConfigError, doc, dumps_toml, from_mapping, load_toml, to_mapping
-from model.registry import PROBLEMS
+from model.registry import PROBLEMS, config_class
 
 from .sqp import OptConfig
 
@@ -95,8 +95,8 @@ class ServerConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """One run's settings. ``sections``: problem name -> its raw TOML table (defaults filled in
-    when the problem's config class is importable), read-only."""
+    """One run's settings. ``sections``: problem name -> its TOML table with every default filled
+    in, read-only."""
 
     problem: str = "hs071"
     seed: int = 0
@@ -117,30 +117,8 @@ class _Top:
         "the config file's folder (default \"\" = the problem's x0)"))
 
 
-def _section_class(name: str):
-    """The config dataclass of problem ``name`` or None when it cannot be imported (yet)."""
-    try:
-        if name == "hs071":
-            from model.hs071 import HS071Config
-            return HS071Config
-        if name == "gait":
-            from model.problem import GaitConfig
-            return GaitConfig
-        if name == "lsq_sphere":
-            from model.lsq import LsqConfig
-            return LsqConfig
-    except ImportError:
-        return None
-    return None
-
-
 def _normalise_section(name: str, table: Mapping[str, Any], where: str) -> dict:
-    cls = _section_class(name)
-    if cls is None:
-        if not isinstance(table, Mapping):
-            raise ConfigError(f"{where} [{name}]: expected a table, got {table!r}")
-        return dict(table)
-    return to_mapping(from_mapping(cls, table, f"{where} [{name}]"))
+    return to_mapping(from_mapping(config_class(name), table, f"{where} [{name}]"))
 
 
 def run_config_from_mapping(data: Mapping[str, Any], where: str = "config") -> RunConfig:

@@ -18,16 +18,31 @@ def problem_names() -> list[str]:
     return sorted(PROBLEMS)
 
 
+def config_class(name: str) -> type:
+    """The frozen config dataclass of problem ``name``'s TOML section (cheap: no problem is
+    built); ConfigError for an unknown name."""
+    if name == "hs071":
+        from .hs071 import HS071Config
+        return HS071Config
+    if name == "lsq_sphere":
+        from .lsq import LsqConfig
+        return LsqConfig
+    if name == "gait":
+        from .problem import GaitConfig
+        return GaitConfig
+    raise ConfigError(f"unknown problem {name!r}; known: {', '.join(problem_names())}")
+
+
 def make_problem(name: str, section: Mapping[str, Any] | None = None, where: str = "config") -> Problem:
     """Build problem ``name`` from its config table ``section`` (may be empty)."""
-    section = dict(section or {})
+    if name not in PROBLEMS:
+        raise ConfigError(f"{where}: unknown problem {name!r}; known: {', '.join(problem_names())}")
+    config = from_mapping(config_class(name), dict(section or {}), f"{where} [{name}]")
     if name == "hs071":
-        from .hs071 import HS071, HS071Config
-        return HS071(from_mapping(HS071Config, section, f"{where} [hs071]"))
+        from .hs071 import HS071
+        return HS071(config)
     if name == "lsq_sphere":
-        from .lsq import LsqConfig, LsqSphere
-        return LsqSphere(from_mapping(LsqConfig, section, f"{where} [lsq_sphere]"))
-    if name == "gait":
-        from .problem import GaitConfig, GaitProblem
-        return GaitProblem(from_mapping(GaitConfig, section, f"{where} [gait]"))
-    raise ConfigError(f"{where}: unknown problem {name!r}; known: {', '.join(problem_names())}")
+        from .lsq import LsqSphere
+        return LsqSphere(config)
+    from .problem import GaitProblem
+    return GaitProblem(config)
