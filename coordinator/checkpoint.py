@@ -12,8 +12,8 @@ Checkpoint file ``<run_dir>/checkpoints/ckpt-<iteration:06d>-<batch_seq:06d>.bin
 
 Floats in the header are written with ``float.hex`` and the config with Python's shortest
 round-trip repr, so decoding gives back the state bit for bit. Writes are atomic and durable
-(temp file in the same directory, fsync, os.replace, fsync of the directory); the last ``keep``
-checkpoints are kept.
+(``protocol.files.atomic_write``: temp file in the same directory, fsync, os.replace, fsync of
+the directory); the last ``keep`` checkpoints are kept.
 
 Journal ``<run_dir>/journal.jsonl``: one JSON line per accepted result of the current batch,
 flushed and fsynced per record, each with a sha256 of its own content so a torn last line is
@@ -37,6 +37,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from model.configtools import ConfigError, from_mapping, to_mapping
+from protocol.files import atomic_write, fsync_dir
 
 from .sqp import EvalResult, OptConfig, OptState, batch_key
 
@@ -240,26 +241,6 @@ def state_digest(state: OptState) -> str:
 
 
 # ------------------------------------------------------------------------------- files
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a crash leaves either the old or the new file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
 def list_checkpoints(run_dir: str | Path) -> list[Path]:
     """Checkpoint files of a run, newest first (by iteration, then batch sequence)."""
     d = Path(run_dir) / "checkpoints"
@@ -286,7 +267,7 @@ def save_checkpoint(run_dir: str | Path, state: OptState, extra: Mapping[str, An
     for p in old:
         p.unlink(missing_ok=True)
     if old:
-        _fsync_dir(d)
+        fsync_dir(d)
     return path
 
 

@@ -31,12 +31,12 @@ import numpy as np
 from model.configtools import ConfigError, dumps_toml
 from protocol import keys
 from protocol import site as site_mod
+from protocol.files import atomic_write
 from protocol.transport import StopFlag
 
 from model.registry import make_problem
 
 from . import checkpoint, iterlog, runconfig
-from .checkpoint import atomic_write
 from . import sqp as opt
 # The job server moved to jobserver.py; these names stay importable from here.
 from .jobserver import (MAX_LOSSES, NO_WORK_RETRY_S, STATUS_REFRESH_S,  # noqa: F401

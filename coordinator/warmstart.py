@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from model.configtools import ConfigError
+from protocol.files import atomic_write
 
-from .checkpoint import CheckpointError, atomic_write, load_latest
+from .checkpoint import CheckpointError, load_latest
 
 
 def _sha(data: bytes) -> str:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 from typing import Any, BinaryIO, Iterable, Mapping
 
@@ -28,23 +29,34 @@ DEFAULT_CHUNK_SIZE = 256 * 1024  # bytes; a crash loses at most one chunk of mes
 
 
 # ----------------------------------------------------------------------------- JSON encoding
+def _number(obj: Any) -> Any:
+    """json.dumps' fallback: numpy scalars as the Python numbers they hold."""
+    item = getattr(obj, "item", None)
+    if callable(item):
+        return item()
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
 def _sanitize(obj: Any) -> Any:
     """Replace non-finite floats by None (JSON has no NaN/inf), recursively."""
+    if not isinstance(obj, (float, dict, list, tuple, str)) and callable(getattr(obj, "item", None)):
+        obj = obj.item()  # a numpy scalar
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _sanitize(v) for k, v in obj.items()}
+    if isinstance(obj, Mapping):
+        return {str(k): _sanitize(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_sanitize(v) for v in obj]
     return obj
 
 
 def encode_json(obj: Any) -> bytes:
-    """Compact JSON bytes; floats use repr (exact round trip); NaN/inf become null."""
+    """Compact JSON bytes; floats use repr (exact round trip); NaN/inf become null; numpy
+    scalars are written as the numbers they hold."""
     try:
-        text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
+        text = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_number)
     except ValueError:
-        text = json.dumps(_sanitize(obj), separators=(",", ":"), allow_nan=False)
+        text = json.dumps(_sanitize(obj), separators=(",", ":"), allow_nan=False, default=_number)
     return text.encode("utf-8")
 
 
@@ -122,9 +134,19 @@ class JsonMcapWriter:
         self._writer.flush()
         self._file.flush()
 
-    def close(self) -> None:
+    def sync(self) -> None:
+        """flush, then fsync: every message so far survives a crash (each closed chunk is
+        readable by ``scan_mcap`` even though the file has no footer yet)."""
+        self.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self, sync: bool = False) -> None:
+        """Write the summary and footer (a finished file); ``sync``: fsync it as well."""
         if not self._file.closed:
             self._writer.finish()
+            if sync:
+                self._file.flush()
+                os.fsync(self._file.fileno())
             self._file.close()
 
     def __enter__(self) -> "JsonMcapWriter":

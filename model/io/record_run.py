@@ -6,7 +6,6 @@ that asked for it: `gaitopt solve` after its run, or `gaitopt record RUN_DIR` by
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,9 @@ from model.configtools import ConfigError, load_toml
 from model.gait2354 import MODEL_VERSION
 from model.registry import make_problem
 from model.symmetry import constraint_names
+from protocol.files import replace_durably, temp_path
+
+from .record import write_trajectory_mcap
 
 
 def record_run(run_dir: str | Path, git_commit: str = "unknown") -> Path | None:
@@ -56,10 +58,7 @@ def record_run(run_dir: str | Path, git_commit: str = "unknown") -> Path | None:
         "terminal_names": json.dumps(constraint_names()),
     }
     out = run_dir / "best.mcap"
-    tmp = run_dir / "best.mcap.tmp"
-    from .record import write_trajectory_mcap
+    tmp = temp_path(out)
     write_trajectory_mcap(str(tmp), traj, meta)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, out)
+    replace_durably(tmp, out)
     return out
