@@ -9,20 +9,21 @@ import argparse
 import sys
 
 from model.configtools import ConfigError
+from protocol.site import SiteError
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gaitopt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from coordinator import commands as coordinator_cli
-    from model import diagnose
     from model.io import cli as model_cli
     from model.io import output_cli
     from protocol import site_cli
     from worker import cli as worker_cli
 
     from . import commands as deploy_cli
-    for mod in (model_cli, output_cli, diagnose, worker_cli, coordinator_cli, deploy_cli, site_cli):
+    from . import fdcheck
+    for mod in (model_cli, output_cli, fdcheck, worker_cli, coordinator_cli, deploy_cli, site_cli):
         mod.register(sub)
     bench = sub.add_parser("bench", help="speed benchmarks (CPU time and throughput)")
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
@@ -36,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
-    except ConfigError as exc:
+    except (ConfigError, SiteError) as exc:  # bad input: the message says what and where
         print(f"gaitopt: config error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

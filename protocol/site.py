@@ -20,14 +20,14 @@ any other address only with ``--insecure``; never mixed with a site (use ``tls/`
 """
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import os
 import stat
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
-
-from model.configtools import ConfigError, doc, from_mapping, load_toml
+from typing import Any, Mapping, Sequence
 
 from . import keys
 from .pki import COMMON_NAMES, ROLES
@@ -42,8 +42,14 @@ TOKEN_KEYS = (f"{keys.ROOT}/*/workers/*",)
 ALL_KEYS = (f"{keys.ROOT}/**",)
 
 
-class SiteError(ConfigError):
-    """The site directory or an endpoint choice is unusable; the message says what to do."""
+class SiteError(ValueError):
+    """The site directory or an endpoint choice is unusable; the message says what to do.
+    (The `gaitopt` front reports it like a config error: exit code 2.)"""
+
+
+def doc(text: str) -> dict:
+    """Field metadata holding the one-line doc (the convention of model.configtools)."""
+    return {"doc": text}
 
 
 @dataclass(frozen=True)
@@ -105,11 +111,32 @@ def load_site(site_dir: str | Path) -> Site:
     if not f.is_file():
         raise SiteError(f"{d} is not a gaitopt site ({SITE_FILE} not found; make one with "
                         f"`gaitopt site init {d}`)")
-    data = load_toml(f)
+    try:
+        data = tomllib.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise SiteError(f"{f}: not readable TOML: {exc}") from None
     unknown = set(data) - {"site"}
     if unknown:
         raise SiteError(f"{f}: unknown table(s) {', '.join(sorted(unknown))} (only [site])")
-    return Site(dir=d.resolve(), config=from_mapping(SiteConfig, data.get("site", {}), f"{f} [site]"))
+    return Site(dir=d.resolve(), config=site_config(data.get("site", {}), f"{f} [site]"))
+
+
+def site_config(table: Mapping[str, Any], where: str) -> SiteConfig:
+    """SiteConfig from the [site] table; SiteError naming ``where`` and the key for an
+    unknown key or a value of the wrong type (every field is a string or a boolean)."""
+    if not isinstance(table, Mapping):
+        raise SiteError(f"{where}: expected a table, got {table!r}")
+    defaults = SiteConfig()
+    names = [f.name for f in dataclasses.fields(SiteConfig)]
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise SiteError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(names)}")
+    for key, value in table.items():
+        want = type(getattr(defaults, key))
+        if type(value) is not want:
+            raise SiteError(f"{where}.{key}: expected {'true or false' if want is bool else 'a string'}, "
+                            f"got {value!r}")
+    return SiteConfig(**table)
 
 
 # ------------------------------------------------------------------------ endpoint policy
