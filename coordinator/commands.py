@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -73,6 +72,7 @@ def _security_args(p: argparse.ArgumentParser, role: str = "coordinator") -> Non
 
 def _coordinator(args: argparse.Namespace) -> int:
     from model.configtools import ConfigError
+
     from .service import CoordinatorOptions, RunFailed, run_coordinator
     resume = args.resume
     if args.start_or_resume:

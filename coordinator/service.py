@@ -18,7 +18,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import secrets
 import sys
 import time
@@ -29,18 +28,17 @@ from typing import Any, Callable
 import numpy as np
 
 from model.configtools import ConfigError, dumps_toml
+from model.registry import make_problem
 from protocol import keys
 from protocol import site as site_mod
 from protocol.files import atomic_write
 from protocol.transport import StopFlag
 
-from model.registry import make_problem
-
 from . import checkpoint, iterlog, runconfig
 from . import sqp as opt
+
 # The job server moved to jobserver.py; these names stay importable from here.
-from .jobserver import (MAX_LOSSES, NO_WORK_RETRY_S, STATUS_REFRESH_S,  # noqa: F401
-                        JobServer, Served, invalid_requests)
+from .jobserver import MAX_LOSSES, NO_WORK_RETRY_S, STATUS_REFRESH_S, JobServer, Served, invalid_requests  # noqa: F401
 
 
 class RunFailed(RuntimeError):

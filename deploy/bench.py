@@ -16,11 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.api import Evaluation, ProblemSpec, perturb
-from protocol.transport import StopFlag, open_session
-
 from coordinator import sqp as opt
 from coordinator.service import JobServer, Served
+from model.api import Evaluation, ProblemSpec, perturb
+from protocol.transport import StopFlag, open_session
 
 from .local import free_port
 
@@ -145,8 +144,9 @@ def dispatch(workers: int, jobs: int = 2000, rounds: int = 3, batch_size: int | 
     measured before and after the dispatch rounds, the mean of the two reported; both in
     zenoh_floor_rps_all); floor_ratio = jobs_per_s / zenoh_floor_rps.
     batch_size: jobs per lease (default: a run's default, default_batch_size())."""
-    from protocol.transport import query_floor_rps
     import statistics
+
+    from protocol.transport import query_floor_rps
     batch_size = default_batch_size() if batch_size is None else int(batch_size)
     floors = [query_floor_rps(f"tcp/127.0.0.1:{free_port()}", n=floor_requests)]
     spec = NullProblem().spec

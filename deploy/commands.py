@@ -48,8 +48,9 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
 
 def _solve(args: argparse.Namespace) -> int:
     import time
-    from model.configtools import ConfigError
+
     from coordinator.service import RunFailed
+    from model.configtools import ConfigError
 
     from .local import solve
     if args.workers < 1:

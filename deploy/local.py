@@ -12,9 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from protocol.transport import StopFlag
-
 from coordinator.service import CoordinatorOptions, run_coordinator
+from protocol.transport import StopFlag
 
 
 def free_port(host: str = "127.0.0.1") -> int:

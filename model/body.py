@@ -70,9 +70,8 @@ import numpy as np
 import pybullet as p
 
 from model import kinematics as K
-from model.gait2354 import COORD_INDEX, N_DOF, bodies_json
-# The pybullet-free kernels moved to body_kernels.py; these names stay importable from here.
 from model.body_kernels import _SKEW, _rotations, chain_kinematics, joint_forces, quat_to_matrix
+from model.gait2354 import COORD_INDEX, N_DOF, bodies_json
 
 GRAVITY = (0.0, -9.80665, 0.0)  # m/s^2, gait2354 file
 _TINY_MASS = 1e-4  # kg, intermediate links of 3-DOF chains

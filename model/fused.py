@@ -27,7 +27,7 @@ import numba
 import numpy as np
 
 from . import activation, contact, ligaments, metabolics, muscle, paths
-from .gait2354 import N_DOF, N_MUSCLES
+from .gait2354 import N_DOF
 from .muscle import MuscleOutput
 
 _JIT = dict(cache=True, nogil=False, fastmath=False, error_model="numpy")

@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 
 from model import actuators, kinematics
-from model.gait2354 import COORD_INDEX, MUSCLES, N_DOF, N_MUSCLES, bodies_json
+from model.gait2354 import COORD_INDEX, N_DOF, N_MUSCLES, bodies_json
 from model.splines import SimmSpline
 
 #: Half-width [rad] of the blend of a conditional path point (10 deg). OpenSim switches such a

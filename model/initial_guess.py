@@ -29,7 +29,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.optimize import lsq_linear
 
-from . import activation, contact, ligaments, muscle
+from . import activation, ligaments, muscle
 from .gait2354 import COORD_INDEX, COORDINATES, N_DOF, N_MUSCLES, reference_half_cycle_json
 
 #: Reserve-torque scale, N m: a joint torque the muscles leave unmatched by 10 N m costs as

@@ -240,6 +240,7 @@ def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: i
     alone, same body, model.body.engine_step_cpu_us), python_glue (the rest of the loop: total
     minus the timed parts and minus the timer's own cost, timer_us, measured here), total. Leaves the body wherever the run ended."""
     import time as _t
+
     from .body import engine_step_cpu_us
     from .stepper import Stepper
     if sim.fused is None:

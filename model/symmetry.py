@@ -13,7 +13,6 @@ import numpy as np
 
 from .gait2354 import COORD_INDEX, COORDINATES, N_DOF
 
-
 #: Coordinates that change sign under the mirror (the paper's pelvis/HAT rule, plus pelvis_tz).
 NEGATED_ON_MIRROR = frozenset({"pelvis_list", "pelvis_rotation", "pelvis_tz", "lumbar_bending", "lumbar_rotation"})
 

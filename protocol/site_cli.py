@@ -84,6 +84,7 @@ def _init(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     import subprocess
+
     from protocol import pki
     from protocol import site as site_mod
     site = site_mod.load_site(args.dir)

@@ -13,6 +13,7 @@ helpers as ``helpers_proc``; helpers only system tests use (netns, unit files, z
 from __future__ import annotations
 
 import pytest
+
 from helpers_proc import Procs
 
 

@@ -27,7 +27,6 @@ from protocol import messages as m
 from protocol import site as site_mod
 from protocol.transport import Session, StopFlag
 
-
 #: s of evaluation after which a worker sends the results it holds even if its lease is not done
 RESULT_FLUSH_S = 0.5
 

@@ -41,8 +41,19 @@ from model.api import Evaluation, ProblemSpec, perturb
 from model.configtools import ConfigError, doc
 
 from .qp import blas_single_thread
-from .step import (_alphas, _fd_fresh, _feas_ratio, _feasible, _gradient_plan,
-                       _max_violation, _rel, _ro, _tell_gradient, _tell_line_search, _tell_soc)
+from .step import (
+    _alphas,
+    _fd_fresh,
+    _feas_ratio,
+    _feasible,
+    _gradient_plan,
+    _max_violation,
+    _rel,
+    _ro,
+    _tell_gradient,
+    _tell_line_search,
+    _tell_soc,
+)
 
 PHASES = ("gradient", "line_search", "soc", "done")
 HESSIANS = ("bfgs", "gauss_newton")

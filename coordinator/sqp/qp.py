@@ -254,7 +254,6 @@ def _polish(r: QPResult, H, q, A, b, C, d, lo, hi, hasL, hasU, s) -> QPResult | 
     equalities, and the equality-constrained QP on the rest is solved by one dense LU solve.
     The result is used only if it is primal and dual feasible (to 1e-9 relative); else None.
     """
-    N = q.shape[0]
     z, zl, zu = r.z, r.zl, r.zu
     fixL = hasL & (zl > z - np.where(hasL, lo, 0.0))
     fixU = hasU & (zu > np.where(hasU, hi, 0.0) - z) & ~fixL

@@ -324,7 +324,6 @@ def _damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray, theta: float,
 
 def _qp_data(st: OptState) -> tuple:
     """H, A, C, lo, hi of the elastic QP at x (variables d, v, w, t; see the module doc)."""
-    cfg = st.config
     n, me, mi = st.n, st.n_eq, st.n_ineq
     N = n + 2 * me + mi
     H = np.zeros((N, N))

@@ -42,7 +42,8 @@ def load_controls(path: str, n: int) -> np.ndarray:
 def muscle_rows() -> list[dict]:
     """One row per actuator: name, members, parameters, crossed coordinates and the moment
     arms r = -dL/dq [m] at the default posture (all coordinates 0), from the exact paths."""
-    from model import actuators, gait2354 as g
+    from model import actuators
+    from model import gait2354 as g
     from model.geometry import muscle_coordinates
     from model.paths import ExactGeometry
     table = g.muscle_table()

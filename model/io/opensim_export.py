@@ -39,10 +39,11 @@ from dataclasses import replace
 import numpy as np
 
 from model import gait2354
-from .record import center_of_pressure, read_trajectory_mcap
 from model.gait2354 import mirror_name
 from model.symmetry import NEGATED_ON_MIRROR
 from model.trajectory import Trajectory
+
+from .record import center_of_pressure, read_trajectory_mcap
 
 _NEGATED = NEGATED_ON_MIRROR
 

@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from model import gait2354
+from model.trajectory import METABOLIC_TERMS, Trajectory
+
 from .opensim_export import coordinate_mirror, end_gap, full_cycle, half_cycle_duration
 from .record import G
-from model.trajectory import METABOLIC_TERMS, Trajectory
 
 HS_THRESHOLD_BW = 0.05  # fraction of body weight for heel strike detection
 FALLBACK_OTO_PERCENT = 12.0  # left toe-off in % of cycle when no heel strike is found

@@ -2,8 +2,7 @@
 import numpy as np
 import pytest
 
-from model.contact import (ContactParams, bristle_step, contact_forces, elastic_normal_force,
-                           initial_bristles)
+from model.contact import ContactParams, bristle_step, contact_forces, elastic_normal_force, initial_bristles
 
 P = ContactParams()
 G = 9.80665

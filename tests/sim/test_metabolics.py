@@ -14,8 +14,14 @@ import pytest
 from model import muscle as M
 from model.configtools import from_mapping
 from model.gait2354 import MUSCLE_INDEX, TOTAL_MASS, muscle_table
-from model.metabolics import (BASAL_ANDERSON_PANDY_W_PER_KG, MetabolicParams, basal_rate,
-                              maintenance_length_factor, metabolic_rates, muscle_masses)
+from model.metabolics import (
+    BASAL_ANDERSON_PANDY_W_PER_KG,
+    MetabolicParams,
+    basal_rate,
+    maintenance_length_factor,
+    metabolic_rates,
+    muscle_masses,
+)
 
 T = muscle_table()
 P = MetabolicParams()

@@ -195,6 +195,7 @@ def test_rollout_starts_without_tendon_force_transient():
     # muscle 4.0 vs 21.2 Fmax/s; what remains comes from the joints' acceleration within the
     # step and the activation change, not from the initial state.
     from dataclasses import replace
+
     from model.problem import GaitConfig, GaitProblem
     from model.rollout import Recorder
     prob = GaitProblem(GaitConfig())

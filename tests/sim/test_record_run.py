@@ -5,8 +5,8 @@ import sys
 
 import numpy as np
 
-from model.problem import GaitConfig, GaitProblem
 from model.io.record import read_trajectory_mcap
+from model.problem import GaitConfig, GaitProblem
 
 CONFIG = 'problem = "gait"\n[gait]\nduration_s = 0.12\nnodes = 4\n'
 

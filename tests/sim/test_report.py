@@ -10,8 +10,15 @@ import pytest
 from deploy.cli import main as gaitopt_main
 from model import gait2354
 from model.io.record import G, synthetic_half_cycle, write_trajectory_mcap
-from model.io.report import (FALLBACK_OTO_PERCENT, HS_THRESHOLD_BW, PAPER_TABLE1, TERMS,
-                          cycle_of, energy_table, make_report, reference_cycle)
+from model.io.report import (
+    FALLBACK_OTO_PERCENT,
+    HS_THRESHOLD_BW,
+    PAPER_TABLE1,
+    TERMS,
+    cycle_of,
+    energy_table,
+    reference_cycle,
+)
 
 FIGS = ("fig4_pelvis.png", "fig5_back.png", "fig6_hip.png", "fig7_knee_ankle.png",
         "fig8_grf.png", "fig9_excitations.png")

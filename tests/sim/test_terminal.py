@@ -11,8 +11,8 @@ import pytest
 from deploy.cli import main as gaitopt_main
 from model.io.opensim_export import read_storage
 from model.io.record import synthetic_half_cycle, write_trajectory_mcap
-from model.symmetry import constraint_names
 from model.io.terminal_check import from_trajectory
+from model.symmetry import constraint_names
 from model.terminal import check
 
 
@@ -86,8 +86,8 @@ def test_met_run_is_quiet(half, tmp_path, capsys):
 def test_simulate_out_records_the_exact_residuals(tmp_path, capsys):
     """`gaitopt simulate --out` stores the terminal residuals in the paper's units (undoing a
     config's velocity_constraint_scale), and prints the tracking figures of a tracking config."""
-    from model.problem import GaitConfig, GaitProblem
     from model.io.record import read_trajectory_mcap
+    from model.problem import GaitConfig, GaitProblem
     cfg = tmp_path / "c.toml"
     cfg.write_text('problem = "gait"\n[gait]\nduration_s = 0.12\nnodes = 4\ntracking_weight = 1.0\n'
                    'tracking_samples = 3\nvelocity_constraint_scale = 3.0\n')

@@ -116,6 +116,7 @@ def test_feasibility_stage_turns_the_constraints_into_residuals():
     least-squares residuals, cost = predictive * paper + w |c / tol|^2; constraints_of gives
     the constraints back in the problem's units."""
     import numpy as np
+
     from model.problem import GaitConfig, GaitProblem
     base = GaitProblem(GaitConfig(velocity_constraint_scale=3.0))
     feas = GaitProblem(GaitConfig(velocity_constraint_scale=3.0, feasibility_weight=2.0, predictive_weight=0.0))
@@ -143,9 +144,11 @@ def test_feasibility_stage_run_records_and_reports_its_constraints(tmp_path):
     """A finished feasibility-stage run (no equality constraints) is recorded with its 90
     terminal constraints (they were an empty max before: the solve crashed after its result)."""
     import json
+
     import numpy as np
-    from model.problem import GaitConfig, GaitProblem
+
     from model.io.record_run import record_run
+    from model.problem import GaitConfig, GaitProblem
     cfg = tmp_path / "config.toml"
     cfg.write_text('problem = "gait"\n[gait]\nfeasibility_weight = 100.0\npredictive_weight = 0.0\n'
                    'velocity_constraint_scale = 3.0\n')

@@ -13,10 +13,9 @@ import signal
 import numpy as np
 import pytest
 
-from helpers_proc import Procs, free_port, read_result, wait_exit
-
 from coordinator import sqp as opt
 from coordinator.runconfig import load_run_config
+from helpers_proc import Procs, free_port, read_result, wait_exit
 from model.problem import GaitConfig, GaitProblem
 
 pytestmark = pytest.mark.slow

@@ -22,8 +22,7 @@ import time
 
 import pytest
 
-from helpers_proc import (GAITOPT, Procs, free_port, init_site, read_result, wait_exit, wait_for,
-                          write_hs071_config)
+from helpers_proc import GAITOPT, Procs, free_port, init_site, read_result, wait_exit, wait_for, write_hs071_config
 from netns_hosts import Hosts, NetnsUnavailable
 from zenohd_bin import find_zenohd
 

@@ -19,8 +19,7 @@ import time
 import numpy as np
 import pytest
 
-from helpers_proc import (GAITOPT, Procs, free_port, read_result, wait_exit, wait_for,
-                          write_hs071_config)
+from helpers_proc import GAITOPT, Procs, free_port, read_result, wait_exit, wait_for, write_hs071_config
 from protocol import codec, keys
 from protocol import messages as m
 from protocol import site as site_mod
@@ -409,6 +408,7 @@ def _encode_unchecked(msg) -> bytes:
 def test_shipped_secure_zenohd_config_is_the_generated_one():
     """deploy/zenohd/zenohd-secure.json5 must not drift from what `site init` writes."""
     from pathlib import Path
+
     from protocol.site_cli import zenohd_text
     shipped = Path(__file__).resolve().parents[2] / "deploy" / "zenohd" / "zenohd-secure.json5"
     assert shipped.read_text() == zenohd_text(Path("/etc/gaitopt/site"))

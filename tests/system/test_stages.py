@@ -10,7 +10,7 @@ import signal
 import numpy as np
 import pytest
 
-from helpers_proc import Procs, free_port, read_result, wait_exit, wait_for
+from helpers_proc import free_port, read_result, wait_exit, wait_for
 
 pytestmark = pytest.mark.slow
 

@@ -18,8 +18,7 @@ import subprocess
 
 import pytest
 
-from helpers_proc import (GAITOPT, Procs, StatusClient, free_port, read_result, wait_exit,
-                          wait_for, write_hs071_config)
+from helpers_proc import GAITOPT, Procs, StatusClient, free_port, read_result, wait_exit, wait_for, write_hs071_config
 
 pytestmark = pytest.mark.slow
 
@@ -94,6 +93,7 @@ def test_two_workers_reach_the_optimum(reference):
     assert len(reference["x"]) == 4 and reference["iterations"] > 0
     assert reference["evaluations"] >= 5 * reference["iterations"]
     import hashlib
+
     import numpy as np
     assert reference["x_sha256"] == hashlib.sha256(
         np.asarray(reference["x"], dtype="<f8").tobytes()).hexdigest()
@@ -473,6 +473,7 @@ def test_a_job_that_loses_three_workers_is_answered_as_failed(tmp_path, procs):
 
 def test_unsendable_requests_become_failed_evaluations():
     import numpy as np
+
     from coordinator import sqp as o
     from coordinator.service import invalid_requests
     from model.registry import make_problem

@@ -18,8 +18,16 @@ from pathlib import Path
 
 import pytest
 
-from helpers_proc import (REPO, Procs, StatusClient, free_port, init_site, read_result, wait_exit,
-                          wait_for, write_hs071_config)
+from helpers_proc import (
+    REPO,
+    StatusClient,
+    free_port,
+    init_site,
+    read_result,
+    wait_exit,
+    wait_for,
+    write_hs071_config,
+)
 from unit_exec import exec_start, unit_service
 from zenohd_bin import find_zenohd
 

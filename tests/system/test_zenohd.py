@@ -38,8 +38,9 @@ def test_shipped_configs_pass_zenoh_schema(path):
     """Both shipped router configs: the plain one (a trusted network, --insecure clients) and
     the secure one (TLS + router access control for the site in /etc/gaitopt/site, what
     deploy/install.sh --router installs) agree on the link settings."""
-    from protocol.transport import router_config_from_file
     import json
+
+    from protocol.transport import router_config_from_file
     conf = router_config_from_file(str(path))
     assert json.loads(conf.get_json("mode")) == "router"
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 2000  # = DEFAULT_LEASE_MS

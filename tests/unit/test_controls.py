@@ -3,9 +3,8 @@ import numpy as np
 import pytest
 
 from model.controls import ControlLayout, excitation_history, interpolation_table
-from model.gait2354 import MUSCLE_MIRROR, MUSCLES, N_MUSCLES
+from model.gait2354 import COORD_INDEX, COORDINATES, MUSCLE_MIRROR, MUSCLES, N_MUSCLES
 from model.symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
-from model.gait2354 import COORD_INDEX, COORDINATES
 
 LAYOUT = ControlLayout(nodes=15, duration_s=0.56)
 

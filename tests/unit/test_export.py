@@ -9,9 +9,16 @@ import pytest
 
 from deploy.cli import main as gaitopt_main
 from model import gait2354
-from model.io.opensim_export import (GRF_LABELS, coordinate_mirror, export_opensim, full_cycle,
-                                  half_cycle_duration,
-                                  grf_table, mirror_trajectory, read_storage)
+from model.io.opensim_export import (
+    GRF_LABELS,
+    coordinate_mirror,
+    export_opensim,
+    full_cycle,
+    grf_table,
+    half_cycle_duration,
+    mirror_trajectory,
+    read_storage,
+)
 from model.io.record import synthetic_half_cycle, write_trajectory_mcap
 
 S = np.diag([1.0, 1.0, -1.0])  # reflection through the sagittal (X-Y) plane

@@ -7,8 +7,8 @@ import pytest
 
 from model import actuators, geometry, kinematics, paths
 from model.gait2354 import COORD_INDEX as C
-from model.gait2354 import MUSCLE_INDEX as M
 from model.gait2354 import COORDINATES, MUSCLE_MIRROR, MUSCLES, N_DOF, muscle_table
+from model.gait2354 import MUSCLE_INDEX as M
 from model.splines import SimmSpline
 
 NEUTRAL = np.zeros(N_DOF)

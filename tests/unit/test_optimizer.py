@@ -11,8 +11,8 @@ from scipy.optimize import minimize
 from coordinator import sqp as opt
 from coordinator.sqp.qp import solve_qp
 from model.api import Evaluation, ProblemSpec, perturb
-from model.hs071 import F_STAR, HS071, X_STAR
 from model.configtools import ConfigError
+from model.hs071 import F_STAR, HS071, X_STAR
 
 
 def run(problem, config=opt.OptConfig(), x0=None, fail=None, max_batches=2000):

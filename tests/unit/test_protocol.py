@@ -234,6 +234,7 @@ def test_invalid_enum_bool_and_utf8():
 
 def test_no_pickle_anywhere_in_protocol():
     import inspect
+
     import protocol.codec
     import protocol.messages
     for mod in (protocol.codec, protocol.messages):
@@ -259,6 +260,7 @@ def test_coordinator_survives_garbage_and_counts_it(tmp_path):
     """Garbage, truncated and ill-addressed messages on every coordinator key: each gets an
     ErrorReply, rejected_messages counts them, the coordinator keeps serving."""
     import signal
+
     from helpers_proc import Procs, StatusClient, free_port, wait_for
 
     procs = Procs(tmp_path / "logs")

@@ -10,8 +10,7 @@ import pytest
 
 from model import gait2354
 from model.io import output_cli
-from model.io.record import (MAP_FROM_WORLD, read_trajectory_mcap, synthetic_half_cycle,
-                          write_trajectory_mcap)
+from model.io.record import MAP_FROM_WORLD, read_trajectory_mcap, synthetic_half_cycle, write_trajectory_mcap
 from protocol import mcap as mio
 
 META = {"git_commit": "0123abcd", "config": '{"dt": 0.001}', "cost": "3.25",
