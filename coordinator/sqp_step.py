@@ -31,13 +31,17 @@ RADIUS_SHRINK = 0.25
 RADIUS_GROW = 2.0
 RADIUS_MIN_FRACTION = 1e-3
 #: Levenberg-Marquardt damping updates (hessian "gauss_newton"): divided by LM_DECREASE after
-#: an accepted full step, multiplied by LM_INCREASE after an accepted shorter step and by
-#: LM_FAIL when a line search found nothing. Factors of the usual LM schedules (Nielsen 1999,
-#: "Damping parameter in Marquardt's method", IMM-REP-1999-05, uses 1/3 and 2; Marquardt 1963
-#: uses 10).
+#: an accepted full step, multiplied by LM_INCREASE after a step accepted only at alpha <
+#: LM_KEEP_ALPHA on fresh finite differences, and by LM_FAIL when a line search found nothing.
+#: Factors of the usual LM schedules (Nielsen 1999, "Damping parameter in Marquardt's method",
+#: IMM-REP-1999-05, uses 1/3 and 2; Marquardt 1963 uses 10). Why the keep band: the walking
+#: feasibility stage accepts most steps at alpha 0.25-0.5 (the rollout's nonlinearity), and
+#: doubling lm on each of them took it from 1 to 101 in 17 iterations, which damps away the
+#: weakly controllable directions (2 w s^2 ~ 0.02 there) the stage has to move along.
 LM_DECREASE = 3.0
 LM_INCREASE = 2.0
 LM_FAIL = 10.0
+LM_KEEP_ALPHA = 0.25
 
 
 def _ro(a, dtype=np.float64) -> np.ndarray:
@@ -404,13 +408,19 @@ def _new_direction(st: OptState) -> OptState:
 def _accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
             r) -> OptState:
     """Move to xn (values f, c, g, residuals r known): BFGS data, history row, next gradient
-    phase; Gauss-Newton: lm / LM_DECREASE after a full step, x LM_INCREASE after a shorter one."""
+    phase; Gauss-Newton: lm / LM_DECREASE after a full step, x LM_INCREASE after a much
+    shorter one (LM_KEEP_ALPHA)."""
     cfg = st.config
     step = xn - st.x
     grad = st.grad - _res_grad(st, st.jac_res, st.r) if _gauss_newton(st) else st.grad
     lag_prev = grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
     if _gauss_newton(st):
-        lm = st.lm / LM_DECREASE if alpha == 1.0 else st.lm * LM_INCREASE
+        if alpha == 1.0:
+            lm = st.lm / LM_DECREASE
+        elif alpha < LM_KEEP_ALPHA and st.broyden_count == 0:
+            lm = st.lm * LM_INCREASE
+        else:  # a fair step, or one on Broyden updates (their model, not lm, was off)
+            lm = st.lm
         kw["lm"] = float(min(cfg.lm_max, max(cfg.lm_min, lm)))
     sn = float(np.max(np.abs(step), initial=0.0))
     it = st.iteration + 1
