@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import enum
 import hashlib
 import json
 import os
@@ -201,6 +202,8 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
                 kw[fname] = from_mapping(OptConfig, v["config"], f"checkpoint {name} [optimizer]")
             elif isinstance(v, dict) and "float" in v:
                 kw[fname] = float.fromhex(v["float"])
+            elif isinstance(tp, type) and issubclass(tp, enum.Enum) and isinstance(v, str):
+                kw[fname] = tp(v)  # phase, status: stored as their text (ValueError if unknown)
             elif tp is bool and isinstance(v, bool) or tp is int and isinstance(v, int) \
                     and not isinstance(v, bool) or tp is str and isinstance(v, str):
                 kw[fname] = v

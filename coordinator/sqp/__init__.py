@@ -3,26 +3,10 @@
 The public names are gathered here, so callers write ``from coordinator import sqp`` and
 ``sqp.init / sqp.ask / sqp.tell / sqp.result``; the modules behind them are internal.
 """
-from .optimizer import (
-                        HESSIANS,
-                        PHASES,
-                        STATIONARITY_TESTS,
-                        STATUSES,
-                        Batch,
-                        EvalResult,
-                        OptConfig,
-                        OptResult,
-                        OptState,
-                        Request,
-                        ask,
-                        batch_key,
-                        init,
-                        result,
-                        stationarity,
-                        summary,
-                        tell,
-)
+from .config import HESSIANS, OptConfig
+from .convergence import stationarity
+from .optimizer import ask, init, result, summary, tell
+from .types import STATIONARITY_TESTS, Batch, EvalResult, OptResult, OptState, Phase, Request, Status, batch_key
 
-__all__ = ["HESSIANS", "PHASES", "STATIONARITY_TESTS", "STATUSES", "Batch", "EvalResult",
-           "OptConfig", "OptResult", "OptState", "Request", "ask", "batch_key", "init", "result",
-           "stationarity", "summary", "tell"]
+__all__ = ["HESSIANS", "STATIONARITY_TESTS", "Batch", "EvalResult", "OptConfig", "OptResult", "OptState",
+           "Phase", "Request", "Status", "ask", "batch_key", "init", "result", "stationarity", "summary", "tell"]

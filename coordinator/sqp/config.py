@@ -1,0 +1,128 @@
+"""The SQP settings: TOML section [optimizer] (``OptConfig``); every field documents its unit
+and default, ``validate`` its range."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from model.configtools import ConfigError, doc
+
+HESSIANS = ("bfgs", "gauss_newton")
+
+
+@dataclass(frozen=True)
+class OptConfig:
+    """SQP settings (TOML section [optimizer])."""
+
+    max_iterations: int = field(default=50, metadata=doc(
+        "maximum number of accepted SQP steps, count (default 50)"))
+    fd_step: float = field(default=1e-4, metadata=doc(
+        "finite-difference step h, units of x (default 1e-4); -h where x + h > upper"))
+    central: bool = field(default=False, metadata=doc(
+        "central differences (2 evaluations per variable) instead of forward (default false)"))
+    fd_max_retries: int = field(default=3, metadata=doc(
+        "retries of a failed perturbation with steps -h, h/10, -h/10, count (default 3)"))
+    tol_optimality: float = field(default=1e-6, metadata=doc(
+        "KKT tolerance: max |projected Lagrangian gradient| and |lam_ineq g|, cost units (default 1e-6)"))
+    tol_feasibility: float = field(default=1e-6, metadata=doc(
+        "max |c| and max(0, -g) at a solution, constraint units (default 1e-6)"))
+    tol_step: float = field(default=1e-12, metadata=doc(
+        "stop when the QP step max|d| <= tol_step (1 + max|x|), units of x (default 1e-12)"))
+    active_bound_tol: float = field(default=1e-9, metadata=doc(
+        "x_i within this of a bound counts as on it for the KKT test, units of x (default 1e-9)"))
+    max_step: float = field(default=0.0, metadata=doc(
+        "largest |d_i| of a QP step (a box trust region), units of x; 0 = no limit (default 0)"))
+    line_search_alphas: tuple[float, ...] = field(default=(1.0, 0.5, 0.25, 0.125), metadata=doc(
+        "step lengths tried in parallel in one batch, first acceptable wins (default 1, 0.5, 0.25, 0.125)"))
+    line_search_rounds: int = field(default=2, metadata=doc(
+        "batches per line search; each further round scales the alphas by alphas[-1]/2 (default 2)"))
+    second_order_correction: bool = field(default=True, metadata=doc(
+        "when the full step fails the merit test, try one second-order-corrected point first "
+        "(one extra evaluation; N&W algorithm 18.3) (default true)"))
+    armijo: float = field(default=1e-4, metadata=doc(
+        "sufficient-decrease fraction of the merit's directional derivative, 1 (default 1e-4)"))
+    bfgs_damping: float = field(default=0.2, metadata=doc(
+        "Powell damping threshold theta: damp when s^T y < theta s^T B s, 1 (default 0.2)"))
+    hessian_initial: float = field(default=1.0, metadata=doc(
+        "initial B = hessian_initial * I (bfgs; gauss_newton starts its B of the rest at 0), cost units per x unit squared (default 1)"))
+    penalty_initial: float = field(default=10.0, metadata=doc(
+        "initial L1 merit / elastic penalty nu, cost units per constraint unit (default 10)"))
+    penalty_max_increases: int = field(default=4, metadata=doc(
+        "x10 increases of nu per QP while elastic variables are needed, count (default 4)"))
+    qp_tol: float = field(default=1e-10, metadata=doc(
+        "relative tolerance of the interior-point QP solver, 1 (default 1e-10)"))
+    qp_max_iterations: int = field(default=200, metadata=doc(
+        "iteration limit of the QP solver, count (default 200)"))
+    hessian: str = field(default="bfgs", metadata=doc(
+        "QP Hessian: \"bfgs\" (damped BFGS of the Lagrangian) or \"gauss_newton\" (2 w J_r^T J_r of "
+        "the problem's residuals + lm I + BFGS of the rest, Levenberg-Marquardt damped) (default bfgs)"))
+    gn_bfgs_rest: bool = field(default=True, metadata=doc(
+        "gauss_newton: add a damped BFGS of the Lagrangian minus the residual term (starts at 0) "
+        "(default true)"))
+    lm_initial: float = field(default=1e-3, metadata=doc(
+        "gauss_newton: initial Levenberg-Marquardt damping lm, cost units per x unit squared (default 1e-3)"))
+    lm_min: float = field(default=1e-8, metadata=doc(
+        "gauss_newton: lower limit of lm, cost units per x unit squared (default 1e-8)"))
+    lm_max: float = field(default=1e8, metadata=doc(
+        "gauss_newton: upper limit of lm, cost units per x unit squared (default 1e8)"))
+    stall_window: int = field(default=20, metadata=doc(
+        "stationarity test for noisy finite differences: converged when the last stall_window "
+        "accepted iterates were all feasible (|c_i| within the problem's eq_tol, else "
+        "tol_feasibility) and the cost's max - min over them <= stall_rel_change |cost|, "
+        "accepted iterations; 0 = off (default 20)"))
+    stall_rel_change: float = field(default=1e-3, metadata=doc(
+        "relative cost range of the stall test, 1 (default 1e-3 = 0.1 %)"))
+    tol_optimality_rel: float = field(default=0.0, metadata=doc(
+        "relative KKT test: converged at a feasible point when max |projected Lagrangian "
+        "gradient| <= tol_optimality_rel * max |cost gradient|, 1; 0 = off (default 0)"))
+    broyden_steps: int = field(default=0, metadata=doc(
+        "gauss_newton: after a step accepted on finite-difference derivatives, up to this many "
+        "more steps on Jacobians updated by Broyden's rank-one formula (3 evaluations instead "
+        "of n + 1); a failed line search on them refreshes by finite differences; for problems "
+        "whose cost is all residuals (the rest's gradient stays that of the last refresh), "
+        "count; 0 = off (default 0)"))
+    res_target: float = field(default=0.0, metadata=doc(
+        "residual target: converged when an accepted iterate has every |r_i| <= res_target, "
+        "residual units (a gait feasibility stage's residuals are in units of their "
+        "tolerances, so 0.5 = half the tolerance); 0 = off (default 0)"))
+
+    def validate(self) -> None:
+        if self.max_iterations < 0:
+            raise ConfigError(f"max_iterations must be >= 0, got {self.max_iterations}")
+        for name in ("fd_step", "tol_optimality", "tol_feasibility", "hessian_initial",
+                     "penalty_initial", "qp_tol"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ConfigError(f"{name} must be a positive finite number, got {v}")
+        if self.tol_step < 0 or self.active_bound_tol < 0 or self.max_step < 0:
+            raise ConfigError("tol_step, active_bound_tol and max_step must be >= 0")
+        a = self.line_search_alphas
+        if not a or any(not (0 < x <= 1) for x in a) or any(a[i] <= a[i + 1] for i in range(len(a) - 1)):
+            raise ConfigError(f"line_search_alphas must be decreasing values in (0, 1], got {a}")
+        if not 0 <= self.broyden_steps <= 1000:
+            raise ConfigError(f"broyden_steps must be in [0, 1000], got {self.broyden_steps}")
+        if self.broyden_steps and self.hessian != "gauss_newton":
+            raise ConfigError("broyden_steps needs hessian = \"gauss_newton\"")
+        if not (self.res_target >= 0 and math.isfinite(self.res_target)):
+            raise ConfigError(f"res_target must be finite and >= 0, got {self.res_target}")
+        if self.line_search_rounds < 1:
+            raise ConfigError(f"line_search_rounds must be >= 1, got {self.line_search_rounds}")
+        if not 0 < self.armijo < 0.5:
+            raise ConfigError(f"armijo must be in (0, 0.5), got {self.armijo}")
+        if not 0 < self.bfgs_damping < 1:
+            raise ConfigError(f"bfgs_damping must be in (0, 1), got {self.bfgs_damping}")
+        if not 0 <= self.fd_max_retries <= 3:
+            raise ConfigError(f"fd_max_retries must be in 0..3, got {self.fd_max_retries}")
+        if self.penalty_max_increases < 0 or self.qp_max_iterations < 1:
+            raise ConfigError("penalty_max_increases must be >= 0 and qp_max_iterations >= 1")
+        if self.hessian not in HESSIANS:
+            raise ConfigError(f"hessian must be one of {', '.join(HESSIANS)}, got {self.hessian!r}")
+        if not (0 < self.lm_min <= self.lm_initial <= self.lm_max and math.isfinite(self.lm_max)):
+            raise ConfigError("need 0 < lm_min <= lm_initial <= lm_max < inf")
+        if self.stall_window < 0 or (self.stall_window == 1):
+            # one iterate has no range: a window of 1 would stop at the first feasible point
+            raise ConfigError(f"stall_window must be 0 (off) or >= 2, got {self.stall_window}")
+        if not (self.stall_rel_change >= 0 and math.isfinite(self.stall_rel_change)):
+            raise ConfigError(f"stall_rel_change must be finite and >= 0, got {self.stall_rel_change}")
+        if not (0 <= self.tol_optimality_rel < 1):
+            raise ConfigError(f"tol_optimality_rel must be in [0, 1), got {self.tol_optimality_rel}")
