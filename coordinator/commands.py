@@ -131,7 +131,8 @@ def _status(args: argparse.Namespace) -> int:
 def _router(args: argparse.Namespace) -> int:
     from model.configtools import ConfigError
     from protocol import site as site_mod
-    from protocol.transport import StopFlag, open_router_from_file, router_config_from_file
+    from protocol.session import StopFlag
+    from protocol.transport import open_router_from_file, router_config_from_file
     stop = StopFlag()
     site = site_mod.resolve(args.site)
     connect = tuple(args.connect or ())

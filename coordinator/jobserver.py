@@ -27,9 +27,7 @@ The run loop around it (ask, tell, checkpoint, resume) is coordinator/service.py
 """
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
 import queue
 import sys
 import threading
@@ -41,18 +39,19 @@ import numpy as np
 
 from protocol import codec, keys
 from protocol import messages as m
-from protocol.transport import Incoming, LivelinessEvent, Session, StopFlag
+from protocol.session import Incoming, LivelinessEvent, Session, StopFlag
 
 from . import sqp as opt
+from .intake import ResultIntake
 from .jobboard import JobBoard
 from .leasetokens import LeaseTokens
+from .leasing import LeasingServer, invalid_requests
 from .sqp import EvalResult
 from .status import Status
 from .verification import VerifyingServer
 from .verify import Verifier
 
 STATUS_REFRESH_S = 0.02  # the status snapshot is at most this old while serving
-NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
 MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, Dask: 3)
 PUMP_BUDGET = 200  # queries handled per pump before the lease timers run again
 LOG_REFUSALS = 20  # refusals logged per LOG_WINDOW_S (the rest are only counted)
@@ -96,8 +95,23 @@ class _Current:
     alone_since: dict = field(default_factory=dict)  # index -> since when no other worker could check it
 
 
-class JobServer(VerifyingServer):
-    """Serves batches to workers over one zenoh session; owns the status counters."""
+#: What each queryable of the server may be sent (Session.serve tag -> message types); a
+#: message of another type, or bytes that decode to none, is refused with an ErrorReply.
+ACCEPTS: dict[str, tuple[type, ...]] = {
+    "run": (m.RunQuery,), "lease": (m.LeaseRequest,), "batch": (m.BatchQuery,),
+    "result": (m.ResultMsg, m.ResultBatch),
+}
+#: message type -> the JobServer method that answers it (here and in leasing.py, intake.py)
+HANDLERS: dict[type, str] = {
+    m.RunQuery: "_on_run", m.LeaseRequest: "_on_lease", m.BatchQuery: "_on_batch",
+    m.ResultMsg: "_on_result", m.ResultBatch: "_on_result_batch",
+}
+
+
+class JobServer(LeasingServer, ResultIntake, VerifyingServer):
+    """Serves batches to workers over one zenoh session; owns the status counters. Leasing
+    (leasing.py), taking results (intake.py) and redundant evaluation (verification.py) are
+    the mixins' parts of it."""
 
     def __init__(self, served: Served, session: Session, stop: StopFlag, journal: Any = None,
                  log: Callable[[str], None] | None = None):
@@ -243,10 +257,8 @@ class JobServer(VerifyingServer):
         cur.losses[index] = cur.losses.get(index, 0) + 1
         if cur.losses[index] < MAX_LOSSES:
             return
-        spec = self.s.spec
-        res = EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
-                         reason=f"poisoned: {MAX_LOSSES} workers were lost while evaluating it "
-                                f"(last {worker_id})")
+        res = EvalResult.failed(self.s.spec, f"poisoned: {MAX_LOSSES} workers were lost while "
+                                             f"evaluating it (last {worker_id})")
         cur.board.restore_results({index: res})
         if self.journal is not None:
             self.journal.append(cur.key, index, res)
@@ -295,40 +307,35 @@ class JobServer(VerifyingServer):
 
     def _handle(self, item: Any) -> None:
         if isinstance(item, LivelinessEvent):
-            wid = keys.worker_of_token(item.key)
-            if wid is None:
-                return
-            if not self.status.token(wid, item.alive):
-                return  # not tracked (MAX_WORKERS unproven workers already)
-            self._update_jobs()
-            if not item.alive:
-                lost = self.cur.board.worker_lost(wid) if self.cur is not None else []
-                self.log(f"worker {wid} left (liveliness token gone); its jobs {list(lost)[:10]} are requeued")
-                for i in lost:
-                    self._count_loss(int(i), wid)
-            return
+            return self._on_liveliness(item)
         inc: Incoming = item
         try:
-            if inc.tag == "run":
-                codec.decode(inc.payload, m.RunQuery)
-                inc.reply(codec.encode(m.RunInfo(run_id=self.s.run_id, problem=self.s.problem,
-                                                 state=self.status.state)))
-            elif inc.tag == "lease":
-                self._on_lease(inc, codec.decode(inc.payload, m.LeaseRequest))
-            elif inc.tag == "batch":
-                self._on_batch(inc, codec.decode(inc.payload, m.BatchQuery))
-            elif inc.tag == "result":
-                msg = codec.decode(inc.payload, (m.ResultMsg, m.ResultBatch))
-                if isinstance(msg, m.ResultBatch):
-                    self._on_result_batch(inc, msg)
-                else:
-                    self._on_result(inc, msg)
-            else:
-                self._reject(inc, f"no handler for {inc.tag!r}")
+            accepts = ACCEPTS.get(inc.tag)
+            if accepts is None:
+                return self._reject(inc, f"no handler for {inc.tag!r}")
+            msg = codec.decode(inc.payload, accepts)
+            getattr(self, HANDLERS[type(msg)])(inc, msg)
         except codec.ProtocolError as exc:
             self._reject(inc, str(exc))
         finally:
             inc.drop()  # no-op once replied; a query must always be finalized
+
+    def _on_liveliness(self, ev: LivelinessEvent) -> None:
+        wid = keys.worker_of_token(ev.key)
+        if wid is None:
+            return
+        if not self.status.token(wid, ev.alive):
+            return  # not tracked (MAX_WORKERS unproven workers already)
+        self._update_jobs()
+        if not ev.alive:
+            lost = self.cur.board.worker_lost(wid) if self.cur is not None else []
+            self.log(f"worker {wid} left (liveliness token gone); its jobs {list(lost)[:10]} are requeued")
+            for i in lost:
+                self._count_loss(int(i), wid)
+
+    def _on_run(self, inc: Incoming, q: m.RunQuery) -> None:
+        inc.reply(codec.encode(m.RunInfo(run_id=self.s.run_id, problem=self.s.problem,
+                                         state=self.status.state)))
 
     def _check_run_worker(self, run_id: str, worker_id: str) -> str:
         if run_id != self.s.run_id:
@@ -338,283 +345,3 @@ class JobServer(VerifyingServer):
         except ValueError as exc:
             return str(exc)
         return ""
-
-    def _on_lease(self, inc: Incoming, req: m.LeaseRequest) -> None:
-        err = self._check_run_worker(req.run_id, req.worker_id)
-        if not err and req.max_jobs < 1:
-            err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
-        if err:
-            return self._reject(inc, err)
-        try:
-            ident = keys.worker_identity(req.worker_id, req.worker_key)
-        except ValueError as exc:
-            return self._reject(inc, f"LeaseRequest.worker_key: {exc}", refused="bad_worker_key")
-        if ident in self.barred:
-            return self._reject(inc, "this worker is barred: its answers were contradicted by "
-                                     "two other workers", refused="barred")
-        inc.reply(self._lease_answer(ident, req.host, req.max_jobs))
-
-    def _lease_answer(self, worker_id: str, host: str, max_jobs: int) -> bytes:
-        """The encoded Lease or NoWork for worker identity ``worker_id`` (keys.worker_identity:
-        proven by its key in a LeaseRequest, or by its lease tokens in a ResultBatch asking for
-        next_jobs) that holds nothing and asks for up to ``max_jobs`` jobs. The Lease carries a
-        new token; it must go only into the reply to the query that asked."""
-        w = self.status.workers.get(worker_id)
-        if w is None or not w.alive:
-            # Leases only to a session that holds its liveliness token (so each identity is
-            # a live session, admitted by the transport's access control).
-            self.status.refused["no_liveliness"] = self.status.refused.get("no_liveliness", 0) + 1
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.1,
-                                         reason="no liveliness token for this worker yet"))
-        if worker_id in self.barred:  # (a LeaseRequest of a barred worker is refused before)
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0, reason="this worker is barred"))
-        self.status.seen(worker_id, host)
-        now = time.monotonic()
-        if self.cur is not None:
-            # A worker asks for work only when it holds none (it runs one lease at a time), so
-            # jobs still leased to it never reached it: a lease reply that arrived after its
-            # request had timed out (a busy coordinator), or a batch it could not fetch. Requeue
-            # them now; renewing them instead kept them in flight for ever (a run stalled so).
-            stale = self.cur.board.worker_lost(worker_id)
-            if stale:
-                self.log(f"worker {worker_id} asks for work while holding jobs {stale[:10]}: "
-                         "their lease never reached it; requeued")
-        if self.cur is None:
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2, reason="between batches"))
-        if worker_id in self.cur.broken:
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
-                                         reason="this worker failed on this batch"))
-        # Spread small batches (line search, SOC) over the live workers: no more than an even
-        # share of what is queued per lease (never less than one job).
-        live = max(1, len(self.status.live_workers()))
-        share = -(-self.cur.board.counts()["queued"] // live)
-        # A worker that has not delivered an accepted result yet gets one job at a time (so
-        # ever new identities cannot hoard a batch).
-        # A proven worker that finds the queue empty takes over jobs held by unproven ones
-        # (the first result wins; honest duplicates are harmless): hoarders only delay a
-        # batch until some worker has proven itself.
-        cap = self.s.batch_size if w.jobs_done > 0 else 1
-        unproven = frozenset() if w.jobs_done == 0 else frozenset(
-            h for h, s in self.cur.board.stats.items() if s.in_flight > 0 and self._unproven(h))
-        idx = self.cur.board.lease(worker_id, now, max(1, min(max_jobs, cap, share)),
-                                   take_from=unproven)
-        if not idx:
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason="all jobs leased"))
-        reqs = self.cur.batch.requests
-        jobs = tuple(m.Job(index=int(i), kind=reqs[i].kind, var=int(reqs[i].var),
-                           step=float(reqs[i].step),
-                           x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
-                     for i in idx)
-        self._update_jobs()
-        token = self.tokens.issue(worker_id, self.cur.batch.seq, idx,
-                                  cap=4 * (len(self.cur.batch.requests) + 256))
-        try:
-            return codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
-                                        iteration=self.cur.batch.iteration,
-                                        deadline_s=self.s.lease_timeout_s, jobs=jobs,
-                                        token=token, worker=worker_id))
-        except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
-            spec = self.s.spec
-            self.cur.board.restore_results({int(i): EvalResult(
-                cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
-                reason=f"invalid request: {exc}") for i in idx})
-            self.log(f"batch {self.cur.batch.seq}: jobs {list(idx)} cannot be encoded ({exc}); "
-                     f"answered as failed evaluations")
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0, reason="try again"))
-
-    def _holder_of(self, r: m.ResultMsg, kind: str):
-        """(r with worker_id = the identity its lease token was given to, None), or (None,
-        (reason, refused counter)) when the token is not one of a lease covering the job:
-        who answered is the lease's holder, never the name in the payload."""
-        rec, why = self.tokens.lookup(r.token, r.batch_id, r.index)
-        if rec is None:
-            return None, (f"ResultMsg.token: {why}", kind)
-        return dataclasses.replace(r, worker_id=rec.identity), None
-
-    def _take_worker_error(self, r: m.ResultMsg) -> m.Ack:
-        """The worker could not evaluate (see protocol.messages.WORKER_ERROR): its jobs go back
-        to the queue for others, it gets no more of this batch, and the job counts a loss
-        (MAX_LOSSES distinct workers failing one job poison it as a failed evaluation)."""
-        cur = self.cur
-        if cur is None or r.batch_id != cur.batch.seq or not 0 <= r.index < len(cur.batch.requests):
-            return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status="unknown")
-        self.status.worker_errors += 1
-        first = r.worker_id not in cur.broken
-        cur.broken.add(r.worker_id)
-        cur.board.worker_lost(r.worker_id)
-        if first:
-            self.log(f"worker {r.worker_id} cannot evaluate batch {cur.batch.seq} (job {r.index}): "
-                     f"{r.reason[len(m.WORKER_ERROR):][:200]}; its jobs are requeued for others")
-            self._count_loss(int(r.index), r.worker_id)
-        self._update_jobs()
-        return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status="requeued")
-
-    def _on_batch(self, inc: Incoming, q: m.BatchQuery) -> None:
-        err = self._check_run_worker(q.run_id, q.worker_id)
-        if err:
-            return self._reject(inc, err)
-        if keys.batch_id_of(inc.key) != q.batch_id:
-            return self._reject(inc, f"BatchQuery.batch_id {q.batch_id} does not match key {inc.key}")
-        if self.cur is not None and q.batch_id == self.cur.batch.seq:
-            rec, why = self.tokens.lookup(q.token, q.batch_id, None)
-            if rec is None:
-                return self._reject(inc, f"BatchQuery.token: {why}", refused="batch_without_lease")
-        if self.cur is None or q.batch_id != self.cur.batch.seq:
-            cur = None if self.cur is None else self.cur.batch.seq
-            return inc.reply(codec.encode(m.ErrorReply(
-                reason=f"batch {q.batch_id} is not being served (current: {cur})")))
-        inc.reply(self.cur.announce)
-
-    def _result_error(self, r: m.ResultMsg) -> str:
-        """Why ``r`` must be refused ("" if it may be taken)."""
-        err = self._check_run_worker(r.run_id, r.worker_id)
-        spec = self.s.spec
-        if not err and m.is_worker_error(r.ok, r.reason):
-            return ""
-        if not err:
-            if r.eq.shape != (spec.n_eq,):
-                err = f"ResultMsg.eq: {r.eq.size} values, problem {spec.name} has n_eq={spec.n_eq}"
-            elif r.ineq.shape != (spec.n_ineq,):
-                err = f"ResultMsg.ineq: {r.ineq.size} values, problem {spec.name} has n_ineq={spec.n_ineq}"
-            elif r.ok and r.res.shape != (spec.n_res,):
-                err = f"ResultMsg.res: {r.res.size} values, problem {spec.name} has n_res={spec.n_res}"
-            elif r.cpu_s < 0:
-                err = f"ResultMsg.cpu_s: must be >= 0, got {r.cpu_s}"
-        cur = self.cur
-        if not err and (r.batch_id < 0 or cur is None or r.batch_id > cur.batch.seq):
-            err = f"ResultMsg.batch_id: unknown batch {r.batch_id} (current: {None if cur is None else cur.batch.seq})"
-        if not err and r.batch_id == cur.batch.seq and not 0 <= r.index < len(cur.batch.requests):
-            err = f"ResultMsg.index: {r.index} not in [0, {len(cur.batch.requests)})"
-        return err
-
-    def _on_result(self, inc: Incoming, r: m.ResultMsg) -> None:
-        err = self._result_error(r)
-        if err:
-            return self._reject(inc, err)
-        r, why = self._holder_of(r, "worker_error_without_lease" if m.is_worker_error(r.ok, r.reason)
-                                 else "result_without_lease")
-        if r is None:
-            return self._reject(inc, why[0], refused=why[1])
-        if r.worker_id in self.barred and not m.is_worker_error(r.ok, r.reason):
-            return self._reject(inc, "this worker is barred", refused="barred")
-        ack = self._take_result(r)
-        if self.journal is not None and self._pending_journal:
-            self._flush_journal()  # durable before the ack
-        inc.reply(codec.encode(ack))
-
-    def _on_result_batch(self, inc: Incoming, rb: m.ResultBatch) -> None:
-        """A lease's results in one query: all validated first (one bad item refuses the
-        batch, nothing taken), then taken in order, journaled with ONE fsync, acked together.
-        Every item must carry the token of a lease covering its job, and all tokens must be of
-        one identity: the sender (never the name in the payload). A batch with a missing or
-        wrong token is refused as a whole and counted (status.refused
-        "result_without_lease"); next_jobs is then not answered either."""
-        err = self._check_run_worker(rb.run_id, rb.worker_id)
-        if not err and rb.next_jobs < 0:
-            err = f"ResultBatch.next_jobs: must be >= 0, got {rb.next_jobs}"
-        if not err and rb.next_jobs > 0 and not rb.results:
-            err = "ResultBatch.next_jobs: asks for work without results (use a LeaseRequest)"
-        for i, r in enumerate(rb.results):
-            if err:
-                break
-            if (r.run_id, r.batch_id, r.worker_id) != (rb.run_id, rb.batch_id, rb.worker_id):
-                err = (f"ResultBatch.results[{i}]: run/batch/worker ({r.run_id}, {r.batch_id}, {r.worker_id}) "
-                       f"differ from the batch's ({rb.run_id}, {rb.batch_id}, {rb.worker_id})")
-            else:
-                e = self._result_error(r)
-                err = f"ResultBatch.results[{i}]: {e}" if e else ""
-        if err:
-            return self._reject(inc, err)
-        bound, ident = [], None
-        for i, r in enumerate(rb.results):
-            b, why = self._holder_of(r, "result_without_lease")
-            if b is None:
-                return self._reject(inc, f"ResultBatch.results[{i}]: {why[0]}", refused=why[1])
-            if ident is not None and b.worker_id != ident:
-                return self._reject(inc, f"ResultBatch.results[{i}].token: a lease of another worker "
-                                         "(all results of a batch must be the sender's)",
-                                    refused="result_without_lease")
-            ident = b.worker_id
-            bound.append(b)
-        if ident is not None and ident in self.barred and not all(
-                m.is_worker_error(r.ok, r.reason) for r in bound):
-            return self._reject(inc, "this worker is barred", refused="barred")
-        acks = [self._take_result(r) for r in bound]
-        if self.journal is not None and self._pending_journal:
-            self._flush_journal()  # durable before the acks
-        reply = codec.encode(m.AckBatch(run_id=self.s.run_id, batch_id=rb.batch_id, acks=tuple(acks)))
-        if rb.next_jobs > 0:  # the lease's last results and the next LeaseRequest in one round trip
-            lease = self._lease_answer(ident, rb.host, rb.next_jobs)
-            reply = codec.with_lease(reply, lease)
-        inc.reply(reply)
-
-    def _flush_journal(self) -> None:
-        key, items = self._pending_journal[0][0], [(i, res) for _, i, res in self._pending_journal]
-        self._pending_journal = []
-        self.journal.append_many(key, items)
-
-    def _take_result(self, r: m.ResultMsg) -> m.Ack:
-        """Take one validated result whose worker_id is its lease's holder (see _result_error,
-        _holder_of); the Ack to send. Accepted results are queued for the journal (the caller
-        flushes before it acks)."""
-        if m.is_worker_error(r.ok, r.reason):
-            return self._take_worker_error(r)
-        cur = self.cur
-        self.status.seen(r.worker_id)
-        if r.batch_id < cur.batch.seq:  # an earlier batch, already told to the optimizer
-            self.status.late_results += 1
-            verdict = "late"
-        else:
-            res = EvalResult(cost=r.cost, eq=r.eq, ineq=r.ineq, ok=r.ok, reason=r.reason,
-                             res=r.res if r.ok else np.zeros(0))
-            now = time.monotonic()
-            if r.index in cur.verifier.chosen and not cur.board.is_done(r.index):
-                res = self._second_opinion(r, res, now)
-                if res is None:  # asked another worker; this one is thanked and moves on
-                    self._update_jobs()
-                    return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
-                                 status="accepted")
-            verdict = cur.board.complete(r.index, r.worker_id, res, now)
-            if verdict in ("accepted", "duplicate", "late"):
-                # Progress is a sign of life: the deadlines of the worker's other leased jobs
-                # run from now (a lease of several long jobs must not expire while it works).
-                cur.board.renew(r.worker_id, now)
-            if verdict == "accepted":
-                if self.journal is not None:
-                    self._pending_journal.append((cur.key, r.index, res))
-                self.status.accepted(r.worker_id)
-                self.cpu_s += r.cpu_s
-                self.job_cpu_s[r.index] = r.cpu_s
-            elif verdict == "duplicate":
-                self.status.duplicate_results += 1
-            elif verdict == "late":
-                self.status.late_results += 1
-            else:
-                self.status.unknown_results += 1
-        self._update_jobs()
-        return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status=verdict)
-
-
-def invalid_requests(batch: Any, spec: Any) -> dict:
-    """{index: failed EvalResult} for requests no worker can evaluate (non-finite or
-    wrongly sized points, variables out of range): they are answered here as failed
-    evaluations, which the optimizer handles, instead of being leased forever."""
-    def failed(reason: str):
-        return EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq),
-                          ok=False, reason=reason)
-
-    base = np.asarray(batch.base_x, dtype=np.float64)
-    base_ok = base.shape == (spec.n,) and bool(np.all(np.isfinite(base)))
-    out = {}
-    for r in batch.requests:
-        if r.kind in ("base", "perturb") and not base_ok:
-            out[r.index] = failed("invalid request: base_x non-finite or of the wrong size")
-        elif r.kind == "perturb" and not (0 <= r.var < spec.n and math.isfinite(r.step)):
-            out[r.index] = failed(f"invalid request: perturb var {r.var}, step {r.step}")
-        elif r.kind == "point":
-            x = None if r.x is None else np.asarray(r.x, dtype=np.float64)
-            if x is None or x.shape != (spec.n,) or not np.all(np.isfinite(x)):
-                out[r.index] = failed("invalid request: point x missing, non-finite or of the wrong size")
-        elif r.kind not in ("base", "perturb", "point"):
-            out[r.index] = failed(f"invalid request: unknown kind {r.kind!r}")
-    return out

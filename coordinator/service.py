@@ -32,13 +32,11 @@ from model.registry import make_problem
 from protocol import keys
 from protocol import site as site_mod
 from protocol.files import atomic_write
-from protocol.transport import StopFlag
+from protocol.session import StopFlag
 
 from . import checkpoint, iterlog, runconfig
 from . import sqp as opt
-
-# The job server moved to jobserver.py; these names stay importable from here.
-from .jobserver import MAX_LOSSES, NO_WORK_RETRY_S, STATUS_REFRESH_S, JobServer, Served, invalid_requests  # noqa: F401
+from .jobserver import JobServer, Served
 
 
 class RunFailed(RuntimeError):
@@ -162,9 +160,11 @@ def _fin(v: float) -> float | None:
 
 def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     on_iteration: Callable[[dict], None] | None = None,
-                    problem_factory: Callable | None = None) -> int:
+                    problem_factory: Callable | None = None,
+                    open_session: Callable | None = None) -> int:
     """Run (or resume) one optimization to its end; the exit code (0 = run ended normally,
-    result.json written; 1 = failed or stopped, with the reason printed)."""
+    result.json written; 1 = failed or stopped, with the reason printed). open_session: the
+    session opener (``protocol.site.open_role_session``'s signature; protocol.inproc in tests)."""
 
     def log(text: str) -> None:
         print(f"[coordinator] {text}", file=sys.stderr, flush=True)
@@ -209,8 +209,8 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
     site = site_mod.resolve(opts.site or getattr(server_cfg, "site", "") or None)
     try:
-        session = site_mod.open_role_session("coordinator", "peer", listen, connect, site,
-                                             opts.insecure, warn=log)
+        session = (open_session or site_mod.open_role_session)(
+            "coordinator", "peer", listen, connect, site, opts.insecure, warn=log)
     except site_mod.SiteError:
         raise
     except Exception as exc:  # e.g. the port is taken

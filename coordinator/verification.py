@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from protocol import messages as m
 
 from .sqp import EvalResult
@@ -33,9 +31,7 @@ class VerifyingServer:
         if v.action == "failed":
             self.log(f"batch {cur.batch.seq} job {r.index}: no two of {len(v.exclude)} answers agree; "
                      "answered as failed")
-            spec = self.s.spec
-            return EvalResult(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq), ok=False,
-                              reason="unverifiable: no two workers gave the same answer")
+            return EvalResult.failed(self.s.spec, "unverifiable: no two workers gave the same answer")
         self.status.verified_jobs += 1
         for liar in v.liars:
             self.status.verify_mismatches += 1

@@ -17,9 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from coordinator import sqp as opt
-from coordinator.service import JobServer, Served
+from coordinator.jobserver import JobServer, Served
 from model.api import Evaluation, ProblemSpec, perturb
-from protocol.transport import StopFlag, open_session
+from protocol.session import StopFlag
+from protocol.transport import open_session
 
 from .local import free_port
 
@@ -73,7 +74,8 @@ class _Pool:
 
 
 def _start(n: int, tag: str) -> _Pool:
-    from worker.service import WorkerConfig, spawn_workers
+    from worker.pool import spawn_workers
+    from worker.service import WorkerConfig
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = WorkerConfig(connect=(endpoint,), worker_id=f"bench{tag}{os.getpid()}",
                        host=socket.gethostname())
@@ -107,7 +109,7 @@ def _warmup(spec, workers: int) -> opt.Batch:
 def _serve(pool: _Pool, problem: str, spec, batches, batch_size: int, n_workers: int,
            lease_timeout_s: float = 600.0) -> "_Runs":
     """Serve ``batches`` (after the workers are up); their figures (see _Runs)."""
-    from worker.service import stop_workers
+    from worker.pool import stop_workers
     stop = StopFlag()
     try:
         with open_session("peer", listen=(pool.endpoint,)) as session:

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from coordinator.service import CoordinatorOptions, run_coordinator
-from protocol.transport import StopFlag
+from protocol.session import StopFlag
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -44,7 +44,8 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
     can run side by side); the workers connect to it."""
     import threading
 
-    from worker.service import Supervisor, WorkerConfig
+    from worker.pool import Supervisor
+    from worker.service import WorkerConfig
 
     stop = StopFlag()
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"

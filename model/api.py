@@ -76,6 +76,30 @@ def perturb(x: np.ndarray, index: int, step: float) -> np.ndarray:
     return xp
 
 
+def value_error(sizes: Any, cost: float, eq, ineq, res, ok: bool = True) -> tuple[str, str]:
+    """Why these values cannot be an evaluation of a problem of these ``sizes`` (anything with
+    n_eq, n_ineq, n_res: a ProblemSpec, the optimizer's state), as (field, what is wrong), or
+    ("", "") when they can: eq must be (n_eq,) and ineq (n_ineq,); an ok
+    evaluation's res must be (n_res,) and every number of it finite (field "values"); a failed
+    one (ok False) carries placeholders, whose sizes alone are checked. The one rule the worker
+    (its problem's answers), the job server (answers off the wire) and the optimizer (what it
+    is told) apply, each wording the refusal for its side."""
+    eq, ineq = np.asarray(eq, dtype=np.float64), np.asarray(ineq, dtype=np.float64)
+    if eq.shape != (sizes.n_eq,):
+        return "eq", f"shape {eq.shape}, the problem has n_eq={sizes.n_eq}"
+    if ineq.shape != (sizes.n_ineq,):
+        return "ineq", f"shape {ineq.shape}, the problem has n_ineq={sizes.n_ineq}"
+    if not ok:
+        return "", ""
+    res = np.asarray(res, dtype=np.float64)
+    if res.shape != (sizes.n_res,):
+        return "res", f"shape {res.shape}, the problem has n_res={sizes.n_res}"
+    if not (np.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(ineq))
+            and np.all(np.isfinite(res))):
+        return "values", "non-finite value in an ok result"
+    return "", ""
+
+
 def failed(spec: ProblemSpec, reason: str, info: Mapping[str, float] | None = None) -> Evaluation:
     """An Evaluation meaning "no usable value": finite placeholders, ok=False."""
     return Evaluation(cost=0.0, eq=np.zeros(spec.n_eq), ineq=np.zeros(spec.n_ineq),

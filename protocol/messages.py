@@ -33,8 +33,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VERSION = 3  # 2 was spoken by two lines of development (ResultMsg.res / lease tokens); 3 = both:
-#            residual arrays and lease tokens, also on every result of a ResultBatch
+VERSION = 4  # 2 was spoken by two lines of development (ResultMsg.res / lease tokens); 3 = both:
+#            residual arrays and lease tokens, also on every result of a ResultBatch; 4: without
+#            LeaseRequest.known_batch and Lease.deadline_s (sent, never read by the other side)
 
 JOB_KINDS = ("base", "perturb", "point")
 
@@ -95,15 +96,13 @@ class BatchAnnounce:
 
 @dataclass(frozen=True)
 class LeaseRequest:
-    """A worker asks for up to ``max_jobs`` jobs; ``known_batch`` is the batch id whose
-    announcement it holds (-1: none). worker_key: the worker process's secret (16-64 hex
-    chars, made once per process, sent nowhere else)."""
+    """A worker asks for up to ``max_jobs`` jobs. worker_key: the worker process's secret (32-64
+    hex chars, made once per process, sent nowhere else)."""
 
     run_id: str
     worker_id: str
     host: str
     max_jobs: int
-    known_batch: int = -1
     worker_key: str = ""
     VERSION: int = VERSION
 
@@ -122,14 +121,14 @@ class Job:
 
 @dataclass(frozen=True)
 class Lease:
-    """Jobs leased to one worker until ``deadline_s`` seconds after the coordinator sent it.
-    token: unguessable; every ResultMsg for these jobs must carry it. worker: the identity
-    the coordinator knows the worker by (keys.worker_identity)."""
+    """Jobs leased to one worker (the coordinator leases them again when no result came for
+    its [server] lease_timeout_s; a worker needs no deadline of its own: it works its lease in
+    order and reports progress). token: unguessable; every ResultMsg for these jobs must
+    carry it. worker: the identity the coordinator knows the worker by (keys.worker_identity)."""
 
     run_id: str
     batch_id: int
     iteration: int
-    deadline_s: float
     jobs: tuple[Job, ...] = ()
     token: str = ""
     worker: str = ""

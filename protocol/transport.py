@@ -1,113 +1,26 @@
-"""The one module of gaitopt that imports zenoh (1.x API).
+"""The one module of gaitopt that imports zenoh (1.x API): protocol.session's ``Session`` over
+Zenoh.
 
-What it gives the services:
 - ``open_session(mode, listen, connect)``: multicast scouting off, explicit endpoints, a short
   link lease (so a frozen or partitioned peer's liveliness tokens vanish in ~2-3 s); a context
   manager that always closes (a session left open can hang the interpreter at exit).
-- ``Session.serve(key, tag, inbox)``: a queryable whose queries are handed, as ``Incoming``
-  items, to the caller's thread-safe ``queue.Queue``. Nothing is done inside a zenoh callback:
-  a daemon pump thread reads the queryable's channel and forwards; the owner replies from its
-  own thread with ``Incoming.reply`` (which always finalizes the query).
-- ``Session.request(key, payload, timeout)``: one query; an empty reply set, a ReplyError or a
-  timeout are failures (``Reply.data is None`` and ``Reply.reason`` says why).
-- liveliness tokens and a liveliness watcher that forwards PUT/DELETE to a queue.
-- ``StopFlag``: SIGTERM/SIGINT set an event instead of raising, so loops end and close cleanly.
+- ``ZenohSession.serve``: nothing is done inside a zenoh callback: a daemon pump thread reads
+  the queryable's channel and forwards each query to the owner's queue as an ``Incoming``.
+- a router from a zenohd config file, and the bare request rate ``query_floor_rps`` that
+  `gaitopt bench dispatch` compares the job server with.
 """
 from __future__ import annotations
 
 import json
 import queue
-import signal
 import threading
-from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import zenoh
 
+from .session import Incoming, LivelinessEvent, Reply
+
 DEFAULT_LEASE_MS = 2000  # link lease: a silent peer is declared dead after ~this (notes 1.5)
-
-
-@dataclass(frozen=True)
-class Reply:
-    """Outcome of ``Session.request``: data (bytes) on success, else None and a reason."""
-
-    data: bytes | None
-    reason: str = ""
-
-
-@dataclass
-class Incoming:
-    """A query handed to the owner's queue. ``reply``/``reply_error`` finalize it (exactly
-    once; later calls do nothing)."""
-
-    tag: str
-    key: str
-    payload: bytes
-    _query: Any
-    _reply_key: str
-    _done: bool = False
-
-    def reply(self, data: bytes) -> None:
-        self._finish(data, error=False)
-
-    def reply_error(self, data: bytes) -> None:
-        self._finish(data, error=True)
-
-    def drop(self) -> None:
-        """Finalize without a reply (the querier then sees an empty reply set)."""
-        if not self._done:
-            self._done = True
-            try:
-                self._query.drop()
-            except Exception:  # session already closed
-                pass
-
-    def _finish(self, data: bytes, error: bool) -> None:
-        if self._done:
-            return
-        self._done = True
-        try:
-            with self._query:  # __exit__ drops the query = final reply (zenoh #1409)
-                if error:
-                    self._query.reply_err(data)
-                else:
-                    self._query.reply(self._reply_key, data)
-        except Exception:  # the querier is gone or the session closed: nothing to tell
-            pass
-
-
-@dataclass(frozen=True)
-class LivelinessEvent:
-    """A worker token appeared (alive=True) or disappeared (alive=False)."""
-
-    tag: str
-    key: str
-    alive: bool
-
-
-class StopFlag:
-    """An event set by SIGTERM/SIGINT (installed only in the main thread)."""
-
-    def __init__(self, install: bool = True):
-        self.event = threading.Event()
-        self.signal_name = ""
-        if install and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, self._on_signal)
-
-    def _on_signal(self, signum, _frame) -> None:
-        self.signal_name = signal.Signals(signum).name
-        self.event.set()
-
-    def is_set(self) -> bool:
-        return self.event.is_set()
-
-    def set(self) -> None:
-        self.event.set()
-
-    def wait(self, seconds: float) -> bool:
-        """Sleep up to ``seconds``, waking early when stopped; True if stopped."""
-        return self.event.wait(max(0.0, seconds))
 
 
 def make_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
@@ -131,7 +44,7 @@ def make_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = 
     return conf
 
 
-class Session:
+class ZenohSession:
     """A zenoh session plus the entities gaitopt declares on it; close() undeclares all."""
 
     def __init__(self, zsession: Any):
@@ -142,7 +55,7 @@ class Session:
         self._lock = threading.Lock()
 
     # --- context manager: always close
-    def __enter__(self) -> "Session":
+    def __enter__(self) -> "ZenohSession":
         return self
 
     def __exit__(self, *exc) -> None:
@@ -289,21 +202,21 @@ def router_config_from_file(path: str, listen: Sequence[str] = (),
 
 def open_router_from_file(path: str, listen: Sequence[str] = (),
                           connect: Sequence[str] = (),
-                          settings: Mapping[str, Any] | None = None) -> Session:
+                          settings: Mapping[str, Any] | None = None) -> ZenohSession:
     """Open a router session from a zenohd config file (see router_config_from_file)."""
     conf = router_config_from_file(path, listen, connect, settings)
     zenoh.init_log_from_env_or("off")
-    return Session(zenoh.open(conf))
+    return ZenohSession(zenoh.open(conf))
 
 
 def open_session(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
                  lease_ms: int = DEFAULT_LEASE_MS,
-                 settings: Mapping[str, Any] | None = None) -> Session:
+                 settings: Mapping[str, Any] | None = None) -> ZenohSession:
     """Open a zenoh session (see make_config); use as ``with open_session(...) as s:``."""
     # zenoh's own log goes to stdout, which must stay clean for --json output; our code
     # reports every failure itself. RUST_LOG=error (or info, debug) turns it back on.
     zenoh.init_log_from_env_or("off")
-    return Session(zenoh.open(make_config(mode, listen, connect, lease_ms, settings)))
+    return ZenohSession(zenoh.open(make_config(mode, listen, connect, lease_ms, settings)))
 
 
 # ----------------------------------------------------------------------------- transport floor

@@ -33,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from model.configtools import ConfigError
     from protocol import keys
-    from worker.service import WorkerConfig, default_worker_id, run_pool
+    from worker.pool import run_pool
+    from worker.service import WorkerConfig, default_worker_id
 
     if args.processes == 0:  # one per usable CPU (honours taskset, cgroup cpusets, Slurm)
         args.processes = len(os.sched_getaffinity(0))

@@ -6,26 +6,27 @@ announcement (problem name, config TOML, digest, base x), and every result is ke
 which the coordinator leases again. A bad job or an exception in evaluation becomes an
 ok=False result with the reason; the worker never dies of one job. When the coordinator is
 gone it waits with backoff and carries on with the same (resumed) or a new run.
+
+This module is the loop (discovery, leases, delivery, backoff); evaluating a job is
+worker/evaluate.py, running several worker processes worker/pool.py.
 """
 from __future__ import annotations
 
-import math
 import os
 import re
 import secrets
 import socket
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
-from typing import Any
-
-import numpy as np
+from typing import Any, Callable
 
 from protocol import codec, keys
 from protocol import messages as m
 from protocol import site as site_mod
-from protocol.transport import Session, StopFlag
+from protocol.session import Session, StopFlag
+
+from .evaluate import BatchContext, ProblemCache, evaluate_job
 
 #: s of evaluation after which a worker sends the results it holds even if its lease is not done
 RESULT_FLUSH_S = 0.5
@@ -68,83 +69,14 @@ class _Backoff:
         self.cur = self.lo
 
 
-@dataclass
-class _BatchCtx:
-    announce: m.BatchAnnounce
-    problem: Any  # model.api.Problem, or None if it could not be built
-    error: str  # why problem is None
-    nominal: Any = None
-    nominal_error: str = ""
-    nominal_done: bool = False
-
-
-def _result_of(ctx: _BatchCtx, job: m.Job, worker_id: str, run_id: str, token: str = "") -> m.ResultMsg:
-    """Evaluate one job; never raises (failures become ok=False with the reason)."""
-    t0 = time.process_time()
-    spec = getattr(ctx.problem, "spec", None)
-    n_eq = spec.n_eq if spec is not None else 0
-    n_ineq = spec.n_ineq if spec is not None else 0
-
-    def fail(reason: str, worker_error: bool = True) -> m.ResultMsg:
-        # worker_error: a failure of this worker (not of the model at x): never the job's answer
-        text = (m.WORKER_ERROR + reason) if worker_error else reason
-        return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
-                           worker_id=worker_id, cost=0.0, eq=np.zeros(n_eq),
-                           ineq=np.zeros(n_ineq), ok=False, reason=text[:500],
-                           cpu_s=max(0.0, time.process_time() - t0), token=token)
-
-    if ctx.problem is None:
-        return fail(ctx.error)
-    base = ctx.announce.base_x
-    if job.kind in ("base", "perturb") and base.shape != (spec.n,):
-        return fail(f"bad batch: base_x has shape {base.shape}, problem needs ({spec.n},)")
-    try:
-        if job.kind == "base":
-            ev = ctx.problem.evaluate(base)
-        elif job.kind == "point":
-            if job.x is None or job.x.shape != (spec.n,):
-                return fail(f"bad job {job.index}: point x must have shape ({spec.n},)")
-            ev = ctx.problem.evaluate(job.x)
-        elif job.kind == "perturb":
-            if not 0 <= job.var < spec.n:
-                return fail(f"bad job {job.index}: var {job.var} not in [0, {spec.n})")
-            if not ctx.nominal_done:
-                ctx.nominal_done = True
-                try:
-                    ctx.nominal = ctx.problem.nominal(base)
-                except Exception as exc:  # noqa: BLE001 - reported, not fatal
-                    ctx.nominal_error = f"nominal failed: {type(exc).__name__}: {exc}"
-            if ctx.nominal_error:
-                return fail(ctx.nominal_error)
-            ev = ctx.problem.evaluate_perturbed(ctx.nominal, job.var, job.step)
-        else:
-            return fail(f"bad job {job.index}: unknown kind {job.kind!r}")
-    except Exception as exc:  # noqa: BLE001 - one bad job must not kill the worker
-        return fail(f"exception: {type(exc).__name__}: {exc}")
-    eq = np.asarray(ev.eq, dtype=np.float64).reshape(-1)
-    ineq = np.asarray(ev.ineq, dtype=np.float64).reshape(-1)
-    res = np.asarray(getattr(ev, "res", np.zeros(0)), dtype=np.float64).reshape(-1)
-    n_res = getattr(spec, "n_res", 0)
-    cost = float(ev.cost)
-    if eq.shape != (n_eq,) or ineq.shape != (n_ineq,):
-        return fail(f"evaluation gave eq {eq.shape}, ineq {ineq.shape}; expected ({n_eq},), ({n_ineq},)")
-    if not ev.ok:  # an outcome of the model at x (diverged, ...): deterministic, the answer
-        return fail(ev.reason or "evaluation not ok", worker_error=False)
-    if res.shape != (n_res,):
-        return fail(f"evaluation gave res {res.shape}; expected ({n_res},)")
-    if not (math.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(ineq))
-            and np.all(np.isfinite(res))):
-        return fail("non-finite evaluation", worker_error=False)
-    return m.ResultMsg(run_id=run_id, batch_id=ctx.announce.batch_id, index=job.index,
-                       worker_id=worker_id, cost=cost, eq=eq, ineq=ineq, ok=True,
-                       reason=(ev.reason or "")[:500], cpu_s=max(0.0, time.process_time() - t0),
-                       res=res, token=token)
-
-
 class Worker:
     """One worker process: ``run()`` loops until stopped, returns the exit code (0)."""
 
-    def __init__(self, config: WorkerConfig, stop: StopFlag, problem_factory=None):
+    def __init__(self, config: WorkerConfig, stop: StopFlag, problem_factory=None,
+                 open_session: Callable[..., Session] | None = None):
+        """problem_factory: (name, section, where) -> Problem instead of the registry's (a
+        module-level function: spawned children import it). open_session: the session opener
+        (``protocol.site.open_role_session``'s signature; an in-process transport in tests)."""
         keys.check_id(config.worker_id, "worker id")
         self.cfg = config
         # This process's secret: sent only in lease requests; the coordinator knows us by
@@ -153,16 +85,15 @@ class Worker:
         self.identity = keys.worker_identity(config.worker_id, self.key)
         self.site = site_mod.resolve(config.site or None)
         site_mod.check_endpoints(config.connect, self.site, config.insecure)  # fail at start
-        # (name, section, where) -> Problem; model.registry.make_problem unless a benchmark
-        # substitutes its own (a module-level function, so spawned children can import it).
-        self.problem_factory = problem_factory
+        self.problems = ProblemCache(problem_factory)
+        self._open_session = open_session or site_mod.open_role_session
         self.stop = stop
         self.session: Session | None = None
         self.run_id: str | None = None
         self.token: Any = None
-        self.ctx: _BatchCtx | None = None
-        self.problems: dict[tuple[str, str, str], Any] = {}
+        self.ctx: BatchContext | None = None
         self.jobs_done = 0
+        self._lease_failures = 0  # lease requests in a row without a reply
         self._error_backoff = _Backoff(0.5, max(0.5, config.backoff_max_s))
 
     def log(self, text: str, always: bool = True) -> None:
@@ -175,7 +106,7 @@ class Worker:
         attempts = 0
         while not self.stop.is_set():
             try:
-                self.session = site_mod.open_role_session(
+                self.session = self._open_session(
                     "worker", "client", connect=self.cfg.connect, site=self.site,
                     insecure=self.cfg.insecure,
                     warn=lambda t: self.log(t, always=attempts == 0))
@@ -226,25 +157,6 @@ class Worker:
         self.ctx = None
 
     # ------------------------------------------------------------------ batches and jobs
-    def _problem(self, ann: m.BatchAnnounce) -> tuple[Any, str]:
-        key = (ann.problem, ann.problem_digest, ann.problem_config_toml)
-        if key in self.problems:
-            return self.problems[key], ""
-        try:
-            from model.registry import make_problem
-            factory = self.problem_factory or make_problem
-            section = tomllib.loads(ann.problem_config_toml) if ann.problem_config_toml else {}
-            problem = factory(ann.problem, section, "batch announcement")
-        except Exception as exc:  # noqa: BLE001 - reported in every result of the batch
-            return None, f"cannot build problem {ann.problem!r}: {type(exc).__name__}: {exc}"
-        if problem.spec.digest != ann.problem_digest:
-            return None, (f"problem digest mismatch: worker built {problem.spec.digest[:16]}, "
-                          f"run expects {ann.problem_digest[:16]}")
-        if len(self.problems) >= 2:  # keep memory bounded (a gait problem is large)
-            self.problems.pop(next(iter(self.problems)))
-        self.problems[key] = problem
-        return problem, ""
-
     def _fetch_batch(self, batch_id: int, token: str) -> bool:
         if self.ctx is not None and self.ctx.announce.batch_id == batch_id:
             return True
@@ -254,10 +166,10 @@ class Worker:
                                            worker_id=self.cfg.worker_id, token=token),
                               (m.BatchAnnounce,))
             if isinstance(ann, m.BatchAnnounce) and ann.batch_id == batch_id:
-                problem, err = self._problem(ann)
+                problem, err = self.problems.get(ann)
                 if err:
                     self.log(err)
-                self.ctx = _BatchCtx(announce=ann, problem=problem, error=err)
+                self.ctx = BatchContext(announce=ann, problem=problem, error=err)
                 return True
             if isinstance(ann, m.ErrorReply):
                 self.log(f"batch {batch_id} refused: {ann.reason}")
@@ -342,7 +254,7 @@ class Worker:
             if self.stop.is_set():
                 flush(False)
                 return None  # hand back the rest: our token goes away, the coordinator requeues
-            res = _result_of(self.ctx, job, self.cfg.worker_id, self.run_id, lease.token)
+            res = evaluate_job(self.ctx, job, self.cfg.worker_id, self.run_id, lease.token)
             if m.is_worker_error(res.ok, res.reason):
                 flush(False)
                 self._send(res)
@@ -358,152 +270,61 @@ class Worker:
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
+        """Find the run, lease, work, deliver, until stopped; the exit code (0)."""
         if not self._open():
             return 0
         try:
             back = _Backoff(0.05, self.cfg.backoff_max_s)
-            failures = 0
             while not self.stop.is_set():
                 if self.run_id is None:
                     if not self._discover():
                         self.stop.wait(back.next())
                         continue
                     back.reset()
-                req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id,
-                                     host=self.cfg.host, max_jobs=self.cfg.max_jobs,
-                                     known_batch=self.ctx.announce.batch_id if self.ctx else -1,
-                                     worker_key=self.key)
-                rep = self._query(keys.lease(self.run_id), req, (m.Lease, m.NoWork))
+                rep = self._request_lease()
                 if rep is None:  # coordinator gone or restarting: wait, then look again
-                    failures += 1
-                    if failures >= 5:
-                        failures = 0
-                        self._discover()
                     self.stop.wait(back.next())
                     continue
-                failures = 0
                 back.reset()
-                if isinstance(rep, m.ErrorReply):
-                    self.log(f"lease refused: {rep.reason}")
-                    self._forget_run()
-                    self.stop.wait(0.5)
-                elif isinstance(rep, m.NoWork):
-                    self.stop.wait(min(max(rep.retry_s, 0.01), 5.0))
-                elif rep.run_id == self.run_id:
-                    # a lease's last results ask for the next lease in the same round trip
-                    nxt = self._work(rep)
-                    while isinstance(nxt, m.Lease) and nxt.run_id == self.run_id and not self.stop.is_set():
-                        nxt = self._work(nxt)
-                    if isinstance(nxt, m.NoWork):
-                        self.stop.wait(min(max(nxt.retry_s, 0.01), 5.0))
+                self._take(rep)
         finally:
             self.log(f"stopping ({self.stop.signal_name or 'done'}); {self.jobs_done} jobs accepted",
                      always=self.cfg.verbose or bool(self.stop.signal_name))
             self.session.close()
         return 0
 
+    def _request_lease(self):
+        """A LeaseRequest's reply (Lease, NoWork or ErrorReply), or None when none came; after
+        five in a row without one, the run is looked up again (resumed, or a new one)."""
+        req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id, host=self.cfg.host,
+                             max_jobs=self.cfg.max_jobs, worker_key=self.key)
+        rep = self._query(keys.lease(self.run_id), req, (m.Lease, m.NoWork))
+        if rep is not None:
+            self._lease_failures = 0
+            return rep
+        self._lease_failures += 1
+        if self._lease_failures >= 5:
+            self._lease_failures = 0
+            self._discover()
+        return None
+
+    def _take(self, rep) -> None:
+        """Act on a lease request's reply: work a Lease (and the leases its last results bring
+        back in the same round trip), wait out a NoWork, forget the run on a refusal."""
+        if isinstance(rep, m.ErrorReply):
+            self.log(f"lease refused: {rep.reason}")
+            self._forget_run()
+            self.stop.wait(0.5)
+            return
+        if isinstance(rep, m.Lease) and rep.run_id == self.run_id:
+            rep = self._work(rep)  # (it hands the lease back at once when stopping)
+            while isinstance(rep, m.Lease) and rep.run_id == self.run_id and not self.stop.is_set():
+                rep = self._work(rep)
+        if isinstance(rep, m.NoWork):
+            self.stop.wait(min(max(rep.retry_s, 0.01), 5.0))
+
 
 def run_worker(config: WorkerConfig, problem_factory=None) -> int:
     """Entry point of one worker process (also the target of spawned children)."""
     stop = StopFlag()
     return Worker(config, stop, problem_factory).run()
-
-
-def _die_with_parent() -> None:
-    """Linux: SIGTERM this process when its parent dies (a kill -9 of `solve` or of a pool
-    must not leave orphan workers retrying for ever). Best effort elsewhere."""
-    import ctypes
-    import signal
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1 (prctl(2))
-    except (OSError, AttributeError):
-        pass
-
-
-def _child_main(config: WorkerConfig, problem_factory, parent_pid: int) -> int:
-    _die_with_parent()
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        return 0
-    return run_worker(config, problem_factory)
-
-
-def _spawn_one(config: WorkerConfig, worker_id: str, problem_factory):
-    import multiprocessing as mp
-
-    cfg = WorkerConfig(**{**config.__dict__, "worker_id": worker_id})
-    p = mp.get_context("spawn").Process(target=_child_main, args=(cfg, problem_factory, os.getpid()),
-                                        name=cfg.worker_id)
-    p.start()
-    return p
-
-
-def spawn_workers(config: WorkerConfig, processes: int, problem_factory=None) -> list:
-    """Start ``processes`` worker processes with the "spawn" method (never fork: a child
-    forked after a zenoh session exists hangs); ids are <worker_id>-<i>."""
-    return [_spawn_one(config, f"{config.worker_id}-{i}", problem_factory) for i in range(processes)]
-
-
-class Supervisor:
-    """Keeps ``processes`` local workers alive: a child that died (kill -9, a crash) is
-    replaced by a new one with a fresh id, up to ``restarts`` replacements in all."""
-
-    def __init__(self, config: WorkerConfig, processes: int, problem_factory=None,
-                 restarts: int | None = None, log=None):
-        self.config, self.factory = config, problem_factory
-        self.children = spawn_workers(config, processes, problem_factory)
-        self.budget = 4 * processes if restarts is None else restarts
-        self.replaced = 0
-        self.log = log or (lambda text: print(text, file=sys.stderr, flush=True))
-
-    def check(self) -> int:
-        """Replace dead children (within the budget); returns how many were replaced now."""
-        n = 0
-        for i, p in enumerate(self.children):
-            if p.is_alive() or self.replaced >= self.budget:
-                continue
-            self.replaced += 1
-            wid = f"{self.config.worker_id}-{i}r{self.replaced}"
-            self.log(f"[supervisor] worker {p.name} exited (code {p.exitcode}); starting {wid}")
-            self.children[i] = _spawn_one(self.config, wid, self.factory)
-            n += 1
-        return n
-
-    def stop(self) -> None:
-        stop_workers(self.children)
-
-
-def stop_workers(children: list, timeout: float = 30.0) -> None:
-    """SIGTERM every child, wait up to ``timeout`` s, then kill what is left."""
-    import signal
-
-    for p in children:
-        if p.is_alive() and p.pid:
-            try:
-                os.kill(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    end = time.monotonic() + timeout
-    for p in children:
-        p.join(timeout=max(0.1, end - time.monotonic()))
-    for p in children:
-        if p.is_alive():
-            p.kill()
-            p.join(timeout=5)
-
-
-def run_pool(config: WorkerConfig, processes: int, problem_factory=None) -> int:
-    """Run ``processes`` workers, each a spawned process with its own session (the parent
-    opens no zenoh session). SIGTERM/SIGINT are passed on; 0 if every child exits 0."""
-    if processes <= 1:
-        return run_worker(config, problem_factory)
-    stop = StopFlag()
-    sup = Supervisor(config, processes, problem_factory)
-    try:
-        while not stop.wait(0.5):
-            sup.check()
-            if not any(p.is_alive() for p in sup.children):
-                break
-    finally:
-        sup.stop()
-    return 0 if all(p.exitcode == 0 for p in sup.children) else 1

@@ -87,7 +87,9 @@ def tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> O
         if accepted is None and acceptable(st, a, r):
             accepted = (j, a, req.x, r)
     full_rejected = st.ls_round == 0 and usable[0][0] and (accepted is None or accepted[0] != 0)
-    if cfg.second_order_correction and full_rejected:
+    # without constraints a correction has nothing to correct (its step is the same QP's):
+    # skip the extra batch (seen as "soc" rounds in the walking feasibility stage)
+    if cfg.second_order_correction and full_rejected and st.n_eq + st.n_ineq > 0:
         # Full step rejected although it could be evaluated (Maratos effect, or curvature of
         # the constraints): re-solve the QP with the constraint values at the trial point,
         # c~ = c(x + s) - Jc s (N&W eq. 18.51), and try that point before backtracking.

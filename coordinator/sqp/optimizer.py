@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from model.api import ProblemSpec
+from model.api import ProblemSpec, value_error
 
 from .convergence import stationarity
 from .fd import fd_fresh, gradient_plan, tell_gradient
@@ -117,20 +117,19 @@ def ask(state: OptState) -> Batch | None:
                  requests=tuple(reqs), seq=state.batch_seq)
 
 
-def _usable(r: EvalResult, me: int, mi: int, where: str, nr: int = 0) -> tuple[bool, str]:
+def _usable(r: EvalResult, st: OptState, where: str) -> tuple[bool, str]:
+    """(True, "") for a result the phase handlers may use, else (False, why): a failed
+    evaluation, or values that do not fit the problem (a worker that evaluated another one:
+    its numbers are unusable, not a crash), by ``model.api.value_error``."""
     if not isinstance(r, EvalResult):
         raise TypeError(f"{where}: expected EvalResult, got {type(r).__name__}")
     if not r.ok:
         return False, r.reason or "failed"
-    if r.eq.shape != (me,) or r.ineq.shape != (mi,):
-        # A worker that evaluated another problem: its numbers are unusable, not a crash.
-        return False, (f"shape mismatch: eq{r.eq.shape} ineq{r.ineq.shape}, problem has "
-                       f"n_eq={me}, n_ineq={mi}")
-    if r.res.shape != (nr,):
-        return False, f"shape mismatch: res{r.res.shape}, problem has n_res={nr}"
-    if not (math.isfinite(r.cost) and np.all(np.isfinite(r.eq)) and np.all(np.isfinite(r.ineq))
-            and np.all(np.isfinite(r.res))):
-        return False, "non-finite value in an ok result"
+    field, why = value_error(st, r.cost, r.eq, r.ineq, r.res)
+    if field == "values":
+        return False, why
+    if field:
+        return False, f"shape mismatch: {field} {why}"
     return True, ""
 
 
@@ -150,8 +149,7 @@ def _tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
     if len(results) != len(batch.requests):
         raise ValueError(f"tell: batch {batch.seq} (iteration {batch.iteration}, {batch.phase}) has "
                          f"{len(batch.requests)} requests but {len(results)} results were given")
-    usable = [_usable(r, state.n_eq, state.n_ineq, f"tell: result {k}", state.n_res)
-              for k, r in enumerate(results)]
+    usable = [_usable(r, state, f"tell: result {k}") for k, r in enumerate(results)]
     nfail = sum(1 for u in usable if not u[0])
     common = dict(batch_seq=state.batch_seq + 1, evaluations=state.evaluations + len(results),
                   failed_evaluations=state.failed_evaluations + nfail)

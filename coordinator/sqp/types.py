@@ -113,6 +113,14 @@ class EvalResult:
         object.__setattr__(self, "ok", bool(self.ok))
 
     @classmethod
+    def failed(cls, sizes, reason: str) -> "EvalResult":
+        """The answer "no usable value" for a problem of ``sizes`` (n_eq, n_ineq: a
+        ProblemSpec): finite placeholders, ok False, no residuals; the job server's for jobs
+        no worker can or may answer."""
+        return cls(cost=0.0, eq=np.zeros(sizes.n_eq), ineq=np.zeros(sizes.n_ineq), ok=False,
+                   reason=reason)
+
+    @classmethod
     def from_evaluation(cls, ev: Evaluation) -> "EvalResult":
         return cls(cost=ev.cost, eq=ev.eq, ineq=ev.ineq, ok=ev.ok, reason=ev.reason,
                    res=getattr(ev, "res", np.zeros(0)) if ev.ok else np.zeros(0))

@@ -3,7 +3,7 @@ that such a worker neither stalls nor changes a run. Usage: python broken_worker
 import socket
 import sys
 
-from protocol.transport import StopFlag
+from protocol.session import StopFlag
 from worker.service import Worker, WorkerConfig
 
 

@@ -308,7 +308,7 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, r
     import tomllib
 
     from model.registry import make_problem
-    from worker import service as worker_service
+    from worker import evaluate as worker_evaluate
 
     port = free_port()
     ep = f"tls/127.0.0.1:{port}"
@@ -335,10 +335,10 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, r
             run_id=rid, batch_id=l0.batch_id, worker_id="bat0", token=l0.token))
         assert isinstance(ann, m.BatchAnnounce)
         # honest answers, computed by the worker's own evaluation code
-        ctx = worker_service._BatchCtx(announce=ann, error="", problem=make_problem(
+        ctx = worker_evaluate.BatchContext(announce=ann, error="", problem=make_problem(
             ann.problem, tomllib.loads(ann.problem_config_toml), "test"))
-        r0 = worker_service._result_of(ctx, l0.jobs[0], "bat0", rid, l0.token)
-        r1 = worker_service._result_of(ctx, l1.jobs[0], "bat0", rid, l1.token)  # bat1's job and token
+        r0 = worker_evaluate.evaluate_job(ctx, l0.jobs[0], "bat0", rid, l0.token)
+        r1 = worker_evaluate.evaluate_job(ctx, l1.jobs[0], "bat0", rid, l1.token)  # bat1's job and token
         assert r0.ok and r1.ok
         lie0 = dataclasses.replace(r0, cost=r0.cost + 1.0)  # taken, it would change the run's bits
 
@@ -366,7 +366,7 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, r
         nxt = rep.lease
         assert isinstance(nxt, m.Lease) and nxt.jobs, nxt
         assert nxt.worker == idents[0] and len(nxt.token) == 32 and nxt.token not in (l0.token, l1.token)
-        answers = [worker_service._result_of(ctx, j, "bat0", rid, nxt.token) for j in nxt.jobs]
+        answers = [worker_evaluate.evaluate_job(ctx, j, "bat0", rid, nxt.token) for j in nxt.jobs]
         # the old lease's token does not cover the new lease's jobs
         rep = mallory.ask(keys.result(rid), batch(*[dataclasses.replace(a, token=l0.token) for a in answers],
                                                   next_jobs=0))

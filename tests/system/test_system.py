@@ -475,7 +475,7 @@ def test_unsendable_requests_become_failed_evaluations():
     import numpy as np
 
     from coordinator import sqp as o
-    from coordinator.service import invalid_requests
+    from coordinator.leasing import invalid_requests
     from model.registry import make_problem
     spec = make_problem("hs071").spec
     b = o.Batch(iteration=0, phase="line_search", base_x=np.ones(4), seq=0, requests=(

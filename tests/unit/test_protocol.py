@@ -22,11 +22,11 @@ SAMPLES = [
     m.BatchAnnounce(run_id="run-1", iteration=3, batch_id=7, phase="gradient", problem="hs071",
                     problem_digest="ab" * 32, problem_config_toml='eval_delay_s = 0.5\nname = "é"\n',
                     base_x=X, n_jobs=5),
-    m.LeaseRequest(run_id="run-1", worker_id="w-1", host="node-a", max_jobs=8, known_batch=6),
-    m.Lease(run_id="run-1", batch_id=7, iteration=3, deadline_s=30.0,
+    m.LeaseRequest(run_id="run-1", worker_id="w-1", host="node-a", max_jobs=8),
+    m.Lease(run_id="run-1", batch_id=7, iteration=3,
             jobs=(m.Job(0, "base"), m.Job(1, "perturb", 2, -1.5e-8),
                   m.Job(2, "point", -1, 0.0, X * 0.5), m.Job(3, "point", x=np.zeros(0)))),
-    m.Lease(run_id="run-1", batch_id=7, iteration=3, deadline_s=30.0, jobs=()),
+    m.Lease(run_id="run-1", batch_id=7, iteration=3, jobs=()),
     m.NoWork(run_id="run-1", retry_s=0.25, reason="all jobs leased"),
     m.ResultMsg(run_id="run-1", batch_id=7, index=2, worker_id="w-1", cost=17.0140173,
                 eq=np.array([1e-300]), ineq=np.array([-2.5]), ok=True, reason="", cpu_s=0.01),
@@ -212,7 +212,7 @@ def test_wrong_array_size_is_refused():
 
 
 def test_invalid_enum_bool_and_utf8():
-    lease = bytearray(codec.encode(m.Lease("r", 1, 0, 1.0, (m.Job(0, "base"),))))
+    lease = bytearray(codec.encode(m.Lease("r", 1, 0, (m.Job(0, "base"),))))
     # ... u8 kind | i32 var | f64 step | u8 has_x | token "" (u32) | worker "" (u32)
     kind_at = len(lease) - 1 - 8 - 4 - 1 - 4 - 4
     lease[kind_at] = 9
@@ -229,7 +229,7 @@ def test_invalid_enum_bool_and_utf8():
     with pytest.raises(ProtocolError, match=r"ErrorReply\.reason: not valid utf-8"):
         codec.decode(bad_utf8)
     with pytest.raises(ProtocolError, match="unknown job kind 'teleport'"):
-        codec.encode(m.Lease("r", 1, 0, 1.0, (m.Job(0, "teleport"),)))
+        codec.encode(m.Lease("r", 1, 0, (m.Job(0, "teleport"),)))
 
 
 def test_no_pickle_anywhere_in_protocol():
@@ -254,60 +254,3 @@ def test_keys():
     for bad in ("a/b", "*", "", "a b", "x" * 129, "a$b"):
         with pytest.raises(ValueError):
             keys.lease(bad)
-
-
-def test_coordinator_survives_garbage_and_counts_it(tmp_path):
-    """Garbage, truncated and ill-addressed messages on every coordinator key: each gets an
-    ErrorReply, rejected_messages counts them, the coordinator keeps serving."""
-    import signal
-
-    from helpers_proc import Procs, StatusClient, free_port, wait_for
-
-    procs = Procs(tmp_path / "logs")
-    client = None
-    try:
-        port = free_port()
-        procs.start("coord", "coordinator", "--problem", "hs071", "--run-dir", str(tmp_path / "run"),
-                    "--listen", f"tcp/127.0.0.1:{port}")
-        client = StatusClient(f"tcp/127.0.0.1:{port}")
-        doc = wait_for(lambda: client.status(), "coordinator status", procs=procs)
-        rid = doc["run_id"]
-        good = m.LeaseRequest(run_id=rid, worker_id="w", host="h", max_jobs=1)
-        res = SAMPLES[8]
-        attacks = [
-            (keys.lease(rid), b"garbage", "bad magic"),
-            (keys.lease(rid), codec.encode(good)[:-3], "truncated"),
-            (keys.lease(rid), codec.encode(dataclasses.replace(good, run_id="other")), "unknown run id"),
-            (keys.lease(rid), codec.encode(m.ErrorReply("x")), "expected LeaseRequest"),
-            (keys.result(rid), codec.encode(dataclasses.replace(res, run_id=rid, batch_id=99)),
-             "unknown batch 99"),
-            (keys.result(rid), codec.encode(dataclasses.replace(res, run_id=rid, batch_id=0,
-                                                                  eq=np.zeros(3))), "n_eq=1"),
-            (keys.result(rid), _patch_f64(codec.encode(dataclasses.replace(res, run_id=rid)),
-                                          17.0140173, float("nan")), "must be finite"),
-            # a ResultBatch is refused whole when one item is wrong (nothing of it is taken)
-            (keys.result(rid), codec.encode(m.ResultBatch(run_id=rid, batch_id=0, worker_id="w-1", results=(
-                dataclasses.replace(res, run_id=rid, batch_id=0, index=0),
-                dataclasses.replace(res, run_id=rid, batch_id=0, worker_id="w-2")))), "results[1]: run/batch/worker"),
-            (keys.result(rid), codec.encode(m.ResultBatch(run_id=rid, batch_id=0, worker_id="w-1", results=(
-                dataclasses.replace(res, run_id=rid, batch_id=0, index=0),
-                dataclasses.replace(res, run_id=rid, batch_id=0, index=1, eq=np.zeros(3))))), "results[1]: ResultMsg.eq"),
-            (keys.RUN, b"\x00" * 3, "truncated"),
-            (keys.batch(rid, 0), codec.encode(m.BatchQuery(run_id=rid, batch_id=5, worker_id="w")),
-             "does not match key"),
-        ]
-        for key, payload, why in attacks:
-            rep = client.request(key, payload, 5.0)
-            assert rep is not None and rep.data is not None, (why, rep)
-            reply = codec.decode(rep.data)
-            assert isinstance(reply, m.ErrorReply) and why in reply.reason, (why, reply)
-        doc = client.status()
-        assert doc["rejected_messages"] == len(attacks)
-        assert doc["state"] == "waiting"  # still serving, nothing leased to garbage
-        assert procs.procs[0][1].poll() is None
-        procs.procs[0][1].send_signal(signal.SIGTERM)
-        assert procs.procs[0][1].wait(timeout=60) == 1  # stopped before the end: non-zero
-    finally:
-        if client is not None:
-            client.close()
-        procs.kill_all()

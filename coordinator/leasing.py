@@ -1,0 +1,144 @@
+"""The job server's side of leasing: who gets which jobs of the current batch, the batch
+announcement a lease gives access to, and the requests no worker can be sent.
+
+A mixin of JobServer (coordinator/jobserver.py): it reads and changes the server's current
+batch (``cur``: board, batch, announcement), ``status``, ``tokens``, ``barred`` and ``log``;
+the rules are protocol/messages.py's "Binding" and the module doc of jobserver.py.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.session import Incoming
+
+from .sqp import EvalResult
+
+NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
+
+
+class LeasingServer:
+    def _on_lease(self, inc: Incoming, req: m.LeaseRequest) -> None:
+        err = self._check_run_worker(req.run_id, req.worker_id)
+        if not err and req.max_jobs < 1:
+            err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
+        if err:
+            return self._reject(inc, err)
+        try:
+            ident = keys.worker_identity(req.worker_id, req.worker_key)
+        except ValueError as exc:
+            return self._reject(inc, f"LeaseRequest.worker_key: {exc}", refused="bad_worker_key")
+        if ident in self.barred:
+            return self._reject(inc, "this worker is barred: its answers were contradicted by "
+                                     "two other workers", refused="barred")
+        inc.reply(self._lease_answer(ident, req.host, req.max_jobs))
+
+    def _lease_answer(self, worker_id: str, host: str, max_jobs: int) -> bytes:
+        """The encoded Lease or NoWork for worker identity ``worker_id`` (keys.worker_identity:
+        proven by its key in a LeaseRequest, or by its lease tokens in a ResultBatch asking for
+        next_jobs) that holds nothing and asks for up to ``max_jobs`` jobs. The Lease carries a
+        new token; it must go only into the reply to the query that asked."""
+        w = self.status.workers.get(worker_id)
+        if w is None or not w.alive:
+            # Leases only to a session that holds its liveliness token (so each identity is
+            # a live session, admitted by the transport's access control).
+            self.status.refused["no_liveliness"] = self.status.refused.get("no_liveliness", 0) + 1
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.1,
+                                         reason="no liveliness token for this worker yet"))
+        if worker_id in self.barred:  # (a LeaseRequest of a barred worker is refused before)
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0, reason="this worker is barred"))
+        self.status.seen(worker_id, host)
+        now = time.monotonic()
+        if self.cur is not None:
+            # A worker asks for work only when it holds none (it runs one lease at a time), so
+            # jobs still leased to it never reached it: a lease reply that arrived after its
+            # request had timed out (a busy coordinator), or a batch it could not fetch. Requeue
+            # them now; renewing them instead kept them in flight for ever (a run stalled so).
+            stale = self.cur.board.worker_lost(worker_id)
+            if stale:
+                self.log(f"worker {worker_id} asks for work while holding jobs {stale[:10]}: "
+                         "their lease never reached it; requeued")
+        if self.cur is None:
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2, reason="between batches"))
+        if worker_id in self.cur.broken:
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
+                                         reason="this worker failed on this batch"))
+        # Spread small batches (line search, SOC) over the live workers: no more than an even
+        # share of what is queued per lease (never less than one job).
+        live = max(1, len(self.status.live_workers()))
+        share = -(-self.cur.board.counts()["queued"] // live)
+        # A worker that has not delivered an accepted result yet gets one job at a time (so
+        # ever new identities cannot hoard a batch).
+        # A proven worker that finds the queue empty takes over jobs held by unproven ones
+        # (the first result wins; honest duplicates are harmless): hoarders only delay a
+        # batch until some worker has proven itself.
+        cap = self.s.batch_size if w.jobs_done > 0 else 1
+        unproven = frozenset() if w.jobs_done == 0 else frozenset(
+            h for h, s in self.cur.board.stats.items() if s.in_flight > 0 and self._unproven(h))
+        idx = self.cur.board.lease(worker_id, now, max(1, min(max_jobs, cap, share)),
+                                   take_from=unproven)
+        if not idx:
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason="all jobs leased"))
+        reqs = self.cur.batch.requests
+        jobs = tuple(m.Job(index=int(i), kind=reqs[i].kind, var=int(reqs[i].var),
+                           step=float(reqs[i].step),
+                           x=None if reqs[i].x is None else np.asarray(reqs[i].x, dtype=np.float64))
+                     for i in idx)
+        self._update_jobs()
+        token = self.tokens.issue(worker_id, self.cur.batch.seq, idx,
+                                  cap=4 * (len(self.cur.batch.requests) + 256))
+        try:
+            return codec.encode(m.Lease(run_id=self.s.run_id, batch_id=self.cur.batch.seq,
+                                        iteration=self.cur.batch.iteration, jobs=jobs,
+                                        token=token, worker=worker_id))
+        except codec.ProtocolError as exc:  # our own request cannot be sent: never lease it
+            self.cur.board.restore_results({int(i): EvalResult.failed(self.s.spec, f"invalid request: {exc}")
+                                            for i in idx})
+            self.log(f"batch {self.cur.batch.seq}: jobs {list(idx)} cannot be encoded ({exc}); "
+                     f"answered as failed evaluations")
+            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.0, reason="try again"))
+
+    def _on_batch(self, inc: Incoming, q: m.BatchQuery) -> None:
+        err = self._check_run_worker(q.run_id, q.worker_id)
+        if err:
+            return self._reject(inc, err)
+        if keys.batch_id_of(inc.key) != q.batch_id:
+            return self._reject(inc, f"BatchQuery.batch_id {q.batch_id} does not match key {inc.key}")
+        if self.cur is not None and q.batch_id == self.cur.batch.seq:
+            rec, why = self.tokens.lookup(q.token, q.batch_id, None)
+            if rec is None:
+                return self._reject(inc, f"BatchQuery.token: {why}", refused="batch_without_lease")
+        if self.cur is None or q.batch_id != self.cur.batch.seq:
+            cur = None if self.cur is None else self.cur.batch.seq
+            return inc.reply(codec.encode(m.ErrorReply(
+                reason=f"batch {q.batch_id} is not being served (current: {cur})")))
+        inc.reply(self.cur.announce)
+
+
+def invalid_requests(batch: Any, spec: Any) -> dict:
+    """{index: failed EvalResult} for requests no worker can evaluate (non-finite or
+    wrongly sized points, variables out of range): they are answered here as failed
+    evaluations, which the optimizer handles, instead of being leased forever."""
+    def failed(reason: str):
+        return EvalResult.failed(spec, reason)
+
+    base = np.asarray(batch.base_x, dtype=np.float64)
+    base_ok = base.shape == (spec.n,) and bool(np.all(np.isfinite(base)))
+    out = {}
+    for r in batch.requests:
+        if r.kind in ("base", "perturb") and not base_ok:
+            out[r.index] = failed("invalid request: base_x non-finite or of the wrong size")
+        elif r.kind == "perturb" and not (0 <= r.var < spec.n and math.isfinite(r.step)):
+            out[r.index] = failed(f"invalid request: perturb var {r.var}, step {r.step}")
+        elif r.kind == "point":
+            x = None if r.x is None else np.asarray(r.x, dtype=np.float64)
+            if x is None or x.shape != (spec.n,) or not np.all(np.isfinite(x)):
+                out[r.index] = failed("invalid request: point x missing, non-finite or of the wrong size")
+        elif r.kind not in ("base", "perturb", "point"):
+            out[r.index] = failed(f"invalid request: unknown kind {r.kind!r}")
+    return out

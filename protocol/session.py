@@ -1,0 +1,129 @@
+"""What a session offers the services, apart from how it is carried: the ``Session`` interface
+and the values that cross it. protocol/transport.py implements it over Zenoh (the one module
+that imports zenoh), protocol/inproc.py inside one process (for tests of the distributed
+logic without processes or sockets).
+
+- ``Session.serve(key, tag, inbox)``: a queryable whose queries are handed, as ``Incoming``
+  items, to the caller's thread-safe ``queue.Queue``; the owner replies from its own thread
+  with ``Incoming.reply`` (which always finalizes the query). Nothing runs in a callback.
+- ``Session.request(key, payload, timeout)``: one query; an empty reply set, an error reply or
+  a timeout are failures (``Reply.data is None`` and ``Reply.reason`` says why).
+- liveliness tokens, and a watcher that forwards their appearing / vanishing to a queue.
+- ``StopFlag``: SIGTERM/SIGINT set an event instead of raising, so loops end and close cleanly.
+"""
+from __future__ import annotations
+
+import queue
+import signal
+import threading
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+
+@dataclass(frozen=True)
+class Reply:
+    """Outcome of ``Session.request``: data (bytes) on success, else None and a reason."""
+
+    data: bytes | None
+    reason: str = ""
+
+
+@dataclass
+class Incoming:
+    """A query handed to the owner's queue. ``reply``/``reply_error`` finalize it (exactly
+    once; later calls do nothing). ``_query`` is the transport's handle: reply(key, data),
+    reply_err(data), drop(), and a context manager whose exit finalizes it."""
+
+    tag: str
+    key: str
+    payload: bytes
+    _query: Any
+    _reply_key: str
+    _done: bool = False
+
+    def reply(self, data: bytes) -> None:
+        self._finish(data, error=False)
+
+    def reply_error(self, data: bytes) -> None:
+        self._finish(data, error=True)
+
+    def drop(self) -> None:
+        """Finalize without a reply (the querier then sees an empty reply set)."""
+        if not self._done:
+            self._done = True
+            try:
+                self._query.drop()
+            except Exception:  # session already closed
+                pass
+
+    def _finish(self, data: bytes, error: bool) -> None:
+        if self._done:
+            return
+        self._done = True
+        try:
+            with self._query:  # __exit__ drops the query = final reply (zenoh #1409)
+                if error:
+                    self._query.reply_err(data)
+                else:
+                    self._query.reply(self._reply_key, data)
+        except Exception:  # the querier is gone or the session closed: nothing to tell
+            pass
+
+
+@dataclass(frozen=True)
+class LivelinessEvent:
+    """A worker token appeared (alive=True) or disappeared (alive=False)."""
+
+    tag: str
+    key: str
+    alive: bool
+
+
+class Session(Protocol):
+    """The session interface the coordinator and the workers use (module doc)."""
+
+    @property
+    def zid(self) -> str: ...
+
+    def serve(self, key: str, tag: str, inbox: "queue.Queue", complete: bool = True) -> None: ...
+
+    def request(self, key: str, payload: bytes = b"", timeout: float = 5.0) -> Reply: ...
+
+    def token(self, key: str) -> Any: ...
+
+    def undeclare(self, entity: Any) -> None: ...
+
+    def watch_liveliness(self, key: str, tag: str, inbox: "queue.Queue") -> None: ...
+
+    def alive_tokens(self, key: str, timeout: float = 2.0) -> list[str]: ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> "Session": ...
+
+    def __exit__(self, *exc) -> None: ...
+
+
+class StopFlag:
+    """An event set by SIGTERM/SIGINT (installed only in the main thread)."""
+
+    def __init__(self, install: bool = True):
+        self.event = threading.Event()
+        self.signal_name = ""
+        if install and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.signal_name = signal.Signals(signum).name
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def set(self) -> None:
+        self.event.set()
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds``, waking early when stopped; True if stopped."""
+        return self.event.wait(max(0.0, seconds))
