@@ -320,3 +320,37 @@ class Recorder:
 
 
 __all__ = ["Simulator", "SimState", "RunEnd", "Recorder", "profile_steps"]
+
+
+def benchmark_step(n: int = 1000) -> dict:
+    """Time the hot-path sequence get_state, contact_kinematics, step (zero torques, heel forces
+    holding the body up) on a standing body; returns microseconds per step and parts."""
+    import time
+
+    from .body_links import STANDING_PELVIS_TY
+    from .gait2354 import COORD_INDEX, GRAVITY, N_DOF
+    with Body() as b:
+        q = np.zeros(N_DOF)
+        q[COORD_INDEX["pelvis_ty"]] = STANDING_PELVIS_TY
+        b.set_state(q, np.zeros(N_DOF))
+        tau = np.zeros(N_DOF)
+        f = np.zeros((10, 3))
+        f[[0, 1, 5, 6], 1] = b.mass * GRAVITY / 4
+        b.get_state()  # warm-up, untimed: the first calls load the compiled kernels (numba cache)
+        b.contact_kinematics()
+        b.step(tau, f)
+        t_get = t_ck = t_step = 0.0
+        for _ in range(n):
+            t0 = time.perf_counter()
+            b.get_state()
+            t1 = time.perf_counter()
+            b.contact_kinematics()
+            t2 = time.perf_counter()
+            b.step(tau, f)
+            t3 = time.perf_counter()
+            t_get += t1 - t0
+            t_ck += t2 - t1
+            t_step += t3 - t2
+        k = 1e6 / n
+        return {"n": n, "us_per_step": (t_get + t_ck + t_step) * k, "get_state_us": t_get * k,
+                "contact_kinematics_us": t_ck * k, "step_us": t_step * k}

@@ -3,8 +3,11 @@ import numpy as np
 import pytest
 
 from model import body as B
+from model import body_kernels as BK
+from model import body_links as L
 from model import kinematics as K
 from model.gait2354 import COORD_INDEX, TOTAL_MASS, bodies_json
+from model.rollout import benchmark_step
 
 G = np.array([0.0, -9.80665, 0.0])
 RANGES = np.array([c["range"] for b in bodies_json()["bodies"] for c in b["joint"]["coordinates"]])
@@ -23,7 +26,7 @@ def random_posture(rng) -> np.ndarray:
 
 def standing() -> np.ndarray:
     q = np.zeros(23)
-    q[COORD_INDEX["pelvis_ty"]] = B.STANDING_PELVIS_TY
+    q[COORD_INDEX["pelvis_ty"]] = L.STANDING_PELVIS_TY
     return q
 
 
@@ -54,16 +57,16 @@ def test_forward_kinematics_matches_numpy(body):
         for i, name in enumerate(body.body_names):
             R, p = fk[name]
             assert np.abs(pos[i] - p).max() < 1e-9, name
-            assert np.abs(B.quat_to_matrix(quat[i:i + 1])[0] - R).max() < 1e-9, name
+            assert np.abs(BK.quat_to_matrix(quat[i:i + 1])[0] - R).max() < 1e-9, name
         cp, cv = body.contact_kinematics()
-        ref = np.array([K.point_in_world(fk, n, pt) for n, pt in B.CONTACT_POINTS])
+        ref = np.array([K.point_in_world(fk, n, pt) for n, pt in L.CONTACT_POINTS])
         assert np.abs(cp - ref).max() < 1e-9
         # velocities: central differences of the numpy kinematics along qd
         h = 1e-6
 
         def pts(qq):
             f = K.forward_kinematics(qq)
-            return np.array([K.point_in_world(f, n, pt) for n, pt in B.CONTACT_POINTS])
+            return np.array([K.point_in_world(f, n, pt) for n, pt in L.CONTACT_POINTS])
 
         fd = (pts(q + h * qd) - pts(q - h * qd)) / (2 * h)
         assert np.abs(cv - fd).max() < 1e-6
@@ -81,7 +84,7 @@ def test_kinematics_current_after_step(body):
     q, _ = body.get_state()
     fk = K.forward_kinematics(q)
     cp, _ = body.contact_kinematics()
-    ref = np.array([K.point_in_world(fk, n, pt) for n, pt in B.CONTACT_POINTS])
+    ref = np.array([K.point_in_world(fk, n, pt) for n, pt in L.CONTACT_POINTS])
     assert np.abs(cp - ref).max() < 1e-9
     body.step(np.zeros(23), np.zeros((10, 3)))
     q, _ = body.get_state()
@@ -110,15 +113,15 @@ def test_forces_use_current_frames_after_a_step(path):
 
 
 def test_contact_points_layout():
-    assert len(B.CONTACT_POINTS) == 10
-    assert [b for b, _ in B.CONTACT_POINTS] == ["calcn_r"] * 4 + ["toes_r"] + ["calcn_l"] * 4 + ["toes_l"]
-    for (br, pr), (bl, pl) in zip(B.CONTACT_POINTS[:5], B.CONTACT_POINTS[5:]):
+    assert len(L.CONTACT_POINTS) == 10
+    assert [b for b, _ in L.CONTACT_POINTS] == ["calcn_r"] * 4 + ["toes_r"] + ["calcn_l"] * 4 + ["toes_l"]
+    for (br, pr), (bl, pl) in zip(L.CONTACT_POINTS[:5], L.CONTACT_POINTS[5:]):
         assert bl == br[:-2] + "_l" and pl == (pr[0], pr[1], -pr[2])
     q = standing()
     fk = K.forward_kinematics(q)
-    pts = np.array([K.point_in_world(fk, n, pt) for n, pt in B.CONTACT_POINTS])
+    pts = np.array([K.point_in_world(fk, n, pt) for n, pt in L.CONTACT_POINTS])
     assert np.abs(pts[:, 1]).max() < 1e-12  # flat foot on y = 0 in the neutral posture
-    assert 0.95 < B.STANDING_PELVIS_TY < 0.97
+    assert 0.95 < L.STANDING_PELVIS_TY < 0.97
     ankle = fk["talus_r"][1][1]
     assert 0.065 <= ankle <= 0.08  # sole below the ankle centre
     heel_to_toe = pts[4, 0] - pts[0, 0]
@@ -265,7 +268,7 @@ def test_bad_input_is_named(body):
 
 
 def test_benchmark_runs():
-    r = B.benchmark_step(50)
+    r = benchmark_step(50)
     assert r["n"] == 50 and r["us_per_step"] > 0.0
 
 
@@ -297,7 +300,7 @@ def _point_jacobians(q: np.ndarray) -> np.ndarray:
         dq[i] = h
         fp, fm = K.forward_kinematics(q + dq), K.forward_kinematics(q - dq)
         J[:, :, i] = [(K.point_in_world(fp, n, pt) - K.point_in_world(fm, n, pt)) / (2 * h)
-                      for n, pt in B.CONTACT_POINTS]
+                      for n, pt in L.CONTACT_POINTS]
     return J
 
 
@@ -314,8 +317,8 @@ def test_joint_forces_are_virtual_work_of_the_contact_forces():
             tau = np.zeros(23)
             tau[6:] = rng.normal(0.0, 50.0, 17)
             out = np.zeros(23)
-            B.joint_forces(tau, F, b._pos, b._origin, b._axis_w, B._PB_JOINT_ARR, B._PARENT, B._PRISMATIC,
-                           B._CP_LINK_ARR, out)
+            BK.joint_forces(tau, F, b._pos, b._origin, b._axis_w, L.PB_JOINT_ARR, L.PARENT, L.PRISMATIC,
+                           L.CP_LINK_ARR, out)
             ref = tau + np.einsum("kci,kc->i", _point_jacobians(q), F)
             assert np.abs(out - ref).max() < 1e-5 * np.abs(ref).max()
             # exact parts: the pelvis translations get the summed force, the torso nothing
@@ -380,13 +383,13 @@ def test_state_reads_are_fresh_and_follow_the_state(body):
     p1[:] = 0.0
     assert np.array_equal(body.get_state()[0], q)
     fk = K.forward_kinematics(q)
-    ref = np.array([K.point_in_world(fk, n, pt) for n, pt in B.CONTACT_POINTS])
+    ref = np.array([K.point_in_world(fk, n, pt) for n, pt in L.CONTACT_POINTS])
     assert np.abs(body.contact_kinematics()[0] - ref).max() < 1e-9
     body.step(np.zeros(23), np.zeros((10, 3)))
     q2, _ = body.get_state()
     assert not np.array_equal(q2, q)
     fk = K.forward_kinematics(q2)
-    ref2 = np.array([K.point_in_world(fk, n, pt) for n, pt in B.CONTACT_POINTS])
+    ref2 = np.array([K.point_in_world(fk, n, pt) for n, pt in L.CONTACT_POINTS])
     assert np.abs(body.contact_kinematics()[0] - ref2).max() < 1e-9
     body.restore(sid)
     body.remove(sid)
