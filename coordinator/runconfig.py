@@ -33,6 +33,9 @@ from model.registry import PROBLEMS, config_class
 from .sqp import OptConfig
 
 TIMING_ONLY = ("server.*", "hs071.eval_delay_s")
+#: [server] keys that did nothing and were removed; the frozen config.toml of an older run
+#: still holds them, so they are dropped on reading instead of refused as unknown
+RETIRED_SERVER_KEYS = frozenset({"status_interval_s"})
 
 
 @dataclass(frozen=True)
@@ -52,8 +55,6 @@ class ServerConfig:
         "most jobs handed out per lease request, count (default 8)"))
     checkpoint_keep: int = field(default=3, metadata=doc(
         "newest checkpoint files kept in <run_dir>/checkpoints, count (default 3)"))
-    status_interval_s: float = field(default=2.0, metadata=doc(
-        "period of the status/progress publication, s (default 2)"))
     forget_worker_s: float = field(default=60.0, metadata=doc(
         "a worker without a liveliness token that holds no lease is forgotten after this "
         "long without a message, s (default 60)"))
@@ -86,8 +87,6 @@ class ServerConfig:
             raise ConfigError(f"verify_tolerance must be >= 0, got {self.verify_tolerance}")
         if self.max_workers < 1:
             raise ConfigError(f"max_workers must be >= 1, got {self.max_workers}")
-        if not self.status_interval_s > 0:
-            raise ConfigError(f"status_interval_s must be > 0 s, got {self.status_interval_s}")
         for e in self.listen + self.connect:
             if "/" not in e:
                 raise ConfigError(f"endpoint {e!r} must look like proto/address, e.g. tcp/127.0.0.1:7447")
@@ -126,6 +125,8 @@ def run_config_from_mapping(data: Mapping[str, Any], where: str = "config") -> R
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a table, got {data!r}")
     top = {k: v for k, v in data.items() if k not in PROBLEMS}
+    if isinstance(top.get("server"), Mapping) and RETIRED_SERVER_KEYS & set(top["server"]):
+        top["server"] = {k: v for k, v in top["server"].items() if k not in RETIRED_SERVER_KEYS}
     base = from_mapping(_Top, top, where)
     if base.problem not in PROBLEMS:
         raise ConfigError(f"{where}: problem = {base.problem!r} is unknown; known: {', '.join(sorted(PROBLEMS))}")

@@ -48,12 +48,6 @@ def x_sha256(x: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(x, dtype="<f8").tobytes()).hexdigest()
 
 
-def on_finished(run_dir: Path, problem: str, x: np.ndarray) -> None:
-    """Hook called once the run has ended, with the final x. Nothing for hs071; the gait
-    problem's MCAP trajectory of the best iterate is to be written here."""
-    return None
-
-
 # ---------------------------------------------------------------------------------- runs
 @dataclass(frozen=True)
 class CoordinatorOptions:
@@ -293,7 +287,6 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     "unknown_results", "expired_leases", "lost_workers", "worker_errors",
                     "refused", "forgotten_workers", "verification")}
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
-                on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
                 st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")
                 st.message = res.message
                 log(f"run ended ({res.status}): {res.message}; cost {res.cost:.10g}, "

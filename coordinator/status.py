@@ -12,7 +12,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-STATES = ("starting", "waiting", "running", "converged", "stopped", "failed")
 RATE_WINDOW_S = 30.0  # evals_per_s is measured over the last 30 s of accepted results
 
 

@@ -91,7 +91,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_G = 9.80665  # m/s^2, gait2354 gravity
+from .gait2354 import GRAVITY
+
 _BODY_MASS = 75.1646  # kg, gait2354 total (model/data/GAIT2354_SUMMARY.md)
 N_POINTS = 10
 #: 1/s, positive floor of the bristle yield rate r of (C5). A loaded point at rest has no slip
@@ -104,7 +105,7 @@ YIELD_RATE_FLOOR = 1e-9
 class ContactParams:
     """Constants of Eqs. (C1)-(C5); units in the names' comments, reasons in the module doc."""
 
-    f_ref: float = _BODY_MASS * _G / 5.0  # N, a fifth of body weight (147.4 N)
+    f_ref: float = _BODY_MASS * GRAVITY / 5.0  # N, a fifth of body weight (147.4 N)
     h_ref: float = -0.010  # m, penetration at which Fe = f_ref (heel-pad compression ~1 cm)
     decay: float = 0.004  # m, exponential decay length lam
     b_max: float = 400.0  # N s/m, damping saturation (toe explicit stability at dt = 1 ms)

@@ -20,6 +20,9 @@ import numpy as np
 from .actuators import ACTUATORS
 
 MODEL_VERSION = "gait2354-skeleton+gait2392-ap2001-actuators@20a888b9+gaitopt-2"
+#: m/s^2, gravity of the gait2354 model file, along -Y (data/GAIT2354_SUMMARY.md); the one value
+#: the body, the contact model, the initial state and the recordings' body weight all use
+GRAVITY = 9.80665
 
 
 def _load(name: str) -> dict:
@@ -49,8 +52,6 @@ N_DOF = len(COORDINATES)  # 23
 COORD_INDEX = {n: i for i, n in enumerate(COORDINATES)}
 #: True for the 20 rotational coordinates (pelvis_tx/ty/tz are translations).
 ROTATIONAL = np.array([d["motion_type"] == "rotational" for d in bodies_json()["dof_list"]])
-#: The 17 joint (non-pelvis) rotational coordinates at which ligament torques act (paper Eq. 2).
-JOINT_COORDS: tuple[int, ...] = tuple(range(6, 23))
 
 MUSCLES: tuple[str, ...] = ACTUATORS
 N_MUSCLES = len(MUSCLES)  # 54

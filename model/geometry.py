@@ -238,17 +238,6 @@ def moment_arms_numeric(q, coords=None, knee: str = MUSCLE_KNEE, step: float = F
     return r
 
 
-def switching_distance(q) -> np.ndarray:
-    """(54,) rad: per actuator, distance of q from the nearest conditional-point bound (inf if none)."""
-    q = _check_q(q)
-    t = path_tables()
-    d = np.full(N_MUSCLES, np.inf)
-    for k in np.flatnonzero(t.cond >= 0):
-        x = q[t.cond[k]]
-        d[t.point_muscle[k]] = min(d[t.point_muscle[k]], abs(x - t.lo[k]), abs(x - t.hi[k]))
-    return d
-
-
 # ----------------------------------------------------------------------------------------------
 # Ranges of motion and posture samples (validation of model.paths, tests)
 

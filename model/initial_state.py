@@ -16,9 +16,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from . import contact
-from .gait2354 import COORD_INDEX, COORDINATES, N_DOF, initial_state_json
-
-GRAVITY = 9.80665  # m/s^2, gait2354's gravity
+from .gait2354 import COORD_INDEX, COORDINATES, GRAVITY, N_DOF, initial_state_json
 
 
 @dataclass(frozen=True)

@@ -107,7 +107,6 @@ KAPPA = 6.0
 
 _PE_A = PE_KPE / PE_E0
 _PE_C = 1.0 / np.expm1(PE_KPE)
-_FL_B1 = FL_B1[:, None]
 _FL_B2 = FL_B2[:, None]
 _FL_B3 = FL_B3[:, None]
 _FL_B4 = FL_B4[:, None]

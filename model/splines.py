@@ -108,16 +108,3 @@ class SimmSpline:
         dx = q - self.x[i]
         inside = self.b[i] + dx * (2.0 * self.c[i] + 3.0 * dx * self.d[i])
         return np.where(q < self.x[0], self.b[0], np.where(q > self.x[-1], self.b[-1], inside))
-
-
-def function_value(f: dict, q):
-    """Evaluate a gait2354 JSON function record (LinearFunction, Constant, SimmSpline) at q."""
-    kind = f.get("type")
-    if kind == "LinearFunction":
-        a, b0 = f["coefficients"]
-        return a * np.asarray(q, dtype=np.float64) + b0
-    if kind == "Constant":
-        return np.full(np.shape(q), float(f["value"]))
-    if kind == "SimmSpline":
-        return SimmSpline.from_json(f)(q)
-    raise ValueError(f"unsupported function type {kind!r}")

@@ -11,27 +11,31 @@ from __future__ import annotations
 
 import numpy as np
 
-from .gait2354 import COORD_INDEX, COORDINATES, N_DOF
+from .gait2354 import COORDINATES, mirror_name
 
 #: Coordinates that change sign under the mirror (the paper's pelvis/HAT rule, plus pelvis_tz).
 NEGATED_ON_MIRROR = frozenset({"pelvis_list", "pelvis_rotation", "pelvis_tz", "lumbar_bending", "lumbar_rotation"})
 
 
-def _coordinate_mirror() -> tuple[np.ndarray, np.ndarray]:
-    index = np.arange(N_DOF)
-    sign = np.ones(N_DOF)
-    for i, name in enumerate(COORDINATES):
-        if name.endswith("_r"):
-            index[i] = COORD_INDEX[name[:-2] + "_l"]
-        elif name.endswith("_l"):
-            index[i] = COORD_INDEX[name[:-2] + "_r"]
-    for name in NEGATED_ON_MIRROR:
-        sign[COORD_INDEX[name]] = -1.0
-    return index, sign
+def mirror_permutation(names) -> np.ndarray:
+    """perm (len(names),) int: mirrored[..., i] = values[..., perm[i]] swaps every right/left
+    pair of ``names`` (coordinates, muscles, bodies: gait2354.mirror_name); ValueError naming
+    a sided name without its partner."""
+    idx = {n: i for i, n in enumerate(names)}
+    try:
+        return np.array([idx[mirror_name(n)] for n in names], dtype=int)
+    except KeyError as exc:
+        raise ValueError(f"cannot mirror: {exc.args[0]!r} has no left/right partner") from None
+
+
+def coordinate_mirror(names) -> tuple[np.ndarray, np.ndarray]:
+    """(perm, sign) for coordinate ``names``: mirrored[:, i] = sign[i] * values[:, perm[i]],
+    sign -1 on NEGATED_ON_MIRROR (the same rule for any subset or order of gait2354's)."""
+    return mirror_permutation(names), np.array([-1.0 if n in NEGATED_ON_MIRROR else 1.0 for n in names])
 
 
 #: (Mq)[i] = COORD_MIRROR_SIGN[i] * q[COORD_MIRROR_INDEX[i]]
-COORD_MIRROR_INDEX, COORD_MIRROR_SIGN = _coordinate_mirror()
+COORD_MIRROR_INDEX, COORD_MIRROR_SIGN = coordinate_mirror(COORDINATES)
 
 #: The 18 coordinates under terminal constraints: all but the pelvis translations and the mtps.
 CONSTRAINED_COORDS: tuple[int, ...] = tuple(

@@ -10,7 +10,6 @@ from typing import Mapping
 
 import numpy as np
 
-FOOT_NAMES = ("right", "left")
 METABOLIC_TERMS = ("basal", "activation", "maintenance", "shortening", "work")
 
 

@@ -75,6 +75,7 @@ def cmd_muscles(args) -> int:
 
 def cmd_guess(args) -> int:
     """Static optimisation along the measured half cycle -> an .npy of the 810 controls."""
+    from model.gait2354 import GRAVITY
     from model.initial_guess import static_guess
     from model.problem import GaitProblem
     prob = GaitProblem(_gait_config(args.config))
@@ -84,7 +85,7 @@ def cmd_guess(args) -> int:
         ev = prob.evaluate(g.x)
     finally:
         prob.close()
-    bw = prob.sim.body.mass * 9.80665
+    bw = prob.sim.body.mass * GRAVITY
     out = {"out": str(args.out), "samples": int(len(g.t)),
            "reserve_rms_nm": float(np.sqrt(np.mean(g.residual[:, 6:] ** 2))),
            "grf_vertical_bw_median": float(np.median(g.grf[:, :, 1].sum(axis=1) / bw)),

@@ -39,26 +39,10 @@ from dataclasses import replace
 import numpy as np
 
 from model import gait2354
-from model.gait2354 import mirror_name
-from model.symmetry import NEGATED_ON_MIRROR
+from model.symmetry import coordinate_mirror, mirror_permutation
 from model.trajectory import Trajectory
 
 from .record import center_of_pressure, read_trajectory_mcap
-
-_NEGATED = NEGATED_ON_MIRROR
-
-
-def _perm(names) -> np.ndarray:
-    idx = {n: i for i, n in enumerate(names)}
-    try:
-        return np.array([idx[mirror_name(n)] for n in names], dtype=int)
-    except KeyError as exc:
-        raise ValueError(f"cannot mirror: {exc.args[0]!r} has no left/right partner") from None
-
-
-def coordinate_mirror(names) -> tuple[np.ndarray, np.ndarray]:
-    """(perm, sign): mirrored[:, i] = sign[i] * values[:, perm[i]] for coordinate names."""
-    return _perm(names), np.array([-1.0 if n in _NEGATED else 1.0 for n in names])
 
 
 def _flip_z(v: np.ndarray) -> np.ndarray:
@@ -70,8 +54,8 @@ def _flip_z(v: np.ndarray) -> np.ndarray:
 def mirror_trajectory(traj: Trajectory) -> Trajectory:
     """The mirror image of ``traj`` (same times); mirror_trajectory(mirror_trajectory(x)) == x."""
     cp, cs = coordinate_mirror(traj.coordinate_names)
-    mp = _perm(traj.muscle_names)
-    bp = _perm(traj.body_names)
+    mp = mirror_permutation(traj.muscle_names)
+    bp = mirror_permutation(traj.body_names)
     lig_names = traj.coordinate_names[6:]
     lp, ls = coordinate_mirror(lig_names)
     feet = np.array([1, 0])

@@ -36,19 +36,19 @@ from typing import Mapping
 import numpy as np
 
 from model import gait2354
+from model.gait2354 import GRAVITY
 from model.trajectory import METABOLIC_TERMS, Trajectory
 from protocol import mcap as mio
 
+from . import foxglove as fox
+
 FORMAT = "gaitopt-trajectory/1"
-G = 9.80665  # m/s^2, gait2354 gravity (data/GAIT2354_SUMMARY.md)
 _SQ = float(np.sqrt(0.5))
 MAP_FROM_WORLD = (_SQ, 0.0, 0.0, _SQ)  # quaternion (x,y,z,w): +90 deg about X
 CONTACT_NAMES = tuple(f"{s}{i}" for s in ("r", "l") for i in range(5))
 MUSCLE_TOPICS = {"excitation": "/muscles/excitation", "activation": "/muscles/activation",
                  "muscle_force": "/muscles/force", "fiber_length": "/muscles/fiber_length",
                  "fiber_velocity": "/muscles/fiber_velocity"}
-_MUSCLE_UNITS = {"excitation": "1", "activation": "1", "muscle_force": "N",
-                 "fiber_length": "m", "fiber_velocity": "m/s"}
 #: Topics read_trajectory_mcap needs (every sample must have one message on each).
 REQUIRED_TOPICS = ("/coordinates", "/grf", "/contacts", "/metabolics", "/com", "/ligaments",
                    "/tf", *MUSCLE_TOPICS.values())
@@ -136,7 +136,7 @@ def _schemas(traj: Trajectory) -> dict[str, tuple[str, dict]]:
     named = lambda names: {"type": "object", "properties": {n: {"type": "number"} for n in names},
                            "required": list(names)}
     s = {
-        "/coordinates": ("gaitopt.Coordinates", mio.numbers_schema(
+        "/coordinates": ("gaitopt.Coordinates", fox.numbers_schema(
             "gaitopt.Coordinates", cn,
             "angles in deg, pelvis translations in m; q/qd: SI (rad, m; rad/s, m/s)",
             extra={"t": {"type": "number"}, "q": named(cn), "qd": named(cn)})),
@@ -152,17 +152,17 @@ def _schemas(traj: Trajectory) -> dict[str, tuple[str, dict]]:
                                                  "position": v3, "force": v3},
                 "required": ["name", "position", "force"]}}},
             "required": ["points"]}),
-        "/metabolics": ("gaitopt.Metabolics", mio.numbers_schema(
+        "/metabolics": ("gaitopt.Metabolics", fox.numbers_schema(
             "gaitopt.Metabolics", (*METABOLIC_TERMS, "total"), "whole-body rates, W")),
-        "/com": ("gaitopt.CenterOfMass", mio.numbers_schema(
+        "/com": ("gaitopt.CenterOfMass", fox.numbers_schema(
             "gaitopt.CenterOfMass", ("x", "y", "z", "vx", "vy", "vz"), "m and m/s, world")),
-        "/ligaments": ("gaitopt.LigamentTorques", mio.numbers_schema(
+        "/ligaments": ("gaitopt.LigamentTorques", fox.numbers_schema(
             "gaitopt.LigamentTorques", cn[6:], "N m at the joint coordinates")),
-        "/tf": ("foxglove.FrameTransform", mio.FRAME_TRANSFORM_SCHEMA),
-        "/scene": ("foxglove.SceneUpdate", mio.SCENE_UPDATE_SCHEMA),
+        "/tf": ("foxglove.FrameTransform", fox.FRAME_TRANSFORM_SCHEMA),
+        "/scene": ("foxglove.SceneUpdate", fox.SCENE_UPDATE_SCHEMA),
     }
     for field, topic in MUSCLE_TOPICS.items():
-        s[topic] = ("gaitopt.MuscleValues", mio.numbers_schema(
+        s[topic] = ("gaitopt.MuscleValues", fox.numbers_schema(
             "gaitopt.MuscleValues", mn, "one value per muscle"))
     return s
 
@@ -185,18 +185,18 @@ def _scene(traj: Trajectory, i: int, ns: int, segs, weight_n: float) -> dict:
     bp, bo = traj.body_position[i], traj.body_orientation[i]
     pts = []
     for a, b in segs:
-        pts += [mio.vec3(bp[a]), mio.vec3(bp[b])]
+        pts += [fox.vec3(bp[a]), fox.vec3(bp[b])]
     if "torso" in traj.body_names:  # the HAT: a 0.6 m line up its own Y axis
         k = traj.body_names.index("torso")
-        pts += [mio.vec3(bp[k]), mio.vec3(bp[k] + _rotate(bo[k], np.array([0.0, 0.6, 0.0])))]
-    line = {"type": 2, "pose": mio.pose((0, 0, 0)), "thickness": 0.02, "scale_invariant": False,
-            "points": pts, "color": mio.color(0.1, 0.1, 0.1), "colors": [], "indices": []}
+        pts += [fox.vec3(bp[k]), fox.vec3(bp[k] + _rotate(bo[k], np.array([0.0, 0.6, 0.0])))]
+    line = {"type": 2, "pose": fox.pose((0, 0, 0)), "thickness": 0.02, "scale_invariant": False,
+            "points": pts, "color": fox.color(0.1, 0.1, 0.1), "colors": [], "indices": []}
     spheres = []
     for j in range(10):
         loaded = traj.contact_force[i, j, 1] > 1.0
-        spheres.append({"pose": mio.pose(traj.contact_position[i, j]),
+        spheres.append({"pose": fox.pose(traj.contact_position[i, j]),
                         "size": {"x": 0.02, "y": 0.02, "z": 0.02},
-                        "color": mio.color(0.9, 0.1, 0.1) if loaded else mio.color(0.3, 0.3, 0.9)})
+                        "color": fox.color(0.9, 0.1, 0.1) if loaded else fox.color(0.3, 0.3, 0.9)})
     arrows = []
     for f in range(2):
         force = traj.grf[i, f]
@@ -205,14 +205,14 @@ def _scene(traj: Trajectory, i: int, ns: int, segs, weight_n: float) -> dict:
             continue
         cop = center_of_pressure(traj.contact_position[i, 5 * f:5 * f + 5],
                                  traj.contact_force[i, 5 * f:5 * f + 5])
-        arrows.append({"pose": mio.pose(cop, _arrow_orientation(force)),
+        arrows.append({"pose": fox.pose(cop, _arrow_orientation(force)),
                        "shaft_length": 0.8 * length, "shaft_diameter": 0.015,
                        "head_length": 0.2 * length, "head_diameter": 0.04,
-                       "color": mio.color(0.1, 0.7, 0.1)})
+                       "color": fox.color(0.1, 0.7, 0.1)})
     return {"deletions": [], "entities": [
-        mio.entity(ns, "world", "skeleton", lines=[line]),
-        mio.entity(ns, "world", "contacts", spheres=spheres),
-        mio.entity(ns, "world", "grf", arrows=arrows)]}
+        fox.entity(ns, "world", "skeleton", lines=[line]),
+        fox.entity(ns, "world", "contacts", spheres=spheres),
+        fox.entity(ns, "world", "grf", arrows=arrows)]}
 
 
 def write_trajectory_mcap(path: str, traj: Trajectory, metadata: Mapping[str, object],
@@ -248,21 +248,21 @@ def write_trajectory_mcap(path: str, traj: Trajectory, metadata: Mapping[str, ob
             ns = mio.ns_from_seconds(t)
             put = lambda topic, obj: w.write(ch[topic], ns, obj, sequence=i)
             put("/tf", {"timestamp": mio.stamp(ns), "parent_frame_id": "map",
-                        "child_frame_id": "world", "translation": mio.vec3((0, 0, 0)),
-                        "rotation": mio.quat(MAP_FROM_WORLD)})
+                        "child_frame_id": "world", "translation": fox.vec3((0, 0, 0)),
+                        "rotation": fox.quat(MAP_FROM_WORLD)})
             for b, name in enumerate(traj.body_names):
                 put("/tf", {"timestamp": mio.stamp(ns), "parent_frame_id": "world",
                             "child_frame_id": name,
-                            "translation": mio.vec3(traj.body_position[i, b]),
-                            "rotation": mio.quat(traj.body_orientation[i, b])})
-            put("/scene", _scene(traj, i, ns, segs, mass * G))
+                            "translation": fox.vec3(traj.body_position[i, b]),
+                            "rotation": fox.quat(traj.body_orientation[i, b])})
+            put("/scene", _scene(traj, i, ns, segs, mass * GRAVITY))
             coords = {"t": t, **_named(cn, traj.q[i] * deg), "q": _named(cn, traj.q[i]),
                       "qd": _named(cn, traj.qd[i])}
             put("/coordinates", coords)
-            put("/grf", {"right": mio.vec3(traj.grf[i, 0]), "left": mio.vec3(traj.grf[i, 1])})
+            put("/grf", {"right": fox.vec3(traj.grf[i, 0]), "left": fox.vec3(traj.grf[i, 1])})
             put("/contacts", {"points": [
-                {"name": CONTACT_NAMES[j], "position": mio.vec3(traj.contact_position[i, j]),
-                 "force": mio.vec3(traj.contact_force[i, j])} for j in range(10)]})
+                {"name": CONTACT_NAMES[j], "position": fox.vec3(traj.contact_position[i, j]),
+                 "force": fox.vec3(traj.contact_force[i, j])} for j in range(10)]})
             for field, topic in MUSCLE_TOPICS.items():
                 put(topic, _named(mn, getattr(traj, field)[i]))
             rates = traj.metabolic_rate[i]
@@ -381,7 +381,7 @@ def synthetic_half_cycle(n: int = 57, duration: float = 0.56) -> Trajectory:
     ph = np.arange(nm)[None, :] * 0.37
     exc = 0.5 + 0.4 * np.sin(2 * np.pi * s[:, None] + ph)
     act = 0.5 + 0.4 * np.sin(2 * np.pi * s[:, None] + ph - 0.3)
-    weight = gait2354.TOTAL_MASS * G
+    weight = gait2354.TOTAL_MASS * GRAVITY
     right_fy = weight * (0.9 + 0.25 * np.sin(2 * np.pi * s) ** 2) * (1.0 - s ** 8)
     left_on = np.clip((s - 0.76) / 0.24, 0.0, 1.0)
     left_fy = weight * 0.9 * np.sin(0.5 * np.pi * left_on)

@@ -21,10 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from model import gait2354
+from model.gait2354 import GRAVITY
+from model.symmetry import coordinate_mirror
 from model.trajectory import METABOLIC_TERMS, Trajectory
 
-from .opensim_export import coordinate_mirror, end_gap, full_cycle, half_cycle_duration
-from .record import G
+from .opensim_export import end_gap, full_cycle, half_cycle_duration
 
 HS_THRESHOLD_BW = 0.05  # fraction of body weight for heel strike detection
 FALLBACK_OTO_PERCENT = 12.0  # left toe-off in % of cycle when no heel strike is found
@@ -35,7 +36,6 @@ PAPER_TABLE1 = {
     "basal": (120, 107, 79, 1.1, 1.5), "activation": (77, 70, 50, 0.7, 1.0),
     "maintenance": (122, 109, 80, 1.1, 1.5), "shortening": (42, 38, 27, 0.4, 0.5),
     "work": (166, 148, 109, 1.5, 2.1), "total": (527, 472, 345, 4.8, 6.6)}
-PAPER_CYCLE = {"duration_s": 1.12, "distance_m": 1.52, "mass_kg": 71.005}
 UNITS = ("J", "J/s", "J/m", "J/(kg m)", "J/(kg s)")
 TERMS = (*METABOLIC_TERMS, "total")
 #: extra Table 1 rows below the paper's (which reports only the net work)
@@ -121,7 +121,7 @@ def cycle_of(half: Trajectory) -> Cycle:
     t = full.t
     t0 = float(half.t[0])
     period = 2.0 * half_cycle_duration(half)[0]
-    thr = HS_THRESHOLD_BW * mass * G
+    thr = HS_THRESHOLD_BW * mass * GRAVITY
     ths = _crossing_time(t, full.grf[:, 0, 1], thr)
     if ths is None:
         ths = t0 - FALLBACK_OTO_PERCENT / 100.0 * period
@@ -353,7 +353,7 @@ def make_report(half: Trajectory, outdir: str, compare_csv: str | None = None) -
         fig.suptitle(title + warn, fontsize=10)
         _finish(fig, axes[-1], os.path.join(outdir, fname))
         files.append(os.path.join(outdir, fname))
-    bw = cyc.mass_kg * G
+    bw = cyc.mass_kg * GRAVITY
     fig, axes = plt.subplots(3, 1, figsize=(5.5, 7.5), sharex=True)
     for ax, (name, k, label) in zip(axes, GRF_PANELS):
         if name in comp:

@@ -9,8 +9,7 @@ import pytest
 
 from model import contact
 from model.api import perturb
-from model.gait2354 import COORD_INDEX, MUSCLE_MIRROR, N_DOF
-from model.initial_state import GRAVITY
+from model.gait2354 import COORD_INDEX, GRAVITY, MUSCLE_MIRROR, N_DOF
 from model.problem import GaitConfig, GaitProblem
 from model.symmetry import mirror_coordinates
 

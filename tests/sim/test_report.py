@@ -9,7 +9,8 @@ import pytest
 
 from deploy.cli import main as gaitopt_main
 from model import gait2354
-from model.io.record import G, synthetic_half_cycle, write_trajectory_mcap
+from model.gait2354 import GRAVITY as G
+from model.io.record import synthetic_half_cycle, write_trajectory_mcap
 from model.io.report import (
     FALLBACK_OTO_PERCENT,
     HS_THRESHOLD_BW,

@@ -11,7 +11,6 @@ from deploy.cli import main as gaitopt_main
 from model import gait2354
 from model.io.opensim_export import (
     GRF_LABELS,
-    coordinate_mirror,
     export_opensim,
     full_cycle,
     grf_table,
@@ -20,6 +19,7 @@ from model.io.opensim_export import (
     read_storage,
 )
 from model.io.record import synthetic_half_cycle, write_trajectory_mcap
+from model.symmetry import coordinate_mirror
 
 S = np.diag([1.0, 1.0, -1.0])  # reflection through the sagittal (X-Y) plane
 

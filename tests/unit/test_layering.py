@@ -154,7 +154,7 @@ def test_a_violation_is_reported(module, text):
 @pytest.mark.parametrize("module, text, is_pkg", [
     ("model.problem", "from .api import Evaluation\nfrom . import symmetry\n", False),
     ("model.io.record", "from protocol import mcap as mio\nfrom model import gait2354\n", False),
-    ("model.io.report", "from .record import G\n", False),
+    ("model.io.report", "from .record import write_trajectory_mcap\n", False),
     ("coordinator.service", "from model.registry import make_problem\nfrom protocol import keys\n", False),
     ("coordinator.sqp", "from .optimizer import ask\n", True),  # a package's own modules
     ("coordinator.sqp.fd", "from ..checkpoint import atomic_write\nfrom .types import Batch\n", False),

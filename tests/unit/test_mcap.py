@@ -6,6 +6,7 @@ import math
 import pytest
 from mcap.reader import make_reader
 
+from model.io import foxglove as fox
 from protocol import mcap as mio
 
 TRICKY = [0.1, 1.0 / 3.0, 1e-300, 5e-324, -2.5e17, 123456789.123456789, -0.0, 2.0 ** -40]
@@ -14,7 +15,7 @@ TRICKY = [0.1, 1.0 / 3.0, 1e-300, 5e-324, -2.5e17, 123456789.123456789, -0.0, 2.
 def _write(path, n=400, chunk_size=2048):
     with mio.JsonMcapWriter(str(path), chunk_size=chunk_size) as w:
         w.metadata("run", {"git": "abc123", "seed": "7"})
-        c = w.channel("/x", "test.X", mio.numbers_schema("test.X", ["v", "w"]))
+        c = w.channel("/x", "test.X", fox.numbers_schema("test.X", ["v", "w"]))
         for i in range(n):
             w.write(c, i * 1_000_000, {"v": TRICKY[i % len(TRICKY)] * (i + 1), "w": i},
                     sequence=i)
@@ -44,7 +45,7 @@ def test_json_floats_round_trip_exactly(tmp_path):
 def test_non_finite_become_null(tmp_path):
     p = tmp_path / "n.mcap"
     with mio.JsonMcapWriter(str(p)) as w:
-        c = w.channel("/x", "test.X", mio.numbers_schema("test.X", ["v"]))
+        c = w.channel("/x", "test.X", fox.numbers_schema("test.X", ["v"]))
         w.write(c, 0, {"v": float("nan"), "u": [1.0, float("inf")]})
     assert mio.scan_mcap(str(p)).decoded("/x") == [{"v": None, "u": [1.0, None]}]
 
@@ -93,7 +94,7 @@ def test_truncation_anywhere_is_reported_and_recovered(tmp_path):
 
 
 def test_check_json_finds_errors():
-    schema = mio.FRAME_TRANSFORM_SCHEMA
+    schema = fox.FRAME_TRANSFORM_SCHEMA
     good = {"timestamp": {"sec": 1, "nsec": 2}, "parent_frame_id": "a", "child_frame_id": "b",
             "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
             "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
@@ -134,11 +135,11 @@ def _by_title(schema, out):
 
 
 def test_foxglove_schema_layouts_match_published():
-    titled = _by_title(mio.SCENE_UPDATE_SCHEMA, {})
-    titled.update(_by_title(mio.FRAME_TRANSFORM_SCHEMA, {}))
+    titled = _by_title(fox.SCENE_UPDATE_SCHEMA, {})
+    titled.update(_by_title(fox.FRAME_TRANSFORM_SCHEMA, {}))
     for title, req in FOXGLOVE_REQUIRED.items():
         assert titled[title]["required"] == req, title
-    ft = mio.FRAME_TRANSFORM_SCHEMA["properties"]
+    ft = fox.FRAME_TRANSFORM_SCHEMA["properties"]
     assert list(ft["translation"]["properties"]) == ["x", "y", "z"]
     assert list(ft["rotation"]["properties"]) == ["x", "y", "z", "w"]
     assert set(ft["timestamp"]["properties"]) == {"sec", "nsec"}
@@ -152,7 +153,7 @@ def test_unfinished_writer_after_flush_is_readable(tmp_path):
     p = tmp_path / "live.mcap"
     w = mio.JsonMcapWriter(str(p), chunk_size=1 << 20)
     w.metadata("run", {"seed": "1"})
-    c = w.channel("/x", "test.X", mio.numbers_schema("test.X", ["v"]))
+    c = w.channel("/x", "test.X", fox.numbers_schema("test.X", ["v"]))
     for i in range(50):
         w.write(c, i, {"v": float(i)}, sequence=i)
     w.flush()

@@ -96,3 +96,13 @@ def test_resume_conflicts_list_every_differing_key(tmp_path):
     assert rc.digest(with_gait) == rc.digest(frozen)
     with pytest.raises(ConfigError, match="problem: run has 'hs071', requested 'gait'"):
         rc.check_resume_compatible(frozen, rc.RunConfig(problem="gait", sections={"gait": {}}))
+
+
+def test_a_frozen_config_with_a_retired_server_key_still_loads(tmp_path):
+    """[server] status_interval_s never did anything and is gone; runs frozen before keep
+    resuming (their config.toml holds it), and the key is not written again."""
+    p = tmp_path / "config.toml"
+    p.write_text('problem = "hs071"\n[server]\nstatus_interval_s = 2.0\nbatch_size = 3\n')
+    cfg = rc.load_run_config(p)
+    assert cfg.server.batch_size == 3
+    assert "status_interval_s" not in rc.run_config_to_toml(cfg)
