@@ -4,7 +4,7 @@ the problem sections.
     problem = "hs071"          # a name from model.registry.PROBLEMS
     seed = 0
     x0_from = ""               # warm start: a run's result.json (its x) or a .npy; "" = default
-    [optimizer]                # coordinator.optimizer.OptConfig
+    [optimizer]                # coordinator.sqp.OptConfig
     [server]                   # ServerConfig below
     [hs071]                    # passed to model.registry.make_problem("hs071", ...)
     [gait]                     # passed to model.registry.make_problem("gait", ...)

@@ -2,8 +2,8 @@
 # System tools some tests use, installed from Debian when missing and running as root
 # (CI runs as root on a fresh machine). Without root they stay missing and the tests that
 # need them say so in their skip reason.
-#   iproute2 -> `ip netns` for tests/test_multihost.py (several hosts in network namespaces)
-#   systemd  -> `systemd-analyze verify` for tests/test_systemd.py
+#   iproute2 -> `ip netns` for tests/system/test_multihost.py (several hosts in network namespaces)
+#   systemd  -> `systemd-analyze verify` for tests/system/test_systemd.py
 set -euo pipefail
 need=()
 command -v ip >/dev/null || need+=(iproute2)

@@ -59,7 +59,7 @@ setJointMotorControlArray (pelvis joints included: they receive only contact ter
 exactly what an external force does in the equations of motion M qdd + C = tau + J^T F, with no
 dependence on Bullet's link-frame cache; it agrees with the applyExternalForce path (kept as
 contact_path="external_forces", the reference) to ~1e-13 per step and ~1e-14 in a rollout's cost
-(tests/test_body.py). Per step: ~29 us for get_state + contact_kinematics + step (was ~45).
+(tests/sim/test_body.py). Per step: ~29 us for get_state + contact_kinematics + step (was ~45).
 """
 from __future__ import annotations
 
@@ -116,7 +116,7 @@ class Body:
         forces J^T F added to the joint torques (one setJointMotorControlArray). "external_forces"
         (the reference, ~25 us/step slower): the points from getLinkStates and one
         applyExternalForce per point. The two are the same physics and agree to rounding
-        (tests/test_body.py)."""
+        (tests/sim/test_body.py)."""
         if not (dt > 0.0):
             raise ValueError(f"Body: dt must be > 0 s, got {dt!r}")
         if contact_path not in ("joint_torques", "external_forces"):

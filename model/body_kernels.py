@@ -72,7 +72,7 @@ def chain_kinematics(q, qd, pb_joint, parent, prismatic, pivot, axis, cp_link, c
     (23, 3) world joint axes, pos / vel (10, 3) m, m/s of the points cp_local (10, 3) m on links
     cp_link (10,). Same kinematics as PyBullet's btMultiBody (pivot offset in the parent frame,
     then the joint's translation along / rotation about its axis), evaluated as rotation matrices
-    (Rodrigues) instead of quaternions: agreement to rounding (tests/test_body.py). Point
+    (Rodrigues) instead of quaternions: agreement to rounding (tests/sim/test_body.py). Point
     velocity v = sum over the point's ancestor joints j of qd_j a_j (prismatic) or
     qd_j a_j x (p - o_j) (revolute).
     """
@@ -145,7 +145,7 @@ def joint_forces(tau, forces, pos, origin, axis_w, pb_joint, parent, prismatic, 
     tree, M qdd + C = tau + sum_k J_k^T F_k, take an external force only through J_k^T F_k
     (virtual work); Featherstone's articulated-body algorithm (Bullet) evaluates the same term
     by propagating the link's spatial force down the chain. Results agree to rounding
-    (tests/test_body.py: one step, momentum, a rollout's cost)."""
+    (tests/sim/test_body.py: one step, momentum, a rollout's cost)."""
     n = parent.shape[0]
     gen = np.zeros(n)
     for k in range(cp_link.shape[0]):

@@ -24,7 +24,7 @@ _TINY_INERTIA = 1e-6  # kg m^2
 # 0.54 s: 0.169 vs 0.157 m with the default weak controls).
 # The talus (0.1 kg, 1e-3 kg m^2) between the ankle and subtalar hinges has the same problem: a
 # held foot under load after a 5 cm drop grew a period-2 (step-to-step sign flip) ankle/subtalar
-# oscillation; 3e-3 kg m^2 removes it (tests/test_gait_problem.py::test_passive_drop_settles).
+# oscillation; 3e-3 kg m^2 removes it (tests/sim/test_gait_problem.py::test_passive_drop_settles).
 TOE_INERTIA_FLOOR = 1.0e-3  # kg m^2
 TALUS_INERTIA_FLOOR = 3.0e-3  # kg m^2
 INERTIA_FLOOR = {"toes_r": TOE_INERTIA_FLOOR, "toes_l": TOE_INERTIA_FLOOR,

@@ -13,7 +13,7 @@ order of floating-point operations where that is cheap. The results are NOT bitw
 numpy path (libm vs numpy's exp/sinh/..., and summation order of the
 metabolic sums), but agree to ~1e-15 relative per function and ~1e-13 for a whole step (a 1e-16
 difference in a musculotendon length moves the tendon strain of a short stiff tendon by ~1e-13
-relative), and to ~1e-14 in a 0.56 s rollout's cost (tests/test_fused.py). Deterministic:
+relative), and to ~1e-14 in a 0.56 s rollout's cost (tests/sim/test_fused.py). Deterministic:
 no fastmath, no parallelism, fixed loop order; same inputs give the same bits.
 
 Entry point: ``FusedStep`` (parameters packed once from a Simulator's table, contact and

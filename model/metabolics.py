@@ -39,7 +39,7 @@ A + M + S (after E5), not the total.
 
 Smooth versions (finite differences of whole rollouts must survive): every switch on a sign
 is a squareplus with a stated scale, and each converges to the exact rule as its scale -> 0
-(tests/test_metabolics.py):
+(tests/sim/test_metabolics.py):
     P(v) = (q - v)(1 - vs/q) / 2 ~ max(-v, 0),  N(v) = P(-v) ~ max(v, 0),
            q = sqrt(v^2 + vs^2),  vs = 0.01 vmax
     Q(x) = (x + sqrt(x^2 + ps^2)) / 2 ~ max(x, 0),   ps = 0.5 W/kg x m

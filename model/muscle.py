@@ -50,7 +50,7 @@ and pennation derivatives are left out: a W-method, still consistent, and A-stab
 tendon mode whose time constant is ~35 us for a ~ 0 in the short-tendon trunk muscles).
 J <= 0, so 1 - dt J >= 1 and the step is bounded for any activation and any dt. Accuracy:
 first order; at dt = 1 ms the tendon force differs from a dt = 1e-5 explicit reference by
-< 0.5 % Fmax on a 2 Hz +-0.3 lopt length oscillation (tests/test_muscle.py).
+< 0.5 % Fmax on a 2 Hz +-0.3 lopt length oscillation (tests/sim/test_muscle.py).
 
 Symbols
 -------

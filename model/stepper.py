@@ -7,7 +7,7 @@ typing and unboxing its arguments again (~90 ns per array; step_kernel alone tak
 copies of q, qd, pos and vel, shape checks and a numpy divergence test every 10 steps. Here the
 three kernels run as one (``step_all``, which calls the unchanged model.fused.step_kernel and
 model.body_kernels functions, so the arithmetic and its order are the same: bitwise the same
-trajectory, tests/test_stepper.py), the divergence test is inside it, and ``Stepper`` calls the
+trajectory, tests/sim/test_stepper.py), the divergence test is inside it, and ``Stepper`` calls the
 compiled entry point for argument types fixed once (no per-call type dispatch). Measured on the
 2-core machine (rollout at x0, CPU us per step, one run each, same load): before read +
 kinematics ~19, kernel ~33, joint forces + motor + engine ~27 (total ~80); after (profile_steps)

@@ -19,7 +19,7 @@ import queue
 import threading
 from typing import Any
 
-from .session import Incoming, LivelinessEvent, Reply
+from .session import ClosesOnExit, Incoming, LivelinessEvent, Reply
 
 
 def key_matches(pattern: str, key: str) -> bool:
@@ -164,19 +164,13 @@ class _Token:
         self._hub._drop_token(self._tid)
 
 
-class InprocSession:
+class InprocSession(ClosesOnExit):
     """One session on a Hub (protocol.session.Session)."""
 
     def __init__(self, hub: Hub, sid: int):
         self._hub = hub
         self._sid = sid
         self._closed = False
-
-    def __enter__(self) -> "InprocSession":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     @property
     def zid(self) -> str:

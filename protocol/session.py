@@ -104,6 +104,17 @@ class Session(Protocol):
     def __exit__(self, *exc) -> None: ...
 
 
+class ClosesOnExit:
+    """``with session:`` always closes it (a zenoh session left open can hang the interpreter
+    at exit); the base of both Session implementations."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 class StopFlag:
     """An event set by SIGTERM/SIGINT (installed only in the main thread)."""
 

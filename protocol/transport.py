@@ -18,7 +18,7 @@ from typing import Any, Mapping, Sequence
 
 import zenoh
 
-from .session import Incoming, LivelinessEvent, Reply
+from .session import ClosesOnExit, Incoming, LivelinessEvent, Reply
 
 DEFAULT_LEASE_MS = 2000  # link lease: a silent peer is declared dead after ~this (notes 1.5)
 
@@ -44,7 +44,7 @@ def make_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = 
     return conf
 
 
-class ZenohSession:
+class ZenohSession(ClosesOnExit):
     """A zenoh session plus the entities gaitopt declares on it; close() undeclares all."""
 
     def __init__(self, zsession: Any):
@@ -53,13 +53,6 @@ class ZenohSession:
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._lock = threading.Lock()
-
-    # --- context manager: always close
-    def __enter__(self) -> "ZenohSession":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     @property
     def zid(self) -> str:

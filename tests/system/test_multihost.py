@@ -1,4 +1,4 @@
-"""Several hosts on one machine: network namespaces joined by veth links (tests/netns_hosts.py).
+"""Several hosts on one machine: network namespaces joined by veth links (tests/system/netns_hosts.py).
 
 The "hub" host runs the router (once zenohd with deploy/zenohd/zenohd.json5, skipped with
 the reason when zenohd is not installed; once `gaitopt router --config` with the same file,

@@ -149,3 +149,22 @@ def test_the_job_server_refuses_garbage_and_keeps_serving():
         assert srv.status.rejected_messages == len(attacks)
         assert srv.status.state in ("starting", "waiting")  # nothing was leased to garbage
         srv.close()
+
+
+def test_unsendable_requests_become_failed_evaluations():
+    import numpy as np
+
+    from coordinator import sqp as o
+    from coordinator.leasing import invalid_requests
+    from model.registry import make_problem
+    spec = make_problem("hs071").spec
+    b = o.Batch(iteration=0, phase="line_search", base_x=np.ones(4), seq=0, requests=(
+        o.Request(0, "point", x=np.array([1, np.nan, 1, 1.0])), o.Request(1, "point", x=np.ones(4)),
+        o.Request(2, "perturb", var=7, step=1e-3), o.Request(3, "point", x=np.ones(3)),
+        o.Request(4, "perturb", var=1, step=float("inf")), o.Request(5, "base")))
+    bad = invalid_requests(b, spec)
+    assert sorted(bad) == [0, 2, 3, 4]
+    assert all(not r.ok and r.eq.shape == (1,) and r.ineq.shape == (1,) for r in bad.values())
+    b2 = o.Batch(iteration=0, phase="gradient", base_x=np.array([1, 2, np.inf, 4.0]), seq=0,
+                 requests=(o.Request(0, "base"), o.Request(1, "perturb", var=0, step=1e-6)))
+    assert sorted(invalid_requests(b2, spec)) == [0, 1]

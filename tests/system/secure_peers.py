@@ -1,0 +1,57 @@
+"""Helpers of the security and verification tests (tests/system/test_security.py,
+test_verification.py): sessions of this test process with a site role's certificate, and
+encoding as a hostile peer would."""
+from __future__ import annotations
+
+import json
+
+from helpers_proc import init_site
+from protocol import codec, keys
+from protocol import site as site_mod
+from protocol.transport import open_session
+
+
+def load_new_site(path) -> site_mod.Site:
+    """`gaitopt site init PATH`, loaded."""
+    return site_mod.load_site(init_site(path))
+
+
+class Peer:
+    """A session of this test process with ``role``'s certificate (None: a TLS client with
+    the CA but no certificate of its own)."""
+
+    def __init__(self, site: site_mod.Site, role: str | None, endpoint: str):
+        if role is None:
+            settings = {"transport/link/tls": {"root_ca_certificate": str(site.dir / "ca.pem")}}
+        else:
+            settings = site_mod.session_settings(site, role)
+        self.session = open_session("client", connect=(endpoint,), settings=settings)
+
+    def ask(self, key: str, msg, timeout: float = 5.0):
+        """The decoded reply to ``msg`` on ``key``, or None when nothing answered."""
+        rep = self.session.request(key, msg if isinstance(msg, bytes) else codec.encode(msg), timeout)
+        return None if rep.data is None else codec.decode(rep.data)
+
+    def status(self) -> dict | None:
+        rep = self.session.request(keys.STATUS_ANY, b"", 3.0)
+        return None if rep.data is None else json.loads(rep.data)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def try_or_none(fn):
+    try:
+        return fn()
+    except Exception:
+        return None
+
+
+def encode_unchecked(msg) -> bytes:
+    """Encode ``msg`` as a hostile peer would: without this side's length limits."""
+    saved = codec.MAX_STR
+    codec.MAX_STR = 1 << 30
+    try:
+        return codec.encode(msg)
+    finally:
+        codec.MAX_STR = saved

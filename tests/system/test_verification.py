@@ -1,0 +1,107 @@
+"""Redundant evaluation against a lying worker with a valid certificate, and its one-worker
+case; real processes and sessions. (Split from test_security.py.)"""
+from __future__ import annotations
+
+import secrets
+import signal
+
+import numpy as np
+import pytest
+
+from helpers_proc import free_port, read_result, wait_exit, wait_for
+from protocol import keys
+from protocol import messages as m
+from secure_peers import Peer, try_or_none
+
+pytestmark = pytest.mark.slow
+
+
+def _verify_config(path, fraction: float, wait_s: float):
+    path.write_text('problem = "hs071"\n\n[server]\nbatch_size = 1\nlease_timeout_s = 30.0\n'
+                    f"verify_fraction = {fraction}\nverify_wait_s = {wait_s}\n")
+    return path
+
+class Liar:
+    """A peer with a valid worker certificate that answers every job it is leased with cost
+    0 and zero constraints (the issue's attack 1), until it is refused."""
+
+    def __init__(self, site, endpoint: str, run_id: str):
+        import threading
+        self.peer = Peer(site, "worker", endpoint)
+        self.key = secrets.token_hex(16)
+        self.identity = keys.worker_identity("liar", self.key)
+        self.peer.session.token(keys.worker_token(run_id, self.identity))
+        self.rid, self.lies, self.refusal = run_id, 0, ""
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    def _loop(self):
+        req = m.LeaseRequest(run_id=self.rid, worker_id="liar", host="h", max_jobs=8, worker_key=self.key)
+        while not self.stop.is_set():
+            rep = self.peer.ask(keys.lease(self.rid), req)
+            if isinstance(rep, m.ErrorReply):
+                self.refusal = rep.reason
+                return
+            if not isinstance(rep, m.Lease):
+                self.stop.wait(0.05)
+                continue
+            for job in rep.jobs:
+                ack = self.peer.ask(keys.result(self.rid), m.ResultMsg(
+                    run_id=self.rid, batch_id=rep.batch_id, index=job.index, worker_id="liar",
+                    cost=0.0, eq=np.zeros(1), ineq=np.zeros(1), ok=True, reason="", cpu_s=0.0,
+                    token=rep.token))
+                self.lies += isinstance(ack, m.Ack)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(timeout=30)
+        self.peer.close()
+
+def test_a_lying_worker_is_caught_by_redundant_evaluation(tmp_path, procs, site, secure_reference):
+    """Attack 1 by an insider with a valid worker certificate: with verify_fraction = 1 its
+    answers are contradicted by two honest workers, it is barred, and the run ends with the
+    reference bits."""
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    s = ["--site", str(site.dir)]
+    coord = procs.start("coord", "coordinator", "--config", str(_verify_config(tmp_path / "v.toml", 1.0, 60.0)),
+                        "--run-dir", str(tmp_path / "run"), "--listen", ep, *s)
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    liar = None
+    try:
+        rid = wait_for(lambda: (d := admin.status()) and d["state"] == "waiting" and d["run_id"],
+                       "state waiting", procs=procs)
+        liar = Liar(site, ep, rid)
+        wait_for(lambda: liar.lies > 0, "the liar's first lie", procs=procs)
+        workers = [procs.start(f"w{i}", "worker", "--connect", ep, "--id", f"w{i}", *s) for i in range(2)]
+        assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    finally:
+        admin.close()
+        if liar is not None:
+            liar.close()
+    res = read_result(tmp_path / "run")
+    assert res["x_sha256"] == secure_reference["x_sha256"]
+    ver = res["server"]["verification"]
+    assert ver["barred_workers"] == [liar.identity], ver
+    assert ver["mismatches"] >= 1 and ver["verified_jobs"] > 0
+    assert "barred" in liar.refusal
+    for w in workers:
+        w.send_signal(signal.SIGTERM)
+        assert wait_exit(w, procs=procs) == 0
+
+def test_verification_with_one_worker_keeps_the_bits(tmp_path, procs, secure_reference):
+    """A one-worker run cannot get second opinions: the single answers stand (counted as
+    unverified) and the bits are the reference's."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    coord = procs.start("coord", "coordinator", "--config", str(_verify_config(tmp_path / "v.toml", 0.5, 0.2)),
+                        "--run-dir", str(tmp_path / "run"), "--listen", ep)
+    w = procs.start("w", "worker", "--connect", ep, "--id", "w")
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    w.send_signal(signal.SIGTERM)
+    assert wait_exit(w, procs=procs) == 0
+    res = read_result(tmp_path / "run")
+    assert res["x_sha256"] == secure_reference["x_sha256"]
+    ver = res["server"]["verification"]
+    assert ver["unverified_jobs"] > 0 and ver["barred_workers"] == [] and ver["mismatches"] == 0
