@@ -28,7 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from model.configtools import ConfigError, dumps_toml
-from model.registry import make_problem
+from model.registry import problem_spec
 from protocol import keys
 from protocol import site as site_mod
 from protocol.files import atomic_write
@@ -154,7 +154,6 @@ def _fin(v: float) -> float | None:
 
 def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     on_iteration: Callable[[dict], None] | None = None,
-                    problem_factory: Callable | None = None,
                     open_session: Callable | None = None) -> int:
     """Run (or resume) one optimization to its end; the exit code (0 = run ended normally,
     result.json written; 1 = failed or stopped, with the reason printed). open_session: the
@@ -166,8 +165,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     stop = stop or StopFlag()
     cfg, section = _prepare(opts, log)
     run_dir = opts.run_dir
-    factory = problem_factory or make_problem
-    spec = factory(cfg.problem, section, f"{run_dir / 'config.toml'}").spec
+    spec = problem_spec(cfg.problem, section, f"{run_dir / 'config.toml'}")
     extra: dict = {}
     state = None
     if opts.resume:

@@ -1,9 +1,15 @@
-"""The problems a worker can evaluate, by name. A problem is built from its TOML section."""
+"""The problems a worker can evaluate, by name. A problem is built from its TOML section.
+
+The coordinator needs only a problem's shape (``problem_spec``); a worker builds the problem
+(``make_problem``). Building one is cheap by contract: what is heavy (the gait problem's
+PyBullet body, its initial state) is made on the first evaluation, never by the constructor,
+so the spec of a problem costs its config check and its digest.
+"""
 from __future__ import annotations
 
 from typing import Any, Mapping
 
-from .api import Problem
+from .api import Problem, ProblemSpec
 from .configtools import ConfigError, from_mapping
 
 PROBLEMS: dict[str, str] = {
@@ -46,3 +52,9 @@ def make_problem(name: str, section: Mapping[str, Any] | None = None, where: str
         return LsqSphere(config)
     from .problem import GaitProblem
     return GaitProblem(config)
+
+
+def problem_spec(name: str, section: Mapping[str, Any] | None = None, where: str = "config") -> ProblemSpec:
+    """The shape of problem ``name`` with config table ``section``: sizes, bounds, x0, digest
+    (what the coordinator serves and checks results against); nothing is simulated."""
+    return make_problem(name, section, where).spec
