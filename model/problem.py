@@ -37,7 +37,7 @@ from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, N_MUSCLES
 from .initial_state import InitialState, solve_initial_state
 from .metabolics import MetabolicParams
 from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
-from .terminal import problem_tolerances
+from .terminal import deadzone, deadzone_inverse, problem_tolerances
 
 TERMS = ("basal", "activation", "maintenance", "shortening", "work")
 
@@ -50,7 +50,7 @@ TRACKED_DEFAULT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation",
                    "lumbar_extension", "lumbar_bending")
 #: Fields added for the staged (tracking -> predictive) solves, with the values that give the
 #: paper's problem; at these values they are left out of the digest (unchanged problem, same id).
-STAGE_DEFAULTS = {"feasibility_weight": 0.0, "tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
+STAGE_DEFAULTS = {"feasibility_weight": 0.0, "feasibility_deadzone": 0.0, "tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
                   "tracking_coordinates": TRACKED_DEFAULT, "tracking_samples": 14,
                   "velocity_constraint_scale": 1.0}
 
@@ -75,6 +75,10 @@ class GaitConfig:
         "weight of the squared terminal constraints, each in units of its tolerance (0.5 deg, "
         "0.05 rad/s, 0.01), as least-squares residuals, the constraints themselves dropped: a "
         "feasibility-restoration stage, 1 (default 0 = off)"))
+    feasibility_deadzone: float = field(default=0.0, metadata=doc(
+        "feasibility stage: the residuals go through the smooth dead zone u - d tanh(u / d) "
+        "(model.terminal.deadzone), d in tolerance units, so constraints well inside their "
+        "tolerance stop pulling; 0 = plain residuals (default 0)"))
     tracking_weight: float = field(default=0.0, metadata=doc(
         "homotopy weight of the reference-tracking term, 1 (default 0 = the paper's problem)"))
     tracking_scale: float = field(default=1.0e4, metadata=doc(
@@ -115,6 +119,10 @@ class GaitConfig:
             raise ConfigError(f"tracking_scale must be > 0, got {self.tracking_scale}")
         if not (self.feasibility_weight >= 0 and np.isfinite(self.feasibility_weight)):
             raise ConfigError(f"feasibility_weight must be finite and >= 0, got {self.feasibility_weight}")
+        if not (0.0 <= self.feasibility_deadzone <= 10.0):
+            raise ConfigError(f"feasibility_deadzone must be in [0, 10] tolerance units, got {self.feasibility_deadzone}")
+        if self.feasibility_deadzone > 0 and self.feasibility_weight == 0:
+            raise ConfigError("feasibility_deadzone needs feasibility_weight > 0 (it shapes that stage's residuals)")
         if self.feasibility_weight > 0 and self.tracking_weight > 0:
             raise ConfigError("feasibility_weight and tracking_weight cannot both be > 0 (one residual weight)")
         if self.tracking_weight == 0 and self.predictive_weight == 0 and self.feasibility_weight == 0:
@@ -248,10 +256,12 @@ class GaitProblem:
                      "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(res * res))))}
             cost = self.config.predictive_weight * cost + track
         elif self.feasibility:
-            res, eq = eq / self._res_unit, np.zeros(0)
+            ratio, eq = eq / self._res_unit, np.zeros(0)
+            dz = self.config.feasibility_deadzone
+            res = deadzone(ratio, dz) if dz > 0 else ratio
             feas = self.spec.res_weight * float(res @ res)
             extra = {"paper_cost": float(cost), "feasibility_cost": feas,
-                     "max_violation_ratio": float(np.max(np.abs(res)))}
+                     "max_violation_ratio": float(np.max(np.abs(ratio)))}
             cost = self.config.predictive_weight * cost + feas
         elif self.config.predictive_weight != 1.0:
             cost = self.config.predictive_weight * cost
@@ -273,7 +283,9 @@ class GaitProblem:
         """(90,) the terminal constraints of an evaluation in this problem's scaling: its
         equalities, or its residuals in a feasibility stage (where they replace them)."""
         if self.feasibility:
-            return np.asarray(ev.res, dtype=np.float64) * self._res_unit
+            res = np.asarray(ev.res, dtype=np.float64)
+            dz = self.config.feasibility_deadzone
+            return (deadzone_inverse(res, dz) if dz > 0 else res) * self._res_unit
         return np.asarray(ev.eq, dtype=np.float64)
 
     def terminal_eq(self, eq: np.ndarray) -> np.ndarray:

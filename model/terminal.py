@@ -43,6 +43,32 @@ def problem_tolerances(names, velocity_constraint_scale: float = 1.0) -> np.ndar
     return np.array(out, dtype=np.float64)
 
 
+def deadzone(u: np.ndarray, delta: float) -> np.ndarray:
+    """Smooth dead zone s(u) = u - delta tanh(u / delta) (any shape; same units as u).
+
+    For a feasibility stage whose residuals u are constraints in units of their tolerances:
+    |u| well below delta costs almost nothing (s ~ u^3 / (3 delta^2)), |u| well above it is
+    shifted by delta (s ~ u - delta sign u), so a least-squares fit stops pulling constraints
+    that are already inside their band and can trade them for the ones outside. C-infinity and
+    strictly increasing (s' = tanh^2(u / delta) > 0 for u != 0), so it has an inverse."""
+    u = np.asarray(u, dtype=np.float64)
+    return u - delta * np.tanh(u / delta)
+
+
+def deadzone_inverse(s: np.ndarray, delta: float) -> np.ndarray:
+    """u with deadzone(u, delta) = s, by bisection (s' vanishes at 0, so Newton is unsafe
+    there): |u| <= |s| + delta brackets it; 80 halvings reach the float64 spacing."""
+    s = np.asarray(s, dtype=np.float64)
+    lo = -(np.abs(s) + delta)
+    hi = np.abs(s) + delta
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        below = deadzone(mid, delta) < s
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
 @dataclass(frozen=True)
 class TerminalRow:
     name: str  # e.g. "q[knee_angle_r]"

@@ -126,3 +126,22 @@ def test_gait_problem_eq_tol_is_issue_8_in_the_problem_units(scale):
     outside = check(names, prob.terminal_eq(1.001 * signs * tol))
     assert len(outside.violated()) == 90
     assert all(1.0 < r.ratio < 1.0011 for r in outside.rows)
+
+
+def test_deadzone_shape_and_inverse():
+    """s(u) = u - d tanh(u / d): odd, increasing, ~u^3 / (3 d^2) near 0 and u - d sign(u) far
+    out (Taylor / limits by hand); the bisection inverse gives u back to float64 spacing."""
+    import numpy as np
+    from model.terminal import deadzone, deadzone_inverse
+    d = 0.6
+    u = np.concatenate([-np.logspace(-6, 2, 200)[::-1], [0.0], np.logspace(-6, 2, 200)])
+    s = deadzone(u, d)
+    assert np.all(np.diff(s) >= 0) and np.all(np.diff(s[np.abs(u) > 1e-4]) > 0)
+    np.testing.assert_array_equal(s, -deadzone(-u, d))
+    small = np.abs(u) < 1e-2
+    np.testing.assert_allclose(s[small], u[small] ** 3 / (3 * d * d), rtol=1e-3)
+    big = np.abs(u) > 20
+    np.testing.assert_allclose(s[big], u[big] - d * np.sign(u[big]), rtol=1e-12)
+    back = deadzone_inverse(s, d)
+    sel = np.abs(u) > 1e-3  # below that s ~ 1e-9 and its cancellation error decides u
+    np.testing.assert_allclose(back[sel], u[sel], rtol=1e-12, atol=1e-12)  # tolerance units: 1e-12 of one

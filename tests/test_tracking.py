@@ -162,3 +162,31 @@ def test_feasibility_stage_run_records_and_reports_its_constraints(tmp_path):
     meta = read_trajectory_mcap(out).metadata
     assert len(json.loads(meta["terminal_eq"])) == 90
     assert float(meta["constraint_violation"]) == float(np.max(np.abs(c)))
+
+
+def test_feasibility_deadzone_shapes_the_residuals_and_constraints_of_undoes_it():
+    """[gait] feasibility_deadzone d: residuals deadzone(c / tol, d); constraints_of gives c
+    back; the digest differs from the plain feasibility stage; without a feasibility weight it
+    is a config error."""
+    import numpy as np
+    import pytest
+    from model.configtools import ConfigError
+    from model.problem import GaitConfig, GaitProblem
+    from model.terminal import deadzone
+    plain = GaitProblem(GaitConfig(feasibility_weight=0.01, predictive_weight=0.0))
+    dz = GaitProblem(GaitConfig(feasibility_weight=0.01, predictive_weight=0.0, feasibility_deadzone=0.6))
+    try:
+        x = plain.spec.x0
+        a, b = plain.evaluate(x), dz.evaluate(x)
+        np.testing.assert_array_equal(b.res, deadzone(a.res, 0.6))
+        ca, cb = plain.constraints_of(a), dz.constraints_of(b)
+        big = np.abs(a.res) > 1e-3
+        np.testing.assert_allclose(cb[big], ca[big], rtol=1e-12)
+        assert b.cost == 0.01 * float(b.res @ b.res) and b.cost < a.cost
+        assert b.info["max_violation_ratio"] == a.info["max_violation_ratio"]
+        assert plain.spec.digest != dz.spec.digest
+    finally:
+        plain.close()
+        dz.close()
+    with pytest.raises(ConfigError, match="feasibility_deadzone"):
+        GaitConfig(feasibility_deadzone=0.5).validate()
