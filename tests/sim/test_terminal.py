@@ -133,6 +133,7 @@ def test_deadzone_shape_and_inverse():
     """s(u) = u - d tanh(u / d): odd, increasing, ~u^3 / (3 d^2) near 0 and u - d sign(u) far
     out (Taylor / limits by hand); the bisection inverse gives u back to float64 spacing."""
     import numpy as np
+
     from model.terminal import deadzone, deadzone_inverse
     d = 0.6
     u = np.concatenate([-np.logspace(-6, 2, 200)[::-1], [0.0], np.logspace(-6, 2, 200)])

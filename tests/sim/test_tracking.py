@@ -173,6 +173,7 @@ def test_feasibility_deadzone_shapes_the_residuals_and_constraints_of_undoes_it(
     is a config error."""
     import numpy as np
     import pytest
+
     from model.configtools import ConfigError
     from model.problem import GaitConfig, GaitProblem
     from model.terminal import deadzone
