@@ -85,9 +85,8 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
     if rc == 0:
         # The coordinator never simulates; solve (a local front for both services) records
         # the result's trajectory for Foxglove, `gaitopt report` and `gaitopt export`.
-        from model.io.cli import _git_commit
-        from model.io.record_run import record_run
-        out = record_run(run_dir, _git_commit())
+        from model.io.record_run import git_commit, record_run
+        out = record_run(run_dir, git_commit())
         if out is not None and not quiet:
             print(f"trajectory: {out}  (gaitopt report {run_dir}; gaitopt export {run_dir} "
                   f"--format opensim OUT)", flush=True)

@@ -6,7 +6,6 @@ import json
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -152,8 +151,9 @@ def cmd_simulate(args) -> int:
             out[k] = ev.info[k]
     if traj is not None:
         from .record import write_trajectory_mcap
+        from .record_run import git_commit
         meta = {"cost": repr(ev.cost), "constraint_violation": repr(out["max_violation"]),
-                "model_version": g.MODEL_VERSION, "config": json.dumps(_cfg_dict(cfg)), "git_commit": _git_commit(),
+                "model_version": g.MODEL_VERSION, "config": json.dumps(_cfg_dict(cfg)), "git_commit": git_commit(),
                 # exact terminal residuals in the paper's units, for export/report's check
                 "terminal_eq": json.dumps([float(v) for v in prob.terminal_eq(ev.eq)]),
                 "terminal_names": json.dumps(list(prob.spec.eq_names))}
@@ -174,17 +174,6 @@ def cmd_simulate(args) -> int:
 def _cfg_dict(cfg) -> dict:
     from model.configtools import to_mapping
     return to_mapping(cfg)
-
-
-def _git_commit() -> str:
-    """HEAD of the checkout gaitopt runs from, or 'unknown' (not a git checkout)."""
-    import subprocess
-    try:
-        here = Path(__file__).resolve().parents[2]
-        return subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def bench_rollout(config=None, repeats: int = 7, peer: str | None = None) -> dict:
@@ -282,8 +271,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_record(args) -> int:
-    from .record_run import record_run
-    out = record_run(args.run_dir, _git_commit())
+    from .record_run import git_commit, record_run
+    out = record_run(args.run_dir, git_commit())
     if out is None:
         print(f"gaitopt record: {args.run_dir}: problem has no trajectory to record")
         return 0

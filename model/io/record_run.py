@@ -62,3 +62,14 @@ def record_run(run_dir: str | Path, git_commit: str = "unknown") -> Path | None:
     write_trajectory_mcap(str(tmp), traj, meta)
     replace_durably(tmp, out)
     return out
+
+
+def git_commit() -> str:
+    """HEAD of the checkout gaitopt runs from, or 'unknown' (not a git checkout)."""
+    import subprocess
+    try:
+        here = Path(__file__).resolve().parents[2]
+        return subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
