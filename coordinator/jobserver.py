@@ -47,7 +47,7 @@ from .jobboard import JobBoard
 from .leasetokens import LeaseTokens
 from .leasing import LeasingServer, invalid_requests
 from .sqp import EvalResult
-from .status import Status
+from .status import RunState, Status
 from .verification import VerifyingServer
 from .verify import Verifier
 
@@ -245,9 +245,9 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
             st.jobs = {"total": len(self.cur.batch.requests), "queued": int(c.get("queued", 0)),
                        "in_flight": int(c.get("in_flight", c.get("leased", 0))),
                        "done": int(c.get("done", 0))}
-        if st.state in ("starting", "waiting", "running"):
-            st.state = "running" if st.live_workers() else "waiting"
-            st.message = "" if st.state == "running" else "waiting for workers"
+        if st.state in (RunState.STARTING, RunState.WAITING, RunState.RUNNING):
+            st.state = RunState.RUNNING if st.live_workers() else RunState.WAITING
+            st.message = "" if st.state == RunState.RUNNING else "waiting for workers"
 
     def _count_loss(self, index: int, worker_id: str) -> None:
         """A job whose workers keep vanishing (a crash in its evaluation, say) is answered as

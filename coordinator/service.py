@@ -37,6 +37,7 @@ from protocol.session import StopFlag
 from . import checkpoint, iterlog, runconfig
 from . import sqp as opt
 from .jobserver import JobServer, Served
+from .status import RunState
 
 
 class RunFailed(RuntimeError):
@@ -273,7 +274,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
             srv.cur = None
             srv._update_jobs()
             if stop.is_set():
-                st.state, st.message = "stopped", f"stopped by {stop.signal_name or 'request'}"
+                st.state, st.message = RunState.STOPPED, f"stopped by {stop.signal_name or 'request'}"
                 log(f"{st.message}; resume with --resume --run-dir {run_dir}")
                 srv.refresh_status()
                 rc = 1
@@ -285,15 +286,16 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     "unknown_results", "expired_leases", "lost_workers", "worker_errors",
                     "refused", "forgotten_workers", "verification")}
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
-                st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")
+                st.state = (RunState.CONVERGED if res.success else
+                            RunState.FAILED if res.status == opt.Status.FAILED else RunState.STOPPED)
                 st.message = res.message
                 log(f"run ended ({res.status}): {res.message}; cost {res.cost:.10g}, "
                     f"max_violation {res.max_violation:.3g}, x_sha256 {doc['x_sha256'][:16]}")
-                rc = 0 if res.status != "failed" else 1
+                rc = 0 if res.status != opt.Status.FAILED else 1
                 srv.refresh_status()
                 srv.idle(opts.linger_s)  # let the last acks and a final status query through
         except Exception as exc:
-            st.state, st.message = "failed", f"{type(exc).__name__}: {exc}"
+            st.state, st.message = RunState.FAILED, f"{type(exc).__name__}: {exc}"
             log(f"run failed: {st.message}")
             srv.refresh_status()
             raise

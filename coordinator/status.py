@@ -7,12 +7,25 @@ status document for people (`gaitopt status` without --json).
 from __future__ import annotations
 
 import collections
+import enum
 import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
-RATE_WINDOW_S = 30.0  # evals_per_s is measured over the last 30 s of accepted results
+RATE_WINDOW_S = 30.0
+
+
+class RunState(enum.StrEnum):
+    """What a coordinator's status (and RunInfo.state on the wire) says of its run: starting
+    (no batch yet), waiting (for workers), running, and how it ended."""
+
+    STARTING = "starting"
+    WAITING = "waiting"
+    RUNNING = "running"
+    CONVERGED = "converged"
+    STOPPED = "stopped"
+    FAILED = "failed"  # evals_per_s is measured over the last 30 s of accepted results
 
 
 @dataclass
@@ -47,7 +60,7 @@ class Status:
 
     run_id: str
     problem: str
-    state: str = "starting"
+    state: RunState = RunState.STARTING
     message: str = ""
     iteration: int = 0
     phase: str = ""
@@ -145,7 +158,7 @@ class Status:
         """The status as a JSON-able dict (see coordinator/commands.py `status`)."""
         rate = self.evals_per_s()
         remaining = self.jobs.get("queued", 0) + self.jobs.get("in_flight", 0)
-        eta = remaining / rate if rate > 0 and self.state == "running" else None
+        eta = remaining / rate if rate > 0 and self.state == RunState.RUNNING else None
         opt = self.optimizer
         return {
             "run_id": self.run_id,
