@@ -20,7 +20,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def solved(tmp_path_factory):
+    """A plain `gaitopt solve` of hs071: its config and x_sha256, for the routed runs."""
     tmp = tmp_path_factory.mktemp("ref")
     cfg = write_hs071_config(tmp / "run.toml", batch_size=1)
     out = subprocess.run([str(GAITOPT), "solve", "--config", str(cfg), "--workers", "2",
@@ -98,19 +99,19 @@ def _solve_through(procs: Procs, tmp_path, cfg, router_argv: list[str], program:
     return read_result(tmp_path / "run")
 
 
-def test_solve_through_zenohd(tmp_path, procs, reference):
+def test_solve_through_zenohd(tmp_path, procs, solved):
     zenohd, why = find_zenohd()
     if zenohd is None:
         pytest.skip(why + " (the Python-router test below covers the fallback)")
-    cfg, ref = reference
+    cfg, ref = solved
     res = _solve_through(procs, tmp_path, cfg,
                          ["-c", str(ZENOHD_CONFIG), "-l", f"tcp/127.0.0.1:{free_port()}"], zenohd)
     assert res["x_sha256"] == ref
     assert "Zenoh can be reached at: tcp/127.0.0.1" in procs.logs()  # zenohd's own log line
 
 
-def test_solve_through_python_router_with_the_same_config(tmp_path, procs, reference):
-    cfg, ref = reference
+def test_solve_through_python_router_with_the_same_config(tmp_path, procs, solved):
+    cfg, ref = solved
     res = _solve_through(procs, tmp_path, cfg, ["router", "--config", str(ZENOHD_CONFIG),
                                                  "--listen", f"tcp/127.0.0.1:{free_port()}"], None)
     assert res["x_sha256"] == ref
