@@ -102,6 +102,38 @@ def test_a_run_served_to_two_workers_gives_the_direct_bits(tmp_path):
     assert doc["server"]["rejected_messages"] == 0
 
 
+def test_a_run_stopped_after_two_batches_resumes_to_the_same_bits(tmp_path):
+    """Stop the coordinator after its second batch (checkpoint written), resume it from the
+    run directory with new workers: the result is the uninterrupted run's, bit for bit."""
+    hub = Hub()
+    run_dir = tmp_path / "run"
+    stop_coord, stop_workers = StopFlag(install=False), StopFlag(install=False)
+    seen = []
+
+    def after(row):
+        seen.append(row["batch"])
+        if len(seen) == 2:
+            stop_coord.set()
+    threads = _workers(hub, 2, stop_workers)
+    try:
+        rc = run_coordinator(CoordinatorOptions(run_dir=run_dir, problem="hs071", listen=("tcp/127.0.0.1:1",),
+                                                linger_s=0.0),
+                             stop=stop_coord, on_iteration=after, open_session=hub.open_role_session)
+        assert rc == 1 and not (run_dir / "result.json").exists()  # stopped, resumable
+        rc = run_coordinator(CoordinatorOptions(run_dir=run_dir, resume=True, listen=("tcp/127.0.0.1:1",),
+                                                linger_s=0.0),
+                             stop=StopFlag(install=False), open_session=hub.open_role_session)
+    finally:
+        stop_workers.set()
+        for t in threads:
+            t.join(timeout=10)
+    assert rc == 0
+    ref = _direct(make_problem("hs071"), sqp.OptConfig())
+    doc = json.loads((run_dir / "result.json").read_text())
+    assert doc["x_sha256"] == hashlib.sha256(np.ascontiguousarray(ref.x, "<f8").tobytes()).hexdigest()
+    assert doc["evaluations"] == ref.evaluations
+
+
 def test_the_job_server_refuses_garbage_and_keeps_serving():
     """Garbage, truncated and ill-addressed messages on every coordinator key: each gets an
     ErrorReply naming what is wrong, and rejected_messages counts them."""
