@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# The walking pipeline as one command: tracking first, then a homotopy that lowers the tracking
-# weight to zero while the paper's cost comes in (deploy/walking/01_track.toml .. 06_paper.toml;
-# evidence: ../shared/design/notes-converging-shooting.md section 4, strategy 1).
+# The walking pipeline as one command: tracking first (01_track), then feasibility restoration
+# (01f_feasible: the terminal constraints as least-squares residuals), then the paper's problem
+# (06_paper). Evidence: ../shared/design/notes-converging-shooting.md section 4, strategies 1
+# and 2. The homotopy stages that lower a tracking weight while the paper's cost comes in
+# (02_w1 03_w0.3 04_w0.1 05_w0.03) and the dead-zone stage 01g_band are there for STAGES=...;
+# on the final model they lost feasibility (homotopy) or did not leave 01f's local minimum.
 #
 #   deploy/walking/chain.sh [BASE_DIR] [-- extra gaitopt solve options, e.g. --workers 8]
 #
@@ -22,7 +25,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 02_w1 03_w0.3 04_w0.1 05_w0.03 06_paper}"
+stages="${STAGES:-01_track 01f_feasible 06_paper}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
