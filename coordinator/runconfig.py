@@ -4,14 +4,14 @@ the problem sections.
     problem = "hs071"          # a name from model.registry.PROBLEMS
     seed = 0
     x0_from = ""               # warm start: a run's result.json (its x) or a .npy; "" = default
-    [optimizer]                # coordinator.optimizer.OptConfig
+    [optimizer]                # coordinator.sqp.OptConfig
     [server]                   # ServerConfig below
     [hs071]                    # passed to model.registry.make_problem("hs071", ...)
     [gait]                     # passed to model.registry.make_problem("gait", ...)
 
-Problem sections are checked against their config dataclass when it can be imported (unknown
-keys and bad types name the file and the key) and stored with every default filled in, so the
-frozen copy of a run (``run_config_to_toml``) is explicit.
+Problem sections are checked against their config dataclass (``model.registry.config_class``:
+unknown keys and bad types name the file and the key) and stored with every default filled
+in, so the frozen copy of a run (``run_config_to_toml``) is explicit.
 
 Resume rule (``check_resume_compatible``): everything that changes the numbers of a run must be
 identical. Allowed to differ are only the keys of ``TIMING_ONLY`` (they change when and where
@@ -28,11 +28,14 @@ from types import MappingProxyType
 from typing import Any, Mapping
 
 from model.configtools import ConfigError, doc, dumps_toml, from_mapping, load_toml, to_mapping
-from model.registry import PROBLEMS
+from model.registry import PROBLEMS, config_class
 
-from .optimizer import OptConfig
+from .sqp import OptConfig
 
 TIMING_ONLY = ("server.*", "hs071.eval_delay_s")
+#: [server] keys that did nothing and were removed; the frozen config.toml of an older run
+#: still holds them, so they are dropped on reading instead of refused as unknown
+RETIRED_SERVER_KEYS = frozenset({"status_interval_s"})
 
 
 @dataclass(frozen=True)
@@ -52,8 +55,6 @@ class ServerConfig:
         "most jobs handed out per lease request, count (default 8)"))
     checkpoint_keep: int = field(default=3, metadata=doc(
         "newest checkpoint files kept in <run_dir>/checkpoints, count (default 3)"))
-    status_interval_s: float = field(default=2.0, metadata=doc(
-        "period of the status/progress publication, s (default 2)"))
     forget_worker_s: float = field(default=60.0, metadata=doc(
         "a worker without a liveliness token that holds no lease is forgotten after this "
         "long without a message, s (default 60)"))
@@ -86,8 +87,6 @@ class ServerConfig:
             raise ConfigError(f"verify_tolerance must be >= 0, got {self.verify_tolerance}")
         if self.max_workers < 1:
             raise ConfigError(f"max_workers must be >= 1, got {self.max_workers}")
-        if not self.status_interval_s > 0:
-            raise ConfigError(f"status_interval_s must be > 0 s, got {self.status_interval_s}")
         for e in self.listen + self.connect:
             if "/" not in e:
                 raise ConfigError(f"endpoint {e!r} must look like proto/address, e.g. tcp/127.0.0.1:7447")
@@ -95,8 +94,8 @@ class ServerConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """One run's settings. ``sections``: problem name -> its raw TOML table (defaults filled in
-    when the problem's config class is importable), read-only."""
+    """One run's settings. ``sections``: problem name -> its TOML table with every default filled
+    in, read-only."""
 
     problem: str = "hs071"
     seed: int = 0
@@ -117,30 +116,8 @@ class _Top:
         "the config file's folder (default \"\" = the problem's x0)"))
 
 
-def _section_class(name: str):
-    """The config dataclass of problem ``name`` or None when it cannot be imported (yet)."""
-    try:
-        if name == "hs071":
-            from model.hs071 import HS071Config
-            return HS071Config
-        if name == "gait":
-            from model.problem import GaitConfig
-            return GaitConfig
-        if name == "lsq_sphere":
-            from model.lsq import LsqConfig
-            return LsqConfig
-    except ImportError:
-        return None
-    return None
-
-
 def _normalise_section(name: str, table: Mapping[str, Any], where: str) -> dict:
-    cls = _section_class(name)
-    if cls is None:
-        if not isinstance(table, Mapping):
-            raise ConfigError(f"{where} [{name}]: expected a table, got {table!r}")
-        return dict(table)
-    return to_mapping(from_mapping(cls, table, f"{where} [{name}]"))
+    return to_mapping(from_mapping(config_class(name), table, f"{where} [{name}]"))
 
 
 def run_config_from_mapping(data: Mapping[str, Any], where: str = "config") -> RunConfig:
@@ -148,6 +125,8 @@ def run_config_from_mapping(data: Mapping[str, Any], where: str = "config") -> R
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a table, got {data!r}")
     top = {k: v for k, v in data.items() if k not in PROBLEMS}
+    if isinstance(top.get("server"), Mapping) and RETIRED_SERVER_KEYS & set(top["server"]):
+        top["server"] = {k: v for k, v in top["server"].items() if k not in RETIRED_SERVER_KEYS}
     base = from_mapping(_Top, top, where)
     if base.problem not in PROBLEMS:
         raise ConfigError(f"{where}: problem = {base.problem!r} is unknown; known: {', '.join(sorted(PROBLEMS))}")

@@ -18,7 +18,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import secrets
 import sys
 import time
@@ -29,18 +28,16 @@ from typing import Any, Callable
 import numpy as np
 
 from model.configtools import ConfigError, dumps_toml
+from model.registry import problem_spec
 from protocol import keys
 from protocol import site as site_mod
-from protocol.transport import StopFlag
-
-from model.registry import make_problem
+from protocol.files import atomic_write
+from protocol.session import StopFlag
 
 from . import checkpoint, iterlog, runconfig
-from .checkpoint import atomic_write
-from . import optimizer as opt
-# The job server moved to jobserver.py; these names stay importable from here.
-from .jobserver import (MAX_LOSSES, NO_WORK_RETRY_S, STATUS_REFRESH_S,  # noqa: F401
-                        JobServer, Served, invalid_requests)
+from . import sqp as opt
+from .jobserver import JobServer, Served
+from .status import RunState
 
 
 class RunFailed(RuntimeError):
@@ -50,12 +47,6 @@ class RunFailed(RuntimeError):
 def x_sha256(x: np.ndarray) -> str:
     """sha256 hex of x as little-endian float64 bytes (the result's identity)."""
     return hashlib.sha256(np.ascontiguousarray(x, dtype="<f8").tobytes()).hexdigest()
-
-
-def on_finished(run_dir: Path, problem: str, x: np.ndarray) -> None:
-    """Hook called once the run has ended, with the final x. Nothing for hs071; the gait
-    problem's MCAP trajectory of the best iterate is to be written here."""
-    return None
 
 
 # ---------------------------------------------------------------------------------- runs
@@ -164,9 +155,10 @@ def _fin(v: float) -> float | None:
 
 def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     on_iteration: Callable[[dict], None] | None = None,
-                    problem_factory: Callable | None = None) -> int:
+                    open_session: Callable | None = None) -> int:
     """Run (or resume) one optimization to its end; the exit code (0 = run ended normally,
-    result.json written; 1 = failed or stopped, with the reason printed)."""
+    result.json written; 1 = failed or stopped, with the reason printed). open_session: the
+    session opener (``protocol.site.open_role_session``'s signature; protocol.inproc in tests)."""
 
     def log(text: str) -> None:
         print(f"[coordinator] {text}", file=sys.stderr, flush=True)
@@ -174,8 +166,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     stop = stop or StopFlag()
     cfg, section = _prepare(opts, log)
     run_dir = opts.run_dir
-    factory = problem_factory or make_problem
-    spec = factory(cfg.problem, section, f"{run_dir / 'config.toml'}").spec
+    spec = problem_spec(cfg.problem, section, f"{run_dir / 'config.toml'}")
     extra: dict = {}
     state = None
     if opts.resume:
@@ -211,8 +202,8 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
     site = site_mod.resolve(opts.site or getattr(server_cfg, "site", "") or None)
     try:
-        session = site_mod.open_role_session("coordinator", "peer", listen, connect, site,
-                                             opts.insecure, warn=log)
+        session = (open_session or site_mod.open_role_session)(
+            "coordinator", "peer", listen, connect, site, opts.insecure, warn=log)
     except site_mod.SiteError:
         raise
     except Exception as exc:  # e.g. the port is taken
@@ -283,7 +274,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
             srv.cur = None
             srv._update_jobs()
             if stop.is_set():
-                st.state, st.message = "stopped", f"stopped by {stop.signal_name or 'request'}"
+                st.state, st.message = RunState.STOPPED, f"stopped by {stop.signal_name or 'request'}"
                 log(f"{st.message}; resume with --resume --run-dir {run_dir}")
                 srv.refresh_status()
                 rc = 1
@@ -295,16 +286,16 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     "unknown_results", "expired_leases", "lost_workers", "worker_errors",
                     "refused", "forgotten_workers", "verification")}
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
-                on_finished(run_dir, cfg.problem, np.asarray(res.x, dtype=np.float64))
-                st.state = "converged" if res.success else ("failed" if res.status == "failed" else "stopped")
+                st.state = (RunState.CONVERGED if res.success else
+                            RunState.FAILED if res.status == opt.Status.FAILED else RunState.STOPPED)
                 st.message = res.message
                 log(f"run ended ({res.status}): {res.message}; cost {res.cost:.10g}, "
                     f"max_violation {res.max_violation:.3g}, x_sha256 {doc['x_sha256'][:16]}")
-                rc = 0 if res.status != "failed" else 1
+                rc = 0 if res.status != opt.Status.FAILED else 1
                 srv.refresh_status()
                 srv.idle(opts.linger_s)  # let the last acks and a final status query through
         except Exception as exc:
-            st.state, st.message = "failed", f"{type(exc).__name__}: {exc}"
+            st.state, st.message = RunState.FAILED, f"{type(exc).__name__}: {exc}"
             log(f"run failed: {st.message}")
             srv.refresh_status()
             raise

@@ -13,7 +13,7 @@ order of floating-point operations where that is cheap. The results are NOT bitw
 numpy path (libm vs numpy's exp/sinh/..., and summation order of the
 metabolic sums), but agree to ~1e-15 relative per function and ~1e-13 for a whole step (a 1e-16
 difference in a musculotendon length moves the tendon strain of a short stiff tendon by ~1e-13
-relative), and to ~1e-14 in a 0.56 s rollout's cost (tests/test_fused.py). Deterministic:
+relative), and to ~1e-14 in a 0.56 s rollout's cost (tests/sim/test_fused.py). Deterministic:
 no fastmath, no parallelism, fixed loop order; same inputs give the same bits.
 
 Entry point: ``FusedStep`` (parameters packed once from a Simulator's table, contact and
@@ -27,7 +27,7 @@ import numba
 import numpy as np
 
 from . import activation, contact, ligaments, metabolics, muscle, paths
-from .gait2354 import N_DOF, N_MUSCLES
+from .gait2354 import N_DOF
 from .muscle import MuscleOutput
 
 _JIT = dict(cache=True, nogil=False, fastmath=False, error_model="numpy")

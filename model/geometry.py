@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 
 from model import actuators, kinematics
-from model.gait2354 import COORD_INDEX, MUSCLES, N_DOF, N_MUSCLES, bodies_json
+from model.gait2354 import COORD_INDEX, N_DOF, N_MUSCLES, bodies_json
 from model.splines import SimmSpline
 
 #: Half-width [rad] of the blend of a conditional path point (10 deg). OpenSim switches such a
@@ -236,17 +236,6 @@ def moment_arms_numeric(q, coords=None, knee: str = MUSCLE_KNEE, step: float = F
         qm[j] -= step
         r[:, j] = -(path_length(qp, knee, blend) - path_length(qm, knee, blend)) / (2.0 * step)
     return r
-
-
-def switching_distance(q) -> np.ndarray:
-    """(54,) rad: per actuator, distance of q from the nearest conditional-point bound (inf if none)."""
-    q = _check_q(q)
-    t = path_tables()
-    d = np.full(N_MUSCLES, np.inf)
-    for k in np.flatnonzero(t.cond >= 0):
-        x = q[t.cond[k]]
-        d[t.point_muscle[k]] = min(d[t.point_muscle[k]], abs(x - t.lo[k]), abs(x - t.hi[k]))
-    return d
 
 
 # ----------------------------------------------------------------------------------------------
