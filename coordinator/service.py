@@ -37,6 +37,7 @@ from protocol.session import StopFlag
 from . import checkpoint, iterlog, runconfig
 from . import sqp as opt
 from .jobserver import JobServer, Served
+from .profile import profile
 from .status import RunState
 
 
@@ -252,19 +253,29 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                 if done:
                     log(f"batch {batch.seq}: {len(done)} of {len(batch.requests)} results "
                         f"restored from the journal; leasing only the rest")
+                t_serve = time.perf_counter()
                 results = srv.serve_batch(batch, done)
                 if results is None:
                     break
+                t_tell, c_tell = time.perf_counter(), time.process_time()
+                worker_cpu = float(sum(srv.job_cpu_s.values()))
                 srv.refresh_status()  # answered while tell and the checkpoint run
                 state = opt.tell(state, results)
                 st.optimizer = opt.summary(state)
                 srv.refresh_status()
+                t_ck, c_ck = time.perf_counter(), time.process_time()
                 ck = checkpoint.save_checkpoint(run_dir, state, {"run_id": run_id},
                                                 keep=int(getattr(server_cfg, "checkpoint_keep", 3)))
                 st.checkpoint = {"path": str(ck), "time": time.time()}
                 srv.refresh_status()
+                t_end = time.perf_counter()
+                # where the time goes (coordinator/profile.py sums these into result.json)
                 row = {"time": time.time(), "batch": batch.seq, "batch_key": opt.batch_key(batch),
-                       "jobs": len(batch.requests), "evals_per_s": st.evals_per_s(),
+                       "batch_phase": str(batch.phase), "jobs": len(batch.requests),
+                       "restored": len(done), "serve_s": t_tell - t_serve,
+                       "worker_cpu_s": worker_cpu, "tell_s": t_ck - t_tell,
+                       "tell_cpu_s": c_ck - c_tell, "checkpoint_s": t_end - t_ck,
+                       "evals_per_s": st.evals_per_s(),
                        "workers": len(st.live_workers()), "checkpoint": str(ck),
                        **opt.summary(state)}
                 ilog.write(row)
@@ -285,6 +296,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     "run_id", "rejected_messages", "duplicate_results", "late_results",
                     "unknown_results", "expired_leases", "lost_workers", "worker_errors",
                     "refused", "forgotten_workers", "verification")}
+                doc["profile"] = profile(iterlog.read_iterations(run_dir / "iterations.mcap"))
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
                 st.state = (RunState.CONVERGED if res.success else
                             RunState.FAILED if res.status == opt.Status.FAILED else RunState.STOPPED)

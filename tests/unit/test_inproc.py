@@ -132,6 +132,13 @@ def test_a_run_stopped_after_two_batches_resumes_to_the_same_bits(tmp_path):
     doc = json.loads((run_dir / "result.json").read_text())
     assert doc["x_sha256"] == hashlib.sha256(np.ascontiguousarray(ref.x, "<f8").tobytes()).hexdigest()
     assert doc["evaluations"] == ref.evaluations
+    # the time profile covers both attempts: every evaluation is a job of some logged batch
+    prof = doc["profile"]
+    assert prof["total"]["jobs"] == ref.evaluations and prof["total"]["restored"] == 0
+    assert set(prof["by_phase"]) == {"gradient", "line_search"}
+    assert prof["total"]["batches"] == sum(d["batches"] for d in prof["by_phase"].values())
+    assert prof["total"]["worker_cpu_s"] > 0 and prof["total"]["serve_s"] > 0
+    assert 0 < prof["coordinator_share"] < 1
 
 
 def test_the_job_server_refuses_garbage_and_keeps_serving():
