@@ -46,6 +46,7 @@ from .intake import ResultIntake
 from .jobboard import JobBoard
 from .leasetokens import LeaseTokens
 from .leasing import LeasingServer, invalid_requests
+from .ratelimit import TokenBuckets
 from .sqp import EvalResult
 from .status import RunState, Status
 from .verification import VerifyingServer
@@ -81,6 +82,8 @@ class Served:
     verify_fraction: float = 0.0
     verify_tolerance: float = 0.0
     verify_wait_s: float = 2.0
+    peer_rate_per_s: float = 0.0  # coordinator.ratelimit: 0 = no limit
+    peer_burst: int = 1
 
 
 @dataclass
@@ -131,6 +134,8 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
         self._next_forget = 0.0
         self.status.max_workers = served.max_workers
+        self.limits = TokenBuckets(served.peer_rate_per_s, served.peer_burst,
+                                   max_keys=4 * served.max_workers + 16)
         rid = served.run_id
         session.serve(keys.RUN, "run", self.inbox)
         # Status is answered by its own thread from a snapshot, so it answers even while
@@ -305,6 +310,16 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self.refresh_status()  # before the reply: whoever was refused sees it counted
         inc.reply(codec.encode(m.ErrorReply(reason=reason)))
 
+    def _limited(self, inc: Incoming, peer: str) -> bool:
+        """Over its rate (coordinator.ratelimit): answered with a short error, counted in
+        status (rejected_messages, refused["rate_limited"]), neither logged nor handled."""
+        if self.limits.allow("w:" + peer, time.monotonic()):
+            return False
+        self.status.rejected_messages += 1
+        self.status.refused["rate_limited"] = self.status.refused.get("rate_limited", 0) + 1
+        inc.reply(codec.encode(m.ErrorReply(reason=m.RATE_LIMITED + "too many queries from this peer; retry")))
+        return True
+
     def _handle(self, item: Any) -> None:
         if isinstance(item, LivelinessEvent):
             return self._on_liveliness(item)
@@ -313,7 +328,14 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
             accepts = ACCEPTS.get(inc.tag)
             if accepts is None:
                 return self._reject(inc, f"no handler for {inc.tag!r}")
-            msg = codec.decode(inc.payload, accepts)
+            try:
+                msg = codec.decode(inc.payload, accepts)
+            except codec.ProtocolError as exc:
+                if self._limited(inc, "invalid"):
+                    return
+                return self._reject(inc, str(exc))
+            if self._limited(inc, getattr(msg, "worker_id", "") if not isinstance(msg, m.RunQuery) else "run"):
+                return
             getattr(self, HANDLERS[type(msg)])(inc, msg)
         except codec.ProtocolError as exc:
             self._reject(inc, str(exc))

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -69,6 +70,12 @@ class ServerConfig:
         "this long is answered with it (counted as unverified), s (default 2)"))
     max_workers: int = field(default=1024, metadata=doc(
         "most workers tracked at once (beyond it unproven ones are evicted), count (default 1024)"))
+    peer_rate_per_s: float = field(default=1000.0, metadata=doc(
+        "queries per second answered per claimed worker identity (and for all undecodable "
+        "queries together) beyond its burst; the rest get a \"rate limited\" error, 0 = no "
+        "limit, 1/s (default 1000: an honest worker polls at most ~20/s plus its results)"))
+    peer_burst: int = field(default=2000, metadata=doc(
+        "queries a peer may send at once before peer_rate_per_s applies, count (default 2000)"))
 
     def validate(self) -> None:
         if not self.lease_timeout_s > 0:
@@ -87,6 +94,10 @@ class ServerConfig:
             raise ConfigError(f"verify_tolerance must be >= 0, got {self.verify_tolerance}")
         if self.max_workers < 1:
             raise ConfigError(f"max_workers must be >= 1, got {self.max_workers}")
+        if not (self.peer_rate_per_s >= 0 and math.isfinite(self.peer_rate_per_s)):
+            raise ConfigError(f"peer_rate_per_s must be finite and >= 0, got {self.peer_rate_per_s}")
+        if self.peer_burst < 1:
+            raise ConfigError(f"peer_burst must be >= 1, got {self.peer_burst}")
         for e in self.listen + self.connect:
             if "/" not in e:
                 raise ConfigError(f"endpoint {e!r} must look like proto/address, e.g. tcp/127.0.0.1:7447")

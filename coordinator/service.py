@@ -226,7 +226,9 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                         max_workers=int(server_cfg.max_workers), seed=int(cfg.seed),
                         verify_fraction=float(server_cfg.verify_fraction),
                         verify_tolerance=float(server_cfg.verify_tolerance),
-                        verify_wait_s=float(server_cfg.verify_wait_s))
+                        verify_wait_s=float(server_cfg.verify_wait_s),
+                        peer_rate_per_s=float(server_cfg.peer_rate_per_s),
+                        peer_burst=int(server_cfg.peer_burst))
         journal = checkpoint.Journal(run_dir)
         ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
                                     metadata={"run_id": run_id, "problem": cfg.problem,

@@ -173,6 +173,9 @@ class ResultMsg:
 #: coordinator never accepts such a result as the job's answer: it requeues the job for
 #: another worker (counted towards poisoning) and gives this worker no more of the batch.
 WORKER_ERROR = "worker error: "
+#: Prefix of an ErrorReply.reason meaning "over this peer's query rate, nothing was done": the
+#: sender waits and sends the same message again (coordinator/ratelimit.py).
+RATE_LIMITED = "rate limited: "
 
 
 def is_worker_error(ok: bool, reason: str) -> bool:

@@ -171,7 +171,7 @@ class Worker:
                     self.log(err)
                 self.ctx = BatchContext(announce=ann, problem=problem, error=err)
                 return True
-            if isinstance(ann, m.ErrorReply):
+            if isinstance(ann, m.ErrorReply) and not ann.reason.startswith(m.RATE_LIMITED):
                 self.log(f"batch {batch_id} refused: {ann.reason}")
                 return False
             if self.stop.wait(0.2):
@@ -211,6 +211,11 @@ class Worker:
                     self.log(f"{what}: {len(ack.acks)} acks for {len(msg.results)} results")
                     return ["error"]
                 return [a.status for a in ack.acks]
+            if isinstance(ack, m.ErrorReply) and ack.reason.startswith(m.RATE_LIMITED):
+                # nothing was done: the same results again, later (handed back when stopping)
+                if self.stop.wait(back.next()):
+                    return ["gone"]
+                continue
             if isinstance(ack, m.ErrorReply):
                 self.log(f"{what} refused: {ack.reason}")
                 return ["error"]
@@ -311,6 +316,9 @@ class Worker:
     def _take(self, rep) -> None:
         """Act on a lease request's reply: work a Lease (and the leases its last results bring
         back in the same round trip), wait out a NoWork, forget the run on a refusal."""
+        if isinstance(rep, m.ErrorReply) and rep.reason.startswith(m.RATE_LIMITED):
+            self.stop.wait(0.2)  # over our query rate: ask again later, the run is fine
+            return
         if isinstance(rep, m.ErrorReply):
             self.log(f"lease refused: {rep.reason}")
             self._forget_run()

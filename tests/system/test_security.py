@@ -300,3 +300,45 @@ def test_nobody_but_the_coordinator_answers_the_run(tmp_path, procs, site):
     got, infos = _hijack_probe(tmp_path, procs, site)
     assert got == 0  # the coordinator's access control refused the thief's queryables
     assert all(isinstance(i, m.RunInfo) for i in infos)
+
+
+def test_a_query_flood_is_rate_limited_per_peer(tmp_path, procs, site, secure_reference):
+    """[server] peer_rate_per_s / peer_burst (coordinator/ratelimit.py): 600 lease requests in
+    flight under one identity and 600 undecodable queries get mostly "rate limited" answers
+    (counted in status), while an honest worker joining afterwards still brings the run to the
+    reference bits (a rate-limited worker waits and asks again; nothing of its is lost)."""
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=4, lease_timeout_s=30.0)
+    cfg.write_text(cfg.read_text() + "peer_rate_per_s = 50.0\npeer_burst = 50\n")
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir",
+                        str(tmp_path / "run"), "--listen", ep, "--site", str(site.dir))
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    mallory = Peer(site, "worker", ep)
+    try:
+        rid = wait_for(lambda: (d := admin.status()) and d["state"] == "waiting" and d,
+                       "state waiting", procs=procs)["run_id"]
+        req = codec.encode(m.LeaseRequest(run_id=rid, worker_id="flood", host="h", max_jobs=8,
+                                          worker_key=secrets.token_hex(16)))
+        pending = [mallory.session._z.get(keys.lease(rid), payload=req, timeout=30.0) for _ in range(600)]
+        pending += [mallory.session._z.get(keys.result(rid), payload=b"GOPT" + bytes(40), timeout=30.0)
+                    for _ in range(600)]
+        limited = 0
+        for r in pending:
+            for reply in r:
+                if reply.ok is None:
+                    continue
+                msg = codec.decode(reply.ok.payload.to_bytes(), (m.NoWork, m.ErrorReply))
+                limited += isinstance(msg, m.ErrorReply) and msg.reason.startswith(m.RATE_LIMITED)
+        # at most burst + rate x elapsed of each peer's 600 got through
+        assert limited >= 2 * (600 - 50) - 200, limited
+        w = procs.start("wA", "worker", "--connect", ep, "--site", str(site.dir), "--id", "wA")
+        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
+        w.send_signal(signal.SIGTERM)
+        assert wait_exit(w, procs=procs) == 0
+    finally:
+        admin.close()
+        mallory.close()
+    res = read_result(tmp_path / "run")
+    assert res["x_sha256"] == secure_reference["x_sha256"]
+    assert res["server"]["refused"]["rate_limited"] == limited
