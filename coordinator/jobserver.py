@@ -33,6 +33,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -84,6 +85,7 @@ class Served:
     verify_wait_s: float = 2.0
     peer_rate_per_s: float = 0.0  # coordinator.ratelimit: 0 = no limit
     peer_burst: int = 1
+    barred_path: Any = None  # pathlib.Path of the run's barred.json (kept across a resume), or None
 
 
 @dataclass
@@ -111,6 +113,20 @@ HANDLERS: dict[type, str] = {
 }
 
 
+def load_barred(path: Any) -> set[str]:
+    """The barred identities recorded in ``path`` (a JSON list of strings; none if the file
+    does not exist); ValueError naming the file when it is not such a list."""
+    if path is None or not Path(path).exists():
+        return set()
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: unreadable list of barred workers ({exc}); fix or remove it") from None
+    if not isinstance(data, list) or not all(isinstance(x, str) and 0 < len(x) <= 256 for x in data):
+        raise ValueError(f"{path}: expected a JSON list of worker identities; fix or remove it")
+    return set(data)
+
+
 class JobServer(LeasingServer, ResultIntake, VerifyingServer):
     """Serves batches to workers over one zenoh session; owns the status counters. Leasing
     (leasing.py), taking results (intake.py) and redundant evaluation (verification.py) are
@@ -130,10 +146,13 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self.job_cpu_s: dict[int, float] = {}  # index -> worker CPU s of the current batch's accepted results
         self._pending_journal: list = []  # (batch key, index, EvalResult) accepted, not yet journaled
         self.tokens = LeaseTokens()  # lease token -> lease (this batch and the last)
-        self.barred: set[str] = set()  # identities whose answers other workers contradicted
+        # identities whose answers other workers contradicted; kept in the run dir, so a
+        # resumed coordinator does not take a liar back
+        self.barred: set[str] = load_barred(served.barred_path)
         self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
         self._next_forget = 0.0
         self.status.max_workers = served.max_workers
+        self.status.barred_workers = sorted(self.barred)
         self.limits = TokenBuckets(served.peer_rate_per_s, served.peer_burst,
                                    max_keys=4 * served.max_workers + 16)
         rid = served.run_id

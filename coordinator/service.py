@@ -228,13 +228,19 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                         verify_tolerance=float(server_cfg.verify_tolerance),
                         verify_wait_s=float(server_cfg.verify_wait_s),
                         peer_rate_per_s=float(server_cfg.peer_rate_per_s),
-                        peer_burst=int(server_cfg.peer_burst))
+                        peer_burst=int(server_cfg.peer_burst),
+                        barred_path=run_dir / "barred.json")
         journal = checkpoint.Journal(run_dir)
         ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
                                     metadata={"run_id": run_id, "problem": cfg.problem,
                                               "problem_digest": spec.digest},
                                     keep_through_iteration=state.iteration if opts.resume else None)
-        srv = JobServer(served, session, stop, journal=journal, log=log)
+        try:
+            srv = JobServer(served, session, stop, journal=journal, log=log)
+        except ValueError as exc:  # a corrupt barred.json: refuse rather than forget a liar
+            ilog.close()
+            session.close()
+            raise RunFailed(str(exc)) from None
         st = srv.status
         st.optimizer = opt.summary(state)
         srv.refresh_status()

@@ -7,9 +7,11 @@ proven worker may take over their jobs.
 """
 from __future__ import annotations
 
+import json
 import time
 
 from protocol import messages as m
+from protocol.files import atomic_write
 
 from .sqp import EvalResult
 
@@ -43,6 +45,8 @@ class VerifyingServer:
             return
         self.barred.add(identity)
         self.status.barred_workers.append(identity)
+        if self.s.barred_path is not None:
+            atomic_write(self.s.barred_path, json.dumps(sorted(self.barred)).encode())
         lost = self.cur.board.worker_lost(identity) if self.cur is not None else []
         self.log(f"worker {identity} barred: its answer to {where} was contradicted by two other "
                  f"workers; its jobs {lost[:10]} are requeued")

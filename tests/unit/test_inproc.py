@@ -9,6 +9,7 @@ import json
 import socket
 import struct
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -207,3 +208,43 @@ def test_unsendable_requests_become_failed_evaluations():
     b2 = o.Batch(iteration=0, phase="gradient", base_x=np.array([1, 2, np.inf, 4.0]), seq=0,
                  requests=(o.Request(0, "base"), o.Request(1, "perturb", var=0, step=1e-6)))
     assert sorted(invalid_requests(b2, spec)) == [0, 1]
+
+
+def test_barred_workers_are_kept_in_the_run_dir(tmp_path):
+    """A barred identity is written to barred.json at once, and a job server started on the
+    same file (a resumed coordinator) refuses that identity's lease requests; a corrupt file
+    is an error naming it, not a silent amnesty."""
+    import secrets
+
+    from coordinator.jobserver import load_barred
+    hub, stop = Hub(), StopFlag(install=False)
+    spec = make_problem("hs071").spec
+    path = tmp_path / "barred.json"
+    served = Served(run_id="r1", problem="hs071", problem_toml="", spec=spec, lease_timeout_s=30.0,
+                    batch_size=1, barred_path=path)
+    wkey = secrets.token_hex(16)
+    liar = keys.worker_identity("liar", wkey)
+    with hub.open() as coord:
+        srv = JobServer(served, coord, stop, log=lambda t: None)
+        srv._bar(liar, "a test")
+    assert json.loads(path.read_text()) == [liar]
+    with hub.open() as coord, hub.open() as client:
+        srv = JobServer(served, coord, stop, log=lambda t: None)
+        assert srv.barred == {liar} and srv.status.barred_workers == [liar]
+        req = m.LeaseRequest(run_id="r1", worker_id="liar", host="h", max_jobs=1, worker_key=wkey)
+        got = {}
+
+        def ask():
+            got["rep"] = client.request(keys.lease("r1"), codec.encode(req), 5.0)
+        t = threading.Thread(target=ask)
+        t.start()
+        deadline = time.monotonic() + 5.0
+        while t.is_alive() and time.monotonic() < deadline:
+            srv._pump(0.05)
+        t.join()
+        rep = codec.decode(got["rep"].data)
+        assert isinstance(rep, m.ErrorReply) and "barred" in rep.reason
+        assert srv.status.refused["barred"] == 1
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="barred.json"):
+        load_barred(path)
