@@ -225,10 +225,7 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, s
         assert isinstance(rep, m.AckBatch) and rep.lease is None
         assert {a.status for a in rep.acks} <= {"accepted", "duplicate"}, rep
 
-        w = procs.start("wA", "worker", "--connect", ep, "--site", str(site.dir), "--id", "wA")
-        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
-        w.send_signal(signal.SIGTERM)
-        assert wait_exit(w, procs=procs) == 0
+        _honest_worker_finishes(procs, coord, ep, site)
     finally:
         admin.close()
         mallory.close()
@@ -236,6 +233,14 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, s
     assert res["x_sha256"] == secure_reference["x_sha256"]
     # the honest worker's batches were never refused: exactly the forged ones are counted
     assert res["server"]["refused"].get("result_without_lease") == len(forged) + 1, res["server"]["refused"]
+
+def _honest_worker_finishes(procs, coord, ep, site) -> None:
+    """An honest worker joins, the coordinator ends its run (exit 0), the worker is stopped."""
+    w = procs.start("wA", "worker", "--connect", ep, "--site", str(site.dir), "--id", "wA")
+    assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
+    w.send_signal(signal.SIGTERM)
+    assert wait_exit(w, procs=procs) == 0
+
 
 def test_tls_through_a_router_gives_the_same_bits(tmp_path, procs, site, secure_reference):
     """Coordinator and workers each connect over TLS to `gaitopt router --site` (the
@@ -332,10 +337,7 @@ def test_a_query_flood_is_rate_limited_per_peer(tmp_path, procs, site, secure_re
                 limited += isinstance(msg, m.ErrorReply) and msg.reason.startswith(m.RATE_LIMITED)
         # at most burst + rate x elapsed of each peer's 600 got through
         assert limited >= 2 * (600 - 50) - 200, limited
-        w = procs.start("wA", "worker", "--connect", ep, "--site", str(site.dir), "--id", "wA")
-        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
-        w.send_signal(signal.SIGTERM)
-        assert wait_exit(w, procs=procs) == 0
+        _honest_worker_finishes(procs, coord, ep, site)
     finally:
         admin.close()
         mallory.close()
