@@ -191,7 +191,12 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         from .warmstart import load_x0, recorded_x0
         x0 = recorded_x0(run_dir, spec) if opts.resume else None
         if x0 is None:
-            x0, x0_info = load_x0(cfg.x0_from, spec)
+            from model.registry import make_problem
+            problem = make_problem(cfg.problem, section, f"{run_dir / 'config.toml'}")
+            try:  # a stage of another shape (e.g. multiple shooting) starts from a lift of x
+                x0, x0_info = load_x0(cfg.x0_from, spec, getattr(problem, "lift", None))
+            finally:
+                getattr(problem, "close", lambda: None)()
             log(f"warm start from {x0_info['source']} (x0 sha256 {x0_info['x0_sha256'][:16]})")
         else:
             x0_info = None

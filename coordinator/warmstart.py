@@ -31,16 +31,18 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _from_checkpoint(run_dir: Path, spec) -> tuple[np.ndarray, dict]:
+def _from_checkpoint(run_dir: Path, spec, lift=None) -> tuple[np.ndarray, dict]:
     try:
         ck = load_latest(run_dir)
     except CheckpointError as exc:
         raise ConfigError(f"x0_from: {run_dir} has no result.json and {exc}") from None
     st = ck.state
-    if st.problem != spec.name or st.n != spec.n:
+    x = np.array(st.x, dtype=np.float64)
+    if lift is not None and st.problem == spec.name and st.n != spec.n and np.all(np.isfinite(x)):
+        x = np.asarray(lift(x), dtype=np.float64)
+    if st.problem != spec.name or x.shape != (spec.n,):
         raise ConfigError(f"x0_from: {ck.path} is a checkpoint of problem {st.problem!r} with "
                           f"n = {st.n}; this run solves {spec.name!r} with n = {spec.n}")
-    x = np.array(st.x, dtype=np.float64)
     if not np.all(np.isfinite(x)):
         raise ConfigError(f"x0_from: {ck.path} holds a non-finite x")
     info = {"source": str(ck.path), "source_sha256": _sha(ck.path.read_bytes()),
@@ -49,11 +51,13 @@ def _from_checkpoint(run_dir: Path, spec) -> tuple[np.ndarray, dict]:
     return x, info
 
 
-def load_x0(source: str | Path, spec) -> tuple[np.ndarray, dict]:
-    """(x0 (n,), description) from ``source``; ConfigError naming the file when unusable."""
+def load_x0(source: str | Path, spec, lift=None) -> tuple[np.ndarray, dict]:
+    """(x0 (n,), description) from ``source``; ConfigError naming the file when unusable.
+    lift: the problem's ``lift`` (x of another stage -> this problem's variables, e.g. the
+    controls of a multiple-shooting stage, model.multishoot), applied before the size check."""
     p = Path(source)
     if p.is_dir() and not (p / "result.json").exists() and (p / "checkpoints").is_dir():
-        return _from_checkpoint(p, spec)
+        return _from_checkpoint(p, spec, lift)
     if p.is_dir():
         p = p / "result.json"
     if not p.is_file():
@@ -79,6 +83,10 @@ def load_x0(source: str | Path, spec) -> tuple[np.ndarray, dict]:
         info.update({k: doc.get(k) for k in ("cost", "max_violation", "iterations", "status",
                                                "x_sha256")})
     x = np.asarray(x, dtype=np.float64)
+    if lift is not None and x.ndim == 1 and x.size != spec.n and np.all(np.isfinite(x)):
+        n_src = x.size
+        x = np.asarray(lift(x), dtype=np.float64)
+        info["lifted_from_n"] = n_src
     if x.shape != (spec.n,) or not np.all(np.isfinite(x)):
         raise ConfigError(f"x0_from: {p} holds {x.size} values (finite: "
                           f"{bool(np.all(np.isfinite(x)))}); problem {spec.name} needs {spec.n}")

@@ -52,7 +52,7 @@ TRACKED_DEFAULT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation",
 #: paper's problem; at these values they are left out of the digest (unchanged problem, same id).
 STAGE_DEFAULTS = {"feasibility_weight": 0.0, "feasibility_deadzone": 0.0, "tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
                   "tracking_coordinates": TRACKED_DEFAULT, "tracking_samples": 14,
-                  "velocity_constraint_scale": 1.0}
+                  "velocity_constraint_scale": 1.0, "shooting_nodes": ()}
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,10 @@ class GaitConfig:
         "tracking sample times t_k = k T / M, k = 1..M, count M (default 14: every 40 ms)"))
     velocity_constraint_scale: float = field(default=1.0, metadata=doc(
         "divisor of the 18 rate constraints, rad/s (default 1 = the paper's formulation; ~3 scales them like angles)"))
+    shooting_nodes: tuple[int, ...] = field(default=(), metadata=doc(
+        "feasibility stage only: control nodes (1 .. nodes-2) at which a new shooting segment "
+        "starts from a state that is itself a variable, with continuity residuals "
+        "(model.multishoot); () = single shooting, the paper's method (default ())"))
     metabolics: MetabolicParams = field(default_factory=MetabolicParams, metadata=doc(
         "table [gait.metabolics]: switches and constants of the metabolic model (default: OpenSim "
         "Bhargava2004MuscleMetabolicsProbe's defaults, model.metabolics)"))
@@ -132,6 +136,14 @@ class GaitConfig:
         bad = [c for c in self.tracking_coordinates if c not in COORDINATES]
         if bad or not self.tracking_coordinates or len(set(self.tracking_coordinates)) != len(self.tracking_coordinates):
             raise ConfigError(f"tracking_coordinates must be distinct gait2354 coordinates, got {bad or self.tracking_coordinates}")
+        sn = tuple(self.shooting_nodes)
+        if sn:
+            if self.feasibility_weight == 0:
+                raise ConfigError("shooting_nodes needs feasibility_weight > 0 (multiple shooting is a "
+                                  "feasibility stage; the paper's problem is single shooting)")
+            if list(sn) != sorted(set(sn)) or not all(isinstance(k, int) and 1 <= k <= self.nodes - 2 for k in sn):
+                raise ConfigError(f"shooting_nodes must be increasing distinct node indices in "
+                                  f"[1, {self.nodes - 2}], got {list(sn)}")
         if not (self.velocity_constraint_scale > 0 and np.isfinite(self.velocity_constraint_scale)):
             raise ConfigError(f"velocity_constraint_scale must be > 0, got {self.velocity_constraint_scale}")
 
@@ -366,6 +378,16 @@ class GaitProblem:
             # before n0 the perturbed run is the nominal one, bit for bit: take its samples
             samples = sampler.rows(before=nominal.samples)
         return self._finish(end, a0, samples)
+
+    def lift(self, x: np.ndarray) -> np.ndarray:
+        """A start x (n,) from another stage's variables: x itself, or the controls at the
+        head of a multiple-shooting stage's variables (n + k * 173, model.multishoot)."""
+        from .multishoot import STATE_SIZE
+        x = np.asarray(x, dtype=np.float64)
+        n = self.spec.n
+        if x.ndim == 1 and x.size > n and (x.size - n) % STATE_SIZE == 0:
+            return x[:n].copy()
+        return x
 
     def simulate(self, x: np.ndarray, metadata: dict | None = None):
         """Evaluate x and record the full trajectory: (Evaluation, Trajectory)."""

@@ -50,6 +50,9 @@ def make_problem(name: str, section: Mapping[str, Any] | None = None, where: str
     if name == "lsq_sphere":
         from .lsq import LsqSphere
         return LsqSphere(config)
+    if config.shooting_nodes:
+        from .multishoot import MultipleShootingProblem
+        return MultipleShootingProblem(config)
     from .problem import GaitProblem
     return GaitProblem(config)
 

@@ -102,6 +102,17 @@ class Simulator:
         return SimState(step=0, lm=lm, a=np.array(a0, dtype=np.float64), bristle=contact.initial_bristles(pos),
                         energy=np.zeros(5), ligament_penalty=0.0, min_pelvis_height=float(q0[4]))
 
+    def start_at(self, step: int, q: np.ndarray, qd: np.ndarray, lm: np.ndarray, a: np.ndarray,
+                 bristle: np.ndarray) -> SimState:
+        """Put the body in (q (23,), qd (23,)) with fibre lengths lm (54,) m, activations a (54,)
+        and bristles (10, 2) m, as the state at the start of step ``step``: the start of a
+        multiple-shooting segment (model.multishoot). Accumulators (energy, ligament penalty)
+        start from zero, the fall height from q's pelvis height."""
+        self.body.set_state(q, qd)
+        return SimState(step=int(step), lm=np.array(lm, dtype=np.float64), a=np.array(a, dtype=np.float64),
+                        bristle=np.array(bristle, dtype=np.float64).reshape(-1, 2), energy=np.zeros(5),
+                        ligament_penalty=0.0, min_pelvis_height=float(q[4]))
+
     def snapshot(self, state: SimState) -> tuple[int, SimState]:
         """Save the PyBullet state; SimState is immutable so it is kept as it is."""
         return self.body.save(), state

@@ -190,3 +190,70 @@ def opt_run(prob, config):
         st = opt.tell(st, [opt.EvalResult.from_evaluation(prob.evaluate(r.point(batch.base_x)))
                            for r in batch.requests])
     return st
+
+
+GAIT_SHOOTING = """problem = "gait"
+[optimizer]
+hessian = "gauss_newton"
+lm_initial = 1.0
+max_iterations = 2
+max_step = 0.05
+broyden_steps = 1
+[server]
+batch_size = 8
+lease_timeout_s = 300.0
+[gait]
+duration_s = 0.12
+nodes = 4
+feasibility_weight = 0.01
+predictive_weight = 0.0
+velocity_constraint_scale = 3.0
+shooting_nodes = [1]
+"""
+
+
+def test_multiple_shooting_stage_from_controls_through_workers_equals_serial(tmp_path, procs):
+    """A multiple-shooting feasibility stage (shortened gait, one boundary) warm-started from a
+    controls file: the coordinator lifts the controls to the stage's variables (x0.json says
+    so), 2 workers evaluate with segment restarts, and the iterate is bit for bit that of a
+    serial loop of full evaluations from the same lift; the next single-shooting stage takes
+    the controls at the head of its result."""
+    import hashlib
+
+    from coordinator.runconfig import load_run_config, problem_section
+    from model.multishoot import STATE_SIZE
+    from model.registry import make_problem
+    path = tmp_path / "ms.toml"
+    path.write_text(GAIT_SHOOTING)
+    cfg = load_run_config(path)
+    prob = make_problem("gait", problem_section(cfg))
+    n_controls = prob.n_controls
+    controls = np.clip(np.random.default_rng(5).uniform(0.0, 0.3, n_controls), 0.0, 1.0)
+    np.save(tmp_path / "controls.npy", controls)
+    c, ws, _ = _run(procs, path, tmp_path / "run", 2, "m", "--x0-from", str(tmp_path / "controls.npy"))
+    _finish(procs, c, ws)
+    res = read_result(tmp_path / "run")
+    rec = json.loads((tmp_path / "run" / "x0.json").read_text())
+    assert rec["lifted_from_n"] == n_controls
+    try:
+        x0 = prob.lift(controls)
+        assert np.array_equal(np.load(tmp_path / "run" / "x0.npy"), x0)
+        from coordinator import sqp as opt
+        st = opt.init(prob.spec, cfg.optimizer, x0)
+        while (batch := opt.ask(st)) is not None:
+            st = opt.tell(st, [opt.EvalResult.from_evaluation(prob.evaluate(r.point(batch.base_x)))
+                               for r in batch.requests])
+    finally:
+        prob.close()
+    assert len(res["x"]) == n_controls + STATE_SIZE
+    assert res["iterations"] == st.iteration == 2 and res["evaluations"] == st.evaluations
+    assert res["x_sha256"] == hashlib.sha256(np.ascontiguousarray(st.x, dtype="<f8").tobytes()).hexdigest()
+    assert not np.array_equal(st.x, x0)  # it moved
+
+    # the single-shooting stage after it starts from the controls at the head of that result
+    single = tmp_path / "ss.toml"
+    single.write_text(GAIT_SHOOTING.replace("shooting_nodes = [1]\n", "").replace("max_iterations = 2", "max_iterations = 1"))
+    c, ws, _ = _run(procs, single, tmp_path / "ss", 1, "n", "--x0-from", str(tmp_path / "run"))
+    _finish(procs, c, ws)
+    assert np.array_equal(np.load(tmp_path / "ss" / "x0.npy"), np.asarray(res["x"])[:n_controls])
+    assert read_result(tmp_path / "ss")["iterations"] == 1

@@ -1,0 +1,95 @@
+"""Multiple shooting (model.multishoot) on real PyBullet rollouts. Compared against: the
+single-shooting rollout of the same controls (a lifted start has zero continuity defects and
+its terminal residuals; the ground is flat, so only pelvis_tx differs, by rounding), the full
+re-simulation (every perturbed evaluation bit for bit), and the defect's own definition (a
+state variable's step moves its defect by -step / tolerance)."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from model.api import perturb
+from model.configtools import ConfigError, from_mapping
+from model.multishoot import CONTINUITY_TOL, STATE_NAMES, STATE_SIZE, MultipleShootingProblem
+from model.problem import GaitConfig, GaitProblem
+from model.registry import make_problem
+
+FEAS = dict(feasibility_weight=0.01, predictive_weight=0.0, velocity_constraint_scale=3.0)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """(multiple-shooting problem split at node 7 of 15, the single-shooting one, start controls)."""
+    ms = MultipleShootingProblem(GaitConfig(shooting_nodes=(7,), **FEAS))
+    single = GaitProblem(GaitConfig(**FEAS))
+    rng = np.random.default_rng(3)
+    x = np.clip(single.spec.x0 + rng.uniform(0.0, 0.2, single.spec.n), 0.0, 1.0)
+    yield ms, single, x
+    ms.close()
+    single.close()
+
+
+def test_lifted_start_is_the_single_shooting_rollout(pair):
+    ms, single, x = pair
+    X = ms.lift(x)
+    assert X.shape == (810 + STATE_SIZE,) == (ms.spec.n,) and ms.spec.n_res == STATE_SIZE + 90
+    assert np.all(X >= ms.spec.lower) and np.all(X <= ms.spec.upper)
+    e_ms, e_ss = ms.evaluate(X), single.evaluate(x)
+    assert e_ms.ok and e_ss.ok
+    assert np.array_equal(e_ms.res[:STATE_SIZE], np.zeros(STATE_SIZE))  # the same computation: exact
+    np.testing.assert_allclose(e_ms.res[STATE_SIZE:], e_ss.res, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(ms.constraints_of(e_ms), single.constraints_of(e_ss), rtol=0, atol=1e-10)
+    assert e_ms.info["distance_m"] == pytest.approx(e_ss.info["distance_m"], abs=1e-9)
+    assert e_ms.info["metabolic_total_J"] == pytest.approx(e_ss.info["metabolic_total_J"], rel=1e-9)
+    # back: the single-shooting stage takes the controls at the head of the variables
+    assert np.array_equal(single.lift(X), x)
+
+
+def test_perturbed_evaluations_are_bitwise_full_ones(pair):
+    ms, _, x = pair
+    X = ms.lift(x)
+    nom = ms.nominal(X)
+    F = ms.layout.free_nodes
+    # a node of segment 0 only, one across the boundary, one of segment 1, node 0 (tied to the
+    # mirror muscle's last node: both segments), an initial activation, three state variables
+    idx = [2, 3 * F + 6, 5 * F + 7, 9 * F + 12, 11 * F, ms.layout.n_excitation + 4, 810, 810 + 100, 810 + 172]
+    for i in idx:
+        a = ms.evaluate_perturbed(nom, i, 1e-5)
+        b = ms.evaluate(perturb(X, i, 1e-5))
+        assert a.ok and b.ok
+        assert np.float64(a.cost).tobytes() == np.float64(b.cost).tobytes(), ms.spec.variable_names[i]
+        assert a.res.tobytes() == b.res.tobytes(), ms.spec.variable_names[i]
+    # node 2's hat starts at t_1 = node_steps[1] (weight 0 there): the first changed step is the next
+    assert ms._first_changed(nom, perturb(X, 2, 1e-5), 2) == {0: ms.node_steps[1] + 1}
+    assert set(ms._first_changed(nom, perturb(X, 11 * F, 1e-5), 11 * F)) == {0, 1}
+
+
+def test_state_variable_moves_its_own_defect(pair):
+    ms, _, x = pair
+    X = ms.lift(x)
+    j = STATE_NAMES.index("q[knee_angle_r]")
+    h = 1e-4
+    ev = ms.evaluate(perturb(X, 810 + j, h))
+    assert ev.res[j] == pytest.approx(-h / CONTINUITY_TOL[j], rel=1e-9)
+    others = np.delete(ev.res[:STATE_SIZE], j)
+    assert np.all(others == 0.0)  # segment 0 is untouched by a segment-1 start state
+    assert np.max(np.abs(ev.res[STATE_SIZE:] - ms.evaluate(X).res[STATE_SIZE:])) > 0  # it does move the end
+
+
+def test_config_checks():
+    with pytest.raises(ConfigError, match="feasibility_weight"):
+        from_mapping(GaitConfig, {"shooting_nodes": [7]})
+    with pytest.raises(ConfigError, match="shooting_nodes"):
+        from_mapping(GaitConfig, {"shooting_nodes": [0], **FEAS})
+    with pytest.raises(ConfigError, match="shooting_nodes"):
+        from_mapping(GaitConfig, {"shooting_nodes": [9, 4], **FEAS})
+    p = make_problem("gait", {"shooting_nodes": [4, 9], **FEAS})
+    assert isinstance(p, MultipleShootingProblem) and p.spec.n == 810 + 2 * STATE_SIZE
+    assert p.segments == ((0, 160), (160, 360), (360, 560))
+    # the paper's problem keeps its digest; a multiple-shooting stage has its own
+    assert make_problem("gait", {}).spec.digest == GaitProblem(GaitConfig()).spec.digest
+    assert p.spec.digest != make_problem("gait", FEAS).spec.digest
+    with pytest.raises(ConfigError, match="810 controls"):
+        p.lift(np.zeros(5))
+    with pytest.raises(ConfigError, match="MultipleShootingProblem"):
+        MultipleShootingProblem(dataclasses.replace(GaitConfig(**FEAS)))
