@@ -13,11 +13,16 @@ Variables: the 810 controls (model.controls), then for each boundary b (a contro
 lm / lopt (54), a (54), bristles / 1 cm (20)): STATE_SIZE = 173 values, scaled to O(1).
 pelvis_tx is left out: the ground is flat, so the dynamics do not depend on it (a segment starts
 at pelvis_tx = 0 and its forward displacement is added up).
-Residuals: for each boundary the continuity defect (state at the end of the segment before it
-minus s_b, in units of the tolerances CONTINUITY_TOL: 0.5 deg / 5 mm, 0.05 rad/s (m/s), 1 % of
-lopt, 0.01 activation, 0.5 mm bristle), then the 90 terminal residuals of the single-shooting
-feasibility stage (model.problem). All residuals zero = a single-shooting rollout of the
-controls that is periodic.
+Feasibility stage (feasibility_weight > 0), residuals: for each boundary the continuity
+defect (state at the end of the segment before it minus s_b, in units of the tolerances
+CONTINUITY_TOL: 0.5 deg / 5 mm, 0.05 rad/s (m/s), 1 % of lopt, 0.01 activation, 0.5 mm
+bristle), then the 90 terminal residuals of the single-shooting feasibility stage
+(model.problem). All residuals zero = a single-shooting rollout of the controls that is
+periodic.
+Predictive stage (feasibility_weight = 0): the paper's cost summed over the segments, and the
+defects (in the scaled state's units) as equality constraints before the 90 terminal ones,
+with tolerance EQ_TOL_FRACTION x CONTINUITY_TOL: a start for the paper's single-shooting
+problem, which then only has to polish.
 """
 from __future__ import annotations
 
@@ -59,6 +64,10 @@ def _continuity_tol() -> np.ndarray:
 
 
 CONTINUITY_TOL = _continuity_tol()
+#: Tolerance of a defect as an equality constraint, as a fraction of CONTINUITY_TOL: the
+#: single-shooting rollout amplified defects ~5x at 01m (deploy/walking/01m_shooting.toml), so
+#: 0.05 keeps the rollout's terminal constraints within ~1/4 of their tolerances.
+EQ_TOL_FRACTION = 0.05
 #: Bounds of a scaled state: angles within +-4 rad, rates within +-30 rad/s, fibres 0.2-2.0
 #: lopt (the force-length curve is ~0 outside), activations [0, 1], bristles +-5 cm.
 STATE_LOWER = np.concatenate([np.full(len(_Q_KEEP), -4.0), np.full(N_DOF, -10.0), np.full(N_MUSCLES, 0.2),
@@ -122,11 +131,16 @@ class MultipleShootingProblem(GaitProblem):
         s0 = encode(np.zeros(N_DOF), np.zeros(N_DOF), lopt, np.full(N_MUSCLES, config.x0_activation),
                     np.zeros((10, 2)), lopt)  # a placeholder: start this stage with --x0-from (lift)
         names = tuple(f"s{b}:{n}" for b in config.shooting_nodes for n in STATE_NAMES)
+        defects = tuple(f"continuity@{b}:{n}" for b in config.shooting_nodes for n in STATE_NAMES)
+        if self.feasibility:
+            more = dict(n_res=S * STATE_SIZE + base.n_res, res_names=defects + base.res_names)
+        else:
+            more = dict(n_eq=S * STATE_SIZE + base.n_eq, eq_names=defects + base.eq_names,
+                        eq_tol=np.concatenate([np.tile(EQ_TOL_FRACTION * CONTINUITY_TOL, S), base.eq_tol]))
         self.spec = dataclasses.replace(
             base, n=base.n + S * STATE_SIZE, lower=np.concatenate([base.lower, np.tile(STATE_LOWER, S)]),
             upper=np.concatenate([base.upper, np.tile(STATE_UPPER, S)]), x0=np.concatenate([base.x0, np.tile(s0, S)]),
-            variable_names=base.variable_names + names, n_res=S * STATE_SIZE + base.n_res,
-            res_names=tuple(f"continuity@{b}:{n}" for b in config.shooting_nodes for n in STATE_NAMES) + base.res_names)
+            variable_names=base.variable_names + names, **more)
 
     @cached_property
     def lopt(self) -> np.ndarray:
@@ -193,11 +207,15 @@ class MultipleShootingProblem(GaitProblem):
         ev = self._finish(RunEnd(whole, last.q, last.qd, com, False, ""), a0)
         if not ev.ok:
             return ev
-        cont = np.concatenate([
-            (encode(e.q, e.qd, e.state.lm, e.state.a, e.state.bristle, self.lopt) - self._state(x, i + 1))
-            / CONTINUITY_TOL for i, (e, _) in enumerate(runs[:-1])])
-        if not np.all(np.isfinite(cont)):
+        defect = np.concatenate([
+            encode(e.q, e.qd, e.state.lm, e.state.a, e.state.bristle, self.lopt) - self._state(x, i + 1)
+            for i, (e, _) in enumerate(runs[:-1])])
+        if not np.all(np.isfinite(defect)):
             return failed(self.spec, "diverged: non-finite segment end state", {"fell": 1.0})
+        cont = defect / np.tile(CONTINUITY_TOL, len(runs) - 1)
+        if not self.feasibility:
+            info = dict(ev.info, max_continuity_ratio=float(np.max(np.abs(cont))))
+            return dataclasses.replace(ev, eq=np.concatenate([defect, ev.eq]), info=info)
         w = self.spec.res_weight * float(cont @ cont)
         info = dict(ev.info, continuity_cost=w, max_continuity_ratio=float(np.max(np.abs(cont))))
         info["feasibility_cost"] = info.get("feasibility_cost", 0.0) + w
@@ -248,9 +266,12 @@ class MultipleShootingProblem(GaitProblem):
         return self._simulate(xp, nominal, self._first_changed(nominal, xp, index))[0]
 
     def constraints_of(self, ev: Evaluation) -> np.ndarray:
-        """(90,) the terminal constraints (the residuals after the continuity defects)."""
-        res = np.asarray(ev.res, dtype=np.float64)
-        return super().constraints_of(dataclasses.replace(ev, res=res[len(res) - len(self._res_unit):]))
+        """(90,) the terminal constraints (the residuals or equalities after the defects)."""
+        k = len(self._res_unit)
+        if self.feasibility:
+            res = np.asarray(ev.res, dtype=np.float64)
+            return super().constraints_of(dataclasses.replace(ev, res=res[len(res) - k:]))
+        return np.asarray(ev.eq, dtype=np.float64)[-k:]
 
     def lift(self, x: np.ndarray) -> np.ndarray:
         """Variables (n,) from controls (810,) (or x itself): the boundary states of the

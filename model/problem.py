@@ -92,9 +92,9 @@ class GaitConfig:
     velocity_constraint_scale: float = field(default=1.0, metadata=doc(
         "divisor of the 18 rate constraints, rad/s (default 1 = the paper's formulation; ~3 scales them like angles)"))
     shooting_nodes: tuple[int, ...] = field(default=(), metadata=doc(
-        "feasibility stage only: control nodes (1 .. nodes-2) at which a new shooting segment "
-        "starts from a state that is itself a variable, with continuity residuals "
-        "(model.multishoot); () = single shooting, the paper's method (default ())"))
+        "control nodes (1 .. nodes-2) at which a new shooting segment starts from a state that "
+        "is itself a variable, with continuity defects as residuals (feasibility stage) or as "
+        "equality constraints (model.multishoot); () = single shooting, the paper's method (default ())"))
     metabolics: MetabolicParams = field(default_factory=MetabolicParams, metadata=doc(
         "table [gait.metabolics]: switches and constants of the metabolic model (default: OpenSim "
         "Bhargava2004MuscleMetabolicsProbe's defaults, model.metabolics)"))
@@ -138,9 +138,9 @@ class GaitConfig:
             raise ConfigError(f"tracking_coordinates must be distinct gait2354 coordinates, got {bad or self.tracking_coordinates}")
         sn = tuple(self.shooting_nodes)
         if sn:
-            if self.feasibility_weight == 0:
-                raise ConfigError("shooting_nodes needs feasibility_weight > 0 (multiple shooting is a "
-                                  "feasibility stage; the paper's problem is single shooting)")
+            if self.tracking_weight > 0:
+                raise ConfigError("shooting_nodes cannot be combined with tracking_weight > 0 "
+                                  "(multiple shooting is a feasibility or predictive stage)")
             if list(sn) != sorted(set(sn)) or not all(isinstance(k, int) and 1 <= k <= self.nodes - 2 for k in sn):
                 raise ConfigError(f"shooting_nodes must be increasing distinct node indices in "
                                   f"[1, {self.nodes - 2}], got {list(sn)}")

@@ -77,8 +77,8 @@ def test_state_variable_moves_its_own_defect(pair):
 
 
 def test_config_checks():
-    with pytest.raises(ConfigError, match="feasibility_weight"):
-        from_mapping(GaitConfig, {"shooting_nodes": [7]})
+    with pytest.raises(ConfigError, match="tracking_weight"):
+        from_mapping(GaitConfig, {"shooting_nodes": [7], "tracking_weight": 1.0, "predictive_weight": 0.0})
     with pytest.raises(ConfigError, match="shooting_nodes"):
         from_mapping(GaitConfig, {"shooting_nodes": [0], **FEAS})
     with pytest.raises(ConfigError, match="shooting_nodes"):
@@ -93,3 +93,33 @@ def test_config_checks():
         p.lift(np.zeros(5))
     with pytest.raises(ConfigError, match="MultipleShootingProblem"):
         MultipleShootingProblem(dataclasses.replace(GaitConfig(**FEAS)))
+
+
+def test_predictive_stage_has_defects_as_equalities():
+    """feasibility_weight = 0: the paper's cost over the segments and the defects as equality
+    constraints (tolerance EQ_TOL_FRACTION of the defects'); at a lifted start the cost and
+    terminal constraints are the single-shooting ones, the defects exactly 0."""
+    from model.multishoot import EQ_TOL_FRACTION
+    ms = make_problem("gait", {"shooting_nodes": [5, 10]})
+    single = GaitProblem(GaitConfig())
+    try:
+        x = np.clip(single.spec.x0 + np.random.default_rng(4).uniform(0.0, 0.1, 810), 0.0, 1.0)
+        X = ms.lift(x)
+        assert ms.spec.n_eq == 2 * STATE_SIZE + 90 and ms.spec.n_res == 0
+        np.testing.assert_array_equal(ms.spec.eq_tol[:STATE_SIZE], EQ_TOL_FRACTION * CONTINUITY_TOL)
+        np.testing.assert_array_equal(ms.spec.eq_tol[2 * STATE_SIZE:], single.spec.eq_tol)
+        e_ms, e_ss = ms.evaluate(X), single.evaluate(x)
+        assert e_ms.ok and e_ss.ok
+        assert np.array_equal(e_ms.eq[:STATE_SIZE], np.zeros(STATE_SIZE))  # the same computation
+        # the second segment starts at pelvis_tx = 0, the rollout at ~0.2 m: rounding only
+        np.testing.assert_allclose(e_ms.eq[STATE_SIZE:2 * STATE_SIZE], 0.0, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(e_ms.eq[2 * STATE_SIZE:], e_ss.eq, rtol=0, atol=1e-9)
+        assert e_ms.cost == pytest.approx(e_ss.cost, rel=1e-9)
+        np.testing.assert_allclose(ms.constraints_of(e_ms), e_ss.eq, rtol=0, atol=1e-9)
+        nom = ms.nominal(X)
+        for i in (7, 13 * 14 + 6, 810 + 5, 810 + STATE_SIZE + 40):
+            a, b = ms.evaluate_perturbed(nom, i, 1e-5), ms.evaluate(perturb(X, i, 1e-5))
+            assert np.float64(a.cost).tobytes() == np.float64(b.cost).tobytes() and a.eq.tobytes() == b.eq.tobytes()
+    finally:
+        ms.close()
+        single.close()
