@@ -31,6 +31,22 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def _source_shooting_nodes(path: Path) -> tuple[int, ...]:
+    """[gait] shooting_nodes of the run that wrote ``path`` (its run dir's config.toml;
+    () when there is none or it is single shooting): how its x is laid out (model.multishoot)."""
+    import tomllib
+    cfg = (path if path.is_dir() else path.parent) / "config.toml"
+    if not cfg.is_file():
+        return ()
+    try:
+        nodes = tomllib.loads(cfg.read_text()).get("gait", {}).get("shooting_nodes", [])
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, AttributeError) as exc:
+        raise ConfigError(f"x0_from: {cfg} (the source run's config) is unreadable: {exc}") from None
+    if not isinstance(nodes, list) or not all(isinstance(k, int) and not isinstance(k, bool) for k in nodes):
+        raise ConfigError(f"x0_from: {cfg}: [gait] shooting_nodes must be a list of integers, got {nodes!r}")
+    return tuple(nodes)
+
+
 def _from_checkpoint(run_dir: Path, spec, lift=None) -> tuple[np.ndarray, dict]:
     try:
         ck = load_latest(run_dir)
@@ -38,8 +54,9 @@ def _from_checkpoint(run_dir: Path, spec, lift=None) -> tuple[np.ndarray, dict]:
         raise ConfigError(f"x0_from: {run_dir} has no result.json and {exc}") from None
     st = ck.state
     x = np.array(st.x, dtype=np.float64)
-    if lift is not None and st.problem == spec.name and st.n != spec.n and np.all(np.isfinite(x)):
-        x = np.asarray(lift(x), dtype=np.float64)
+    nodes = _source_shooting_nodes(run_dir) if lift is not None else ()
+    if lift is not None and st.problem == spec.name and (st.n != spec.n or nodes) and np.all(np.isfinite(x)):
+        x = np.asarray(lift(x, nodes), dtype=np.float64)
     if st.problem != spec.name or x.shape != (spec.n,):
         raise ConfigError(f"x0_from: {ck.path} is a checkpoint of problem {st.problem!r} with "
                           f"n = {st.n}; this run solves {spec.name!r} with n = {spec.n}")
@@ -83,10 +100,13 @@ def load_x0(source: str | Path, spec, lift=None) -> tuple[np.ndarray, dict]:
         info.update({k: doc.get(k) for k in ("cost", "max_violation", "iterations", "status",
                                                "x_sha256")})
     x = np.asarray(x, dtype=np.float64)
-    if lift is not None and x.ndim == 1 and x.size != spec.n and np.all(np.isfinite(x)):
-        n_src = x.size
-        x = np.asarray(lift(x), dtype=np.float64)
-        info["lifted_from_n"] = n_src
+    if lift is not None and x.ndim == 1 and np.all(np.isfinite(x)):
+        nodes = _source_shooting_nodes(p)
+        if x.size != spec.n or nodes:
+            n_src = x.size
+            x = np.asarray(lift(x, nodes), dtype=np.float64)
+            info["lifted_from_n"] = n_src
+            info["lifted_from_shooting_nodes"] = list(nodes)
     if x.shape != (spec.n,) or not np.all(np.isfinite(x)):
         raise ConfigError(f"x0_from: {p} holds {x.size} values (finite: "
                           f"{bool(np.all(np.isfinite(x)))}); problem {spec.name} needs {spec.n}")

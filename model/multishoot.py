@@ -273,29 +273,46 @@ class MultipleShootingProblem(GaitProblem):
             return super().constraints_of(dataclasses.replace(ev, res=res[len(res) - k:]))
         return np.asarray(ev.eq, dtype=np.float64)[-k:]
 
-    def lift(self, x: np.ndarray) -> np.ndarray:
-        """Variables (n,) from controls (810,) (or x itself): the boundary states of the
-        single-shooting rollout of the controls, so every continuity defect starts at 0."""
+    def lift(self, x: np.ndarray, from_nodes: tuple[int, ...] = ()) -> np.ndarray:
+        """Variables (n,) from another stage's x: its controls (810,), followed by its own
+        boundary states at control nodes ``from_nodes`` (a multiple-shooting stage split
+        elsewhere; () = single shooting). Each of this stage's boundary states is simulated
+        from the latest state x knows before it (the initial state, or one of its boundaries),
+        so a single-shooting start has every defect at 0 and a multiple-shooting one keeps the
+        trajectory it had. x of this stage's own shape is returned as it is."""
         x = np.asarray(x, dtype=np.float64)
-        if x.shape == (self.spec.n,):
+        from_nodes = tuple(int(k) for k in from_nodes)
+        if x.shape == (self.spec.n,) and from_nodes in ((), tuple(self.config.shooting_nodes)):
             return x
-        if x.shape != (self.n_controls,):
-            raise ConfigError(f"multiple shooting: a start needs {self.n_controls} controls or "
-                              f"{self.spec.n} variables, got {x.size} values")
-        u_hist, a0 = self._excitations(x)
+        nc = self.n_controls
+        if x.shape != (nc + len(from_nodes) * STATE_SIZE,):
+            raise ConfigError(f"multiple shooting: a start needs {nc} controls (+ {STATE_SIZE} per "
+                              f"boundary of its own stage, here {list(from_nodes)}) or {self.spec.n} "
+                              f"variables, got {x.size} values")
+        F = self.layout.free_nodes
+        known = {int(round(k * self.n_steps / F)): x[nc + j * STATE_SIZE:nc + (j + 1) * STATE_SIZE]
+                 for j, k in enumerate(from_nodes)}
+        u_hist, a0 = self._excitations(x[:nc])
         init = self.initial
-        state = self.sim.start(init.q, init.qd, a0)
-        parts = [x]
+        state, at = self.sim.start(init.q, init.qd, a0), 0
+        parts = [x[:nc]]
         for k in self.boundaries:
+            if k in known:
+                parts.append(known[k].copy())
+                continue
+            starts = [b for b in known if at < b < k]
+            if starts:  # a later known boundary state: start from it
+                at = max(starts)
+                state = self.sim.start_at(at, *decode(known[at], self.lopt))
             end, _ = self.sim.run(state, u_hist, k)
             if end.diverged:
-                raise ConfigError(f"multiple shooting: the rollout of the start controls diverged before step {k}: {end.reason}")
+                raise ConfigError(f"multiple shooting: the start's rollout diverged before step {k}: {end.reason}")
             s = encode(end.q, end.qd, end.state.lm, end.state.a, end.state.bristle, self.lopt)
             if np.any(s < STATE_LOWER) or np.any(s > STATE_UPPER):
                 bad = [STATE_NAMES[j] for j in np.flatnonzero((s < STATE_LOWER) | (s > STATE_UPPER))[:5]]
                 raise ConfigError(f"multiple shooting: the start's state at step {k} is outside the state bounds ({', '.join(bad)})")
             parts.append(s)
-            state = end.state
+            state, at = end.state, k
         return np.concatenate(parts)
 
     def simulate(self, x: np.ndarray, metadata: dict | None = None):

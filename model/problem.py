@@ -379,9 +379,9 @@ class GaitProblem:
             samples = sampler.rows(before=nominal.samples)
         return self._finish(end, a0, samples)
 
-    def lift(self, x: np.ndarray) -> np.ndarray:
+    def lift(self, x: np.ndarray, from_nodes: tuple[int, ...] = ()) -> np.ndarray:
         """A start x (n,) from another stage's variables: x itself, or the controls at the
-        head of a multiple-shooting stage's variables (n + k * 173, model.multishoot)."""
+        head of a multiple-shooting stage's (n + 173 per boundary in from_nodes, model.multishoot)."""
         from .multishoot import STATE_SIZE
         x = np.asarray(x, dtype=np.float64)
         n = self.spec.n

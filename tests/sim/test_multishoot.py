@@ -123,3 +123,28 @@ def test_predictive_stage_has_defects_as_equalities():
     finally:
         ms.close()
         single.close()
+
+
+def test_lift_between_segmentations_keeps_the_trajectory(pair):
+    """From a stage split at node 7 to one split at 4, 7, 10: node 7's state is kept, the new
+    boundaries are simulated from the latest known state (defects exactly 0), and the
+    terminal residuals are the two-segment stage's (rounding: segments start at pelvis_tx 0)."""
+    ms, _, x = pair
+    X = ms.lift(x)
+    X = perturb(X, 810 + STATE_NAMES.index("qd[pelvis_tz]"), 0.01)  # a point off single shooting
+    e2 = ms.evaluate(X)
+    ms3 = MultipleShootingProblem(GaitConfig(shooting_nodes=(4, 7, 10), **FEAS))
+    try:
+        Y = ms3.lift(X, (7,))
+        assert Y.shape == (810 + 3 * STATE_SIZE,)
+        assert np.array_equal(Y[810 + STATE_SIZE:810 + 2 * STATE_SIZE], X[810:])
+        e3 = ms3.evaluate(Y)
+        assert e3.ok
+        d = e3.res[:3 * STATE_SIZE].reshape(3, STATE_SIZE)
+        assert np.all(d[0] == 0.0) and np.all(d[2] == 0.0)
+        np.testing.assert_allclose(d[1], e2.res[:STATE_SIZE], rtol=0, atol=1e-9)  # the old defect
+        np.testing.assert_allclose(e3.res[3 * STATE_SIZE:], e2.res[STATE_SIZE:], rtol=0, atol=1e-8)
+        with pytest.raises(ConfigError, match="boundary"):
+            ms3.lift(X, (4, 7))
+    finally:
+        ms3.close()

@@ -41,3 +41,32 @@ def test_interrupted_run_dir_gives_its_latest_iterate(tmp_path):
     other = LsqSphere(LsqConfig(n=7))
     with pytest.raises(ConfigError, match="n = 6.*n = 7"):
         load_x0(tmp_path, other.spec)
+
+
+def test_lift_gets_the_source_runs_shooting_nodes(tmp_path):
+    """A source run's [gait] shooting_nodes (its config.toml) tells the lift how its x is laid
+    out; a bad value there is a ConfigError naming the file."""
+    import json
+    from types import SimpleNamespace
+    spec = SimpleNamespace(name="gait", n=5)
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "result.json").write_text(json.dumps({"problem": "gait", "x": [0.5, 0.25, 0.0]}))
+    (src / "config.toml").write_text('problem = "gait"\n[gait]\nshooting_nodes = [3, 9]\n')
+    seen = []
+
+    def lift(x, nodes):
+        seen.append((x.tolist(), nodes))
+        return np.concatenate([x, [1.0, 2.0]])
+
+    x, info = load_x0(src, spec, lift)
+    assert seen == [([0.5, 0.25, 0.0], (3, 9))] and x.tolist() == [0.5, 0.25, 0.0, 1.0, 2.0]
+    assert info["lifted_from_n"] == 3 and info["lifted_from_shooting_nodes"] == [3, 9]
+    (src / "config.toml").write_text('[gait]\nshooting_nodes = "seven"\n')
+    with pytest.raises(ConfigError, match="config.toml.*shooting_nodes"):
+        load_x0(src, spec, lift)
+    # without a config beside it (a bare .npy), the x is taken as single shooting's layout
+    np.save(tmp_path / "c.npy", np.array([0.1, 0.2, 0.3]))
+    seen.clear()
+    load_x0(tmp_path / "c.npy", spec, lift)
+    assert seen[0][1] == ()
