@@ -55,8 +55,10 @@ def _from_checkpoint(run_dir: Path, spec, lift=None) -> tuple[np.ndarray, dict]:
     st = ck.state
     x = np.array(st.x, dtype=np.float64)
     nodes = _source_shooting_nodes(run_dir) if lift is not None else ()
+    lifted = {}
     if lift is not None and st.problem == spec.name and (st.n != spec.n or nodes) and np.all(np.isfinite(x)):
         x = np.asarray(lift(x, nodes), dtype=np.float64)
+        lifted = {"lifted_from_n": st.n, "lifted_from_shooting_nodes": list(nodes)}
     if st.problem != spec.name or x.shape != (spec.n,):
         raise ConfigError(f"x0_from: {ck.path} is a checkpoint of problem {st.problem!r} with "
                           f"n = {st.n}; this run solves {spec.name!r} with n = {spec.n}")
@@ -64,7 +66,7 @@ def _from_checkpoint(run_dir: Path, spec, lift=None) -> tuple[np.ndarray, dict]:
         raise ConfigError(f"x0_from: {ck.path} holds a non-finite x")
     info = {"source": str(ck.path), "source_sha256": _sha(ck.path.read_bytes()),
             "cost": st.f, "iterations": st.iteration, "status": f"interrupted ({st.status})",
-            "x0_sha256": _sha(np.ascontiguousarray(x, dtype="<f8").tobytes())}
+            "x0_sha256": _sha(np.ascontiguousarray(x, dtype="<f8").tobytes()), **lifted}
     return x, info
 
 
