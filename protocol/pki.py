@@ -79,26 +79,83 @@ def make_site_pki(site_dir: Path, hosts: Sequence[str] = ()) -> list[Path]:
                   "-addext", "keyUsage=critical,keyCertSign,cRLSign"], site_dir)
         written = [site_dir / "ca.pem", site_dir / "ca.key"]
         for role in ROLES:
-            ext = site_dir / f".{role}.ext"
-            lines = ["basicConstraints=critical,CA:FALSE",
-                     "keyUsage=critical,digitalSignature",
-                     "extendedKeyUsage=serverAuth,clientAuth"]
-            lines.append(f"subjectAltName={san if role in SERVER_ROLES else 'DNS:' + COMMON_NAMES[role]}")
-            ext.write_text("\n".join(lines) + "\n")
-            try:
-                _openssl(["req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
-                          "-nodes", "-keyout", f"{role}.key", "-out", f".{role}.csr",
-                          "-subj", f"/CN={COMMON_NAMES[role]}"], site_dir)
-                _openssl(["x509", "-req", "-in", f".{role}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-                          "-set_serial", str(int.from_bytes(secrets.token_bytes(15), "big")),
-                          "-days", str(LEAF_DAYS), "-sha256", "-extfile", ext.name,
-                          "-out", f"{role}.pem"], site_dir)
-            finally:
-                for tmp in (ext, site_dir / f".{role}.csr"):
-                    tmp.unlink(missing_ok=True)
+            _issue_leaf(site_dir, site_dir, role, COMMON_NAMES[role],
+                        san if role in SERVER_ROLES else "DNS:" + COMMON_NAMES[role])
             written += [site_dir / f"{role}.pem", site_dir / f"{role}.key"]
         for p in written:
             os.chmod(p, 0o600 if p.suffix == ".key" else 0o644)
         return written
     finally:
         os.umask(old)
+
+
+def _issue_leaf(ca_dir: Path, out_dir: Path, stem: str, common_name: str, san: str) -> None:
+    """``out_dir/stem.key`` (a new P-256 key) and ``out_dir/stem.pem`` (CN ``common_name``,
+    subjectAltName ``san``) signed by ``ca_dir``'s CA; the caller sets the umask."""
+    ca_dir, out_dir = Path(ca_dir).resolve(), Path(out_dir).resolve()
+    ext = out_dir / f".{stem}.ext"
+    csr = out_dir / f".{stem}.csr"
+    ext.write_text("basicConstraints=critical,CA:FALSE\n"
+                   "keyUsage=critical,digitalSignature\n"
+                   "extendedKeyUsage=serverAuth,clientAuth\n"
+                   f"subjectAltName={san}\n")
+    try:
+        _openssl(["req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                  "-nodes", "-keyout", f"{stem}.key", "-out", csr.name,
+                  "-subj", f"/CN={common_name}"], out_dir)
+        _openssl(["x509", "-req", "-in", csr.name, "-CA", str(ca_dir / "ca.pem"),
+                  "-CAkey", str(ca_dir / "ca.key"),
+                  "-set_serial", str(int.from_bytes(secrets.token_bytes(15), "big")),
+                  "-days", str(LEAF_DAYS), "-sha256", "-extfile", ext.name,
+                  "-out", f"{stem}.pem"], out_dir)
+    finally:
+        for tmp in (ext, csr):
+            tmp.unlink(missing_ok=True)
+
+
+def issue_worker(site_dir: Path, out_dir: Path, common_name: str) -> tuple[Path, Path]:
+    """A worker certificate of its own: ``out_dir/worker.pem`` and ``worker.key`` with CN
+    ``common_name``, signed by the site CA (``site_dir/ca.key`` must be there). ``out_dir``
+    is made mode 700, both files 600. Returns (pem, key)."""
+    site_dir, out_dir = Path(site_dir), Path(out_dir)
+    if not (site_dir / "ca.key").is_file():
+        raise PKIError(f"{site_dir / 'ca.key'} is not there (kept offline?): issuing a worker "
+                       f"certificate needs the CA key; run this where ca.key is")
+    old = os.umask(0o077)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        os.chmod(out_dir, 0o700)
+        _issue_leaf(site_dir, out_dir, "worker", common_name, f"DNS:{common_name}")
+        pem, key = out_dir / "worker.pem", out_dir / "worker.key"
+        for f in (pem, key):
+            os.chmod(f, 0o600)
+        return pem, key
+    finally:
+        os.umask(old)
+
+
+def certificate_facts(pem: Path) -> dict[str, str]:
+    """{"subject_cn", "serial", "sha256", "not_after"} of a certificate (openssl x509)."""
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise PKIError("the `openssl` command is not installed (apt-get install openssl)")
+    proc = subprocess.run([exe, "x509", "-in", str(pem), "-noout", "-subject", "-serial",
+                           "-fingerprint", "-sha256", "-enddate", "-nameopt", "multiline"],
+                          capture_output=True, text=True, timeout=60)
+    if proc.returncode != 0:
+        raise PKIError(f"openssl x509 {pem}: {proc.stderr.strip()[-300:]}")
+    out = {}
+    for line in proc.stdout.splitlines():
+        line = line.strip()
+        if line.startswith("commonName"):
+            out["subject_cn"] = line.split("=", 1)[1].strip()
+        elif line.startswith("serial="):
+            out["serial"] = line.split("=", 1)[1].strip().lower()
+        elif "Fingerprint=" in line:
+            out["sha256"] = line.split("=", 1)[1].replace(":", "").strip().lower()
+        elif line.startswith("notAfter="):
+            out["not_after"] = line.split("=", 1)[1].strip()
+    missing = {"subject_cn", "serial", "sha256", "not_after"} - set(out)
+    if missing:
+        raise PKIError(f"openssl x509 {pem}: no {', '.join(sorted(missing))} in its output")
+    return out
