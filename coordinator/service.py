@@ -115,6 +115,15 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
     return cfg, section
 
 
+def _workers_note(site) -> str:
+    """"worker credentials admitted: N (names...), M revoked" for the start-up log line."""
+    ok = site.admitted_workers()
+    names = ", ".join(ok[:8]) + (", ..." if len(ok) > 8 else "")
+    n = sum(1 for c in site.registry.credentials if c.revoked)
+    return f"worker credentials admitted: {len(ok)}{' (' + names + ')' if ok else ''}" + (
+        f", {n} revoked" if n else "")
+
+
 def _run_id(run_dir: Path) -> str:
     """The run's id, made once and kept in run_dir/run_id (a resumed run keeps it, so its
     workers carry on without noticing)."""
@@ -245,8 +254,9 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
         st.optimizer = opt.summary(state)
         srv.refresh_status()
         log(f"run {run_id}: problem {cfg.problem}, listening on {', '.join(listen) or '-'}"
-            + (f", site {site.dir} (TLS, access control {'on' if site.config.access_control else 'OFF'})"
-               if site else "")
+            + (f", site {site.dir} (TLS, access control {'on' if site.config.access_control else 'OFF'}"
+               f"{', user-password authentication on' if site.config.password_auth else ''}; "
+               f"{_workers_note(site)})" if site else "")
             + (f", connected to {', '.join(connect)}" if connect else ""))
         first = True
         try:

@@ -8,11 +8,19 @@ admin. A process opens its zenoh session for one role (``session_settings``):
   link is encrypted, and both ends must show a certificate signed by the site CA; a
   client checks that the listener's certificate names the host it dialled;
 * access control (``access_control`` in zenoh 1.x, subjects matched by the certificate's
-  common name), default deny. The coordinator accepts queries on the work keys only from
+  common name), default deny. Workers are admitted by the common names of the site's
+  worker credentials that are not revoked (``DIR/workers.toml``, protocol/credentials.py:
+  one certificate per worker from `gaitopt site add-worker`, the shared one of `site init`). The coordinator accepts queries on the work keys only from
   workers (and routers), status queries only from admins, liveliness tokens only from
   workers; it answers nothing else and accepts no declarations of queryables from anyone.
   A worker sends its queries only to, and takes replies only from, a coordinator or router
   certificate (a stolen worker certificate cannot pose as the coordinator).
+* optionally (``password_auth``) zenoh's user-password authentication as a second factor:
+  every credential has ``ROLE.password`` ("user:password", the user being its certificate's
+  common name); the listening roles check them against ``DIR/passwords.txt``, and the
+  access control requires the user to match the certificate, so a certificate alone, or a
+  password alone, gets nothing. A revoked worker's user is removed from the dictionary: its
+  session does not open at all.
 
 Plain TCP (``check_endpoints``): a ``tcp/`` endpoint is the explicit choice of an
 unauthenticated, unencrypted link. It is allowed on a loopback address with a warning; on
@@ -22,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import ipaddress
+import json
 import os
 import stat
 import tomllib
@@ -29,8 +38,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from . import credentials as creds_mod
 from . import keys
-from .pki import COMMON_NAMES, ROLES
+from .pki import COMMON_NAMES, ROLES, SERVER_ROLES
 
 SITE_FILE = "site.toml"
 ENV_SITE = "GAITOPT_SITE"  # default for --site
@@ -64,6 +74,9 @@ class SiteConfig:
         "zenoh access control by certificate common name, default deny (default true)"))
     verify_names: bool = field(default=True, metadata=doc(
         "a client checks the listener's certificate names the host it dialled (default true)"))
+    password_auth: bool = field(default=False, metadata=doc(
+        "zenoh user-password authentication as a second factor: ROLE.password files and "
+        "passwords.txt (default false; `site init --password-auth`)"))
 
 
 @dataclass(frozen=True)
@@ -72,9 +85,21 @@ class Site:
 
     dir: Path
     config: SiteConfig
+    registry: creds_mod.WorkerRegistry = field(default_factory=creds_mod.default_registry)
 
     def cert(self, role: str) -> tuple[Path, Path]:
         return self.dir / f"{role}.pem", self.dir / f"{role}.key"
+
+    def password_file(self, role: str) -> Path:
+        return self.dir / f"{role}.password"
+
+    @property
+    def dictionary(self) -> Path:
+        return self.dir / creds_mod.DICTIONARY_FILE
+
+    def admitted_workers(self) -> tuple[str, ...]:
+        """Common names of the worker credentials that are not revoked (workers.toml)."""
+        return self.registry.admitted()
 
     def check(self, role: str) -> None:
         """SiteError unless the CA and the role's certificate and key are there, and the key
@@ -87,20 +112,44 @@ class Site:
             if not p.is_file():
                 raise SiteError(f"site {self.dir}: {p.name} is missing (the {role} needs "
                                 f"{ca.name}, {pem.name} and {key.name}; see `gaitopt site init`)")
-        mode = stat.S_IMODE(os.stat(key).st_mode)
-        if mode & 0o077:
-            raise SiteError(f"site {self.dir}: {key.name} is readable by group/others "
-                            f"(mode {mode:o}); run chmod 600 {key}")
+        secret = [key]
+        if self.config.password_auth:
+            secret.append(self.password_file(role))
+            if role in SERVER_ROLES:
+                secret.append(self.dictionary)
+        for p in secret:
+            if not p.is_file():
+                raise SiteError(f"site {self.dir}: {p.name} is missing (password_auth is on: the "
+                                f"{role} needs {', '.join(q.name for q in secret[1:])})")
+            mode = stat.S_IMODE(os.stat(p).st_mode)
+            if mode & 0o077:
+                raise SiteError(f"site {self.dir}: {p.name} is readable by group/others "
+                                f"(mode {mode:o}); run chmod 600 {p}")
+
+    def credentials(self, role: str) -> tuple[str, str]:
+        """(user, password) of ``role``'s ROLE.password; SiteError naming the file if bad."""
+        p = self.password_file(role)
+        try:
+            text = p.read_text().strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise SiteError(f"site {self.dir}: {p.name} cannot be read: {exc}") from None
+        user, sep, password = text.partition(":")
+        if not sep or not user or len(password) < 16 or any(c.isspace() for c in text):
+            raise SiteError(f"site {self.dir}: {p.name} must hold one line user:password "
+                            f"(a password of 16 or more characters, no spaces)")
+        return user, password
 
 
-def write_site_file(site_dir: Path, name: str) -> Path:
+def write_site_file(site_dir: Path, name: str, config: SiteConfig | None = None) -> Path:
+    """DIR/site.toml with ``config`` (default: SiteConfig(name=name))."""
+    c = config if config is not None else SiteConfig(name=name)
+    c = dataclasses.replace(c, name=name)
+    lines = ["# gaitopt site (made by `gaitopt site init`); see README, site administration", "[site]"]
+    for f in dataclasses.fields(SiteConfig):
+        v = getattr(c, f.name)
+        lines.append(f"{f.name} = {('true' if v else 'false') if isinstance(v, bool) else json.dumps(v)}")
     p = Path(site_dir) / SITE_FILE
-    p.write_text("# gaitopt site (made by `gaitopt site init`); see README, site administration\n"
-                 "[site]\n"
-                 f"name = \"{name}\"\n"
-                 "ca_certificate = \"ca.pem\"\n"
-                 "access_control = true\n"
-                 "verify_names = true\n")
+    p.write_text("\n".join(lines) + "\n")
     return p
 
 
@@ -118,7 +167,12 @@ def load_site(site_dir: str | Path) -> Site:
     unknown = set(data) - {"site"}
     if unknown:
         raise SiteError(f"{f}: unknown table(s) {', '.join(sorted(unknown))} (only [site])")
-    return Site(dir=d.resolve(), config=site_config(data.get("site", {}), f"{f} [site]"))
+    config = site_config(data.get("site", {}), f"{f} [site]")
+    try:
+        registry = creds_mod.load_registry(d)
+    except creds_mod.CredentialError as exc:
+        raise SiteError(str(exc)) from None
+    return Site(dir=d.resolve(), config=config, registry=registry)
 
 
 def site_config(table: Mapping[str, Any], where: str) -> SiteConfig:
@@ -189,19 +243,45 @@ def _rule(rid: str, messages: Sequence[str], flow: str, key_exprs: Sequence[str]
             "key_exprs": list(key_exprs)}
 
 
-def access_control(role: str) -> dict:
-    """The zenoh 1.x ``access_control`` table for a session of ``role`` (default deny)."""
+#: who connects to (opens links towards) a session of each role: only an opener shows a
+#: zenoh user (user-password authentication is one way), so only these subjects require one
+OPENERS = {"coordinator": ("worker", "admin"), "router": ("worker", "admin", "coordinator"),
+           "worker": (), "admin": ()}
+
+
+def access_control(role: str, workers: Sequence[str] = (COMMON_NAMES["worker"],),
+                   usernames: bool = False) -> dict:
+    """The zenoh 1.x ``access_control`` table for a session of ``role`` (default deny).
+    ``workers``: the worker common names admitted (a site's ``admitted_workers()``; none:
+    no worker subject and no worker rule at all, since zenoh refuses an empty list).
+    ``usernames``: with password_auth, a subject that opens links to ``role`` must also
+    show the zenoh user named like its certificate (one subject per worker)."""
     cn = COMMON_NAMES
     rules: list[dict] = []
-    policies: list[tuple[str, list[str]]] = []  # (subject, rule ids)
+    policies: list[tuple[str, list[str]]] = []  # (who, rule ids)
+    need_user = usernames
+    subjects_of: dict[str, list[dict]] = {}
+    for who in ("coordinator", "router", "admin"):
+        subj = {"id": who, "cert_common_names": [cn[who]]}
+        if need_user and who in OPENERS[role]:
+            subj["usernames"] = [cn[who]]
+        subjects_of[who] = [subj]
+    workers = list(dict.fromkeys(workers))
+    if need_user and "worker" in OPENERS[role]:
+        subjects_of["worker"] = [{"id": f"worker-{i}", "cert_common_names": [w], "usernames": [w]}
+                                 for i, w in enumerate(workers)]
+    else:
+        subjects_of["worker"] = [{"id": "worker", "cert_common_names": workers}] if workers else []
 
-    def allow(subject: str, rid: str, messages, flow, key_exprs) -> None:
+    def allow(who: str, rid: str, messages, flow, key_exprs) -> None:
+        if not subjects_of[who]:
+            return
         rules.append(_rule(rid, messages, flow, key_exprs))
         for s, ids in policies:
-            if s == subject:
+            if s == who:
                 ids.append(rid)
                 return
-        policies.append((subject, [rid]))
+        policies.append((who, [rid]))
 
     if role == "coordinator":
         for who in ("worker", "router"):
@@ -244,13 +324,13 @@ def access_control(role: str) -> dict:
               "egress", ALL_KEYS)
     else:
         raise SiteError(f"unknown site role {role!r}")
-    subjects = sorted({s for s, _ in policies})
     return {
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": [{"id": s, "cert_common_names": [cn[s]]} for s in subjects],
-        "policies": [{"id": f"{s}-policy", "subjects": [s], "rules": ids} for s, ids in policies],
+        "subjects": [subj for who in sorted(w for w, _ in policies) for subj in subjects_of[who]],
+        "policies": [{"id": f"{who}-policy", "subjects": [x["id"] for x in subjects_of[who]], "rules": ids}
+                     for who, ids in policies],
     }
 
 
@@ -266,7 +346,13 @@ def session_settings(site: Site, role: str) -> dict[str, Any]:
         "verify_name_on_connect": bool(site.config.verify_names),
     }}
     if site.config.access_control:
-        out["access_control"] = access_control(role)
+        out["access_control"] = access_control(role, site.admitted_workers(), site.config.password_auth)
+    if site.config.password_auth:
+        user, password = site.credentials(role)
+        auth = {"user": user, "password": password}
+        if role in SERVER_ROLES:
+            auth["dictionary_file"] = str(site.dictionary)
+        out["transport/auth/usrpwd"] = auth
     return out
 
 

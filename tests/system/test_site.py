@@ -100,3 +100,77 @@ def test_shipped_secure_zenohd_config_is_the_generated_one():
     from protocol.site_cli import zenohd_text
     shipped = Path(__file__).resolve().parents[2] / "deploy" / "zenohd" / "zenohd-secure.json5"
     assert shipped.read_text() == zenohd_text(Path("/etc/gaitopt/site"))
+
+def test_add_worker_and_revoke(tmp_path):
+    """`gaitopt site add-worker DIR NAME`: its own certificate (CN gaitopt-worker-NAME.1) in
+    DIR/workers/NAME/ (mode 700, files 600, a site of its own), recorded in workers.toml and
+    admitted by the coordinator's and the router's access control (zenohd.json5 too);
+    `site revoke` takes it out again; --rotate issues NAME.2 and revokes NAME.1."""
+    from protocol import credentials as cr
+    site = load_new_site(tmp_path / "site")
+    d = str(site.dir)
+
+    def run(*args):
+        return subprocess.run([str(GAITOPT), "site", *args], capture_output=True, text=True, timeout=120)
+
+    assert run("add-worker", d, "node1").returncode == 0
+    w = site.dir / "workers" / "node1"
+    assert stat.S_IMODE(os.stat(w).st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(site.dir / "workers").st_mode) == 0o700
+    assert sorted(p.name for p in w.iterdir()) == ["ca.pem", "site.toml", "worker.key", "worker.pem"]
+    assert all(stat.S_IMODE(os.stat(p).st_mode) == 0o600 for p in w.iterdir())
+    subj = subprocess.run(["openssl", "x509", "-in", str(w / "worker.pem"), "-noout", "-subject"],
+                          capture_output=True, text=True, check=True).stdout
+    assert "gaitopt-worker-node1.1" in subj
+    ok = subprocess.run(["openssl", "verify", "-CAfile", str(site.dir / "ca.pem"), str(w / "worker.pem")],
+                        capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    site_mod.session_settings(site_mod.load_site(w), "worker")  # a usable worker site
+
+    def admitted(role="coordinator"):
+        s = site_mod.load_site(site.dir)
+        acl = site_mod.session_settings(s, role)["access_control"]
+        return next(x["cert_common_names"] for x in acl["subjects"] if x["id"] == "worker")
+
+    def zenohd_admitted():
+        zd = (site.dir / "zenohd.json5").read_text()
+        acl = json.loads(zd[zd.index("{"):])["access_control"]
+        return next(x["cert_common_names"] for x in acl["subjects"] if x["id"] == "worker")
+
+    assert admitted() == admitted("router") == zenohd_admitted() == ["gaitopt-worker", "gaitopt-worker-node1.1"]
+    again = run("add-worker", d, "node1")
+    assert again.returncode == 2 and "--rotate" in again.stderr
+    assert run("add-worker", d, "node1", "--rotate").returncode == 0
+    assert admitted() == zenohd_admitted() == ["gaitopt-worker", "gaitopt-worker-node1.2"]
+    for bad in ("Node1", "shared", "a/b"):
+        out = run("add-worker", d, bad)
+        assert out.returncode == 2 and "not a worker name" in out.stderr, out.stderr
+    assert run("add-worker", d, "node2").returncode == 0
+    out = run("revoke", d, "node1", "--reason", "lost")
+    assert out.returncode == 0 and "revoked node1 (gaitopt-worker-node1.2" in out.stdout
+    assert run("revoke", d, "shared").returncode == 0
+    assert admitted() == admitted("router") == zenohd_admitted() == ["gaitopt-worker-node2.1"]
+    out = run("revoke", d, "node1")
+    assert out.returncode == 2 and "was revoked at" in out.stderr
+    out = run("revoke", d, "nobody")
+    assert out.returncode == 2 and "no valid credential named 'nobody'" in out.stderr
+    assert run("revoke", d, "node2").returncode == 0
+    acl = site_mod.session_settings(site_mod.load_site(site.dir), "coordinator")["access_control"]
+    assert "worker" not in {x["id"] for x in acl["subjects"]}  # nobody left: no worker subject at all
+    reg = site_mod.load_site(site.dir).registry
+    assert [(c.common_name, c.reason) for c in reg.credentials if c.revoked] == [
+        ("gaitopt-worker", ""), ("gaitopt-worker-node1.1", "rotated"), ("gaitopt-worker-node1.2", "lost"),
+        ("gaitopt-worker-node2.1", "")]
+    assert stat.S_IMODE(os.stat(site.dir / cr.REGISTRY_FILE).st_mode) == 0o600
+    listing = run("check", d).stdout
+    assert "REVOKED" in listing and "admitted by the access control: none" in listing
+    # a corrupt workers.toml stops everything that loads the site, naming the file
+    (site.dir / cr.REGISTRY_FILE).write_text("format = 1\n[[worker]]\nname = \"x\"\n")
+    out = subprocess.run([str(GAITOPT), "coordinator", "--problem", "hs071", "--run-dir", str(tmp_path / "r"),
+                          "--site", d, "--listen", "tls/127.0.0.1:1"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "workers.toml: worker[0] (x): the key common_name is missing" in out.stderr
+    # without the CA key (kept offline) nothing can be issued
+    (site.dir / "ca.key").rename(tmp_path / "ca.key")
+    (site.dir / cr.REGISTRY_FILE).unlink()
+    out = run("add-worker", d, "node3")
+    assert out.returncode == 2 and "ca.key is not there" in out.stderr
