@@ -1,0 +1,168 @@
+"""Per-worker credentials and their revocation, with real coordinator and worker processes
+and real zenoh sessions over TLS on 127.0.0.1 (issue 10: one leaked worker key must be cut
+off alone). `gaitopt site add-worker` gives each worker host a certificate of its own
+(CN gaitopt-worker-NAME.K); `gaitopt site revoke` takes it out of the access control the
+coordinator's session is configured with; with `site init --password-auth`, zenoh's
+user-password authentication is a second factor bound to the certificate."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+
+from helpers_proc import GAITOPT, free_port, read_result, wait_exit, wait_for, write_hs071_config
+from protocol import codec, keys
+from protocol import messages as m
+from protocol import site as site_mod
+from protocol.transport import open_session
+from secure_peers import Peer, load_new_site, try_or_none
+
+pytestmark = pytest.mark.slow
+
+
+def site_cmd(*args: str) -> str:
+    """`gaitopt site ARGS...`: its stdout; the command must succeed."""
+    out = subprocess.run([str(GAITOPT), "site", *args], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def add_worker(site: site_mod.Site, name: str) -> site_mod.Site:
+    """`gaitopt site add-worker`: the worker host's own site directory, loaded."""
+    site_cmd("add-worker", str(site.dir), name)
+    return site_mod.load_site(site.dir / "workers" / name)
+
+
+def asks_run(settings: dict, ep: str) -> object:
+    """Open a client with ``settings`` and ask for the run: RunInfo, None (nothing answered)
+    or the exception that kept the session from opening."""
+    try:
+        s = open_session("client", connect=(ep,), settings=settings)
+    except Exception as exc:  # the link was refused
+        return exc
+    try:
+        rep = s.request(keys.RUN, codec.encode(m.RunQuery(worker_id="probe")), 2.0)
+        return None if rep.data is None else codec.decode(rep.data)
+    finally:
+        s.close()
+
+
+def test_a_revoked_worker_is_shut_out_when_the_coordinator_restarts(tmp_path, procs, secure_reference):
+    """Two workers with their own certificates serve a run; one is revoked, the coordinator
+    is killed and restarted with --resume: it admits the other one only. The revoked
+    worker's process keeps running and reconnecting, and gets nothing; the other finishes
+    with the reference bits."""
+    site = load_new_site(tmp_path / "site")
+    good, bad = add_worker(site, "good"), add_worker(site, "bad")
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    run_dir = tmp_path / "run"
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
+    coord_args = ("coordinator", "--config", str(cfg), "--run-dir", str(run_dir), "--listen", ep,
+                  "--site", str(site.dir), "--eval-delay", "0.15")
+    coord = procs.start("coord", *coord_args)
+    w_good = procs.start("good", "worker", "--connect", ep, "--site", str(good.dir), "--id", "good")
+    w_bad = procs.start("bad", "worker", "--connect", ep, "--site", str(bad.dir), "--id", "bad")
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    try:
+        doc = wait_for(lambda: (d := admin.status()) and all(
+            any(w["id"] == n and w["jobs_done"] > 0 for w in d["workers"]) for n in ("good", "bad")) and d,
+            "both workers with jobs done", procs=procs)
+        run_id = doc["run_id"]
+    finally:
+        admin.close()
+    assert "worker credentials admitted: 3" in procs.log_of(coord)  # shared, good, bad
+
+    out = site_cmd("revoke", str(site.dir), "bad", "--reason", "key leaked")
+    assert "revoked bad (gaitopt-worker-bad.1" in out
+    reg = site_mod.load_site(site.dir).registry
+    assert [c.common_name for c in reg.credentials if c.revoked] == ["gaitopt-worker-bad.1"]
+    coord.send_signal(signal.SIGKILL)
+    wait_exit(coord, procs=procs)
+    again = procs.start("coord-resumed", *coord_args, "--resume")
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    seen: set[str] = set()
+    try:
+        wait_for(lambda: (d := admin.status()) and d["run_id"] == run_id, "the resumed run", procs=procs)
+        # the revoked certificate: the TLS handshake passes (same CA), nothing else does
+        assert isinstance(asks_run(site_mod.session_settings(good, "worker"), ep), m.RunInfo)
+        assert asks_run(site_mod.session_settings(bad, "worker"), ep) is None
+        while again.poll() is None:
+            d = admin.status()
+            if d:
+                seen |= {w["id"] for w in d["workers"] if w["jobs_done"] > 0}
+            time.sleep(0.2)
+    finally:
+        admin.close()
+    assert again.returncode == 0, procs.logs()
+    res = read_result(run_dir)
+    assert res["x_sha256"] == secure_reference["x_sha256"]
+    assert "good" in seen and "bad" not in seen, seen
+    log = procs.log_of(again)
+    assert "resuming from" in log and "worker credentials admitted: 2" in log and "1 revoked" in log
+    assert w_bad.poll() is None  # it kept trying; nothing of it reached the run
+    for w in (w_good, w_bad):
+        w.send_signal(signal.SIGTERM)
+    assert wait_exit(w_good, procs=procs) == 0
+
+
+def _settings(site: site_mod.Site, role: str, password: str | None = "", user: str | None = None) -> dict:
+    """``role``'s session settings with the zenoh user/password changed: ``password`` None:
+    no user-password at all; "": the credential's own."""
+    st = site_mod.session_settings(site, role)
+    if password is None:
+        st.pop("transport/auth/usrpwd")
+    elif password or user:
+        own_user, own_pw = site.credentials(role)
+        st["transport/auth/usrpwd"] = {"user": user or own_user, "password": password or own_pw}
+    return st
+
+
+def test_password_auth_is_a_second_factor_bound_to_the_certificate(tmp_path, procs, secure_reference):
+    """`site init --password-auth`: a client with valid certificates but a wrong or no
+    password cannot open a session at all; a revoked worker's password no longer exists; a
+    valid password with another worker's certificate opens a session that gets nothing; the
+    worker with both runs the run to the reference bits."""
+    sdir = tmp_path / "site"
+    site_cmd("init", str(sdir), "--password-auth")
+    site = site_mod.load_site(sdir)
+    assert site.config.password_auth
+    good, bad = add_worker(site, "good"), add_worker(site, "bad")
+    site_cmd("revoke", str(site.dir), "bad")
+    site = site_mod.load_site(sdir)
+    users = [x.split(":", 1)[0] for x in site.dictionary.read_text().split()]
+    assert "gaitopt-worker-good.1" in users and "gaitopt-worker-bad.1" not in users
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
+                        "--listen", ep, "--site", str(sdir))
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    try:
+        wait_for(lambda: (d := admin.status()) and d["state"] == "waiting", "state waiting", procs=procs)
+        assert isinstance(asks_run(_settings(good, "worker"), ep), m.RunInfo)  # both factors
+        for label, st in [("wrong password", _settings(good, "worker", "x" * 48)),
+                          ("no password", _settings(good, "worker", None)),
+                          ("revoked worker, its own password", _settings(bad, "worker"))]:
+            got = asks_run(st, ep)
+            assert isinstance(got, Exception) and "Unable to connect" in str(got), (label, got)
+        # good's user and password with the shared worker certificate: the session opens
+        # (the dictionary knows the user) but the access control wants the matching certificate
+        good_user, good_pw = good.credentials("worker")
+        assert asks_run(_settings(site, "worker", good_pw, good_user), ep) is None
+        assert isinstance(asks_run(_settings(site, "worker"), ep), m.RunInfo)  # shared: both its own
+        w = procs.start("good", "worker", "--connect", ep, "--site", str(good.dir), "--id", "good")
+        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
+        w.send_signal(signal.SIGTERM)
+        assert wait_exit(w, procs=procs) == 0
+    finally:
+        admin.close()
+    res = read_result(tmp_path / "run")
+    assert res["x_sha256"] == secure_reference["x_sha256"]
+    assert "user-password authentication on" in procs.log_of(coord)
+    zd = (sdir / "zenohd.json5").read_text()
+    conf = json.loads(zd[zd.index("{"):])
+    assert conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == str(site.dictionary)
