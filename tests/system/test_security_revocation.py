@@ -166,3 +166,47 @@ def test_password_auth_is_a_second_factor_bound_to_the_certificate(tmp_path, pro
     zd = (sdir / "zenohd.json5").read_text()
     conf = json.loads(zd[zd.index("{"):])
     assert conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == str(site.dictionary)
+
+
+@pytest.mark.parametrize("password_auth", [False, True], ids=["acl", "acl+password"])
+def test_through_a_router_the_router_shuts_out_a_revoked_worker(tmp_path, procs, secure_reference,
+                                                                password_auth):
+    """With a router (`gaitopt router --site`) between them, the coordinator sees workers
+    only through the router's link, so the router's access control is the one that must
+    drop a revoked worker. Without password_auth the revoked worker's session to the router
+    opens and gets nothing; with it (the coordinator then shows its own user to the router)
+    it cannot open, nor can a valid certificate with a wrong password. The valid worker
+    ends the run with the reference bits."""
+    sdir = tmp_path / "site"
+    site_cmd("init", str(sdir), *(["--password-auth"] if password_auth else []))
+    site = site_mod.load_site(sdir)
+    good, bad = add_worker(site, "good"), add_worker(site, "bad")
+    site_cmd("revoke", str(sdir), "bad")
+    rport, cport = free_port(), free_port()
+    rep = f"tls/127.0.0.1:{rport}"
+    s = ["--site", str(sdir)]
+    router = procs.start("router", "router", "--listen", rep, *s)
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
+                        "--listen", f"tls/127.0.0.1:{cport}", "--connect", rep, *s)
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", rep)), "an admin session", procs=procs)
+    try:
+        wait_for(lambda: (d := admin.status()) and d["state"] == "waiting", "status through the router",
+                 procs=procs)
+        assert isinstance(asks_run(site_mod.session_settings(good, "worker"), rep), m.RunInfo)
+        got = asks_run(site_mod.session_settings(bad, "worker"), rep)
+        if password_auth:
+            assert isinstance(got, Exception) and "Unable to connect" in str(got), got
+            got = asks_run(_settings(good, "worker", "y" * 48), rep)
+            assert isinstance(got, Exception) and "Unable to connect" in str(got), got
+        else:
+            assert got is None  # connected, and nothing answered
+        w = procs.start("good", "worker", "--connect", rep, "--site", str(good.dir), "--id", "good")
+        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
+    finally:
+        admin.close()
+    assert read_result(tmp_path / "run")["x_sha256"] == secure_reference["x_sha256"]
+    for p in (w, router):
+        p.send_signal(signal.SIGTERM)
+    for p in (w, router):
+        assert wait_exit(p, procs=procs) == 0, procs.logs()
