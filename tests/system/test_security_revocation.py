@@ -68,9 +68,9 @@ def test_a_revoked_worker_is_shut_out_when_the_coordinator_restarts(tmp_path, pr
     w_bad = procs.start("bad", "worker", "--connect", ep, "--site", str(bad.dir), "--id", "bad")
     admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
     try:
-        doc = wait_for(lambda: (d := admin.status()) and all(
+        doc = wait_for(lambda: (d := admin.status()) and d["iteration"] >= 2 and all(
             any(w["id"] == n and w["jobs_done"] > 0 for w in d["workers"]) for n in ("good", "bad")) and d,
-            "both workers with jobs done", procs=procs)
+            "a checkpoint and both workers with jobs done", procs=procs)
         run_id = doc["run_id"]
     finally:
         admin.close()
