@@ -152,20 +152,29 @@ def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
     s = np.maximum(C @ z - d, 1.0)
 
     scale_q = 1.0 + float(np.max(np.abs(q), initial=0.0))
+    absH = np.abs(H)
     scale_b = 1.0 + float(np.max(np.abs(b), initial=0.0))
     scale_d = 1.0 + float(np.max(np.abs(d), initial=0.0))
     message = "iteration limit"
     converged = False
     it = 0
+    # The bound slacks are iterates of their own (updated by the same step as z), not z - lo
+    # recomputed: for a variable whose box side is ~1e-13 wide (an x that a clipped step left
+    # that close to its bound) z - lo loses every digit once z's update is ~eps |dz|, reached
+    # exactly 0 and made the Newton system NaN (04m_penalty, iteration 0: "dual residual nan");
+    # s + alpha ds with alpha <= 0.995 x the step to the boundary stays positive.
+    sL = np.where(hasL, z - loF, 1.0)
+    sU = np.where(hasU, hiF - z, 1.0)
     for it in range(1, max_iter + 1):
-        sL = np.where(hasL, z - loF, 1.0)
-        sU = np.where(hasU, hiF - z, 1.0)
         rd = H @ z + q - A.T @ y - C.T @ lam - zl + zu
         re = A @ z - b
         ri = C @ z - s - d
         comp = float(s @ lam + np.sum(sL * zl) + np.sum(sU * zu))
         mu = comp / m_total if m_total else 0.0
-        err_d = float(np.max(np.abs(rd), initial=0.0)) / scale_q
+        # relative to what H z itself can resolve too: with Gauss-Newton Hessians of ~1e10
+        # (stiff residuals) the rounding of H z alone exceeds tol x (1 + |q|), and the loop
+        # ran to its limit with a dual residual it could never lower (tests/unit/test_qp.py)
+        err_d = float(np.max(np.abs(rd), initial=0.0)) / (scale_q + float(np.max(absH @ np.abs(z), initial=0.0)))
         err_e = float(np.max(np.abs(re), initial=0.0)) / scale_b
         err_i = float(np.max(np.abs(ri), initial=0.0)) / scale_d
         if err_d <= tol and err_e <= tol and err_i <= tol and mu <= tol * scale_q:
@@ -226,6 +235,8 @@ def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
                                             np.where(hasU, sm - zu * sU + dz_a * dzu_a, 0.0))
         alpha = min(1.0, 0.995 * step_len(dz, ds, dlam, dzl, dzu)) if m_total else 1.0
         z = z + alpha * dz
+        sL = np.where(hasL, sL + alpha * dz, 1.0)
+        sU = np.where(hasU, sU - alpha * dz, 1.0)
         y = y + alpha * dy
         s = s + alpha * ds
         lam = lam + alpha * dlam
