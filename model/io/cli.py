@@ -127,10 +127,7 @@ def cmd_simulate(args) -> int:
     cfg = _gait_config(args.config)
     prob = GaitProblem(cfg)
     x = load_controls(args.controls, prob.spec.n) if args.controls else prob.spec.x0
-    if args.out:
-        ev, traj = prob.simulate(x)
-    else:
-        ev, traj = prob.evaluate(x), None
+    ev, traj = prob.simulate(x)  # recorded: the walking criteria below read the trajectory
     terms = ("basal", "activation", "maintenance", "shortening", "work")
     metabolic = {t: ev.info.get(f"metabolic_{t}_J", float("nan")) for t in terms}
     metabolic["total"] = ev.info.get("metabolic_total_J", float("nan"))
@@ -149,7 +146,10 @@ def cmd_simulate(args) -> int:
     for k in ("paper_cost", "tracking_cost", "tracking_rms_deg"):  # a tracking config only
         if k in ev.info:
             out[k] = ev.info[k]
-    if traj is not None:
+    if ev.ok:
+        from .walkcheck import walk_check
+        out["walk_check"] = walk_check(traj).to_json()
+    if args.out:
         from .record import write_trajectory_mcap
         from .record_run import git_commit
         meta = {"cost": repr(ev.cost), "constraint_violation": repr(out["max_violation"]),

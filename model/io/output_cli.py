@@ -145,6 +145,14 @@ def _report(args: argparse.Namespace) -> int:
         print(chk.summary())
         if not chk.met:
             print(f"gaitopt report: {chk.summary(top=3)}", file=sys.stderr)
+    from protocol.files import atomic_write
+
+    from .walkcheck import walk_check
+    wc = walk_check(traj)
+    print(wc.summary())
+    wc_path = os.path.join(out, "walk_check.json")
+    atomic_write(wc_path, (json.dumps(wc.to_json(), indent=1) + "\n").encode())
+    res["files"].append(wc_path)
     print(f"heel strike: {res['cycle'].method}; events (% cycle): "
           + ", ".join(f"{k} {v:.1f}" for k, v in res["cycle"].events.items()))
     for p in res["files"]:
