@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
-# The walking pipeline as one command: tracking first (01_track), then feasibility restoration
-# (01f_feasible: the terminal constraints as least-squares residuals), then the paper's problem
-# (06_paper). Evidence: ../shared/design/notes-converging-shooting.md section 4, strategies 1
-# and 2. The homotopy stages that lower a tracking weight while the paper's cost comes in
-# (02_w1 03_w0.3 04_w0.1 05_w0.03) and the dead-zone stage 01g_band are there for STAGES=...;
-# on the final model they lost feasibility (homotopy) or did not leave 01f's local minimum.
+# The walking pipeline as one command (evidence: ../shared/design/notes-converging-shooting.md
+# section 4, strategies 1-3): tracking first (01_track), feasibility restoration in single
+# shooting (01f_feasible: the terminal constraints as least-squares residuals; it stops in a
+# local minimum 2.5x off tolerance), the same fit over four shooting segments (01n_shooting4:
+# boundary states as variables, defects as residuals) and one single-shooting polish
+# (02_polish = 01f_feasible again: a feasible point), the paper's cost as a penalty stage over
+# four segments (04m_penalty), feasibility restored and polished again (05_restore, 05_polish),
+# and the paper's problem itself (06_paper). Other stages for STAGES=...: the homotopy of a
+# tracking weight (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two
+# segments), 05m_shooting_paper (an SQP over four segments: its QP was too slow).
+# A stage is NAME or NAME:CONFIG (CONFIG.toml run in BASE_DIR/NAME: one config used twice).
 #
 #   deploy/walking/chain.sh [BASE_DIR] [-- extra gaitopt solve options, e.g. --workers 8]
 #
@@ -25,7 +30,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 01f_feasible 06_paper}"
+stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 05_restore:01n_shooting4 05_polish:01f_feasible 06_paper}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
@@ -36,11 +41,14 @@ elif [ "$x0" = "none" ]; then
 fi
 prev=""
 first=1
-for stage in $stages; do
+for entry in $stages; do
     # the first stage run here starts from X0, every later one from the stage before it
     if [ -n "$prev" ]; then start="$prev/result.json"; elif [ "$first" = 1 ]; then start="$x0"; fi
     first=0
-    cfg="${CONFIG_DIR:-deploy/walking}/${stage}.toml"
+    # NAME:CONFIG runs deploy/walking/CONFIG.toml in BASE_DIR/NAME (one config used twice)
+    stage="${entry%%:*}"
+    conf="${entry#*:}"
+    cfg="${CONFIG_DIR:-deploy/walking}/${conf}.toml"
     dir="$base/$stage"
     [ -f "$cfg" ] || { echo "chain: no stage config $cfg" >&2; exit 2; }
     if [ -f "$dir/result.json" ]; then

@@ -120,7 +120,7 @@ def test_chain_script_runs_skips_and_resumes(tmp_path):
     cdir.mkdir()
     _write(cdir, "s1.toml", spread=0.5)
     _write(cdir, "s2.toml", spread=0.25)
-    env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2", X0="none")
+    env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2 again:s2", X0="none")
     base = tmp_path / "chain"
     cmd = [str(REPO / "deploy" / "walking" / "chain.sh"), str(base), "--", "--workers", "1", "--quiet"]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
@@ -128,8 +128,12 @@ def test_chain_script_runs_skips_and_resumes(tmp_path):
     r1, r2 = read_result(base / "s1"), read_result(base / "s2")
     assert r1["success"] and r2["success"]
     assert json.loads((base / "s2" / "x0.json").read_text())["x_sha256"] == r1["x_sha256"]
+    # NAME:CONFIG: s2's config once more, in its own run dir, from s2's result
+    again = read_result(base / "again")
+    assert again["success"] and json.loads((base / "again" / "x0.json").read_text())["x_sha256"] == r2["x_sha256"]
+    assert "spread = 0.25" in (base / "again" / "config.toml").read_text()  # s2's problem
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0 and out.stderr.count("skipped") == 2, out.stderr[-3000:]
+    assert out.returncode == 0 and out.stderr.count("skipped") == 3, out.stderr[-3000:]
     # an interrupted stage: drop its result (the checkpoints stay) and run the chain again
     (base / "s2" / "result.json").unlink()
     shutil.rmtree(base / "s2" / "checkpoints")
