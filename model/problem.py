@@ -52,7 +52,7 @@ TRACKED_DEFAULT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation",
 #: paper's problem; at these values they are left out of the digest (unchanged problem, same id).
 STAGE_DEFAULTS = {"feasibility_weight": 0.0, "feasibility_deadzone": 0.0, "tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
                   "tracking_coordinates": TRACKED_DEFAULT, "tracking_samples": 14,
-                  "velocity_constraint_scale": 1.0, "shooting_nodes": ()}
+                  "velocity_constraint_scale": 1.0, "shooting_nodes": (), "terminal_band": 0.0}
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,10 @@ class GaitConfig:
         "control nodes (1 .. nodes-2) at which a new shooting segment starts from a state that "
         "is itself a variable, with continuity defects as residuals (feasibility stage) or as "
         "equality constraints (model.multishoot); () = single shooting, the paper's method (default ())"))
+    terminal_band: float = field(default=0.0, metadata=doc(
+        "each terminal constraint as the band |c_i| <= terminal_band x its tolerance (0.5 deg, "
+        "0.05 rad/s, 0.01; two inequalities) instead of c_i = 0, which finite differences cannot "
+        "resolve below their noise; 0 = the paper's equalities (default 0)"))
     metabolics: MetabolicParams = field(default_factory=MetabolicParams, metadata=doc(
         "table [gait.metabolics]: switches and constants of the metabolic model (default: OpenSim "
         "Bhargava2004MuscleMetabolicsProbe's defaults, model.metabolics)"))
@@ -136,6 +140,11 @@ class GaitConfig:
         bad = [c for c in self.tracking_coordinates if c not in COORDINATES]
         if bad or not self.tracking_coordinates or len(set(self.tracking_coordinates)) != len(self.tracking_coordinates):
             raise ConfigError(f"tracking_coordinates must be distinct gait2354 coordinates, got {bad or self.tracking_coordinates}")
+        if not 0.0 <= self.terminal_band <= 1.0:
+            raise ConfigError(f"terminal_band must be in [0, 1] (a fraction of the tolerances), got {self.terminal_band}")
+        if self.terminal_band > 0 and (self.feasibility_weight > 0 or self.shooting_nodes):
+            raise ConfigError("terminal_band is for the predictive single-shooting problem: not with "
+                              "feasibility_weight > 0 or shooting_nodes")
         sn = tuple(self.shooting_nodes)
         if sn:
             if self.tracking_weight > 0:
@@ -184,11 +193,18 @@ class GaitProblem:
         # the 90 constraints become the residuals (Gauss-Newton on them), each divided by its
         # tolerance: |r_i| <= 1 is "met", so one number ([optimizer] res_target) ends the stage
         self._res_unit = eq_tol
+        self.band = config.terminal_band * eq_tol  # (90,) problem units; 0 = equalities
+        ineq_names: tuple[str, ...] = ()
         if self.feasibility:
             n_res, w_res, res_names = n_eq, config.feasibility_weight, names
             names, n_eq, eq_tol = (), 0, np.zeros(0)
+        elif config.terminal_band > 0:
+            # g = (band - c, band + c) >= 0: inside the band is feasible, and the QP's
+            # linearised constraints bind only at its edges
+            ineq_names = tuple(f"{nm} <= band" for nm in names) + tuple(f"{nm} >= -band" for nm in names)
+            names, n_eq, eq_tol = (), 0, np.zeros(0)
         self.spec = ProblemSpec(
-            name="gait", n=n, n_eq=n_eq, n_ineq=0,
+            name="gait", n=n, n_eq=n_eq, n_ineq=len(ineq_names), ineq_names=ineq_names,
             lower=np.zeros(n), upper=np.ones(n), x0=x0, digest=self._digest(),
             variable_names=tuple(self.layout.names()), eq_names=names,
             n_res=n_res, res_weight=w_res, res_names=res_names,
@@ -257,8 +273,10 @@ class GaitProblem:
             dqd,
             st.a - a0[MUSCLE_MIRROR],
         ])
-        res = np.zeros(0)
+        res, ineq = np.zeros(0), np.zeros(0)
         extra = {}
+        if self.config.terminal_band > 0:
+            ineq, eq = np.concatenate([self.band - eq, self.band + eq]), np.zeros(0)
         if self.tracking is not None:
             _, ref = self.tracking
             q_s = np.vstack([samples, end.q[self._track_idx][None, :]])
@@ -277,7 +295,7 @@ class GaitProblem:
             cost = self.config.predictive_weight * cost + feas
         elif self.config.predictive_weight != 1.0:
             cost = self.config.predictive_weight * cost
-        if not (np.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(res))):
+        if not (np.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(res)) and np.all(np.isfinite(ineq))):
             return failed(self.spec, "diverged: non-finite cost, constraints or residuals", {"fell": 1.0})
         fell = st.min_pelvis_height < self.config.fall_height_m
         info = {f"metabolic_{k}_J": float(v) for k, v in zip(TERMS, st.energy)}
@@ -288,7 +306,7 @@ class GaitProblem:
                     ligament_penalty=float(st.ligament_penalty), cost_per_m=total / d_eff,
                     fell=1.0 if fell else 0.0, min_pelvis_height_m=float(st.min_pelvis_height))
         info.update(extra)
-        return Evaluation(cost=float(cost), eq=eq, ineq=np.zeros(0), ok=True,
+        return Evaluation(cost=float(cost), eq=eq, ineq=ineq, ok=True,
                           reason="fell" if fell else "", info=info, res=res)
 
     def constraints_of(self, ev: Evaluation) -> np.ndarray:
@@ -298,6 +316,10 @@ class GaitProblem:
             res = np.asarray(ev.res, dtype=np.float64)
             dz = self.config.feasibility_deadzone
             return (deadzone_inverse(res, dz) if dz > 0 else res) * self._res_unit
+        if self.config.terminal_band > 0:
+            g = np.asarray(ev.ineq, dtype=np.float64)
+            k = g.size // 2
+            return 0.5 * (g[k:] - g[:k])
         return np.asarray(ev.eq, dtype=np.float64)
 
     def terminal_eq(self, eq: np.ndarray) -> np.ndarray:

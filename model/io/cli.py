@@ -11,6 +11,7 @@ import numpy as np
 
 from model.actuators import MUSCLE_SET
 from model.configtools import ConfigError, load_toml
+from model.symmetry import constraint_names
 
 
 def _gait_config(path: str | None):
@@ -155,8 +156,8 @@ def cmd_simulate(args) -> int:
         meta = {"cost": repr(ev.cost), "constraint_violation": repr(out["max_violation"]),
                 "model_version": g.MODEL_VERSION, "config": json.dumps(_cfg_dict(cfg)), "git_commit": git_commit(),
                 # exact terminal residuals in the paper's units, for export/report's check
-                "terminal_eq": json.dumps([float(v) for v in prob.terminal_eq(ev.eq)]),
-                "terminal_names": json.dumps(list(prob.spec.eq_names))}
+                "terminal_eq": json.dumps([float(v) for v in prob.terminal_eq(c)]),
+                "terminal_names": json.dumps(constraint_names())}
         write_trajectory_mcap(args.out, traj, meta)
         out["mcap"] = str(args.out)
     if args.json:

@@ -197,3 +197,25 @@ def test_finite_differences_are_smooth(problem):
         assert gap5 <= 0.01 * scale, idx
         assert gap3 <= 0.10 * scale, idx
         assert gap5 <= 0.3 * gap3 + 1e-9 * scale, idx
+
+
+def test_terminal_band_is_the_same_constraints_as_inequalities(problem):
+    """[gait] terminal_band: the 90 equalities as 180 inequalities band - c >= 0, band + c >=
+    0 (band = fraction x tolerance); the same c, recovered exactly; the paper's problem keeps
+    its digest and equalities."""
+    from model.terminal import problem_tolerances
+    from model.symmetry import constraint_names
+    banded = GaitProblem(GaitConfig(terminal_band=0.5))
+    try:
+        assert banded.spec.n_eq == 0 and banded.spec.n_ineq == 180 and banded.spec.digest != problem.spec.digest
+        x = np.clip(problem.spec.x0 + np.random.default_rng(2).uniform(0, 0.1, 810), 0, 1)
+        e, b = problem.evaluate(x), banded.evaluate(x)
+        assert b.ok and e.ok and b.cost == e.cost
+        np.testing.assert_allclose(banded.constraints_of(b), e.eq, rtol=0, atol=1e-15)
+        tol = 0.5 * problem_tolerances(constraint_names())
+        np.testing.assert_array_equal(b.ineq, np.concatenate([tol - e.eq, tol + e.eq]))
+        assert np.any(b.ineq < 0)  # this x is far from periodic: outside the band somewhere
+    finally:
+        banded.close()
+    with pytest.raises(Exception, match="terminal_band"):
+        GaitConfig(terminal_band=0.5, feasibility_weight=1.0).validate()
