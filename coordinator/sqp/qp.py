@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import threading
 from dataclasses import dataclass
 
@@ -108,6 +109,35 @@ def _max_step(v: np.ndarray, dv: np.ndarray) -> float:
     return float(min(1.0, np.min(-v[neg] / dv[neg])))
 
 
+#: Relative dual residual up to which a stalled interior-point run whose complementarity and
+#: primal residuals have converged is taken as an (inexact) QP solution.
+INEXACT_DUAL = 1e-3
+
+
+def _factor(M: np.ndarray, A: np.ndarray, me: int):
+    """((Cholesky of M, M^-1 A^T, Cholesky of A M^-1 A^T), "") or (None, why).
+
+    M = H + C^T (lam / s) C + bound terms is positive definite in exact arithmetic, but with
+    strongly active inequalities lam / s reaches ~1e16 and C^T (lam / s) C (rank <= the
+    number of constraints) swamps H = 1e4 I in the other directions: the factorisation then
+    fails on rounding alone (06b_paper_band, the first QP, iteration 16: "214-th leading minor
+    not positive definite"). Then retry with M + delta I, delta = 1e-12, 1e-10, 1e-8 x max
+    diag(M): a perturbed Newton step, which the interior-point iteration tolerates. A
+    factorisation that succeeds the first time is used as it is (the same bits as before)."""
+    diag_max = float(np.max(np.diag(M), initial=0.0))
+    why = ""
+    for k, delta in enumerate((0.0, 1e-12, 1e-10, 1e-8)):
+        Mk = M if k == 0 else M + (delta * diag_max) * np.eye(M.shape[0])
+        try:
+            Mf = sla.cho_factor(Mk, lower=True, check_finite=False)
+            MinvAT = sla.cho_solve(Mf, A.T, check_finite=False) if me else np.zeros((M.shape[0], 0))
+            Sf = sla.cho_factor(A @ MinvAT, lower=True, check_finite=False) if me else None
+            return (Mf, MinvAT, Sf), ""
+        except (np.linalg.LinAlgError, sla.LinAlgError) as exc:
+            why = str(exc)
+    return None, why
+
+
 def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
              C: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
              tol: float = 1e-10, max_iter: int = 100, polish: bool = True) -> QPResult:
@@ -187,13 +217,11 @@ def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
         Sc = lam / s
         M = H + C.T @ (Sc[:, None] * C)
         M[np.diag_indices(N)] += SL + SU
-        try:
-            Mf = sla.cho_factor(M, lower=True, check_finite=False)
-            MinvAT = sla.cho_solve(Mf, A.T, check_finite=False) if me else np.zeros((N, 0))
-            Sf = sla.cho_factor(A @ MinvAT, lower=True, check_finite=False) if me else None
-        except (np.linalg.LinAlgError, sla.LinAlgError) as exc:
-            message = f"factorization failed at iteration {it}: {exc}"
+        factors, why = _factor(M, A, me)
+        if factors is None:
+            message = f"factorization failed at iteration {it}: {why}"
             break
+        Mf, MinvAT, Sf = factors
 
         def newton(r_lam, r_zl, r_zu):
             r1 = -rd + C.T @ ((r_lam - lam * ri) / s) + np.where(hasL, r_zl / sL, 0.0) \
@@ -253,6 +281,15 @@ def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
                    message=message)
     if converged and polish:
         res = _polish(res, H, q, A, b, C, d, lo, hi, hasL, hasU, s) or res
+    elif m_total and mu <= tol * scale_q and err_e <= INEXACT_DUAL and err_i <= INEXACT_DUAL \
+            and err_d <= INEXACT_DUAL:
+        # complementarity and primal feasibility reached, only the dual residual stuck on
+        # rounding (an ill-conditioned M, see _factor): the exact active-set solve if it checks
+        # out, else this iterate as an inexact step (the SQP's line search judges it)
+        polished = _polish(res, H, q, A, b, C, d, lo, hi, hasL, hasU, s) if polish else None
+        res = dataclasses.replace(polished or res, converged=True, message=(
+            f"converged inexactly (dual residual {err_d:.3g} <= {INEXACT_DUAL:g} after the "
+            f"interior-point iteration stalled{', active set polished' if polished else ''})"))
     return res
 
 
