@@ -203,8 +203,8 @@ def test_terminal_band_is_the_same_constraints_as_inequalities(problem):
     """[gait] terminal_band: the 90 equalities as 180 inequalities band - c >= 0, band + c >=
     0 (band = fraction x tolerance); the same c, recovered exactly; the paper's problem keeps
     its digest and equalities."""
-    from model.terminal import problem_tolerances
     from model.symmetry import constraint_names
+    from model.terminal import problem_tolerances
     banded = GaitProblem(GaitConfig(terminal_band=0.5))
     try:
         assert banded.spec.n_eq == 0 and banded.spec.n_ineq == 180 and banded.spec.digest != problem.spec.digest
