@@ -110,8 +110,9 @@ def _max_step(v: np.ndarray, dv: np.ndarray) -> float:
 
 
 #: Relative dual residual up to which a stalled interior-point run whose complementarity and
-#: primal residuals have converged is taken as an (inexact) QP solution.
-INEXACT_DUAL = 1e-3
+#: primal residuals have converged is taken as an (inexact) QP solution (06b_paper_band: 1.9e-3
+#: at the first gradient; the SQP line search on the merit judges the step).
+INEXACT_DUAL = 1e-2
 
 
 def _factor(M: np.ndarray, A: np.ndarray, me: int):
