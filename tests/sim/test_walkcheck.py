@@ -62,3 +62,10 @@ def test_committed_feasible_point(problem):
     assert c["pelvis_height_min_m"].ok and c["flight_min_load_bw"].ok and c["speed_m_s"].ok
     assert c["grf_humps_min_bw"].ok  # two humps near 1.9 BW, trough ~0.37 BW
     assert not c["sagittal_rms_deg_max"].ok and "knee_angle_l" in c["sagittal_rms_deg_max"].detail
+    # and it still meets all 90 terminal constraints with the current model (max 0.48 tol when
+    # it was found): a model change that breaks the first feasible gait shows up here
+    from model.symmetry import constraint_names
+    from model.terminal import check
+    chk = check(constraint_names(), problem.terminal_eq(ev.eq))
+    assert chk.met, chk.summary()
+    assert max(r.ratio for r in chk.rows) < 0.6
