@@ -5,8 +5,9 @@
 # local minimum 2.5x off tolerance), the same fit over four shooting segments (01n_shooting4:
 # boundary states as variables, defects as residuals) and one single-shooting polish
 # (02_polish = 01f_feasible again: a feasible point), the paper's cost as a penalty stage over
-# four segments (04m_penalty), feasibility restored and polished again (05_restore, 05_polish),
-# and the paper's problem itself (06_paper). Other stages for STAGES=...: the homotopy of a
+# four segments (04m_penalty, then 100x the residual weight: 04n_penalty100, whose controls
+# already met every constraint in single shooting), feasibility restored over four segments
+# (05_restore) and the paper's problem itself (06_paper). Other stages for STAGES=...: the homotopy of a
 # tracking weight (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two
 # segments), 05m_shooting_paper (an SQP over four segments: its QP was too slow).
 # A stage is NAME or NAME:CONFIG (CONFIG.toml run in BASE_DIR/NAME: one config used twice).
@@ -30,7 +31,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 05_restore:01n_shooting4 05_polish:01f_feasible 06_paper}"
+stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 05_restore:01n_shooting4 06_paper}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
