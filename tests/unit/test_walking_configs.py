@@ -1,0 +1,35 @@
+"""Every stage config of the walking chain (deploy/walking/*.toml) loads, validates and gives a
+problem of the expected shape, and the chain's default stages all exist: a typo in a stage
+config would otherwise surface only hours into a chain run."""
+import re
+from pathlib import Path
+
+import pytest
+
+from coordinator.runconfig import load_run_config, problem_section
+from model.registry import problem_spec
+
+WALKING = Path(__file__).resolve().parents[2] / "deploy" / "walking"
+CONFIGS = sorted(WALKING.glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_stage_config_loads(path):
+    cfg = load_run_config(path)
+    spec = problem_spec(cfg.problem, problem_section(cfg))
+    section = problem_section(cfg)
+    boundaries = len(section.get("shooting_nodes", ()))
+    assert spec.n == 810 + 173 * boundaries
+    if section.get("feasibility_weight", 0) > 0:
+        assert spec.n_res == 90 + 173 * boundaries and spec.n_eq == 0
+    elif section.get("tracking_weight", 0) == 0 and not section.get("terminal_band", 0):
+        assert spec.n_eq == 90 + 173 * boundaries
+
+
+def test_default_chain_stages_exist():
+    text = (WALKING / "chain.sh").read_text()
+    default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
+    assert default[-1] == "06_paper"  # the chain ends on the paper's problem itself
+    for entry in default:
+        conf = entry.split(":", 1)[-1]
+        assert (WALKING / f"{conf}.toml").is_file(), entry
