@@ -47,18 +47,27 @@ def _source_shooting_nodes(path: Path) -> tuple[int, ...]:
     return tuple(nodes)
 
 
+def _lifted(x: np.ndarray, source: Path, spec, lift) -> tuple[np.ndarray, dict]:
+    """x lifted into the problem's variables (``lift``: the problem's, None = as it is) when
+    its size or the source run's shooting layout differ; and what x0.json records of it."""
+    if lift is None or x.ndim != 1 or not np.all(np.isfinite(x)):
+        return x, {}
+    nodes = _source_shooting_nodes(source)
+    if x.size == spec.n and not nodes:
+        return x, {}
+    return (np.asarray(lift(x, nodes), dtype=np.float64),
+            {"lifted_from_n": int(x.size), "lifted_from_shooting_nodes": list(nodes)})
+
+
 def _from_checkpoint(run_dir: Path, spec, lift=None) -> tuple[np.ndarray, dict]:
     try:
         ck = load_latest(run_dir)
     except CheckpointError as exc:
         raise ConfigError(f"x0_from: {run_dir} has no result.json and {exc}") from None
     st = ck.state
-    x = np.array(st.x, dtype=np.float64)
-    nodes = _source_shooting_nodes(run_dir) if lift is not None else ()
-    lifted = {}
-    if lift is not None and st.problem == spec.name and (st.n != spec.n or nodes) and np.all(np.isfinite(x)):
-        x = np.asarray(lift(x, nodes), dtype=np.float64)
-        lifted = {"lifted_from_n": st.n, "lifted_from_shooting_nodes": list(nodes)}
+    x, lifted = np.array(st.x, dtype=np.float64), {}
+    if st.problem == spec.name:
+        x, lifted = _lifted(x, run_dir, spec, lift)
     if st.problem != spec.name or x.shape != (spec.n,):
         raise ConfigError(f"x0_from: {ck.path} is a checkpoint of problem {st.problem!r} with "
                           f"n = {st.n}; this run solves {spec.name!r} with n = {spec.n}")
@@ -101,14 +110,8 @@ def load_x0(source: str | Path, spec, lift=None) -> tuple[np.ndarray, dict]:
         x = np.asarray(doc["x"], dtype=np.float64)
         info.update({k: doc.get(k) for k in ("cost", "max_violation", "iterations", "status",
                                                "x_sha256")})
-    x = np.asarray(x, dtype=np.float64)
-    if lift is not None and x.ndim == 1 and np.all(np.isfinite(x)):
-        nodes = _source_shooting_nodes(p)
-        if x.size != spec.n or nodes:
-            n_src = x.size
-            x = np.asarray(lift(x, nodes), dtype=np.float64)
-            info["lifted_from_n"] = n_src
-            info["lifted_from_shooting_nodes"] = list(nodes)
+    x, lifted = _lifted(np.asarray(x, dtype=np.float64), p, spec, lift)
+    info.update(lifted)
     if x.shape != (spec.n,) or not np.all(np.isfinite(x)):
         raise ConfigError(f"x0_from: {p} holds {x.size} values (finite: "
                           f"{bool(np.all(np.isfinite(x)))}); problem {spec.name} needs {spec.n}")
