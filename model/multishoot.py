@@ -114,7 +114,8 @@ class ShootingNominal:
 
 
 class MultipleShootingProblem(GaitProblem):
-    """GaitProblem's feasibility stage over segments split at ``config.shooting_nodes``."""
+    """GaitProblem over segments split at ``config.shooting_nodes``: the feasibility stage
+    (defects as residuals) or the predictive one (defects as equalities), module doc."""
 
     def __init__(self, config: GaitConfig):
         if not config.shooting_nodes:
@@ -127,9 +128,8 @@ class MultipleShootingProblem(GaitProblem):
         edges = (0, *self.boundaries, self.n_steps)
         self.segments = tuple(zip(edges[:-1], edges[1:]))
         S = len(self.boundaries)
-        lopt = muscle_table().lopt
-        s0 = encode(np.zeros(N_DOF), np.zeros(N_DOF), lopt, np.full(N_MUSCLES, config.x0_activation),
-                    np.zeros((10, 2)), lopt)  # a placeholder: start this stage with --x0-from (lift)
+        s0 = encode(np.zeros(N_DOF), np.zeros(N_DOF), self.lopt, np.full(N_MUSCLES, config.x0_activation),
+                    np.zeros((10, 2)), self.lopt)  # a placeholder: start this stage with --x0-from (lift)
         names = tuple(f"s{b}:{n}" for b in config.shooting_nodes for n in STATE_NAMES)
         defects = tuple(f"continuity@{b}:{n}" for b in config.shooting_nodes for n in STATE_NAMES)
         if self.feasibility:
