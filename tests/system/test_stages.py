@@ -187,9 +187,10 @@ def test_gait_tracking_stage_through_workers_equals_serial(tmp_path, procs):
     assert np.any(st.jac_res != 0) and st.res_weight > 0
 
 
-def opt_run(prob, config):
+def opt_run(prob, config, x0=None):
+    """The serial ask/tell loop, every point re-simulated in full (the reference for a run)."""
     from coordinator import sqp as opt
-    st = opt.init(prob.spec, config)
+    st = opt.init(prob.spec, config, x0)
     while (batch := opt.ask(st)) is not None:
         st = opt.tell(st, [opt.EvalResult.from_evaluation(prob.evaluate(r.point(batch.base_x)))
                            for r in batch.requests])
@@ -242,11 +243,7 @@ def test_multiple_shooting_stage_from_controls_through_workers_equals_serial(tmp
     try:
         x0 = prob.lift(controls)
         assert np.array_equal(np.load(tmp_path / "run" / "x0.npy"), x0)
-        from coordinator import sqp as opt
-        st = opt.init(prob.spec, cfg.optimizer, x0)
-        while (batch := opt.ask(st)) is not None:
-            st = opt.tell(st, [opt.EvalResult.from_evaluation(prob.evaluate(r.point(batch.base_x)))
-                               for r in batch.requests])
+        st = opt_run(prob, cfg.optimizer, x0)
     finally:
         prob.close()
     assert len(res["x"]) == n_controls + STATE_SIZE
