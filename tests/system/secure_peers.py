@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from helpers_proc import init_site
+from helpers_proc import free_port, init_site, wait_for, write_hs071_config
 from protocol import codec, keys
 from protocol import site as site_mod
 from protocol.transport import open_session
@@ -55,3 +55,24 @@ def encode_unchecked(msg) -> bytes:
         return codec.encode(msg)
     finally:
         codec.MAX_STR = saved
+
+
+def hs071_through_router(procs, tmp_path, site: site_mod.Site):
+    """`gaitopt router --site` on TLS and an hs071 coordinator (batch size 1) connected to it,
+    with an admin session that has seen the run waiting through the router.
+    (router process, coordinator process, admin Peer, the router's endpoint)."""
+    rport, cport = free_port(), free_port()
+    rep = f"tls/127.0.0.1:{rport}"
+    s = ["--site", str(site.dir)]
+    router = procs.start("router", "router", "--listen", rep, *s)
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
+                        "--listen", f"tls/127.0.0.1:{cport}", "--connect", rep, *s)
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", rep)), "an admin session", procs=procs)
+    try:
+        wait_for(lambda: (d := admin.status()) and d["state"] == "waiting", "status through the router",
+                 procs=procs)
+    except BaseException:
+        admin.close()
+        raise
+    return router, coord, admin, rep

@@ -21,7 +21,7 @@ from hs071_runs import hs071_config, run_hs071
 from protocol import codec, keys
 from protocol import messages as m
 from protocol.transport import open_session
-from secure_peers import Peer, encode_unchecked, load_new_site, try_or_none
+from secure_peers import Peer, encode_unchecked, hs071_through_router, load_new_site, try_or_none
 
 pytestmark = pytest.mark.slow
 
@@ -246,17 +246,9 @@ def test_tls_through_a_router_gives_the_same_bits(tmp_path, procs, site, secure_
     """Coordinator and workers each connect over TLS to `gaitopt router --site` (the
     router's access control is the one in zenohd.json5): same bits; an admin reads status
     through it, a worker certificate does not."""
-    rport, cport = free_port(), free_port()
-    rep = f"tls/127.0.0.1:{rport}"
+    router, coord, admin, rep = hs071_through_router(procs, tmp_path, site)
     s = ["--site", str(site.dir)]
-    router = procs.start("router", "router", "--listen", rep, *s)
-    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
-    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
-                        "--listen", f"tls/127.0.0.1:{cport}", "--connect", rep, *s)
-    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", rep)), "an admin session", procs=procs)
     try:
-        wait_for(lambda: (d := admin.status()) and d["state"] == "waiting", "status through the router",
-                 procs=procs)
         mallory = Peer(site, "worker", rep)
         try:
             assert mallory.status() is None

@@ -18,7 +18,7 @@ from protocol import codec, keys
 from protocol import messages as m
 from protocol import site as site_mod
 from protocol.transport import open_session
-from secure_peers import Peer, load_new_site, try_or_none
+from secure_peers import Peer, hs071_through_router, load_new_site, try_or_none
 
 pytestmark = pytest.mark.slow
 
@@ -182,17 +182,8 @@ def test_through_a_router_the_router_shuts_out_a_revoked_worker(tmp_path, procs,
     site = site_mod.load_site(sdir)
     good, bad = add_worker(site, "good"), add_worker(site, "bad")
     site_cmd("revoke", str(sdir), "bad")
-    rport, cport = free_port(), free_port()
-    rep = f"tls/127.0.0.1:{rport}"
-    s = ["--site", str(sdir)]
-    router = procs.start("router", "router", "--listen", rep, *s)
-    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
-    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
-                        "--listen", f"tls/127.0.0.1:{cport}", "--connect", rep, *s)
-    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", rep)), "an admin session", procs=procs)
+    router, coord, admin, rep = hs071_through_router(procs, tmp_path, site)
     try:
-        wait_for(lambda: (d := admin.status()) and d["state"] == "waiting", "status through the router",
-                 procs=procs)
         assert isinstance(asks_run(site_mod.session_settings(good, "worker"), rep), m.RunInfo)
         got = asks_run(site_mod.session_settings(bad, "worker"), rep)
         if password_auth:
