@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from model.configtools import ConfigError, doc
 
 HESSIANS = ("bfgs", "gauss_newton")
+QP_SOLVERS = ("interior", "clarabel")
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,10 @@ class OptConfig:
         "relative tolerance of the interior-point QP solver, 1 (default 1e-10)"))
     qp_max_iterations: int = field(default=200, metadata=doc(
         "iteration limit of the QP solver, count (default 200)"))
+    qp_solver: str = field(default="interior", metadata=doc(
+        "QP solver: \"interior\" (qp.py, Mehrotra predictor-corrector) or \"clarabel\" "
+        "(qp_conic.py, falling back to the first where it fails; survives active tolerance bands and "
+        "large elastic penalties where the first stalls or stops early) (default interior)"))
     hessian: str = field(default="bfgs", metadata=doc(
         "QP Hessian: \"bfgs\" (damped BFGS of the Lagrangian) or \"gauss_newton\" (2 w J_r^T J_r of "
         "the problem's residuals + lm I + BFGS of the rest, Levenberg-Marquardt damped) (default bfgs)"))
@@ -115,6 +120,8 @@ class OptConfig:
             raise ConfigError(f"fd_max_retries must be in 0..3, got {self.fd_max_retries}")
         if self.penalty_max_increases < 0 or self.qp_max_iterations < 1:
             raise ConfigError("penalty_max_increases must be >= 0 and qp_max_iterations >= 1")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ConfigError(f"qp_solver must be one of {', '.join(QP_SOLVERS)}, got {self.qp_solver!r}")
         if self.hessian not in HESSIANS:
             raise ConfigError(f"hessian must be one of {', '.join(HESSIANS)}, got {self.hessian!r}")
         if not (0 < self.lm_min <= self.lm_initial <= self.lm_max and math.isfinite(self.lm_max)):

@@ -10,6 +10,7 @@ import numpy as np
 
 from .bfgs import hessian, res_grad
 from .qp import solve_qp
+from .qp_conic import solve_qp_clarabel_first
 from .state import end, max_violation, merit, ro, viol1
 from .types import OptState, Phase, Status
 
@@ -40,8 +41,9 @@ def solve_elastic(st: OptState, data: tuple, nu: float, c: np.ndarray, g: np.nda
     H, A, C, lo, hi = data
     n, k = st.n, 2 * st.n_eq + st.n_ineq
     q = np.concatenate([st.grad, np.full(k, nu)])
-    r = solve_qp(H, q, A, -c, C, -g, lo, hi, tol=st.config.qp_tol,
-                 max_iter=st.config.qp_max_iterations)
+    solver = solve_qp_clarabel_first if st.config.qp_solver == "clarabel" else solve_qp
+    r = solver(H, q, A, -c, C, -g, lo, hi, tol=st.config.qp_tol,
+               max_iter=st.config.qp_max_iterations)
     d = np.clip(r.z[:n], lo[:n], hi[:n])
     return r, d, viol1(c + st.jac_eq @ d, g + st.jac_ineq @ d)
 
