@@ -11,7 +11,7 @@ import numpy as np
 from .bfgs import hessian, res_grad
 from .qp import solve_qp
 from .qp_conic import solve_qp_clarabel_first
-from .state import end, max_violation, merit, ro, viol1
+from .state import end, feas_ratio, max_violation, merit, ro, viol1
 from .types import OptState, Phase, Status
 
 
@@ -48,6 +48,20 @@ def solve_elastic(st: OptState, data: tuple, nu: float, c: np.ndarray, g: np.nda
     return r, d, viol1(c + st.jac_eq @ d, g + st.jac_ineq @ d)
 
 
+#: Steering stops raising nu once the linearised constraints are within this fraction of their
+#: tolerances (problems with eq_tol only): further digits are below what the run is judged by,
+#: and a merit with a huge nu weighs rounding-level constraint changes above real descent
+#: (06d_paper_clarabel stopped at iteration 14 on a failed line search with nu = 1e9: merit
+#: 2.3e4 = cost 360 J/m + 1e9 x |c|_1 2.3e-5, at a point feasible to 1e-4 of the tolerances).
+STEER_FRACTION = 1e-3
+
+
+def _met_to_a_fraction(st: OptState, d: np.ndarray) -> bool:
+    if not st.eq_tol.size:
+        return False  # runs without tolerances keep the absolute test above (and their bits)
+    return feas_ratio(st, st.c + st.jac_eq @ d, st.g + st.jac_ineq @ d) <= STEER_FRACTION
+
+
 def new_direction(st: OptState) -> OptState:
     """Solve the elastic QP at x (raising nu as needed); set d, multipliers, merit, KKT figures."""
     cfg = st.config
@@ -69,7 +83,7 @@ def new_direction(st: OptState) -> OptState:
     # while that makes the linearised constraints markedly more feasible; when they cannot be
     # met (e.g. saturated constraints) nu stays, instead of growing without bound.
     for _ in range(cfg.penalty_max_increases):
-        if lin <= 1e-8 * max(1.0, v1):
+        if lin <= 1e-8 * max(1.0, v1) or _met_to_a_fraction(st, d):
             break
         r2, d2, lin2 = solve(10.0 * nu)
         qp_its += r2.iterations

@@ -122,3 +122,29 @@ def test_sqp_with_clarabel_reaches_hs071_optimum_bitwise_repeatably():
 def test_unknown_qp_solver_is_a_config_error():
     with pytest.raises(ConfigError, match="qp_solver"):
         opt.OptConfig(qp_solver="osqp").validate()
+
+
+@pytest.mark.parametrize("solver", ["interior", "clarabel"])
+def test_penalty_steering_stops_at_a_fraction_of_the_tolerances(solver):
+    """min 1/2 B d^2 + nu |c + d| with B = 1e7, c = 5e-7, eq_tol 1e-3: at nu = 1 the step is
+    -1e-7 and leaves |c + d| = 4e-7 = 4e-4 of the tolerance, within STEER_FRACTION; nu stays
+    1. Without eq_tol the same data raise nu to 10, where the linearisation is met exactly
+    (the absolute rule, kept for such problems)."""
+    from coordinator.sqp import direction
+    from model.api import ProblemSpec
+
+    def state(eq_tol):
+        spec = ProblemSpec(name="steer", n=1, n_eq=1, n_ineq=0, lower=np.array([-1.0]),
+                           upper=np.array([1.0]), x0=np.array([0.0]), digest="steer",
+                           eq_tol=np.array(eq_tol))
+        st = opt.init(spec, opt.OptConfig(penalty_initial=1.0, hessian_initial=1e7, qp_solver=solver))
+        import dataclasses
+        return dataclasses.replace(st, have_base=True, c=np.array([5e-7]),
+                                   jac_eq=np.array([[1.0]]), grad=np.array([0.0]))
+    with_tol = direction.new_direction(state([1e-3]))
+    assert with_tol.penalty == 1.0
+    assert with_tol.d[0] == pytest.approx(-1e-7, rel=1e-3)
+    assert abs(5e-7 + with_tol.d[0]) / 1e-3 <= direction.STEER_FRACTION
+    without = direction.new_direction(state([]))
+    assert without.penalty == 10.0
+    assert abs(5e-7 + without.d[0]) <= 1e-12
