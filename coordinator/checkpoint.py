@@ -44,11 +44,13 @@ from .sqp import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
-FORMAT_VERSION = 5  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
+FORMAT_VERSION = 6  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
 #                    4: per-equality tolerances and the stall test (issue 8 success rule);
-#                    5: Broyden steps between finite-difference gradients (broyden_count)
-READABLE_VERSIONS = (1, 2, 3, 4, 5)  # 1-4 are migrated on load (radius = max_step; no
-#                                   residuals; no eq_tol, stall test off; no Broyden steps)
+#                    5: Broyden steps between finite-difference gradients (broyden_count);
+#                    6: the feasible line search's candidates (rs_*, sqp/restoration.py)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)  # 1-5 are migrated on load (radius = max_step; no
+#                                   residuals; no eq_tol, stall test off; no Broyden steps;
+#                                   no restoration candidates)
 #: OptState fields added in version 3; a v1/v2 state had no residuals (n_res = 0) and BFGS only.
 _V3_FIELDS = ("n_res", "res_weight", "r", "jac_res", "fd_rp", "fd_rm", "fb_r", "lm")
 #: OptState fields added in version 4; a v1-v3 state judged feasibility by tol_feasibility alone.
@@ -179,6 +181,10 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
     if version <= 4 and "broyden_count" not in stored:
         # v1-v4 -> v5: there were no Broyden steps (the [optimizer] default 0 keeps it so)
         stored["broyden_count"] = 0
+    migrated6 = version <= 5 and not any(k.startswith("rs_") for k in stored)
+    if migrated6:
+        # v1-v5 -> v6: no feasible line search then (restoration_steps defaults to 0, off)
+        want = [w for w in want if not w.startswith("rs_")]
     if sorted(stored) != sorted(want):
         missing = sorted(set(want) - set(stored))
         unknown = sorted(set(stored) - set(want))
@@ -234,6 +240,14 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         eq_tol.setflags(write=False)
         kw.update(eq_tol=eq_tol, history_feas=feas, best_feas=float(kw["best_violation"]) / tol,
                   stall_range=float("nan"))
+    if migrated6:
+        shapes = dict(rs_alpha=(0,), rs_x=(0, kw["n"]), rs_f=(0,), rs_c=(0, kw["n_eq"]),
+                      rs_g=(0, kw["n_ineq"]), rs_r=(0, kw["n_res"]))
+        for k, shape in shapes.items():
+            a = np.zeros(shape)
+            a.setflags(write=False)
+            kw[k] = a
+        kw["rs_step"] = 0
     extra = header.get("extra", {})
     return OptState(**kw), extra if isinstance(extra, dict) else {}
 

@@ -75,6 +75,13 @@ class OptConfig:
         "accepted iterates were all feasible (|c_i| within the problem's eq_tol, else "
         "tol_feasibility) and the cost's max - min over them <= stall_rel_change |cost|, "
         "accepted iterations; 0 = off (default 20)"))
+    restoration_steps: int = field(default=0, metadata=doc(
+        "feasible line search (problems with eq_tol): minimum-norm corrections -J^+ c of the "
+        "trial points before they are judged, per round, count; 0 = off, the L1-merit search "
+        "(default 0)"))
+    restoration_target: float = field(default=0.5, metadata=doc(
+        "feasible line search: feasibility ratio (1 = the tolerances) an accepted point and x "
+        "itself must meet, 1 (default 0.5)"))
     stall_rel_change: float = field(default=1e-3, metadata=doc(
         "relative cost range of the stall test, 1 (default 1e-3 = 0.1 %)"))
     tol_optimality_rel: float = field(default=0.0, metadata=doc(
@@ -129,6 +136,10 @@ class OptConfig:
         if self.stall_window < 0 or (self.stall_window == 1):
             # one iterate has no range: a window of 1 would stop at the first feasible point
             raise ConfigError(f"stall_window must be 0 (off) or >= 2, got {self.stall_window}")
+        if not 0 <= self.restoration_steps <= 20:
+            raise ConfigError(f"restoration_steps must be in 0..20, got {self.restoration_steps}")
+        if not (0 < self.restoration_target <= 1):
+            raise ConfigError(f"restoration_target must be in (0, 1], got {self.restoration_target}")
         if not (self.stall_rel_change >= 0 and math.isfinite(self.stall_rel_change)):
             raise ConfigError(f"stall_rel_change must be finite and >= 0, got {self.stall_rel_change}")
         if not (0 <= self.tol_optimality_rel < 1):

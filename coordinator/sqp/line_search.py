@@ -8,7 +8,7 @@ import dataclasses
 
 import numpy as np
 
-from . import convergence
+from . import convergence, restoration
 from .bfgs import gauss_newton, lm_after_failure, lm_after_step, res_grad
 from .direction import broyden_direction, new_direction, qp_data, solve_elastic
 from .fd import fd_fresh
@@ -78,6 +78,8 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
 
 def tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
     cfg = st.config
+    if restoration.active(st):
+        return _tell_feasible(st, batch, results, usable, kw)
     accepted = None
     for j, (a, req) in enumerate(zip(alphas(cfg, st.ls_round), batch.requests)):
         if not usable[j][0]:
@@ -111,6 +113,23 @@ def tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> O
     if accepted is not None:
         _, a, xn, r = accepted
         return accept(st, kw, a, xn, r.cost, r.eq, r.ineq, r.res)
+    return line_search_failed(st, kw)
+
+
+def _tell_feasible(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
+    """The feasible line search's first batch (restoration.py): the first trial point that is
+    already acceptable, else corrections of the evaluable ones."""
+    cands = []
+    for j, (a, req) in enumerate(zip(alphas(st.config, st.ls_round), batch.requests)):
+        if not usable[j][0]:
+            continue
+        r = results[j]
+        update_best(kw, st, req.x, r.cost, r.eq, r.ineq)
+        if restoration.acceptable(st, a, r.cost, r.eq, r.ineq):
+            return accept(st, kw, a, req.x, r.cost, r.eq, r.ineq, r.res)
+        cands.append((a, req.x, r))
+    if cands:
+        return restoration.start(st, kw, cands)
     return line_search_failed(st, kw)
 
 

@@ -40,9 +40,10 @@ import numpy as np
 
 from model.api import ProblemSpec, value_error
 
+from . import restoration
 from .convergence import stationarity
 from .fd import fd_fresh, gradient_plan, tell_gradient
-from .line_search import alphas, soc_point, tell_line_search, tell_soc, trial_point
+from .line_search import accept, alphas, line_search_failed, soc_point, tell_line_search, tell_soc, trial_point
 from .qp import blas_single_thread
 from .state import feas_ratio, feasible, max_violation, ro
 from .types import Batch, EvalResult, OptConfig, OptResult, OptState, Phase, Request, Status
@@ -90,7 +91,9 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         last_alpha=0.0, have_best=False, best_x=ro(x), best_cost=math.inf, best_violation=math.inf,
         history=ro(z((0, 5))), n_res=nr, res_weight=wr, r=ro(z(nr)), jac_res=ro(z((nr, n))),
         fb_r=ro(z(nr)), lm=float(config.lm_initial), eq_tol=ro(eq_tol), history_feas=ro(z(0)),
-        best_feas=math.inf, stall_range=math.nan, broyden_count=0)
+        best_feas=math.inf, stall_range=math.nan, broyden_count=0,
+        rs_alpha=ro(z(0)), rs_x=ro(z((0, n))), rs_f=ro(z(0)), rs_c=ro(z((0, me))),
+        rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0)
 
 
 def ask(state: OptState) -> Batch | None:
@@ -110,6 +113,9 @@ def ask(state: OptState) -> Batch | None:
             reqs.append(Request(index=len(reqs), kind="point", x=ro(trial_point(state, a))))
     elif state.phase == Phase.SOC:
         reqs.append(Request(index=0, kind="point", x=ro(soc_point(state))))
+    elif state.phase == Phase.RESTORE:
+        for p in restoration.points(state):
+            reqs.append(Request(index=len(reqs), kind="point", x=ro(p)))
     else:
         return None
     phase = "gradient" if state.phase == Phase.GRADIENT else "line_search"
@@ -157,6 +163,8 @@ def _tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
         return tell_gradient(state, batch, results, usable, common)
     if state.phase == Phase.SOC:
         return tell_soc(state, batch, results, usable, common)
+    if state.phase == Phase.RESTORE:
+        return restoration.tell(state, batch, results, usable, common, accept, line_search_failed)
     return tell_line_search(state, batch, results, usable, common)
 
 

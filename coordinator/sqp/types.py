@@ -31,6 +31,7 @@ class Phase(enum.StrEnum):
     GRADIENT = "gradient"
     LINE_SEARCH = "line_search"
     SOC = "soc"
+    RESTORE = "restore"
     DONE = "done"
 
 
@@ -153,6 +154,9 @@ class OptState:
     over the last stall_window accepted iterates (NaN until the window is full or when off).
     broyden_count: accepted steps since the last finite-difference gradient whose Jacobians
     were Broyden updates (OptConfig.broyden_steps; 0 when the derivatives are fresh).
+    rs_*: the candidates of a feasible line search (restoration.py, phase "restore"): rs_alpha
+    (k,), the points rs_x (k, n) and their values rs_f (k,), rs_c (k, n_eq), rs_g (k, n_ineq),
+    rs_r (k, n_res); rs_step: corrections made so far in this round.
     """
 
     config: OptConfig
@@ -235,6 +239,13 @@ class OptState:
     best_feas: float
     stall_range: float
     broyden_count: int
+    rs_alpha: np.ndarray
+    rs_x: np.ndarray
+    rs_f: np.ndarray
+    rs_c: np.ndarray
+    rs_g: np.ndarray
+    rs_r: np.ndarray
+    rs_step: int
 
     def __post_init__(self):
         # transitions may write phase/status as the plain strings; the state holds the enums
