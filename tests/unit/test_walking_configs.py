@@ -29,7 +29,25 @@ def test_stage_config_loads(path):
 def test_default_chain_stages_exist():
     text = (WALKING / "chain.sh").read_text()
     default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
-    assert default[-1] == "06_paper"  # the chain ends on the paper's problem itself
+    assert default[-1] == "06h_band_final"  # the chain ends on the paper's problem itself
     for entry in default:
         conf = entry.split(":", 1)[-1]
         assert (WALKING / f"{conf}.toml").is_file(), entry
+
+
+def test_final_stage_is_the_papers_problem():
+    """The chain's last stage changes nothing of the paper's problem but the form of its
+    terminal constraints (|c_i| <= band x tolerance, band < 1): no tracking, no residual
+    weights, no shooting segments, the paper's cost weights, nodes and duration."""
+    from model.configtools import from_mapping
+    from model.problem import GaitConfig
+    text = (WALKING / "chain.sh").read_text()
+    last = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()[-1].split(":")[-1]
+    cfg = load_run_config(WALKING / f"{last}.toml")
+    gait = from_mapping(GaitConfig, problem_section(cfg), "final stage [gait]")
+    default = GaitConfig()
+    for f in GaitConfig.__dataclass_fields__:
+        if f != "terminal_band":
+            assert getattr(gait, f) == getattr(default, f), f
+    assert 0 < gait.terminal_band < 1
+    assert default.nodes == 15 and default.duration_s == 0.56 and default.ligament_weight == 0.001
