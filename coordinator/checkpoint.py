@@ -181,6 +181,9 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
     if version <= 4 and "broyden_count" not in stored:
         # v1-v4 -> v5: there were no Broyden steps (the [optimizer] default 0 keeps it so)
         stored["broyden_count"] = 0
+    if version <= 6 and "repairs" not in stored:
+        # written before secant repairs existed (secant_repairs defaults to 0, off)
+        stored["repairs"] = 0
     migrated6 = version <= 5 and not any(k.startswith("rs_") for k in stored)
     if migrated6:
         # v1-v5 -> v6: no feasible line search then (restoration_steps defaults to 0, off)

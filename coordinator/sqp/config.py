@@ -75,6 +75,11 @@ class OptConfig:
         "accepted iterates were all feasible (|c_i| within the problem's eq_tol, else "
         "tol_feasibility) and the cost's max - min over them <= stall_rel_change |cost|, "
         "accepted iterations; 0 = off (default 20)"))
+    secant_repairs: int = field(default=0, metadata=doc(
+        "after a line-search round without an acceptable point: up to this many rank-one "
+        "(Broyden) corrections of grad and the constraint Jacobians along the shortest "
+        "evaluable trial step, each followed by a new QP step from the same x, count per "
+        "iteration; 0 = off (default 0)"))
     restoration_steps: int = field(default=0, metadata=doc(
         "feasible line search (problems with eq_tol): minimum-norm corrections -J^+ c of the "
         "trial points before they are judged, per round, count; 0 = off, the L1-merit search "
@@ -136,6 +141,8 @@ class OptConfig:
         if self.stall_window < 0 or (self.stall_window == 1):
             # one iterate has no range: a window of 1 would stop at the first feasible point
             raise ConfigError(f"stall_window must be 0 (off) or >= 2, got {self.stall_window}")
+        if not 0 <= self.secant_repairs <= 100:
+            raise ConfigError(f"secant_repairs must be in 0..100, got {self.secant_repairs}")
         if not 0 <= self.restoration_steps <= 20:
             raise ConfigError(f"restoration_steps must be in 0..20, got {self.restoration_steps}")
         if not (0 < self.restoration_target <= 1):

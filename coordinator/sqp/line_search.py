@@ -60,7 +60,7 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
     w = cfg.stall_window
     stall_range = float(np.ptp(history[-w:, 1])) if 0 < w <= len(history) else np.nan
     kw.update(history_feas=ro(feas), stall_range=stall_range)
-    kw.update(x=ro(xn), have_base=True, f=float(f), c=ro(c), g=ro(g), r=ro(r),
+    kw.update(x=ro(xn), have_base=True, f=float(f), c=ro(c), g=ro(g), r=ro(r), repairs=0,
               have_prev=True, s_prev=ro(step), lag_grad_prev=ro(lag_prev), iteration=it,
               phase=Phase.GRADIENT, ls_round=0, last_step_norm=sn, last_alpha=float(alpha),
               fb_have=False, history=ro(history),
@@ -113,7 +113,8 @@ def tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> O
     if accepted is not None:
         _, a, xn, r = accepted
         return accept(st, kw, a, xn, r.cost, r.eq, r.ineq, r.res)
-    return line_search_failed(st, kw)
+    shortest = [(req.x, results[j]) for j, req in enumerate(batch.requests) if usable[j][0]]
+    return line_search_failed(st, kw, shortest[-1] if shortest else None)
 
 
 def _tell_feasible(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
@@ -146,14 +147,43 @@ def tell_soc(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:
     return line_search_failed(dataclasses.replace(st, phase=Phase.LINE_SEARCH), kw)
 
 
-def line_search_failed(st: OptState, kw: dict) -> OptState:
-    """No acceptable point in this round: next round, else one restart with B reset, else stop.
-    On Broyden-updated Jacobians the first failed round sends for fresh finite differences at
-    the same x instead (their model is the one that failed, not the point)."""
+def secant_repair(st: OptState, kw: dict, trial) -> OptState:
+    """The derivatives corrected along the trial step s = x_t - x by Broyden's rank-one update
+    (J + (dF - J s) s^T / s^T s for each constraint Jacobian, the same for grad with the cost
+    change), then a new QP step from the same x with the same B, as round 0.
+
+    Why: at 06h's end (349.6 J/m) the cost fell along the QP step as predicted (93 %) but the
+    band constraints grew linearly, 6 rad per unit step where the finite-difference Jacobian
+    said ~0: the step lies in the Jacobian's near-null space, where its 0.1-0.7 % error
+    (measured along random directions) is all there is. The failed trial measured the true
+    change along s, so the next QP knows it."""
+    xt, r = trial
+    s = np.asarray(xt) - st.x
+    ss = float(s @ s)
+    if not ss > 0.0:
+        return line_search_failed(st, kw)
+
+    def update(J, d_f):
+        return ro(J + np.outer(d_f - J @ s, s) / ss)
+    fixed = dataclasses.replace(
+        st, jac_eq=update(st.jac_eq, r.eq - st.c), jac_ineq=update(st.jac_ineq, r.ineq - st.g),
+        grad=ro(st.grad + ((r.cost - st.f) - float(st.grad @ s)) * s / ss),
+        repairs=st.repairs + 1, **kw)
+    return new_direction(fixed)
+
+
+def line_search_failed(st: OptState, kw: dict, trial=None) -> OptState:
+    """No acceptable point in this round: a secant repair of the derivatives along the
+    shortest evaluable trial step (``secant_repair``, while OptConfig.secant_repairs allows),
+    else the next round, else one restart with B reset, else stop. On Broyden-updated Jacobians
+    the first failed round sends for fresh finite differences at the same x instead (their
+    model is the one that failed, not the point)."""
     cfg = st.config
     if st.broyden_count > 0:
         return dataclasses.replace(st, phase=Phase.GRADIENT, ls_round=0, broyden_count=0,
                                    **fd_fresh(st.n, st.n_eq, st.n_ineq, st.n_res), **kw)
+    if trial is not None and st.repairs < cfg.secant_repairs and not gauss_newton(st):
+        return secant_repair(st, kw, trial)
     if st.ls_round + 1 < cfg.line_search_rounds:
         return dataclasses.replace(st, phase=Phase.LINE_SEARCH, ls_round=st.ls_round + 1, **kw)
     if not st.b_reset:

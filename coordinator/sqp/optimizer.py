@@ -93,7 +93,7 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         fb_r=ro(z(nr)), lm=float(config.lm_initial), eq_tol=ro(eq_tol), history_feas=ro(z(0)),
         best_feas=math.inf, stall_range=math.nan, broyden_count=0,
         rs_alpha=ro(z(0)), rs_x=ro(z((0, n))), rs_f=ro(z(0)), rs_c=ro(z((0, me))),
-        rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0)
+        rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0, repairs=0)
 
 
 def ask(state: OptState) -> Batch | None:

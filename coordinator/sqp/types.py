@@ -157,6 +157,7 @@ class OptState:
     rs_*: the candidates of a feasible line search (restoration.py, phase "restore"): rs_alpha
     (k,), the points rs_x (k, n) and their values rs_f (k,), rs_c (k, n_eq), rs_g (k, n_ineq),
     rs_r (k, n_res); rs_step: corrections made so far in this round.
+    repairs: secant repairs of the derivatives made at this x (line_search.secant_repair).
     """
 
     config: OptConfig
@@ -246,6 +247,7 @@ class OptState:
     rs_g: np.ndarray
     rs_r: np.ndarray
     rs_step: int
+    repairs: int
 
     def __post_init__(self):
         # transitions may write phase/status as the plain strings; the state holds the enums
