@@ -75,6 +75,10 @@ class OptConfig:
         "accepted iterates were all feasible (|c_i| within the problem's eq_tol, else "
         "tol_feasibility) and the cost's max - min over them <= stall_rel_change |cost|, "
         "accepted iterations; 0 = off (default 20)"))
+    radius_to_step: bool = field(default=False, metadata=doc(
+        "box trust region (max_step > 0): after an accepted step with alpha < 1/4, the next "
+        "radius is twice that step's max |x change| (default false: the radius changes only "
+        "on failed line searches and full steps)"))
     secant_repairs: int = field(default=0, metadata=doc(
         "after a line-search round without an acceptable point: up to this many rank-one "
         "(Broyden) corrections of grad and the constraint Jacobians along the shortest "

@@ -67,6 +67,13 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
               **fd_fresh(st.n, st.n_eq, st.n_ineq, st.n_res))
     if alpha == 1.0 and 0 < st.radius < cfg.max_step:
         kw["radius"] = min(cfg.max_step, st.radius * RADIUS_GROW)  # the model was trusted: widen
+    elif cfg.radius_to_step and st.radius > 0 and alpha < RADIUS_SHRINK:
+        # Only a short step along d was acceptable: the linear model holds at that distance,
+        # not at the QP's. Next QP inside a box of twice the step taken (N&W Algorithm 4.1:
+        # shrink to a fraction of the step when the model predicted poorly), so that it picks
+        # the best direction there instead of a long one cut back by alpha (06i: alpha 1/128
+        # on every iteration, |d| 2.5e-2, steps 2e-4).
+        kw["radius"] = max(RADIUS_MIN_FRACTION * cfg.max_step, min(st.radius, 2.0 * sn))
     new = dataclasses.replace(st, **kw)
     ended = convergence.after_step(new, c, g, r)
     if ended is not None:

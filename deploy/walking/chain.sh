@@ -7,7 +7,7 @@
 # (02_polish = 01f_feasible again: a feasible point), the paper's cost as a penalty stage over
 # four segments (04m_penalty, then 100x the residual weight: 04n_penalty100, whose controls
 # already met every constraint in single shooting), then the paper's problem itself with its 90
-# terminal constraints held within half the tolerances (06h_band_final: Clarabel QP, central
+# terminal constraints held within half the tolerances (06j_band_final: Clarabel QP, central
 # differences; it ends on the stall test). Other stages for STAGES=...: the homotopy of a
 # tracking weight (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two
 # segments), 05_restore:01n_shooting4 (feasibility over four segments), 05m_shooting_paper (an
@@ -34,7 +34,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06h_band_final}"
+stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then

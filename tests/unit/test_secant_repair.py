@@ -48,3 +48,16 @@ def test_line_search_failed_repairs_only_as_often_as_allowed():
     off = line_search_failed(_state(0), {}, trial)
     assert off.repairs == 0
     np.testing.assert_array_equal(off.jac_eq, _state(0).jac_eq)
+
+
+def test_a_short_accepted_step_shrinks_the_trust_box_to_twice_it_when_asked():
+    from coordinator.sqp.line_search import accept
+    for on in (False, True):
+        st = dataclasses.replace(_state(0), config=opt.OptConfig(max_step=0.1, radius_to_step=on),
+                                 radius=0.1)
+        xn = st.x + np.array([0.0, 3e-4, -1e-4, 0.0, 0.0, 0.0])
+        new = accept(st, {}, 1 / 128, xn, 0.99, np.array([0.01, -0.02]), np.zeros(0), np.zeros(0))
+        assert new.radius == (6e-4 if on else 0.1)
+        full = accept(dataclasses.replace(st, radius=0.01), {}, 1.0, xn, 0.99,
+                      np.array([0.01, -0.02]), np.zeros(0), np.zeros(0))
+        assert full.radius == 0.02  # a full step widens it as before

@@ -29,7 +29,7 @@ def test_stage_config_loads(path):
 def test_default_chain_stages_exist():
     text = (WALKING / "chain.sh").read_text()
     default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
-    assert default[-1] == "06h_band_final"  # the chain ends on the paper's problem itself
+    assert default[-1] == "06j_band_final"  # the chain ends on the paper's problem itself
     for entry in default:
         conf = entry.split(":", 1)[-1]
         assert (WALKING / f"{conf}.toml").is_file(), entry
