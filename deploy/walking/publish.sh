@@ -25,5 +25,7 @@ np.save(sys.argv[2], x[:810])  # a multiple-shooting x holds the controls at its
 print(f"controls: {sys.argv[2]} (success {r.get('success')}, cost {r.get('cost')})")
 PY
 .venv/bin/gaitopt simulate --controls "$out/controls.npy" --json > "$out/simulate.json"
+# a run served by `gaitopt coordinator` (not `solve`) has no recording yet
+[ -f "$run/best.mcap" ] || .venv/bin/gaitopt record "$run"
 .venv/bin/gaitopt report "$run" --out "$out/report"
 echo "published $run -> $out"
