@@ -184,6 +184,9 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
     if version <= 6 and "repairs" not in stored:
         # written before secant repairs existed (secant_repairs defaults to 0, off)
         stored["repairs"] = 0
+    if version <= 6 and "poll_gain" not in stored:
+        # written before the poll existed (poll_directions defaults to 0, off)
+        stored["poll_gain"] = {"float": float("nan").hex()}
     migrated6 = version <= 5 and not any(k.startswith("rs_") for k in stored)
     if migrated6:
         # v1-v5 -> v6: no feasible line search then (restoration_steps defaults to 0, off)

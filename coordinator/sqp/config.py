@@ -84,6 +84,17 @@ class OptConfig:
         "(Broyden) corrections of grad and the constraint Jacobians along the shortest "
         "evaluable trial step, each followed by a new QP step from the same x, count per "
         "iteration; 0 = off (default 0)"))
+    poll_directions: int = field(default=0, metadata=doc(
+        "when the line search fails at its accuracy limit at a feasible x: poll x +- poll_step "
+        "v along minus the projected gradient and this many - 1 random tangent directions "
+        "(poll.py); converged by \"poll\" when no feasible poll point gains more than "
+        "poll_margin, count; 0 = off, the run stops there (default 0)"))
+    poll_step: float = field(default=1e-4, metadata=doc(
+        "poll step t along each direction (max |v| = 1), units of x (default 1e-4)"))
+    poll_margin: float = field(default=1e-5, metadata=doc(
+        "relative cost gain a poll point must beat to be taken as a step, 1 (default 1e-5)"))
+    poll_seed: int = field(default=0, metadata=doc(
+        "seed of the poll's random directions (with the iteration), count (default 0)"))
     restoration_steps: int = field(default=0, metadata=doc(
         "feasible line search (problems with eq_tol): minimum-norm corrections -J^+ c of the "
         "trial points before they are judged, per round, count; 0 = off, the L1-merit search "
@@ -145,6 +156,11 @@ class OptConfig:
         if self.stall_window < 0 or (self.stall_window == 1):
             # one iterate has no range: a window of 1 would stop at the first feasible point
             raise ConfigError(f"stall_window must be 0 (off) or >= 2, got {self.stall_window}")
+        if not 0 <= self.poll_directions <= 10000:
+            raise ConfigError(f"poll_directions must be in 0..10000, got {self.poll_directions}")
+        if not (self.poll_step > 0 and math.isfinite(self.poll_step)) or not (
+                self.poll_margin >= 0 and math.isfinite(self.poll_margin)):
+            raise ConfigError("poll_step must be > 0 and poll_margin >= 0 (finite)")
         if not 0 <= self.secant_repairs <= 100:
             raise ConfigError(f"secant_repairs must be in 0..100, got {self.secant_repairs}")
         if not 0 <= self.restoration_steps <= 20:

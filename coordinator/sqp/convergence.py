@@ -91,6 +91,8 @@ def stationarity(state: OptState) -> tuple[str, float, float]:
     if t == "small_step":
         return (t, float(np.max(np.abs(state.d), initial=0.0)),
                 cfg.tol_step * (1.0 + float(np.max(np.abs(state.x), initial=0.0))))
+    if t == "poll":
+        return t, state.poll_gain, cfg.poll_margin
     if t == "residual_target":
         return t, float(np.max(np.abs(state.r), initial=0.0)), cfg.res_target
     return t, rel(state.stall_range, state.f), cfg.stall_rel_change

@@ -8,7 +8,7 @@ import dataclasses
 
 import numpy as np
 
-from . import convergence, restoration
+from . import convergence, poll, restoration
 from .bfgs import gauss_newton, lm_after_failure, lm_after_step, res_grad
 from .direction import broyden_direction, new_direction, qp_data, solve_elastic
 from .fd import fd_fresh
@@ -209,6 +209,8 @@ def line_search_failed(st: OptState, kw: dict, trial=None) -> OptState:
         # and try again from the same point (the B reset is allowed once more per radius).
         smaller = dataclasses.replace(st, radius=st.radius * RADIUS_SHRINK, b_reset=False, **kw)
         return new_direction(smaller)
+    if cfg.poll_directions > 0 and feasible(st, st.c, st.g):
+        return poll.start(st, kw)  # a derivative-free test of the point instead of a stop
     hint = ("; x is feasible, so this is likely the accuracy limit of the finite-difference "
             "derivatives" if feasible(st, st.c, st.g) else "")
     return end(st, Status.STOPPED, "line_search",

@@ -40,7 +40,7 @@ import numpy as np
 
 from model.api import ProblemSpec, value_error
 
-from . import restoration
+from . import poll, restoration
 from .convergence import stationarity
 from .fd import fd_fresh, gradient_plan, tell_gradient
 from .line_search import accept, alphas, line_search_failed, soc_point, tell_line_search, tell_soc, trial_point
@@ -93,7 +93,8 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         fb_r=ro(z(nr)), lm=float(config.lm_initial), eq_tol=ro(eq_tol), history_feas=ro(z(0)),
         best_feas=math.inf, stall_range=math.nan, broyden_count=0,
         rs_alpha=ro(z(0)), rs_x=ro(z((0, n))), rs_f=ro(z(0)), rs_c=ro(z((0, me))),
-        rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0, repairs=0)
+        rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0, repairs=0,
+        poll_gain=math.nan)
 
 
 def ask(state: OptState) -> Batch | None:
@@ -113,6 +114,10 @@ def ask(state: OptState) -> Batch | None:
             reqs.append(Request(index=len(reqs), kind="point", x=ro(trial_point(state, a))))
     elif state.phase == Phase.SOC:
         reqs.append(Request(index=0, kind="point", x=ro(soc_point(state))))
+    elif state.phase == Phase.POLL:
+        for var, step, p in poll.plan(state):
+            reqs.append(Request(index=len(reqs), kind="perturb", var=var, step=step) if p is None
+                        else Request(index=len(reqs), kind="point", x=ro(p)))
     elif state.phase == Phase.RESTORE:
         for p in restoration.points(state):
             reqs.append(Request(index=len(reqs), kind="point", x=ro(p)))
@@ -163,6 +168,8 @@ def _tell(state: OptState, results: Sequence[EvalResult]) -> OptState:
         return tell_gradient(state, batch, results, usable, common)
     if state.phase == Phase.SOC:
         return tell_soc(state, batch, results, usable, common)
+    if state.phase == Phase.POLL:
+        return poll.tell(state, batch, results, usable, common, accept)
     if state.phase == Phase.RESTORE:
         return restoration.tell(state, batch, results, usable, common, accept, line_search_failed)
     return tell_line_search(state, batch, results, usable, common)

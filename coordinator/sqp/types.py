@@ -32,6 +32,7 @@ class Phase(enum.StrEnum):
     LINE_SEARCH = "line_search"
     SOC = "soc"
     RESTORE = "restore"
+    POLL = "poll"
     DONE = "done"
 
 
@@ -158,6 +159,7 @@ class OptState:
     (k,), the points rs_x (k, n) and their values rs_f (k,), rs_c (k, n_eq), rs_g (k, n_ineq),
     rs_r (k, n_res); rs_step: corrections made so far in this round.
     repairs: secant repairs of the derivatives made at this x (line_search.secant_repair).
+    poll_gain: best relative cost gain of a feasible point of the last poll (poll.py; NaN: none).
     """
 
     config: OptConfig
@@ -248,6 +250,7 @@ class OptState:
     rs_r: np.ndarray
     rs_step: int
     repairs: int
+    poll_gain: float
 
     def __post_init__(self):
         # transitions may write phase/status as the plain strings; the state holds the enums
@@ -295,5 +298,6 @@ class OptResult:
 #: step| vs tol_step (1 + max |x|) (units of x); stall: cost range over the last stall_window
 #: accepted iterates over |cost| vs stall_rel_change; residual_target (a goal met, not a
 #: stationarity: feasibility stages, whose optimum is any point with residuals this small):
-#: max |r_i| vs res_target.
-STATIONARITY_TESTS = ("kkt", "kkt_relative", "small_step", "stall", "residual_target")
+#: max |r_i| vs res_target; poll: the best relative gain of a feasible poll point (poll.py) vs
+#: poll_margin.
+STATIONARITY_TESTS = ("kkt", "kkt_relative", "small_step", "stall", "residual_target", "poll")
