@@ -108,6 +108,13 @@ def new_direction(st: OptState) -> OptState:
         qp_iterations=qp_its, kkt_optimality=opt, kkt_feasibility=max_violation(st.c, st.g))
 
 
+def broyden_update(J: np.ndarray, s: np.ndarray, d_f: np.ndarray) -> np.ndarray:
+    """Broyden's rank-one update J + (dF - J s) s^T / (s^T s) (Broyden 1965, Math. Comp.
+    19:577; Nocedal & Wright 2006, Eq. 11.27): J s = dF afterwards, J v unchanged for v
+    orthogonal to s. J (m, n), s (n,) nonzero, d_f (m,); read-only result."""
+    return ro(J + np.outer(d_f - J @ s, s) / float(s @ s))
+
+
 def broyden_direction(old: OptState, new: OptState) -> OptState:
     """The next direction at new.x without a finite-difference gradient: each Jacobian J gets
     Broyden's rank-one update J + (dF - J s) s^T / (s^T s) (Broyden 1965, Math. Comp. 19:577;
@@ -117,17 +124,12 @@ def broyden_direction(old: OptState, new: OptState) -> OptState:
     limited by the nonlinearity of the rollout (the linear model fails beyond |d| ~ 0.1), not
     by the accuracy of J, and a refresh costs n + 1 = 811 rollouts against 3 for a step."""
     s = np.asarray(new.x - old.x)
-    ss = float(s @ s)
-    if not ss > 0.0:
+    if not float(s @ s) > 0.0:
         return new  # no move: the finite-difference gradient it was going to take anyway
-
-    def update(J, d_f):
-        return ro(J + np.outer(d_f - J @ s, s) / ss)
-
-    jac_res = update(old.jac_res, new.r - old.r)
+    jac_res = broyden_update(old.jac_res, s, new.r - old.r)
     rest = old.grad - res_grad(old, old.jac_res, old.r)
     st = dataclasses.replace(
-        new, jac_res=jac_res, jac_eq=update(old.jac_eq, new.c - old.c),
-        jac_ineq=update(old.jac_ineq, new.g - old.g),
+        new, jac_res=jac_res, jac_eq=broyden_update(old.jac_eq, s, new.c - old.c),
+        jac_ineq=broyden_update(old.jac_ineq, s, new.g - old.g),
         grad=ro(rest + res_grad(old, jac_res, new.r)), broyden_count=old.broyden_count + 1)
     return new_direction(st)

@@ -10,7 +10,7 @@ import numpy as np
 
 from . import convergence, poll, restoration
 from .bfgs import gauss_newton, lm_after_failure, lm_after_step, res_grad
-from .direction import broyden_direction, new_direction, qp_data, solve_elastic
+from .direction import broyden_direction, broyden_update, new_direction, qp_data, solve_elastic
 from .fd import fd_fresh
 from .state import end, feas_ratio, feasible, max_violation, merit, ro, update_best
 from .types import Batch, EvalResult, OptConfig, OptState, Phase, Status
@@ -166,15 +166,12 @@ def secant_repair(st: OptState, kw: dict, trial) -> OptState:
     change along s, so the next QP knows it."""
     xt, r = trial
     s = np.asarray(xt) - st.x
-    ss = float(s @ s)
-    if not ss > 0.0:
+    if not float(s @ s) > 0.0:
         return line_search_failed(st, kw)
-
-    def update(J, d_f):
-        return ro(J + np.outer(d_f - J @ s, s) / ss)
     fixed = dataclasses.replace(
-        st, jac_eq=update(st.jac_eq, r.eq - st.c), jac_ineq=update(st.jac_ineq, r.ineq - st.g),
-        grad=ro(st.grad + ((r.cost - st.f) - float(st.grad @ s)) * s / ss),
+        st, jac_eq=broyden_update(st.jac_eq, s, r.eq - st.c),
+        jac_ineq=broyden_update(st.jac_ineq, s, r.ineq - st.g),
+        grad=broyden_update(st.grad[None, :], s, np.array([r.cost - st.f]))[0],
         repairs=st.repairs + 1, **kw)
     return new_direction(fixed)
 
