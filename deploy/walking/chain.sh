@@ -10,12 +10,13 @@
 # terminal constraints held within half the tolerances (06j_band_final: Clarabel QP, central
 # differences; it ends on the stall test or at the accuracy limit of its line search, so it runs
 # up to three times, each from the previous run's end with a fresh BFGS matrix and trust box,
-# until one succeeds: 06k, 06l). Other stages for STAGES=...: the homotopy of a
+# until one succeeds: 06k, 06l, NAME:CONFIG:retry). Other stages for STAGES=...: the homotopy of a
 # tracking weight (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two
 # segments), 05_restore:01n_shooting4 (feasibility over four segments), 05m_shooting_paper (an
 # SQP over four segments), the exact-equality forms 06_paper / 06c / 06d / 06f (each ends on a
 # failed line search at a feasible point), 06g_band_clarabel (06h with tol_feasibility 1e-6).
-# A stage is NAME or NAME:CONFIG (CONFIG.toml run in BASE_DIR/NAME: one config used twice).
+# A stage is NAME or NAME:CONFIG (CONFIG.toml run in BASE_DIR/NAME: one config used twice), or
+# NAME:CONFIG:retry (run only when the stage before it did not succeed).
 #
 #   deploy/walking/chain.sh [BASE_DIR] [-- extra gaitopt solve options, e.g. --workers 8]
 #
@@ -36,7 +37,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final 06l:06j_band_final}"
+stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
@@ -52,19 +53,21 @@ for entry in $stages; do
     if [ -n "$prev" ]; then start="$prev/result.json"; elif [ "$first" = 1 ]; then start="$x0"; fi
     first=0
     # NAME:CONFIG runs deploy/walking/CONFIG.toml in BASE_DIR/NAME (one config used twice)
+    # NAME:CONFIG:retry runs only when the stage before it did not succeed (a repeat of the
+    # final stage from the last one's end)
     stage="${entry%%:*}"
     conf="${entry#*:}"
+    retry=""
+    case "$conf" in *:retry) conf="${conf%:retry}"; retry=1 ;; esac
     cfg="${CONFIG_DIR:-deploy/walking}/${conf}.toml"
     dir="$base/$stage"
     [ -f "$cfg" ] || { echo "chain: no stage config $cfg" >&2; exit 2; }
-    if [ "$conf" = "${prev_conf:-}" ] && [ -n "$prev" ] && .venv/bin/python -c \
+    if [ -n "$retry" ] && [ -n "$prev" ] && .venv/bin/python -c \
             'import json, sys; sys.exit(0 if json.load(open(sys.argv[1])).get("success") else 1)' \
             "$prev/result.json"; then
-        # a repeat of a stage that already succeeded has nothing left to do
-        echo "chain: $stage skipped: $prev succeeded with the same config" >&2
+        echo "chain: $stage skipped (retry): $prev succeeded" >&2
         continue
     fi
-    prev_conf="$conf"
     if [ -f "$dir/result.json" ]; then
         echo "chain: $stage done ($dir/result.json); skipped" >&2
     elif [ -f "$dir/config.toml" ]; then

@@ -29,9 +29,9 @@ def test_stage_config_loads(path):
 def test_default_chain_stages_exist():
     text = (WALKING / "chain.sh").read_text()
     default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
-    assert default[-1].split(":")[-1] == "06j_band_final"  # it ends on the paper's problem
+    assert default[-1].split(":")[1] == "06j_band_final"  # it ends on the paper's problem
     for entry in default:
-        conf = entry.split(":", 1)[-1]
+        conf = entry.split(":")[1] if ":" in entry else entry
         assert (WALKING / f"{conf}.toml").is_file(), entry
 
 
@@ -42,7 +42,7 @@ def test_final_stage_is_the_papers_problem():
     from model.configtools import from_mapping
     from model.problem import GaitConfig
     text = (WALKING / "chain.sh").read_text()
-    last = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()[-1].split(":")[-1]
+    last = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()[-1].split(":")[1]
     cfg = load_run_config(WALKING / f"{last}.toml")
     gait = from_mapping(GaitConfig, problem_section(cfg), "final stage [gait]")
     default = GaitConfig()
@@ -53,10 +53,9 @@ def test_final_stage_is_the_papers_problem():
     assert default.nodes == 15 and default.duration_s == 0.56 and default.ligament_weight == 0.001
 
 
-def test_chain_skips_a_repeat_of_a_stage_that_succeeded(tmp_path):
-    """STAGES="a:s b:s": a finished with success, so b (the same config again) is skipped
-    without running anything; with a failed a, b would start (not run here: a missing x0
-    config makes the chain stop before any solve)."""
+def test_chain_skips_a_retry_of_a_stage_that_succeeded(tmp_path):
+    """STAGES="a:s b:s:retry": a finished with success, so b (a retry) is skipped without
+    running anything (a plain NAME:CONFIG repeat runs: tests/system/test_stages.py)."""
     import json
     import subprocess
     conf = tmp_path / "conf"
@@ -65,9 +64,9 @@ def test_chain_skips_a_repeat_of_a_stage_that_succeeded(tmp_path):
     base = tmp_path / "runs"
     (base / "a").mkdir(parents=True)
     (base / "a" / "result.json").write_text(json.dumps({"success": True}))
-    env = {**__import__("os").environ, "STAGES": "a:s b:s", "CONFIG_DIR": str(conf), "X0": "none"}
+    env = {**__import__("os").environ, "STAGES": "a:s b:s:retry", "CONFIG_DIR": str(conf), "X0": "none"}
     out = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
-    assert "chain: a done" in out.stderr and "chain: b skipped: " in out.stderr
+    assert "chain: a done" in out.stderr and "chain: b skipped (retry): " in out.stderr
     assert not (base / "b").exists()
