@@ -21,6 +21,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _default_signals() -> None:
+    """In the child: SIGINT and SIGQUIT back to their default action. Why: a test run started
+    in the background by a non-interactive shell (`cmd &`) has them ignored, and an ignored
+    disposition is inherited through exec: zenohd, which has no handler and is stopped with
+    SIGINT, then never stopped (test_zenohd failed so in two fresh-clone runs of .ci/run)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGQUIT, signal.SIG_DFL)
+
+
 class Procs:
     """Started processes, each with its output in a log file; ``kill_all`` in teardown."""
 
@@ -39,7 +48,8 @@ class Procs:
         fh = open(log, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
         p = subprocess.Popen([*prefix, program or str(GAITOPT), *args], stdout=fh, stderr=subprocess.STDOUT,
-                             cwd=str(cwd or REPO), env=env, start_new_session=True)
+                             cwd=str(cwd or REPO), env=env, start_new_session=True,
+                             preexec_fn=_default_signals)
         fh.close()
         self.procs.append((name, p, log))
         return p
