@@ -139,11 +139,9 @@ def _factor(M: np.ndarray, A: np.ndarray, me: int):
     return None, why
 
 
-def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
-             C: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-             tol: float = 1e-10, max_iter: int = 100, polish: bool = True) -> QPResult:
-    """Solve the QP above; see the module doc for shapes and signs. With ``polish`` the
-    active set guessed from the interior-point solution is solved exactly (``_polish``)."""
+def checked_qp(name: str, H, q, A, b, C, d, lo, hi) -> tuple[np.ndarray, ...]:
+    """The QP's data as float64 arrays of the module doc's shapes (A, C as (m, N) even when
+    empty), or ValueError naming ``name`` and what does not fit."""
     H = np.asarray(H, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     N = q.shape[0]
@@ -155,11 +153,22 @@ def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
     hi = np.asarray(hi, dtype=np.float64)
     me, mi = A.shape[0], C.shape[0]
     if H.shape != (N, N) or b.shape != (me,) or d.shape != (mi,) or lo.shape != (N,) or hi.shape != (N,):
-        raise ValueError("solve_qp: inconsistent shapes "
+        raise ValueError(f"{name}: inconsistent shapes "
                          f"H{H.shape} q{q.shape} A{A.shape} b{b.shape} C{C.shape} d{d.shape} "
                          f"lo{lo.shape} hi{hi.shape}")
     if np.any(lo >= hi):
-        raise ValueError("solve_qp: every lower bound must be below its upper bound")
+        raise ValueError(f"{name}: every lower bound must be below its upper bound")
+    return H, q, A, b, C, d, lo, hi
+
+
+def solve_qp(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
+             C: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+             tol: float = 1e-10, max_iter: int = 100, polish: bool = True) -> QPResult:
+    """Solve the QP above; see the module doc for shapes and signs. With ``polish`` the
+    active set guessed from the interior-point solution is solved exactly (``_polish``)."""
+    H, q, A, b, C, d, lo, hi = checked_qp("solve_qp", H, q, A, b, C, d, lo, hi)
+    N = q.shape[0]
+    me, mi = A.shape[0], C.shape[0]
     hasL = np.isfinite(lo)
     hasU = np.isfinite(hi)
     loF = np.where(hasL, lo, 0.0)

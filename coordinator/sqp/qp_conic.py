@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .qp import QPResult, _polish, solve_qp
+from .qp import QPResult, _polish, checked_qp, solve_qp
 
 #: Clarabel's statuses that mean a solution (AlmostSolved: met its reduced tolerances, which
 #: are 1e-4-ish; the SQP's line search judges such a step like any other, and KKT figures are
@@ -39,22 +39,9 @@ def solve_qp_conic(H: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray,
     Clarabel's absolute and relative gap and feasibility tolerances, ``max_iter`` its limit."""
     import clarabel  # the one place; imported lazily so `import coordinator` stays light
 
-    H = np.asarray(H, dtype=np.float64)
-    q = np.asarray(q, dtype=np.float64)
+    H, q, A, b, C, d, lo, hi = checked_qp("solve_qp_conic", H, q, A, b, C, d, lo, hi)
     N = q.shape[0]
-    A = np.asarray(A, dtype=np.float64).reshape(-1, N)
-    C = np.asarray(C, dtype=np.float64).reshape(-1, N)
-    b = np.asarray(b, dtype=np.float64).reshape(-1)
-    d = np.asarray(d, dtype=np.float64).reshape(-1)
-    lo = np.asarray(lo, dtype=np.float64)
-    hi = np.asarray(hi, dtype=np.float64)
     me, mi = A.shape[0], C.shape[0]
-    if H.shape != (N, N) or b.shape != (me,) or d.shape != (mi,) or lo.shape != (N,) or hi.shape != (N,):
-        raise ValueError("solve_qp_conic: inconsistent shapes "
-                         f"H{H.shape} q{q.shape} A{A.shape} b{b.shape} C{C.shape} d{d.shape} "
-                         f"lo{lo.shape} hi{hi.shape}")
-    if np.any(lo >= hi):
-        raise ValueError("solve_qp_conic: every lower bound must be below its upper bound")
     hasL, hasU = np.isfinite(lo), np.isfinite(hi)
     iL, iU = np.flatnonzero(hasL), np.flatnonzero(hasU)
     eye = sp.identity(N, format="csr")
