@@ -58,7 +58,12 @@ MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, 
 PUMP_BUDGET = 200  # queries handled per pump before the lease timers run again
 LOG_REFUSALS = 20  # refusals logged per LOG_WINDOW_S (the rest are only counted)
 LOG_WINDOW_S = 10.0
-SHOWN_CHARS = 200  # longest piece of a refused message's text that goes into a log line
+SHOWN_CHARS = 200
+#: s a worker has to show its liveliness token on a reopened session (swap_session): the
+#: link lease (protocol.transport, 2 s) for the old link to be declared gone, plus zenoh's
+#: reconnect backoff and the re-declaration, with margin
+REJOIN_S = 10.0
+REOPEN_TRIES, REOPEN_WAIT_S = 20, 0.25  # opening the new session on the freed endpoint  # longest piece of a refused message's text that goes into a log line
 
 
 def _shown(text: str) -> str:
@@ -133,9 +138,15 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
     the mixins' parts of it."""
 
     def __init__(self, served: Served, session: Session, stop: StopFlag, journal: Any = None,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None,
+                 access_hook: Callable[[float], Callable[[], Session] | None] | None = None):
+        """access_hook(now): polled from the serving loop; returns an opener of a new session
+        when the access control changed (coordinator/accesswatch.py), else None."""
         self.s = served
         self.session = session
+        self.access_hook = access_hook
+        self._own_session = False  # True once swap_session opened one (closed by close())
+        self._rejoin: tuple[float, set] | None = None  # (deadline, workers not back yet)
         self.stop = stop
         self.journal = journal
         self.log = log or (lambda text: print(f"[coordinator] {text}", file=sys.stderr, flush=True))
@@ -155,8 +166,6 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self.status.barred_workers = sorted(self.barred)
         self.limits = TokenBuckets(served.peer_rate_per_s, served.peer_burst,
                                    max_keys=4 * served.max_workers + 16)
-        rid = served.run_id
-        session.serve(keys.RUN, "run", self.inbox)
         # Status is answered by its own thread from a snapshot, so it answers even while
         # the main thread is busy in optimizer.tell or writing a checkpoint.
         self.status_inbox: queue.Queue = queue.Queue()
@@ -164,13 +173,62 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self._snap_at = 0.0
         self._closed = threading.Event()
         self.refresh_status()
+        threading.Thread(target=self._status_loop, name="status", daemon=True).start()
+        self._declare(session)
+
+    def _declare(self, session: Session) -> None:
+        """The run's queryables and the workers' liveliness watch, on ``session``."""
+        rid = self.s.run_id
+        session.serve(keys.RUN, "run", self.inbox)
         session.serve(keys.STATUS_ANY, "status", self.status_inbox)
         session.serve(keys.status(rid), "status", self.status_inbox)
-        threading.Thread(target=self._status_loop, name="status", daemon=True).start()
         session.serve(keys.lease(rid), "lease", self.inbox)
         session.serve(keys.result(rid), "result", self.inbox)
         session.serve(keys.batch_all(rid), "batch", self.inbox)
         session.watch_liveliness(keys.workers_all(rid), "live", self.inbox)
+
+    # ------------------------------------------------------------------ access control
+    def swap_session(self, open_new: Callable[[], Session]) -> None:
+        """Close the session and serve on ``open_new()`` (a session with a new access
+        control) instead. Nothing of the run is lost: queries still queued are answered,
+        accepted results are journaled; in-flight leases stay with their workers, and those
+        of a worker whose liveliness token does not reappear on the new session within
+        REJOIN_S go back to the queue (not counted against the job: coordinator.jobserver
+        MAX_LOSSES). The listen endpoint is the same, so it is free only once the old
+        session is closed: the new one is opened after, retried for REOPEN_TRIES x REOPEN_WAIT_S
+        (RuntimeError after that: the run stops, resumable from its checkpoint and journal)."""
+        self.session.close()
+        err: Exception | None = None
+        for _ in range(REOPEN_TRIES):
+            try:
+                new = open_new()
+                break
+            except Exception as exc:  # the port not free yet, say
+                err = exc
+                time.sleep(REOPEN_WAIT_S)
+        else:
+            raise RuntimeError(f"could not reopen the zenoh session after the access control changed: {err}")
+        self.session, self._own_session = new, True
+        self._declare(new)
+        self._rejoin = (time.monotonic() + REJOIN_S, {w.id for w in self.status.live_workers()})
+        self.status.access_reloads += 1
+
+    def _check_access(self, now: float) -> None:
+        if self.access_hook is not None:
+            open_new = self.access_hook(now)
+            if open_new is not None:
+                self.swap_session(open_new)
+        if self._rejoin is None or now < self._rejoin[0]:
+            return
+        _, missing = self._rejoin
+        self._rejoin = None
+        for wid in sorted(missing):
+            if not self.status.token(wid, False):
+                continue
+            lost = self.cur.board.worker_lost(wid) if self.cur is not None else []
+            self.log(f"worker {wid} did not come back after the access control changed; its jobs "
+                     f"{list(lost)[:10]} are requeued")
+        self._update_jobs()
 
     # ------------------------------------------------------------------ status
     def refresh_status(self) -> None:
@@ -188,6 +246,8 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
 
     def close(self) -> None:
         self._closed.set()
+        if self._own_session:
+            self.session.close()
         if self._log_window[2]:
             self.log(f"... and {self._log_window[2]} more refused message(s) not logged")
             self._log_window = (0.0, 0, 0)
@@ -227,6 +287,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
             self._pump(0.05)
             now = time.monotonic()
             self._forget(now)
+            self._check_access(now)
             if now >= next_expire:
                 next_expire = now + 0.1
                 self._settle_unverifiable()
@@ -246,6 +307,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         while time.monotonic() < end and not self.stop.is_set():
             self._pump(min(0.05, end - time.monotonic()))
             self._forget(time.monotonic())
+            self._check_access(time.monotonic())
 
     def _forget(self, now: float) -> None:
         """Once a second: forget workers that hold no lease, have no liveliness token and
@@ -365,6 +427,8 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         wid = keys.worker_of_token(ev.key)
         if wid is None:
             return
+        if ev.alive and self._rejoin is not None:
+            self._rejoin[1].discard(wid)  # back on the new session
         if not self.status.token(wid, ev.alive):
             return  # not tracked (MAX_WORKERS unproven workers already)
         self._update_jobs()

@@ -36,6 +36,7 @@ from protocol.session import StopFlag
 
 from . import checkpoint, iterlog, runconfig
 from . import sqp as opt
+from .accesswatch import AccessWatch
 from .jobserver import JobServer, Served
 from .profile import profile
 from .status import RunState
@@ -122,6 +123,21 @@ def _workers_note(site) -> str:
     n = sum(1 for c in site.registry.credentials if c.revoked)
     return f"worker credentials admitted: {len(ok)}{' (' + names + ')' if ok else ''}" + (
         f", {n} revoked" if n else "")
+
+
+def _access_hook(watch: AccessWatch, opener: Callable, listen, connect, insecure: bool, log) -> Callable:
+    """JobServer's access_hook: when the site's worker credentials change (a revocation, a
+    new or rotated worker), an opener of the coordinator's session with the new access
+    control (coordinator/accesswatch.py); the change is logged with the admitted names."""
+
+    def hook(now: float):
+        site = watch.poll(now)
+        if site is None:
+            return None
+        log(f"site credentials changed: reopening the session with the new access control ({_workers_note(site)})")
+        return lambda: opener("coordinator", "peer", listen, connect, site, insecure)
+
+    return hook
 
 
 def _run_id(run_dir: Path) -> str:
@@ -216,9 +232,9 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     listen = tuple(opts.listen) if opts.listen else tuple(getattr(server_cfg, "listen", ()) or ())
     connect = tuple(opts.connect) if opts.connect else tuple(getattr(server_cfg, "connect", ()) or ())
     site = site_mod.resolve(opts.site or getattr(server_cfg, "site", "") or None)
+    opener = open_session or site_mod.open_role_session
     try:
-        session = (open_session or site_mod.open_role_session)(
-            "coordinator", "peer", listen, connect, site, opts.insecure, warn=log)
+        session = opener("coordinator", "peer", listen, connect, site, opts.insecure, warn=log)
     except site_mod.SiteError:
         raise
     except Exception as exc:  # e.g. the port is taken
@@ -249,8 +265,11 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                                     metadata={"run_id": run_id, "problem": cfg.problem,
                                               "problem_digest": spec.digest},
                                     keep_through_iteration=state.iteration if opts.resume else None)
+        access_hook = None
+        if site is not None and site.config.access_control:
+            access_hook = _access_hook(AccessWatch(site, log), opener, listen, connect, opts.insecure, log)
         try:
-            srv = JobServer(served, session, stop, journal=journal, log=log)
+            srv = JobServer(served, session, stop, journal=journal, log=log, access_hook=access_hook)
         except ValueError as exc:  # a corrupt barred.json: refuse rather than forget a liar
             ilog.close()
             session.close()

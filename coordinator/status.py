@@ -80,6 +80,7 @@ class Status:
     in_flight_by_worker: dict = field(default_factory=dict)  # worker id -> jobs it holds now
     refused: dict = field(default_factory=dict)  # why -> messages refused for lack of a valid token/key
     forgotten_workers: int = 0  # silent workers holding nothing, dropped from `workers`
+    access_reloads: int = 0  # sessions reopened because the site's worker credentials changed
     verified_jobs: int = 0  # jobs answered only once two workers agreed
     verify_mismatches: int = 0  # answers that disagreed with the agreed one
     unverified_jobs: int = 0  # chosen jobs answered once because no other worker could
@@ -192,6 +193,7 @@ class Status:
             "expired_leases": self.expired_leases,
             "lost_workers": self.lost_workers,
             "forgotten_workers": self.forgotten_workers,
+            "access_reloads": self.access_reloads,
             "verification": {"verified_jobs": self.verified_jobs, "mismatches": self.verify_mismatches,
                              "unverified_jobs": self.unverified_jobs,
                              "barred_workers": list(self.barred_workers)},

@@ -109,6 +109,60 @@ def test_a_revoked_worker_is_shut_out_when_the_coordinator_restarts(tmp_path, pr
     assert wait_exit(w_good, procs=procs) == 0
 
 
+def test_a_revocation_takes_effect_without_a_restart(tmp_path, procs, secure_reference):
+    """Live revocation: `gaitopt site revoke` while the run goes on. The coordinator (the
+    same process throughout) sees workers.toml change, reopens its session with the new access
+    control and carries on: the revoked worker gets nothing accepted from then on (its lease,
+    if it held one, goes back to the queue), the other one's session reconnects by itself and
+    finishes the run with the reference bits; status counts the reload."""
+    site = load_new_site(tmp_path / "site")
+    good, bad = add_worker(site, "good"), add_worker(site, "bad")
+    ep = f"tls/127.0.0.1:{free_port()}"
+    run_dir = tmp_path / "run"
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(run_dir),
+                        "--listen", ep, "--site", str(site.dir), "--eval-delay", "0.3")
+    procs.start("good", "worker", "--connect", ep, "--site", str(good.dir), "--id", "good")
+    w_bad = procs.start("bad", "worker", "--connect", ep, "--site", str(bad.dir), "--id", "bad")
+
+    def status() -> dict | None:  # a new admin session each time: the coordinator's session is reopened
+        peer = try_or_none(lambda: Peer(site, "admin", ep))
+        if peer is None:
+            return None
+        try:
+            return peer.status()
+        finally:
+            peer.close()
+
+    def done_by(d: dict, name: str) -> int:
+        return sum(w["jobs_done"] for w in d["workers"] if w["id"] == name)
+
+    d = wait_for(lambda: (d := status()) and d["iteration"] >= 1 and done_by(d, "good") > 0
+                 and done_by(d, "bad") > 0 and d, "both workers with jobs done", procs=procs)
+    assert d["access_reloads"] == 0
+    site_cmd("revoke", str(site.dir), "bad", "--reason", "key leaked")
+    d = wait_for(lambda: (d := status()) and d["access_reloads"] == 1 and d, "the access control reloaded",
+                 timeout=30, procs=procs)
+    bad_done, good_done = done_by(d, "bad"), done_by(d, "good")
+    assert coord.poll() is None, procs.logs()  # no restart
+    assert asks_run(site_mod.session_settings(bad, "worker"), ep) is None  # shut out now
+    assert isinstance(asks_run(site_mod.session_settings(good, "worker"), ep), m.RunInfo)
+    seen_after, deadline = [], time.monotonic() + 240
+    while coord.poll() is None and time.monotonic() < deadline:
+        if (d := status()) is not None:
+            seen_after.append((done_by(d, "bad"), done_by(d, "good")))
+        time.sleep(0.2)
+    assert wait_exit(coord, timeout=10, procs=procs) == 0, procs.logs()
+    assert seen_after and all(b == bad_done for b, _ in seen_after), (bad_done, seen_after)
+    assert max(g for _, g in seen_after) > good_done, seen_after  # the run went on, served by good
+    res = read_result(run_dir)
+    assert res["x_sha256"] == secure_reference["x_sha256"]
+    log = procs.log_of(coord)
+    assert "site credentials changed: reopening the session" in log
+    assert "worker credentials admitted: 2" in log and "1 revoked" in log
+    assert w_bad.poll() is None  # it keeps trying; nothing of it reaches the run
+
+
 def _settings(site: site_mod.Site, role: str, password: str | None = "", user: str | None = None) -> dict:
     """``role``'s session settings with the zenoh user/password changed: ``password`` None:
     no user-password at all; "": the credential's own."""
