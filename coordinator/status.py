@@ -232,6 +232,7 @@ def format_table(doc: dict) -> str:
            f"   unverified {v.get('unverified_jobs', 0)}   barred {', '.join(v.get('barred_workers') or []) or '-'}"]
           if (v := doc.get("verification") or {}) else []),
         f"workers    {doc.get('live_workers', 0)} live"
+        + (f"   access control reloaded {doc['access_reloads']}x" if doc.get("access_reloads") else "")
         + (f"   refused {sum(doc['refused'].values())} without a valid lease/key "
            f"({', '.join(f'{k} {v}' for k, v in doc['refused'].items())})" if doc.get("refused") else ""),
     ]

@@ -78,3 +78,12 @@ def test_a_key_made_readable_by_others_is_refused_not_loaded(site):
     _write_registry(site.dir, _cred(cr.SHARED))
     assert w.poll(10.0) is None
     assert "readable by group/others" in lines[0]
+
+
+def test_status_counts_the_reloads_and_the_table_shows_them():
+    from coordinator.status import Status, format_table
+    st = Status(run_id="r", problem="hs071")
+    assert st.document()["access_reloads"] == 0
+    assert "access control reloaded" not in format_table(st.document())
+    st.access_reloads = 2
+    assert "access control reloaded 2x" in format_table(st.document())
