@@ -17,6 +17,11 @@ unchanged bit for bit, digest included):
   onto the problem's T by phase). The residuals q - q_ref (rad) are returned in
   ``Evaluation.res`` with ``ProblemSpec.res_weight`` = tracking_weight * tracking_scale / (M J),
   so the optimizer can build a Gauss-Newton Hessian from its own finite differences.
+* feasibility_weight > 0: the 90 terminal constraints become residuals in units of their
+  tolerances (cost + feasibility_weight |r|^2, the constraints dropped). With tracking as well
+  (a stage that restores periodicity while it pulls chosen angles towards the reference), the
+  residuals are the 90 followed by the tracking ones scaled by sqrt(w_track / feasibility_weight),
+  w_track the tracking res_weight above, and res_weight = feasibility_weight.
 * velocity_constraint_scale: the 18 rate constraints are divided by it (1 = the paper's
   formulation; ~3 rad/s puts them on the scale of the angle constraints, see
   ``GaitProblem.terminal_eq`` for the residuals in the paper's units).
@@ -131,8 +136,8 @@ class GaitConfig:
             raise ConfigError(f"feasibility_deadzone must be in [0, 10] tolerance units, got {self.feasibility_deadzone}")
         if self.feasibility_deadzone > 0 and self.feasibility_weight == 0:
             raise ConfigError("feasibility_deadzone needs feasibility_weight > 0 (it shapes that stage's residuals)")
-        if self.feasibility_weight > 0 and self.tracking_weight > 0:
-            raise ConfigError("feasibility_weight and tracking_weight cannot both be > 0 (one residual weight)")
+        if self.feasibility_weight > 0 and self.tracking_weight > 0 and self.feasibility_deadzone > 0:
+            raise ConfigError("feasibility_deadzone cannot be combined with tracking_weight > 0")
         if self.tracking_weight == 0 and self.predictive_weight == 0 and self.feasibility_weight == 0:
             raise ConfigError("tracking_weight, predictive_weight and feasibility_weight are all 0: nothing to minimise")
         if not 1 <= self.tracking_samples <= self.duration_s / self.dt_s:
@@ -195,8 +200,17 @@ class GaitProblem:
         self._res_unit = eq_tol
         self.band = config.terminal_band * eq_tol  # (90,) problem units; 0 = equalities
         ineq_names: tuple[str, ...] = ()
+        # both residual kinds (a feasibility stage that also tracks): ONE weight, the
+        # feasibility weight; the tracking block is scaled by sqrt(w_track / w_feas) so that
+        # res_weight |r|^2 is the sum of the two terms
+        self._track_scale = 1.0
         if self.feasibility:
-            n_res, w_res, res_names = n_eq, config.feasibility_weight, names
+            if self.tracking is not None:
+                self._track_scale = float(np.sqrt(w_res / config.feasibility_weight))
+                n_res, res_names = n_eq + n_res, names + res_names
+            else:
+                n_res, res_names = n_eq, names
+            w_res = config.feasibility_weight
             names, n_eq, eq_tol = (), 0, np.zeros(0)
         elif config.terminal_band > 0:
             # g = (band - c, band + c) >= 0: inside the band is feasible, and the QP's
@@ -280,20 +294,22 @@ class GaitProblem:
         if self.tracking is not None:
             _, ref = self.tracking
             q_s = np.vstack([samples, end.q[self._track_idx][None, :]])
-            res = (q_s - ref).reshape(-1)
+            tres = (q_s - ref).reshape(-1)
+            res = self._track_scale * tres
             track = self.spec.res_weight * float(res @ res)
             extra = {"paper_cost": float(cost), "tracking_cost": track,
-                     "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(res * res))))}
+                     "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(tres * tres))))}
             cost = self.config.predictive_weight * cost + track
-        elif self.feasibility:
+        if self.feasibility:
             ratio, eq = eq / self._res_unit, np.zeros(0)
             dz = self.config.feasibility_deadzone
-            res = deadzone(ratio, dz) if dz > 0 else ratio
-            feas = self.spec.res_weight * float(res @ res)
-            extra = {"paper_cost": float(cost), "feasibility_cost": feas,
-                     "max_violation_ratio": float(np.max(np.abs(ratio)))}
-            cost = self.config.predictive_weight * cost + feas
-        elif self.config.predictive_weight != 1.0:
+            fres = deadzone(ratio, dz) if dz > 0 else ratio
+            feas = self.spec.res_weight * float(fres @ fres)
+            extra.update({"paper_cost": extra.get("paper_cost", float(cost)), "feasibility_cost": feas,
+                          "max_violation_ratio": float(np.max(np.abs(ratio)))})
+            cost = (cost if self.tracking is not None else self.config.predictive_weight * cost) + feas
+            res = fres if self.tracking is None else np.concatenate([fres, res])
+        elif self.tracking is None and self.config.predictive_weight != 1.0:
             cost = self.config.predictive_weight * cost
         if not (np.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(res)) and np.all(np.isfinite(ineq))):
             return failed(self.spec, "diverged: non-finite cost, constraints or residuals", {"fell": 1.0})
@@ -313,7 +329,7 @@ class GaitProblem:
         """(90,) the terminal constraints of an evaluation in this problem's scaling: its
         equalities, or its residuals in a feasibility stage (where they replace them)."""
         if self.feasibility:
-            res = np.asarray(ev.res, dtype=np.float64)
+            res = np.asarray(ev.res, dtype=np.float64)[:self._res_unit.size]  # tracking ones follow
             dz = self.config.feasibility_deadzone
             return (deadzone_inverse(res, dz) if dz > 0 else res) * self._res_unit
         if self.config.terminal_band > 0:

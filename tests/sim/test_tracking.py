@@ -194,3 +194,37 @@ def test_feasibility_deadzone_shapes_the_residuals_and_constraints_of_undoes_it(
         dz.close()
     with pytest.raises(ConfigError, match="feasibility_deadzone"):
         GaitConfig(feasibility_deadzone=0.5).validate()
+
+
+def test_a_feasibility_stage_that_tracks_sums_the_two_terms():
+    """feasibility_weight and tracking_weight together (single shooting): the residuals are
+    the 90 constraint ratios, then the tracking residuals scaled so that res_weight |r|^2 is
+    the feasibility term plus the tracking term, each equal to what the stage with only that
+    term computes for the same x; cost = predictive x paper + both."""
+    kw = dict(velocity_constraint_scale=3.0, predictive_weight=0.01)
+    trk_kw = dict(tracking_weight=0.3, tracking_coordinates=("ankle_angle_l", "ankle_angle_r"))
+    feas, trk, both = (GaitProblem(GaitConfig(**kw, **extra)) for extra in (
+        dict(feasibility_weight=100.0), trk_kw, dict(feasibility_weight=100.0, **trk_kw)))
+    try:
+        x = np.clip(feas.spec.x0 + 0.02 * np.sin(np.arange(feas.spec.n)), 0.0, 1.0)
+        a, b, c = feas.evaluate(x), trk.evaluate(x), both.evaluate(x)
+        n_track = 14 * 2
+        assert both.spec.n_res == 90 + n_track and both.spec.res_weight == 100.0
+        assert both.spec.res_names[:90] == feas.spec.res_names and both.spec.res_names[90:] == trk.spec.res_names
+        assert np.array_equal(c.res[:90], a.res)
+        # tracking block: sqrt(w_track / w_feas) x (q - q_ref), w_track = 0.3 x 1e4 / 28
+        np.testing.assert_allclose(c.res[90:] * np.sqrt(100.0 / (0.3 * 1.0e4 / n_track)), b.res, rtol=1e-14)
+        np.testing.assert_allclose(c.info["feasibility_cost"], a.info["feasibility_cost"], rtol=1e-15)
+        np.testing.assert_allclose(c.info["tracking_cost"], b.info["tracking_cost"], rtol=1e-13)
+        np.testing.assert_allclose(both.spec.res_weight * float(c.res @ c.res),
+                                   c.info["feasibility_cost"] + c.info["tracking_cost"], rtol=1e-13)
+        assert c.info["paper_cost"] == a.info["paper_cost"]
+        np.testing.assert_allclose(c.cost, 0.01 * a.info["paper_cost"] + a.info["feasibility_cost"]
+                                   + b.info["tracking_cost"], rtol=1e-13)
+        np.testing.assert_allclose(both.constraints_of(c), feas.constraints_of(a), rtol=0, atol=0)
+        assert len({feas.spec.digest, trk.spec.digest, both.spec.digest}) == 3
+        with pytest.raises(ConfigError, match="deadzone"):
+            from_mapping(GaitConfig, {"feasibility_weight": 1.0, "feasibility_deadzone": 0.5, "tracking_weight": 1.0})
+    finally:
+        for p in (feas, trk, both):
+            p.close()

@@ -21,7 +21,9 @@ def test_stage_config_loads(path):
     boundaries = len(section.get("shooting_nodes", ()))
     assert spec.n == 810 + 173 * boundaries
     if section.get("feasibility_weight", 0) > 0:
-        assert spec.n_res == 90 + 173 * boundaries and spec.n_eq == 0
+        tracked = (len(section["tracking_coordinates"]) * section.get("tracking_samples", 14)
+                   if section.get("tracking_weight", 0) > 0 else 0)
+        assert spec.n_res == 90 + 173 * boundaries + tracked and spec.n_eq == 0
     elif section.get("tracking_weight", 0) == 0 and not section.get("terminal_band", 0):
         assert spec.n_eq == 90 + 173 * boundaries
 
