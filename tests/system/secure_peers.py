@@ -57,14 +57,18 @@ def encode_unchecked(msg) -> bytes:
         codec.MAX_STR = saved
 
 
-def hs071_through_router(procs, tmp_path, site: site_mod.Site):
-    """`gaitopt router --site` on TLS and an hs071 coordinator (batch size 1) connected to it,
-    with an admin session that has seen the run waiting through the router.
+def hs071_through_router(procs, tmp_path, site: site_mod.Site, zenohd: str | None = None):
+    """`gaitopt router --site` (or, given its path, zenohd with the site's zenohd.json5) on
+    TLS and an hs071 coordinator (batch size 1) connected to it, with an admin session that
+    has seen the run waiting through the router.
     (router process, coordinator process, admin Peer, the router's endpoint)."""
     rport, cport = free_port(), free_port()
     rep = f"tls/127.0.0.1:{rport}"
     s = ["--site", str(site.dir)]
-    router = procs.start("router", "router", "--listen", rep, *s)
+    if zenohd is None:
+        router = procs.start("router", "router", "--listen", rep, *s)
+    else:
+        router = procs.start("zenohd", "-c", str(site.dir / "zenohd.json5"), "-l", rep, program=zenohd)
     cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1)
     coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
                         "--listen", f"tls/127.0.0.1:{cport}", "--connect", rep, *s)

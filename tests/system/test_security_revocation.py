@@ -255,3 +255,37 @@ def test_through_a_router_the_router_shuts_out_a_revoked_worker(tmp_path, procs,
         p.send_signal(signal.SIGTERM)
     for p in (w, router):
         assert wait_exit(p, procs=procs) == 0, procs.logs()
+
+
+def test_zenohd_with_the_sites_config_checks_passwords_and_shuts_out_a_revoked_worker(tmp_path, procs,
+                                                                                       secure_reference):
+    """zenohd itself (not our Python router) run with the zenohd.json5 that `site init
+    --password-auth` writes: TLS, the router's access control, user-password authentication
+    against passwords.txt. A revoked worker, and a valid certificate with a wrong password,
+    cannot open a session through it; the valid worker ends the run with the reference bits."""
+    from zenohd_bin import find_zenohd
+    zenohd, why = find_zenohd()
+    if zenohd is None:
+        pytest.skip(why)
+    sdir = tmp_path / "site"
+    site_cmd("init", str(sdir), "--password-auth")
+    site = site_mod.load_site(sdir)
+    good, bad = add_worker(site, "good"), add_worker(site, "bad")
+    site_cmd("revoke", str(sdir), "bad")
+    router, coord, admin, rep = hs071_through_router(procs, tmp_path, site_mod.load_site(sdir), zenohd=zenohd)
+    try:
+        assert isinstance(asks_run(site_mod.session_settings(good, "worker"), rep), m.RunInfo)
+        for label, st in [("revoked worker", site_mod.session_settings(bad, "worker")),
+                          ("wrong password", _settings(good, "worker", "z" * 48)),
+                          ("no password", _settings(good, "worker", None))]:
+            got = asks_run(st, rep)
+            assert isinstance(got, Exception) and "Unable to connect" in str(got), (label, got)
+        w = procs.start("good", "worker", "--connect", rep, "--site", str(good.dir), "--id", "good")
+        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
+    finally:
+        admin.close()
+    assert read_result(tmp_path / "run")["x_sha256"] == secure_reference["x_sha256"]
+    w.send_signal(signal.SIGTERM)
+    assert wait_exit(w, procs=procs) == 0, procs.logs()
+    router.send_signal(signal.SIGINT)  # zenohd stops on SIGINT
+    assert wait_exit(router, procs=procs) in (0, -signal.SIGINT), procs.logs()
