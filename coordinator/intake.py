@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from model.api import value_error
-from protocol import codec
+from protocol import codec, keys
 from protocol import messages as m
 from protocol.session import Incoming
 
@@ -22,13 +22,17 @@ from .sqp import EvalResult
 
 
 class ResultIntake:
-    def _holder_of(self, r: m.ResultMsg, kind: str):
+    def _holder_of(self, r: m.ResultMsg, kind: str, cred: str | None):
         """(r with worker_id = the identity its lease token was given to, None), or (None,
-        (reason, refused counter)) when the token is not one of a lease covering the job:
-        who answered is the lease's holder, never the name in the payload."""
+        (reason, refused counter)) when the token is not one of a lease covering the job, or
+        the query came on the key of another credential than the lease's (``cred``: the key's,
+        keys.credential_of): who answered is the lease's holder, never the name in the payload."""
         rec, why = self.tokens.lookup(r.token, r.batch_id, r.index)
         if rec is None:
             return None, (f"ResultMsg.token: {why}", kind)
+        if cred is None or keys.credential_of_identity(rec.identity) != cred:
+            return None, (f"ResultMsg.token: the lease was given to a session of another worker "
+                          f"credential than this result's key ({cred})", "result_wrong_credential")
         return dataclasses.replace(r, worker_id=rec.identity), None
 
     def _take_worker_error(self, r: m.ResultMsg) -> m.Ack:
@@ -73,7 +77,7 @@ class ResultIntake:
         if err:
             return self._reject(inc, err)
         r, why = self._holder_of(r, "worker_error_without_lease" if m.is_worker_error(r.ok, r.reason)
-                                 else "result_without_lease")
+                                 else "result_without_lease", keys.credential_of(inc.key))
         if r is None:
             return self._reject(inc, why[0], refused=why[1])
         if r.worker_id in self.barred and not m.is_worker_error(r.ok, r.reason):
@@ -108,7 +112,7 @@ class ResultIntake:
             return self._reject(inc, err)
         bound, ident = [], None
         for i, r in enumerate(rb.results):
-            b, why = self._holder_of(r, "result_without_lease")
+            b, why = self._holder_of(r, "result_without_lease", keys.credential_of(inc.key))
             if b is None:
                 return self._reject(inc, f"ResultBatch.results[{i}]: {why[0]}", refused=why[1])
             if ident is not None and b.worker_id != ident:

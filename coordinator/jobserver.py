@@ -182,8 +182,8 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         session.serve(keys.RUN, "run", self.inbox)
         session.serve(keys.STATUS_ANY, "status", self.status_inbox)
         session.serve(keys.status(rid), "status", self.status_inbox)
-        session.serve(keys.lease(rid), "lease", self.inbox)
-        session.serve(keys.result(rid), "result", self.inbox)
+        session.serve(keys.lease_all(rid), "lease", self.inbox)
+        session.serve(keys.result_all(rid), "result", self.inbox)
         session.serve(keys.batch_all(rid), "batch", self.inbox)
         session.watch_liveliness(keys.workers_all(rid), "live", self.inbox)
 
@@ -424,9 +424,10 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
             inc.drop()  # no-op once replied; a query must always be finalized
 
     def _on_liveliness(self, ev: LivelinessEvent) -> None:
-        wid = keys.worker_of_token(ev.key)
-        if wid is None:
+        got = keys.worker_of_token(ev.key)
+        if got is None:
             return
+        wid = keys.bound_identity(*got)
         if ev.alive and self._rejoin is not None:
             self._rejoin[1].discard(wid)  # back on the new session
         if not self.status.token(wid, ev.alive):

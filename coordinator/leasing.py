@@ -22,6 +22,12 @@ from .sqp import EvalResult
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
 
 
+def barred_credential(cred: str) -> str:
+    """The entry of the barred set (and barred.json) that bars every session of a worker
+    certificate (coordinator/verification.py bars a liar's credential with its identity)."""
+    return f"credential:{cred}"
+
+
 class LeasingServer:
     def _on_lease(self, inc: Incoming, req: m.LeaseRequest) -> None:
         err = self._check_run_worker(req.run_id, req.worker_id)
@@ -29,11 +35,14 @@ class LeasingServer:
             err = f"LeaseRequest.max_jobs: must be >= 1, got {req.max_jobs}"
         if err:
             return self._reject(inc, err)
+        cred = keys.credential_of(inc.key)
+        if cred is None:
+            return self._reject(inc, f"lease key {inc.key}: no credential chunk (gaitopt/RUN/lease/CRED)")
         try:
-            ident = keys.worker_identity(req.worker_id, req.worker_key)
+            ident = keys.bound_identity(cred, keys.worker_identity(req.worker_id, req.worker_key))
         except ValueError as exc:
             return self._reject(inc, f"LeaseRequest.worker_key: {exc}", refused="bad_worker_key")
-        if ident in self.barred:
+        if ident in self.barred or barred_credential(cred) in self.barred:
             return self._reject(inc, "this worker is barred: its answers were contradicted by "
                                      "two other workers", refused="barred")
         inc.reply(self._lease_answer(ident, req.host, req.max_jobs))
@@ -50,7 +59,8 @@ class LeasingServer:
             self.status.refused["no_liveliness"] = self.status.refused.get("no_liveliness", 0) + 1
             return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.1,
                                          reason="no liveliness token for this worker yet"))
-        if worker_id in self.barred:  # (a LeaseRequest of a barred worker is refused before)
+        if worker_id in self.barred or barred_credential(keys.credential_of_identity(worker_id)) in self.barred:
+            # (a LeaseRequest of a barred worker is refused before; this is the piggybacked one)
             return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0, reason="this worker is barred"))
         self.status.seen(worker_id, host)
         now = time.monotonic()

@@ -44,6 +44,13 @@ class WorkerStat:
         from protocol.keys import name_of_identity
         return name_of_identity(self.id)
 
+    @property
+    def credential(self) -> str:
+        """The worker certificate its session authenticated with (protocol.keys), or
+        "anonymous" without a site."""
+        from protocol.keys import credential_of_identity
+        return credential_of_identity(self.id)
+
 
 def _num(v: Any) -> float | None:
     """JSON-safe float (None for missing/non-finite)."""
@@ -178,7 +185,8 @@ class Status:
             "evals_per_s": round(rate, 3),
             "eta_s": None if eta is None else round(eta, 2),
             "workers": [
-                {"id": w.name, "identity": w.id, "host": w.host, "jobs_done": w.jobs_done,
+                {"id": w.name, "identity": w.id, "credential": w.credential, "host": w.host,
+                 "jobs_done": w.jobs_done,
                  "in_flight": int(self.in_flight_by_worker.get(w.id, 0)),
                  "last_seen": round(w.last_seen, 3), "alive": w.alive}
                 for w in sorted(self.workers.values(), key=lambda w: w.id)
@@ -239,10 +247,11 @@ def format_table(doc: dict) -> str:
     workers = doc.get("workers") or []
     if workers:
         now = doc.get("time") or time.time()
-        lines.append(f"  {'id':<32} {'host':<20} {'jobs_done':>9} {'leased':>6} {'last_seen':>10} alive")
+        lines.append(f"  {'id':<32} {'credential':<16} {'host':<20} {'jobs_done':>9} {'leased':>6} "
+                     f"{'last_seen':>10} alive")
         for w in workers:
             ago = now - w["last_seen"] if w.get("last_seen") else None
-            lines.append(f"  {w['id']:<32} {w.get('host', ''):<20} {w['jobs_done']:>9} "
+            lines.append(f"  {w['id']:<32} {w.get('credential', ''):<16} {w.get('host', ''):<20} {w['jobs_done']:>9} "
                          f"{w.get('in_flight', 0):>6} "
                          f"{_fmt(ago, '.1f') + ' s ago':>10} {'yes' if w.get('alive') else 'no'}")
     return "\n".join(lines)

@@ -88,6 +88,20 @@ class WorkerRegistry:
         return f"{CN_PREFIX}{name}.{max(gens, default=0) + 1}"
 
 
+def credential_of_cn(common_name: str) -> str:
+    """The credential name a worker certificate's common name stands for in the run's keys
+    (protocol/keys.py): "shared" for site init's gaitopt-worker, "NAME.K" for
+    gaitopt-worker-NAME.K. CredentialError for any other name."""
+    if common_name == SHARED_CN:
+        return SHARED
+    rest = common_name[len(CN_PREFIX):] if common_name.startswith(CN_PREFIX) else ""
+    name, dot, k = rest.rpartition(".")
+    if not (dot and NAME_RE.fullmatch(name) and k.isdigit()):
+        raise CredentialError(f"{common_name!r} is not a worker certificate's common name "
+                              f"({SHARED_CN} or {CN_PREFIX}NAME.K)")
+    return rest
+
+
 def default_registry() -> WorkerRegistry:
     """A site without workers.toml: the shared worker certificate, admitted."""
     return WorkerRegistry(credentials=(WorkerCredential(name=SHARED, common_name=SHARED_CN, issued=""),))

@@ -46,10 +46,21 @@ SITE_FILE = "site.toml"
 ENV_SITE = "GAITOPT_SITE"  # default for --site
 
 # Key expressions of the run's protocol, by who asks (protocol/keys.py).
-WORK_KEYS = (keys.RUN, f"{keys.ROOT}/*/lease", f"{keys.ROOT}/*/result", f"{keys.ROOT}/*/batch/*")
+WORK_KEYS = (keys.RUN, f"{keys.ROOT}/*/lease/*", f"{keys.ROOT}/*/result/*", f"{keys.ROOT}/*/batch/*")
 STATUS_KEYS = (keys.RUN, keys.STATUS_ANY, keys.STATUS_ALL_RUNS)
-TOKEN_KEYS = (f"{keys.ROOT}/*/workers/*",)
+TOKEN_KEYS = (f"{keys.ROOT}/*/workers/*/*",)
 ALL_KEYS = (f"{keys.ROOT}/**",)
+
+
+def worker_keys(cred: str) -> tuple[str, ...]:
+    """The work keys one worker credential may query (its own lease and result keys: how the
+    coordinator knows which certificate sent a query, protocol/keys.py)."""
+    return (keys.RUN, f"{keys.ROOT}/*/lease/{cred}", f"{keys.ROOT}/*/result/{cred}", f"{keys.ROOT}/*/batch/*")
+
+
+def worker_token_keys(cred: str) -> tuple[str, ...]:
+    """The liveliness token keys one worker credential may declare."""
+    return (f"{keys.ROOT}/*/workers/{cred}/*",)
 
 
 class SiteError(ValueError):
@@ -96,6 +107,17 @@ class Site:
     @property
     def dictionary(self) -> Path:
         return self.dir / creds_mod.DICTIONARY_FILE
+
+    def worker_credential(self) -> str:
+        """The credential name of this site's worker certificate (worker.pem's common name
+        through creds.credential_of_cn: what the worker's keys carry); SiteError if the
+        certificate cannot be read or is not a worker's."""
+        from .pki import PKIError, certificate_facts
+        try:
+            cn = certificate_facts(self.cert("worker")[0])["subject_cn"]
+            return creds_mod.credential_of_cn(cn)
+        except (PKIError, creds_mod.CredentialError) as exc:
+            raise SiteError(f"site {self.dir}: worker.pem: {exc}") from None
 
     def admitted_workers(self) -> tuple[str, ...]:
         """Common names of the worker credentials that are not revoked (workers.toml)."""
@@ -266,12 +288,17 @@ def access_control(role: str, workers: Sequence[str] = (COMMON_NAMES["worker"],)
         if need_user and who in OPENERS[role]:
             subj["usernames"] = [cn[who]]
         subjects_of[who] = [subj]
+    # one subject per worker certificate, each allowed only the keys with its own credential
+    # name (keys.py): zenoh then tells the coordinator, by the key, which certificate asked
     workers = list(dict.fromkeys(workers))
-    if need_user and "worker" in OPENERS[role]:
-        subjects_of["worker"] = [{"id": f"worker-{i}", "cert_common_names": [w], "usernames": [w]}
-                                 for i, w in enumerate(workers)]
-    else:
-        subjects_of["worker"] = [{"id": "worker", "cert_common_names": workers}] if workers else []
+    worker_whos: list[tuple[str, str]] = []  # (who, credential)
+    for i, w in enumerate(workers):
+        who = f"worker-{i}"
+        subj = {"id": who, "cert_common_names": [w]}
+        if need_user and "worker" in OPENERS[role]:
+            subj["usernames"] = [w]
+        subjects_of[who] = [subj]
+        worker_whos.append((who, creds_mod.credential_of_cn(w)))
 
     def allow(who: str, rid: str, messages, flow, key_exprs) -> None:
         if not subjects_of[who]:
@@ -283,11 +310,17 @@ def access_control(role: str, workers: Sequence[str] = (COMMON_NAMES["worker"],)
                 return
         policies.append((who, [rid]))
 
+    def allow_worker_in(who: str, cred: str) -> None:  # what one worker may send a server
+        allow(who, f"{who}-queries-in", ["query"], "ingress", worker_keys(cred))
+        allow(who, f"{who}-replies-out", ["reply"], "egress", worker_keys(cred))
+        allow(who, f"{who}-tokens-in", ["liveliness_token"], "ingress", worker_token_keys(cred))
+
     if role == "coordinator":
-        for who in ("worker", "router"):
-            allow(who, f"{who}-queries-in", ["query"], "ingress", WORK_KEYS)
-            allow(who, f"{who}-replies-out", ["reply"], "egress", WORK_KEYS)
-            allow(who, f"{who}-tokens-in", ["liveliness_token"], "ingress", TOKEN_KEYS)
+        for who, cred in worker_whos:
+            allow_worker_in(who, cred)
+        allow("router", "router-queries-in", ["query"], "ingress", WORK_KEYS)
+        allow("router", "router-replies-out", ["reply"], "egress", WORK_KEYS)
+        allow("router", "router-tokens-in", ["liveliness_token"], "ingress", TOKEN_KEYS)
         allow("admin", "admin-queries-in", ["query"], "ingress", STATUS_KEYS)
         allow("admin", "admin-replies-out", ["reply"], "egress", STATUS_KEYS)
         allow("router", "router-status-in", ["query"], "ingress", STATUS_KEYS)
@@ -304,10 +337,9 @@ def access_control(role: str, workers: Sequence[str] = (COMMON_NAMES["worker"],)
             allow(who, f"{who}-queries-out", ["query"], "egress", STATUS_KEYS)
             allow(who, f"{who}-replies-in", ["reply"], "ingress", STATUS_KEYS)
     elif role == "router":
-        allow("worker", "worker-queries-in", ["query"], "ingress", WORK_KEYS)
-        allow("worker", "worker-replies-out", ["reply"], "egress", WORK_KEYS)
-        allow("worker", "worker-tokens-in", ["liveliness_token"], "ingress", TOKEN_KEYS)
-        allow("worker", "worker-declares-out", ["declare_queryable"], "egress", ALL_KEYS)
+        for who, cred in worker_whos:
+            allow_worker_in(who, cred)
+            allow(who, f"{who}-declares-out", ["declare_queryable"], "egress", ALL_KEYS)
         allow("admin", "admin-queries-in", ["query"], "ingress", STATUS_KEYS)
         allow("admin", "admin-replies-out", ["reply"], "egress", STATUS_KEYS)
         allow("admin", "admin-declares-out", ["declare_queryable"], "egress", ALL_KEYS)

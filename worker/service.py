@@ -85,6 +85,9 @@ class Worker:
         self.identity = keys.worker_identity(config.worker_id, self.key)
         self.site = site_mod.resolve(config.site or None)
         site_mod.check_endpoints(config.connect, self.site, config.insecure)  # fail at start
+        # the name of our certificate in the run's keys (protocol/keys.py): the access
+        # control lets our session use only keys with it, so it proves nothing we could forge
+        self.cred = self.site.worker_credential() if self.site is not None else keys.ANONYMOUS
         self.problems = ProblemCache(problem_factory)
         self._open_session = open_session or site_mod.open_role_session
         self.stop = stop
@@ -145,7 +148,7 @@ class Worker:
         if info.run_id != self.run_id:
             self._forget_run()
             self.run_id = info.run_id
-            self.token = self.session.token(keys.worker_token(self.run_id, self.identity))
+            self.token = self.session.token(keys.worker_token(self.run_id, self.identity, self.cred))
             self.log(f"serving run {self.run_id} (problem {info.problem}, state {info.state})")
         return True
 
@@ -202,7 +205,7 @@ class Worker:
         what = (f"result {msg.batch_id}/{msg.index}" if isinstance(msg, m.ResultMsg)
                 else f"results {msg.batch_id}/{[r.index for r in msg.results][:8]}")
         while True:
-            ack = self._query(keys.result(self.run_id), msg, expect)
+            ack = self._query(keys.result(self.run_id, self.cred), msg, expect)
             if isinstance(ack, m.Ack):
                 return [ack.status]
             if isinstance(ack, m.AckBatch):
@@ -303,7 +306,7 @@ class Worker:
         five in a row without one, the run is looked up again (resumed, or a new one)."""
         req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id, host=self.cfg.host,
                              max_jobs=self.cfg.max_jobs, worker_key=self.key)
-        rep = self._query(keys.lease(self.run_id), req, (m.Lease, m.NoWork))
+        rep = self._query(keys.lease(self.run_id, self.cred), req, (m.Lease, m.NoWork))
         if rep is not None:
             self._lease_failures = 0
             return rep

@@ -146,7 +146,7 @@ def test_lease_whose_reply_was_lost_is_requeued(tmp_path, procs, reference):
         client.session.token(keys.worker_token(doc["run_id"], keys.worker_identity("ghost", wkey)))
         ask = codec.encode(m.LeaseRequest(run_id=doc["run_id"], worker_id="ghost", host="test",
                                           max_jobs=1, worker_key=wkey))
-        key = f"gaitopt/{doc['run_id']}/lease"
+        key = keys.lease(doc["run_id"])
 
         def lease():
             rep = client.request(key, ask, timeout=5.0)
@@ -277,7 +277,7 @@ def test_a_job_that_loses_three_workers_is_answered_as_failed(tmp_path, procs):
             wid, wkey = f"fake{k}", f"{k:032x}"
             ident = keys.worker_identity(wid, wkey)
             tok = client.session.token(keys.worker_token(rid, ident))
-            status_until(client, lambda d: any(w["identity"] == ident and w["alive"]
+            status_until(client, lambda d: any(w["identity"] == keys.bound_identity(keys.ANONYMOUS, ident) and w["alive"]
                                                 for w in d["workers"]), f"{wid} seen", procs)
             rep = client.request(keys.lease(rid), codec.encode(m.LeaseRequest(
                 run_id=rid, worker_id=wid, host="test", max_jobs=1, worker_key=wkey)))

@@ -23,6 +23,8 @@ from protocol import messages as m
 from protocol.transport import open_session
 from secure_peers import Peer, encode_unchecked, hs071_through_router, load_new_site, try_or_none
 
+SHARED = "shared"  # the credential of the site's shared worker certificate (protocol/keys.py)
+
 pytestmark = pytest.mark.slow
 
 
@@ -59,7 +61,7 @@ def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, secure_referen
         # worker certificate reads no status
         lease_req = m.LeaseRequest(run_id=rid, worker_id="g", host="h", max_jobs=8,
                                    worker_key=secrets.token_hex(16))
-        assert guest.ask(keys.lease(rid), lease_req, 2.0) is None
+        assert guest.ask(keys.lease(rid, SHARED), lease_req, 2.0) is None
         assert guest.ask(keys.batch(rid, 0), m.BatchQuery(run_id=rid, batch_id=0, worker_id="g"), 2.0) is None
         assert mallory.status() is None
         # (5) without a lease token the batch (current x, problem config) is not handed out
@@ -68,16 +70,16 @@ def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, secure_referen
 
         # (4) lease requests under ever new names without a liveliness token get nothing
         for k in range(20):
-            rep = mallory.ask(keys.lease(rid), dataclasses.replace(
+            rep = mallory.ask(keys.lease(rid, SHARED), dataclasses.replace(
                 lease_req, worker_id=f"ghost{k}", worker_key=secrets.token_hex(16)))
             assert isinstance(rep, m.NoWork) and "liveliness" in rep.reason, rep
         # (4) hoarders with tokens: one job each while unproven, never answered
         hoarded = []
         for k in range(3):
             wkey = secrets.token_hex(16)
-            mallory.session.token(keys.worker_token(rid, keys.worker_identity(f"hoard{k}", wkey)))
+            mallory.session.token(keys.worker_token(rid, keys.worker_identity(f"hoard{k}", wkey), SHARED))
             req = dataclasses.replace(lease_req, worker_id=f"hoard{k}", worker_key=wkey)
-            lease = wait_for(lambda: isinstance(r := mallory.ask(keys.lease(rid), req), m.Lease) and r,
+            lease = wait_for(lambda: isinstance(r := mallory.ask(keys.lease(rid, SHARED), req), m.Lease) and r,
                              f"a lease for hoard{k}", procs=procs)
             assert len(lease.jobs) == 1  # probation: one job at a time
             hoarded.append(lease)
@@ -86,7 +88,7 @@ def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, secure_referen
         with pytest.raises(codec.ProtocolError, match="exceeds the limit"):
             codec.encode(huge)  # our own side never sends it
         raw = encode_unchecked(huge)
-        rep = mallory.ask(keys.lease(rid), raw)
+        rep = mallory.ask(keys.lease(rid, SHARED), raw)
         assert isinstance(rep, m.ErrorReply) and "exceeds the limit" in rep.reason and len(rep.reason) < 300
 
         # an honest worker joins; the hoarded jobs are taken over once it has proven itself
@@ -100,25 +102,27 @@ def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, secure_referen
         batch = doc["batch_id"]
 
         # (2) results under the honest worker's name and identity, without its lease token
-        forged = m.ResultMsg(run_id=rid, batch_id=batch, index=0, worker_id=honest["identity"],
+        honest_ident = honest["identity"].partition(":")[2]  # status shows CREDENTIAL:IDENTITY
+        assert honest["identity"] == f"{SHARED}:{honest_ident}" and honest["credential"] == SHARED
+        forged = m.ResultMsg(run_id=rid, batch_id=batch, index=0, worker_id=honest_ident,
                              cost=0.0, eq=np.zeros(1), ineq=np.zeros(1), ok=True, reason="",
                              cpu_s=0.0, token=secrets.token_hex(16))
-        for wid in ("wA", honest["identity"]):
-            rep = mallory.ask(keys.result(rid), dataclasses.replace(forged, worker_id=wid))
+        for wid in ("wA", honest_ident):
+            rep = mallory.ask(keys.result(rid, SHARED), dataclasses.replace(forged, worker_id=wid))
             assert isinstance(rep, m.ErrorReply) and "token" in rep.reason, rep
         # (2) a hoarder's real token does not cover another job
         other = next(i for i in range(4) if i != hoarded[0].jobs[0].index)
-        rep = mallory.ask(keys.result(rid), dataclasses.replace(
+        rep = mallory.ask(keys.result(rid, SHARED), dataclasses.replace(
             forged, batch_id=hoarded[0].batch_id, index=other, token=hoarded[0].token))
         assert isinstance(rep, m.ErrorReply), rep
         # (3) forged worker errors under invented names and under the honest worker's
         for wid in ("inv1", "inv2", "inv3", "wA"):
-            rep = mallory.ask(keys.result(rid), dataclasses.replace(
+            rep = mallory.ask(keys.result(rid, SHARED), dataclasses.replace(
                 forged, worker_id=wid, ok=False, reason=m.WORKER_ERROR + "forged"))
             assert isinstance(rep, m.ErrorReply) and "token" in rep.reason, rep
         # (4) a flood of garbage queries does not stop the main loop for long
         t0 = time.monotonic()
-        replies = [mallory.session._z.get(keys.result(rid), payload=b"GOPT" + bytes(40), timeout=30.0)
+        replies = [mallory.session._z.get(keys.result(rid, SHARED), payload=b"GOPT" + bytes(40), timeout=30.0)
                    for _ in range(1500)]
         for r in replies:
             for _ in r:
@@ -175,12 +179,13 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, s
         for k in range(2):
             wkey = secrets.token_hex(16)
             idents.append(keys.worker_identity(f"bat{k}", wkey))
-            mallory.session.token(keys.worker_token(rid, idents[-1]))
+            mallory.session.token(keys.worker_token(rid, idents[-1], SHARED))
             req = m.LeaseRequest(run_id=rid, worker_id=f"bat{k}", host="h", max_jobs=8, worker_key=wkey)
-            leases.append(wait_for(lambda: isinstance(r := mallory.ask(keys.lease(rid), req), m.Lease) and r,
+            leases.append(wait_for(lambda: isinstance(r := mallory.ask(keys.lease(rid, SHARED), req), m.Lease) and r,
                                    f"a lease for bat{k}", procs=procs))
         l0, l1 = leases
-        assert l0.token and l0.token != l1.token and l0.worker == idents[0] and len(l0.jobs) == 1
+        assert l0.token and l0.token != l1.token and len(l0.jobs) == 1
+        assert l0.worker == keys.bound_identity(SHARED, idents[0])
         ann = mallory.ask(keys.batch(rid, l0.batch_id), m.BatchQuery(
             run_id=rid, batch_id=l0.batch_id, worker_id="bat0", token=l0.token))
         assert isinstance(ann, m.BatchAnnounce)
@@ -204,24 +209,24 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, s
             batch(lie0, r1),  # both tokens real and covering, but of two identities
         ]
         for rb in forged:
-            rep = mallory.ask(keys.result(rid), rb)
+            rep = mallory.ask(keys.result(rid, SHARED), rb)
             assert isinstance(rep, m.ErrorReply) and "token" in rep.reason, rep  # no AckBatch, no lease
         doc = admin.status()
         assert doc["refused"].get("result_without_lease") == len(forged), doc["refused"]
         assert all(x["jobs_done"] == 0 for x in doc["workers"]), doc["workers"]
 
         # the honest batch: acked, and the next lease (new token, same identity) rides along
-        rep = mallory.ask(keys.result(rid), batch(r0))
+        rep = mallory.ask(keys.result(rid, SHARED), batch(r0))
         assert isinstance(rep, m.AckBatch) and [a.status for a in rep.acks] == ["accepted"], rep
         nxt = rep.lease
         assert isinstance(nxt, m.Lease) and nxt.jobs, nxt
-        assert nxt.worker == idents[0] and len(nxt.token) == 32 and nxt.token not in (l0.token, l1.token)
+        assert nxt.worker == keys.bound_identity(SHARED, idents[0]) and len(nxt.token) == 32 and nxt.token not in (l0.token, l1.token)
         answers = [worker_evaluate.evaluate_job(ctx, j, "bat0", rid, nxt.token) for j in nxt.jobs]
         # the old lease's token does not cover the new lease's jobs
-        rep = mallory.ask(keys.result(rid), batch(*[dataclasses.replace(a, token=l0.token) for a in answers],
+        rep = mallory.ask(keys.result(rid, SHARED), batch(*[dataclasses.replace(a, token=l0.token) for a in answers],
                                                   next_jobs=0))
         assert isinstance(rep, m.ErrorReply) and "token" in rep.reason, rep
-        rep = mallory.ask(keys.result(rid), batch(*answers, next_jobs=0))
+        rep = mallory.ask(keys.result(rid, SHARED), batch(*answers, next_jobs=0))
         assert isinstance(rep, m.AckBatch) and rep.lease is None
         assert {a.status for a in rep.acks} <= {"accepted", "duplicate"}, rep
 
@@ -277,7 +282,7 @@ def _hijack_probe(tmp_path, procs, site) -> tuple[int, object]:
     try:
         rid = wait_for(lambda: (d := admin.status()) and d.get("run_id"), "a run id", procs=procs)
         stolen: queue.Queue = queue.Queue()
-        for key in (keys.RUN, keys.STATUS_ANY, keys.lease(rid), keys.result(rid), keys.batch_all(rid)):
+        for key in (keys.RUN, keys.STATUS_ANY, keys.lease(rid, SHARED), keys.result(rid, SHARED), keys.batch_all(rid)):
             thief.session.serve(key, "thief", stolen)
         time.sleep(1.0)  # let the declarations propagate (they are refused, or routed)
         infos = []
@@ -317,8 +322,8 @@ def test_a_query_flood_is_rate_limited_per_peer(tmp_path, procs, site, secure_re
                        "state waiting", procs=procs)["run_id"]
         req = codec.encode(m.LeaseRequest(run_id=rid, worker_id="flood", host="h", max_jobs=8,
                                           worker_key=secrets.token_hex(16)))
-        pending = [mallory.session._z.get(keys.lease(rid), payload=req, timeout=30.0) for _ in range(600)]
-        pending += [mallory.session._z.get(keys.result(rid), payload=b"GOPT" + bytes(40), timeout=30.0)
+        pending = [mallory.session._z.get(keys.lease(rid, SHARED), payload=req, timeout=30.0) for _ in range(600)]
+        pending += [mallory.session._z.get(keys.result(rid, SHARED), payload=b"GOPT" + bytes(40), timeout=30.0)
                     for _ in range(600)]
         limited = 0
         for r in pending:

@@ -6,11 +6,14 @@ coordinator's session is configured with; with `site init --password-auth`, zeno
 user-password authentication is a second factor bound to the certificate."""
 from __future__ import annotations
 
+import dataclasses
 import json
+import secrets
 import signal
 import subprocess
 import time
 
+import numpy as np
 import pytest
 
 from helpers_proc import GAITOPT, free_port, read_result, wait_exit, wait_for, write_hs071_config
@@ -289,3 +292,61 @@ def test_zenohd_with_the_sites_config_checks_passwords_and_shuts_out_a_revoked_w
     assert wait_exit(w, procs=procs) == 0, procs.logs()
     router.send_signal(signal.SIGINT)  # zenohd stops on SIGINT
     assert wait_exit(router, procs=procs) in (0, -signal.SIGINT), procs.logs()
+
+
+def test_the_certificate_not_the_payload_says_which_worker_answered(tmp_path, procs, secure_reference):
+    """Worker identity from the authenticated session: each worker certificate may use only
+    the keys with its own credential name (the access control), so the key a query came on
+    says which certificate sent it. A session of certificate b cannot use a's keys at all
+    (nothing answers), and a result for a's lease sent on b's own key, with a's real lease
+    token, is refused and counted; status shows each worker's credential; a's result on its
+    own key is taken, and the run ends with the reference bits."""
+    site = load_new_site(tmp_path / "site")
+    a, b = add_worker(site, "a"), add_worker(site, "b")
+    assert a.worker_credential() == "a.1" and b.worker_credential() == "b.1"
+    ep = f"tls/127.0.0.1:{free_port()}"
+    cfg = write_hs071_config(tmp_path / "run.toml", batch_size=1, lease_timeout_s=30.0)
+    coord = procs.start("coord", "coordinator", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
+                        "--listen", ep, "--site", str(site.dir))
+    admin = wait_for(lambda: try_or_none(lambda: Peer(site, "admin", ep)), "an admin session", procs=procs)
+    pa, pb = Peer(a, "worker", ep), Peer(b, "worker", ep)
+    try:
+        rid = wait_for(lambda: (d := admin.status()) and d["state"] == "waiting" and d["run_id"],
+                       "state waiting", procs=procs)
+        ka, kb = secrets.token_hex(16), secrets.token_hex(16)
+        ia, ib = keys.worker_identity("wa", ka), keys.worker_identity("wb", kb)
+        pa.session.token(keys.worker_token(rid, ia, "a.1"))
+        pb.session.token(keys.worker_token(rid, ib, "b.1"))
+        pb.session.token(keys.worker_token(rid, keys.worker_identity("posing", kb), "a.1"))  # denied
+        req_a = m.LeaseRequest(run_id=rid, worker_id="wa", host="ha", max_jobs=1, worker_key=ka)
+        lease = wait_for(lambda: isinstance(r := pa.ask(keys.lease(rid, "a.1"), req_a), m.Lease) and r,
+                         "a lease for a", procs=procs)
+        assert lease.worker == keys.bound_identity("a.1", ia)
+        # b on a's keys: the access control drops it, nothing answers
+        req_b = m.LeaseRequest(run_id=rid, worker_id="wb", host="hb", max_jobs=1, worker_key=kb)
+        assert pb.ask(keys.lease(rid, "a.1"), req_b, 2.0) is None
+        job = lease.jobs[0]
+        res = m.ResultMsg(run_id=rid, batch_id=lease.batch_id, index=job.index, worker_id="wa",
+                          cost=0.0, eq=np.zeros(1), ineq=np.zeros(1), ok=True, reason="", cpu_s=0.0,
+                          token=lease.token)
+        assert pb.ask(keys.result(rid, "a.1"), res, 2.0) is None
+        # a's real token on b's own key: refused, counted
+        rep = pb.ask(keys.result(rid, "b.1"), res)
+        assert isinstance(rep, m.ErrorReply) and "another worker credential" in rep.reason, rep
+        doc = admin.status()
+        assert doc["refused"].get("result_wrong_credential") == 1, doc["refused"]
+        by_id = {w["id"]: w for w in doc["workers"]}
+        assert by_id["wa"]["credential"] == "a.1" and by_id["wb"]["credential"] == "b.1"
+        assert "posing" not in by_id  # its token under a's name never reached the coordinator
+        # a hands its lease back the honest way (a worker error requeues the job), then a real
+        # worker with a's certificate serves the run to its end
+        rep = pa.ask(keys.result(rid, "a.1"), dataclasses.replace(res, ok=False, reason=m.WORKER_ERROR + "test"))
+        assert isinstance(rep, m.Ack), rep
+        w = procs.start("worker-a", "worker", "--connect", ep, "--site", str(a.dir), "--id", "real-a")
+        assert wait_exit(coord, timeout=180, procs=procs) == 0, procs.logs()
+    finally:
+        for p in (admin, pa, pb):
+            p.close()
+    assert read_result(tmp_path / "run")["x_sha256"] == secure_reference["x_sha256"]
+    w.send_signal(signal.SIGTERM)
+    assert wait_exit(w, procs=procs) == 0, procs.logs()

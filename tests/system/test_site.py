@@ -130,12 +130,12 @@ def test_add_worker_and_revoke(tmp_path):
     def admitted(role="coordinator"):
         s = site_mod.load_site(site.dir)
         acl = site_mod.session_settings(s, role)["access_control"]
-        return next(x["cert_common_names"] for x in acl["subjects"] if x["id"] == "worker")
+        return [cn for x in acl["subjects"] if x["id"].startswith("worker-") for cn in x["cert_common_names"]]
 
     def zenohd_admitted():
         zd = (site.dir / "zenohd.json5").read_text()
         acl = json.loads(zd[zd.index("{"):])["access_control"]
-        return next(x["cert_common_names"] for x in acl["subjects"] if x["id"] == "worker")
+        return [cn for x in acl["subjects"] if x["id"].startswith("worker-") for cn in x["cert_common_names"]]
 
     assert admitted() == admitted("router") == zenohd_admitted() == ["gaitopt-worker", "gaitopt-worker-node1.1"]
     again = run("add-worker", d, "node1")

@@ -223,7 +223,7 @@ def test_barred_workers_are_kept_in_the_run_dir(tmp_path):
     served = Served(run_id="r1", problem="hs071", problem_toml="", spec=spec, lease_timeout_s=30.0,
                     batch_size=1, barred_path=path)
     wkey = secrets.token_hex(16)
-    liar = keys.worker_identity("liar", wkey)
+    liar = keys.bound_identity(keys.ANONYMOUS, keys.worker_identity("liar", wkey))
     with hub.open() as coord:
         srv = JobServer(served, coord, stop, log=lambda t: None)
         srv._bar(liar, "a test")

@@ -242,15 +242,25 @@ def test_no_pickle_anywhere_in_protocol():
 
 
 def test_keys():
-    assert keys.lease("r1") == "gaitopt/r1/lease"
-    assert keys.result("r1") == "gaitopt/r1/result"
+    assert keys.lease("r1") == "gaitopt/r1/lease/anonymous"
+    assert keys.lease("r1", "node1.2") == "gaitopt/r1/lease/node1.2"
+    assert keys.result("r1", "shared") == "gaitopt/r1/result/shared"
+    assert keys.credential_of("gaitopt/r1/result/node1.2") == "node1.2"
+    assert keys.credential_of("gaitopt/r1/lease/shared") == "shared"
+    for not_one in ("gaitopt/r1/result", "gaitopt/r1/status/x", "gaitopt/r1/result/a$b", "other/r1/lease/x"):
+        assert keys.credential_of(not_one) is None
     assert keys.status("r1") == "gaitopt/r1/status"
     assert keys.batch("r1", 12) == "gaitopt/r1/batch/12"
     assert keys.batch_id_of("gaitopt/r1/batch/12") == 12
     assert keys.batch_id_of("gaitopt/r1/batch/x") is None
-    assert keys.worker_token("r1", "w.a-1") == "gaitopt/r1/workers/w.a-1"
-    assert keys.worker_of_token("gaitopt/r1/workers/w.a-1") == "w.a-1"
+    assert keys.worker_token("r1", "w.a-1") == "gaitopt/r1/workers/anonymous/w.a-1"
+    assert keys.worker_token("r1", "w.a-1", "node1.1") == "gaitopt/r1/workers/node1.1/w.a-1"
+    assert keys.worker_of_token("gaitopt/r1/workers/node1.1/w.a-1") == ("node1.1", "w.a-1")
+    assert keys.worker_of_token("gaitopt/r1/workers/w.a-1") is None
     assert keys.worker_of_token("gaitopt/r1/status") is None
+    bound = keys.bound_identity("node1.1", keys.worker_identity("w1", "ab" * 16))
+    assert keys.credential_of_identity(bound) == "node1.1" and keys.name_of_identity(bound) == "w1"
+    assert keys.credential_of_identity("w1.0123456789ab") == ""
     for bad in ("a/b", "*", "", "a b", "x" * 129, "a$b"):
         with pytest.raises(ValueError):
             keys.lease(bad)

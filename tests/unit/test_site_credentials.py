@@ -72,6 +72,14 @@ def test_a_corrupt_registry_stops_the_site_from_loading(tmp_path):
         site_mod.load_site(tmp_path)
 
 
+def test_credential_names_of_common_names():
+    assert cr.credential_of_cn("gaitopt-worker") == "shared"
+    assert cr.credential_of_cn("gaitopt-worker-node1.12") == "node1.12"
+    for bad in ("gaitopt-admin", "gaitopt-worker-node1", "gaitopt-worker-Node.1", "gaitopt-worker-.1", ""):
+        with pytest.raises(cr.CredentialError, match="common name"):
+            cr.credential_of_cn(bad)
+
+
 def test_worker_names():
     for ok in ("a", "node-1", "x" * 32):
         assert cr.check_name(ok) == ok
@@ -99,10 +107,25 @@ def _subjects(acl: dict) -> dict:
 
 def test_acl_admits_exactly_the_given_workers():
     acl = site_mod.access_control("coordinator", ["gaitopt-worker-a.1", "gaitopt-worker-b.2"])
-    assert _subjects(acl)["worker"]["cert_common_names"] == ["gaitopt-worker-a.1", "gaitopt-worker-b.2"]
+    subj = _subjects(acl)
+    assert subj["worker-0"]["cert_common_names"] == ["gaitopt-worker-a.1"]
+    assert subj["worker-1"]["cert_common_names"] == ["gaitopt-worker-b.2"]
+    # each certificate may send only on the keys of its own credential name (protocol/keys.py)
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["worker-0-queries-in"]["key_exprs"] == [
+        "gaitopt/run", "gaitopt/*/lease/a.1", "gaitopt/*/result/a.1", "gaitopt/*/batch/*"]
+    assert rules["worker-1-tokens-in"]["key_exprs"] == ["gaitopt/*/workers/b.2/*"]
+    assert rules["router-queries-in"]["key_exprs"] == [
+        "gaitopt/run", "gaitopt/*/lease/*", "gaitopt/*/result/*", "gaitopt/*/batch/*"]
+    pol = {p["id"]: p for p in acl["policies"]}
+    assert pol["worker-0-policy"]["subjects"] == ["worker-0"]
+    assert set(pol["worker-0-policy"]["rules"]) == {"worker-0-queries-in", "worker-0-replies-out",
+                                                    "worker-0-tokens-in"}
+    router = {r["id"]: r for r in site_mod.access_control("router", ["gaitopt-worker"])["rules"]}
+    assert router["worker-0-queries-in"]["key_exprs"][1:3] == ["gaitopt/*/lease/shared", "gaitopt/*/result/shared"]
     for role in ("coordinator", "router"):  # no admitted worker: no worker subject and no worker rule
         acl = site_mod.access_control(role, [])
-        assert "worker" not in _subjects(acl)
+        assert not any(s.startswith("worker") for s in _subjects(acl))
         assert not any(r["id"].startswith("worker-") for r in acl["rules"])
         assert all(s["cert_common_names"] for s in acl["subjects"])  # zenoh refuses empty lists
     # the worker's own table does not depend on the other workers
@@ -117,6 +140,6 @@ def test_acl_with_password_auth_binds_user_to_certificate():
     assert subj["admin"]["usernames"] == ["gaitopt-admin"]
     assert "usernames" not in subj["router"]  # the coordinator opens links to routers: they show no user
     pol = {p["id"]: p for p in acl["policies"]}
-    assert pol["worker-policy"]["subjects"] == ["worker-0", "worker-1"]
+    assert pol["worker-0-policy"]["subjects"] == ["worker-0"] and pol["worker-1-policy"]["subjects"] == ["worker-1"]
     router = _subjects(site_mod.access_control("router", ["gaitopt-worker"], usernames=True))
     assert router["coordinator"]["usernames"] == ["gaitopt-coordinator"]
