@@ -7,11 +7,11 @@ Flow (workers pull; see protocol/keys.py for the keys):
 
     worker                                    coordinator
     RunQuery      -> gaitopt/run            -> RunInfo (run id, problem, state)
-    LeaseRequest  -> gaitopt/<run>/lease    -> Lease (jobs) | NoWork (retry in s) | ErrorReply
-    BatchQuery    -> gaitopt/<run>/batch/<b> -> BatchAnnounce (base x, problem, config) | ErrorReply
-    ResultMsg     -> gaitopt/<run>/result   -> Ack (accepted|duplicate|late|unknown) | ErrorReply
-    ResultBatch   -> gaitopt/<run>/result   -> AckBatch (one Ack per result, same order, and the
-                                               next Lease | NoWork if asked for) | ErrorReply
+    LeaseRequest  -> gaitopt/<run>/lease/<cred>  -> Lease (jobs) | NoWork (retry in s) | ErrorReply
+    BatchQuery    -> gaitopt/<run>/batch/<b>     -> BatchAnnounce (base x, problem, config) | ErrorReply
+    ResultMsg     -> gaitopt/<run>/result/<cred> -> Ack (accepted|duplicate|late|unknown) | ErrorReply
+    ResultBatch   -> gaitopt/<run>/result/<cred> -> AckBatch (one Ack per result, same order, and the
+                                                    next Lease | NoWork if asked for) | ErrorReply
 
 Binding (since VERSION 3; lease tokens were introduced as "2" beside ResultMsg.res, also
 "2"): a worker makes a secret ``worker_key`` per process and sends it only in its
@@ -24,6 +24,11 @@ same holds for every item of a ResultBatch: each carries the token of the lease 
 its job, all of them tokens of ONE identity (the sender), or the whole ResultBatch is
 refused; its next_jobs is a lease request of that identity (no key: its tokens prove it), and
 the next Lease, with its own new token, travels only in the AckBatch replying to it.
+Since VERSION 5 the lease and result keys end in the worker's credential (protocol/keys.py:
+the name of the certificate its session authenticated with, enforced by the access control),
+the coordinator knows a worker as ``keys.bound_identity(credential, identity)`` (that is what
+Lease.worker says), and a token is honoured only on the key of the credential its lease was
+given to.
 
 Status is JSON (a dict), not a binary message: it is for people and scripts.
 """
@@ -33,9 +38,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VERSION = 4  # 2 was spoken by two lines of development (ResultMsg.res / lease tokens); 3 = both:
+VERSION = 5  # 2 was spoken by two lines of development (ResultMsg.res / lease tokens); 3 = both:
 #            residual arrays and lease tokens, also on every result of a ResultBatch; 4: without
-#            LeaseRequest.known_batch and Lease.deadline_s (sent, never read by the other side)
+#            LeaseRequest.known_batch and Lease.deadline_s (sent, never read by the other side);
+#            5: the same messages on credential-bound keys (a v4 worker's RunQuery is refused
+#            with the version in the reason, so a mixed deployment says so at discovery)
 
 JOB_KINDS = ("base", "perturb", "point")
 

@@ -150,7 +150,7 @@ def test_two_worker_hosts_and_a_cut_link(tmp_path, procs, hosts, router_kind):
     assert refused.get("result_without_lease", 0) <= 2, refused
     for line in procs.log_of(coord).splitlines():
         if "rejected message" in line:
-            assert "/result: " in line and "not the token of any lease" in line, line
+            assert "/result/shared: " in line and "not the token of any lease" in line, line
     assert "access control on" in procs.log_of(coord)
     print(f"\n[multihost] router {router}; link down -> b lost in {detect_s:.1f} s; "
           f"link up -> b working again in {rejoin_s:.1f} s; x_sha256 {res['x_sha256'][:16]} = loopback")
