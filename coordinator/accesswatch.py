@@ -8,7 +8,7 @@ with --resume, done in-process, without losing the optimizer's state, the batch 
 a single accepted result (coordinator/jobserver.py ``swap_session``: workers that do not come
 back on the new session within ``REJOIN_S`` lose their leases, which go back to the queue).
 
-Polled from the job server's loop (``due``/``poll``); the files are stat-ed at most every
+Polled from the job server's loop (``poll``); the files are stat-ed at most every
 ``CHECK_EVERY_S`` and read only when their size or mtime changed. A site directory that no
 longer loads (a half-edited workers.toml) is reported once and the current access control is
 kept until the files load again: a bad edit never opens the run to anyone.
@@ -74,9 +74,6 @@ class AccessWatch:
         self._digest = access_digest(site)
         self._next = 0.0
         self._refused: str = ""  # the last refusal logged (not repeated while the files stay so)
-
-    def due(self, now: float) -> bool:
-        return now >= self._next
 
     def poll(self, now: float) -> site_mod.Site | None:
         if now < self._next:

@@ -58,12 +58,12 @@ MAX_LOSSES = 3  # workers lost holding one job before it counts as failed (Ray, 
 PUMP_BUDGET = 200  # queries handled per pump before the lease timers run again
 LOG_REFUSALS = 20  # refusals logged per LOG_WINDOW_S (the rest are only counted)
 LOG_WINDOW_S = 10.0
-SHOWN_CHARS = 200
+SHOWN_CHARS = 200  # longest piece of a refused message's text that goes into a log line
 #: s a worker has to show its liveliness token on a reopened session (swap_session): the
 #: link lease (protocol.transport, 2 s) for the old link to be declared gone, plus zenoh's
 #: reconnect backoff and the re-declaration, with margin
 REJOIN_S = 10.0
-REOPEN_TRIES, REOPEN_WAIT_S = 20, 0.25  # opening the new session on the freed endpoint  # longest piece of a refused message's text that goes into a log line
+REOPEN_TRIES, REOPEN_WAIT_S = 20, 0.25  # opening the new session on the freed endpoint
 
 
 def _shown(text: str) -> str:
