@@ -38,7 +38,7 @@ import numpy as np
 from .api import Evaluation, ProblemSpec, failed, perturb
 from .configtools import ConfigError, doc, to_mapping
 from .controls import ControlLayout, excitation_history, interpolation_table
-from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, N_MUSCLES
+from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, MUSCLES, N_MUSCLES
 from .initial_state import InitialState, solve_initial_state
 from .metabolics import MetabolicParams
 from .symmetry import CONSTRAINED_COORDS, constraint_names, mirror_coordinates
@@ -57,7 +57,8 @@ TRACKED_DEFAULT = ("pelvis_tilt", "pelvis_list", "pelvis_rotation",
 #: paper's problem; at these values they are left out of the digest (unchanged problem, same id).
 STAGE_DEFAULTS = {"feasibility_weight": 0.0, "feasibility_deadzone": 0.0, "tracking_weight": 0.0, "tracking_scale": 1.0e4, "predictive_weight": 1.0,
                   "tracking_coordinates": TRACKED_DEFAULT, "tracking_samples": 14,
-                  "velocity_constraint_scale": 1.0, "shooting_nodes": (), "terminal_band": 0.0}
+                  "velocity_constraint_scale": 1.0, "shooting_nodes": (), "terminal_band": 0.0,
+                  "capped_activations": (), "activation_cap": 1.0}
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,12 @@ class GaitConfig:
         "each terminal constraint as the band |c_i| <= terminal_band x its tolerance (0.5 deg, "
         "0.05 rad/s, 0.01; two inequalities) instead of c_i = 0, which finite differences cannot "
         "resolve below their noise; 0 = the paper's equalities (default 0)"))
+    capped_activations: tuple[str, ...] = field(default=(), metadata=doc(
+        "muscles (gait2354 names) whose initial activation a(0) is bounded above by "
+        "activation_cap, a starting-point stage's bound: the periodicity constraint then bounds "
+        "their mirrored partners' activation at T too (default (): none)"))
+    activation_cap: float = field(default=1.0, metadata=doc(
+        "upper bound of the capped_activations' a(0), 1 (default 1 = no bound)"))
     metabolics: MetabolicParams = field(default_factory=MetabolicParams, metadata=doc(
         "table [gait.metabolics]: switches and constants of the metabolic model (default: OpenSim "
         "Bhargava2004MuscleMetabolicsProbe's defaults, model.metabolics)"))
@@ -158,6 +165,11 @@ class GaitConfig:
             if list(sn) != sorted(set(sn)) or not all(isinstance(k, int) and 1 <= k <= self.nodes - 2 for k in sn):
                 raise ConfigError(f"shooting_nodes must be increasing distinct node indices in "
                                   f"[1, {self.nodes - 2}], got {list(sn)}")
+        bad = [m for m in self.capped_activations if m not in MUSCLES]
+        if bad or len(set(self.capped_activations)) != len(self.capped_activations):
+            raise ConfigError(f"capped_activations must be distinct gait2354 muscle names, got {bad or list(self.capped_activations)}")
+        if not 0.0 < self.activation_cap <= 1.0:
+            raise ConfigError(f"activation_cap must be in (0, 1], got {self.activation_cap}")
         if not (self.velocity_constraint_scale > 0 and np.isfinite(self.velocity_constraint_scale)):
             raise ConfigError(f"velocity_constraint_scale must be > 0, got {self.velocity_constraint_scale}")
 
@@ -219,13 +231,20 @@ class GaitProblem:
             names, n_eq, eq_tol = (), 0, np.zeros(0)
         self.spec = ProblemSpec(
             name="gait", n=n, n_eq=n_eq, n_ineq=len(ineq_names), ineq_names=ineq_names,
-            lower=np.zeros(n), upper=np.ones(n), x0=x0, digest=self._digest(),
+            lower=np.zeros(n), upper=self._upper(), x0=np.minimum(x0, self._upper()), digest=self._digest(),
             variable_names=tuple(self.layout.names()), eq_names=names,
             n_res=n_res, res_weight=w_res, res_names=res_names,
             # issue 8's tolerances (0.5 deg, 0.05 rad/s, 0.01) in this problem's units: the
             # optimizer's feasibility for convergence is "periodic enough to be a result"
             eq_tol=eq_tol)
         self._nominal: Nominal | None = None
+
+    def _upper(self) -> np.ndarray:
+        """(n,) upper bounds of the controls: 1, or activation_cap for the capped a(0)."""
+        upper = np.ones(self.layout.n)
+        for name in self.config.capped_activations:
+            upper[self.layout.activation_index(MUSCLES.index(name))] = self.config.activation_cap
+        return upper
 
     def _digest(self) -> str:
         from importlib import resources

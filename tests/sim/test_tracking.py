@@ -228,3 +228,25 @@ def test_a_feasibility_stage_that_tracks_sums_the_two_terms():
     finally:
         for p in (feas, trk, both):
             p.close()
+
+
+def test_capped_initial_activations_are_bounds_of_a0_only():
+    """capped_activations / activation_cap: the upper bound of exactly those muscles' a(0)
+    variables (and x0 under it), nothing else; the paper's problem keeps its digest; bad names
+    and caps are refused naming the field."""
+    from model.gait2354 import MUSCLES
+    cfg = GaitConfig(**SHORT, capped_activations=("SOL_l", "GAS_l"), activation_cap=0.1)
+    p = GaitProblem(cfg)
+    try:
+        lay, up = p.layout, p.spec.upper
+        capped = [lay.activation_index(MUSCLES.index(m)) for m in ("SOL_l", "GAS_l")]
+        assert np.flatnonzero(up < 1.0).tolist() == sorted(capped) and np.all(up[capped] == 0.1)
+        assert np.all(p.spec.x0 <= up) and np.all(p.spec.lower == 0.0)
+        assert p.spec.digest != GaitProblem(GaitConfig(**SHORT)).spec.digest
+        assert GaitProblem(GaitConfig(**SHORT, activation_cap=1.0)).spec.digest == GaitProblem(GaitConfig(**SHORT)).spec.digest
+    finally:
+        p.close()
+    with pytest.raises(ConfigError, match="capped_activations"):
+        from_mapping(GaitConfig, {"capped_activations": ["SOL"]})
+    with pytest.raises(ConfigError, match="activation_cap"):
+        from_mapping(GaitConfig, {"capped_activations": ["SOL_l"], "activation_cap": 0.0})
