@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Mapping
 
 from .sqp import EvalResult
+from .verify import source
 
 JOURNAL_WORKER = "<journal>"
 
@@ -116,12 +117,12 @@ class JobBoard:
         st = self._seen(worker_id, now)
         if max_jobs <= 0:
             return []
-        ex = self._exclude
-        picked = [i for i in sorted(self._queued) if worker_id not in ex.get(i, ())][:max_jobs]
+        ex, me = self._exclude, source(worker_id)
+        picked = [i for i in sorted(self._queued) if me not in ex.get(i, ())][:max_jobs]
         if len(picked) < max_jobs:
             overdue = sorted(i for i, t in self._deadline.items()
                              if (t <= now or self._holder[i] in take_from)
-                             and self._holder[i] != worker_id and worker_id not in ex.get(i, ()))
+                             and self._holder[i] != worker_id and me not in ex.get(i, ()))
             picked += overdue[:max_jobs - len(picked)]
         for i in picked:
             if i in self._holder:
@@ -169,8 +170,8 @@ class JobBoard:
         return index in self._queued
 
     def requeue(self, index: int, exclude: frozenset = frozenset()) -> None:
-        """Put a job that is not done back in the queue, never to be leased to ``exclude``
-        (a second opinion: coordinator/verify.py)."""
+        """Put a job that is not done back in the queue, never to be leased to a worker whose
+        ``verify.source`` is in ``exclude`` (a second opinion: coordinator/verify.py)."""
         if index in self._done_by:
             return
         self._release(index)

@@ -17,6 +17,7 @@ from protocol.files import atomic_write
 
 from .leasing import barred_credential
 from .sqp import EvalResult
+from .verify import source
 
 
 class VerifyingServer:
@@ -71,7 +72,8 @@ class VerifyingServer:
         # able: live, not barred, and asking (a token holder that never asks for work, a
         # hoarder say, must not keep a job waiting for ever)
         recent = time.time() - max(1.0, self.s.verify_wait_s)
-        able = {w.id for w in self.status.live_workers() if w.last_seen >= recent} - self.barred
+        able = {source(w.id) for w in self.status.live_workers()
+                if w.last_seen >= recent and w.id not in self.barred} - self.barred
         now = time.monotonic()
         for i in list(cur.verifier.answers):
             if not cur.board.is_queued(i) or able - cur.verifier.answered_by(i):

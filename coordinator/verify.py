@@ -19,9 +19,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol import keys
+from protocol.credentials import SHARED
+
 from .sqp import EvalResult
 
 MAX_ANSWERS = 5  # distinct answers to one job without two agreeing: answered as failed
+
+
+def source(identity: str) -> str:
+    """Who an answer counts as coming from: the worker's own certificate ("credential:CRED",
+    the form coordinator.leasing.barred_credential bars) when it has one, else the identity
+    itself (anonymous workers, and site init's shared certificate, which many hosts hold).
+    Two processes of one host certificate are one opinion, not two."""
+    cred = keys.credential_of_identity(identity)
+    return f"credential:{cred}" if cred and cred not in (keys.ANONYMOUS, SHARED) else identity
 
 
 def same(a: EvalResult, b: EvalResult, tolerance: float = 0.0) -> bool:
@@ -75,12 +87,13 @@ class Verifier:
         self.chosen = frozenset(int(i) for i in np.flatnonzero(draw < self.fraction))
 
     def answered_by(self, index: int) -> frozenset:
-        return frozenset(w for w, _ in self.answers.get(index, ()))
+        """The sources (``source``) that answered job ``index``: not to be asked again."""
+        return frozenset(source(w) for w, _ in self.answers.get(index, ()))
 
     def offer(self, index: int, identity: str, result: EvalResult) -> Verdict:
         """An answer to chosen job ``index`` from ``identity`` (its lease's holder)."""
         got = self.answers.setdefault(index, [])
-        if any(w == identity for w, _ in got):  # the same worker again: not a second opinion
+        if source(identity) in self.answered_by(index):  # the same source again: not a second opinion
             return Verdict("again", exclude=self.answered_by(index))
         got.append((identity, result))
         for w, r in got[:-1]:
@@ -91,7 +104,7 @@ class Verifier:
                 return Verdict("done", result=agreed, liars=liars)
         if len(got) >= MAX_ANSWERS:
             del self.answers[index]
-            return Verdict("failed", exclude=frozenset(w for w, _ in got))
+            return Verdict("failed", exclude=frozenset(source(w) for w, _ in got))
         return Verdict("again", exclude=self.answered_by(index))
 
     def give_up(self, index: int) -> tuple[str, EvalResult] | None:

@@ -49,6 +49,33 @@ def test_two_agreeing_answers_decide_and_the_liar_is_named():
     assert v.offer(2, "last", _r(99.0)).action == "failed"
 
 
+def test_two_processes_of_one_host_certificate_are_one_opinion():
+    """verify.source: identities bound to the same host certificate ("node1.1:...") count as
+    one answerer (a host with two lying processes cannot confirm itself); identities of the
+    shared certificate or without a site stay separate; the job board never leases a job to
+    a source that already answered it."""
+    from coordinator.jobboard import JobBoard
+    from coordinator.verify import source
+    h1, h2 = "node1.1:p0.aaaaaaaaaaaa", "node1.1:p1.bbbbbbbbbbbb"
+    other, s1, s2 = "node2.1:p0.cccccccccccc", "shared:p0.aaaaaaaaaaaa", "shared:p1.bbbbbbbbbbbb"
+    assert source(h1) == source(h2) == "credential:node1.1" and source(other) == "credential:node2.1"
+    assert source(s1) == s1 != source(s2) and source("anonymous:w.0123456789ab") == "anonymous:w.0123456789ab"
+    v = Verifier(seed=0, batch_seq=0, n_jobs=1, fraction=1.0)
+    lie = _r(0.0)
+    first = v.offer(0, h1, lie)
+    assert first.action == "again" and first.exclude == {"credential:node1.1"}
+    assert v.offer(0, h2, lie).action == "again"  # the same host agreeing with itself: not done
+    done = v.offer(0, other, _r(1.0))
+    assert done.action == "again"  # two sources, two different answers: a third is needed
+    b = JobBoard("r", 0, 0, 1, 10.0)
+    b.requeue(0, v.answered_by(0))
+    assert b.lease(h2, 0.0, 1) == [] and b.lease(other, 0.0, 1) == []
+    assert b.lease("node3.1:p.dddddddddddd", 0.0, 1) == [0]
+    v2 = Verifier(seed=0, batch_seq=0, n_jobs=1, fraction=1.0)
+    v2.offer(0, s1, lie)
+    assert v2.offer(0, s2, lie).action == "done"  # shared certificate: two processes, two opinions
+
+
 def test_lease_tokens_bind_batch_and_jobs():
     t = LeaseTokens()
     tok = t.issue("w.abc", 3, [1, 2], cap=10)
