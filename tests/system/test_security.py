@@ -32,7 +32,12 @@ def test_tls_run_gives_the_plain_tcp_bits(tmp_path, procs, site, secure_referenc
     res = run_hs071(tmp_path, procs, 2, "tls", hs071_config(tmp_path, "tls.toml"), site=site)
     assert res["x_sha256"] == secure_reference["x_sha256"]
     assert res["evaluations"] == secure_reference["evaluations"]
-    assert res["server"]["refused"] == {} and res["server"]["rejected_messages"] == 0
+    # nothing refused, except that a freshly started worker's first lease request may overtake
+    # its own liveliness token on a loaded machine (answered NoWork, counted, retried: seen once
+    # in a fresh-clone run beside a solve); one per worker process at most
+    refused = dict(res["server"]["refused"])
+    assert refused.pop("no_liveliness", 0) <= 2 and refused == {}, res["server"]["refused"]
+    assert res["server"]["rejected_messages"] == 0
 
 def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, secure_reference):
     port = free_port()
