@@ -10,12 +10,9 @@ from __future__ import annotations
 import json
 import time
 
-from protocol import keys
 from protocol import messages as m
-from protocol.credentials import SHARED
 from protocol.files import atomic_write
 
-from .leasing import barred_credential
 from .sqp import EvalResult
 from .verify import source
 
@@ -49,13 +46,13 @@ class VerifyingServer:
             return
         self.barred.add(identity)
         self.status.barred_workers.append(identity)
-        cred = keys.credential_of_identity(identity)
-        if cred and cred not in (keys.ANONYMOUS, SHARED):
-            # its own certificate too: a new process (a new key, so a new identity) of the same
-            # host gets nothing either, until the site revokes the credential. Not a shared
-            # one (site init's, which every host may hold): that would bar the honest workers.
-            self.barred.add(barred_credential(cred))
-            self.status.barred_workers.append(barred_credential(cred))
+        host = source(identity)
+        if host != identity:
+            # its own certificate too (verify.source: never site init's shared one, which every
+            # host may hold): a new process (a new key, so a new identity) of the same host gets
+            # nothing either, until the site revokes the credential
+            self.barred.add(host)
+            self.status.barred_workers.append(host)
         if self.s.barred_path is not None:
             atomic_write(self.s.barred_path, json.dumps(sorted(self.barred)).encode())
         lost = self.cur.board.worker_lost(identity) if self.cur is not None else []

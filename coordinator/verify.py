@@ -22,6 +22,7 @@ import numpy as np
 from protocol import keys
 from protocol.credentials import SHARED
 
+from .leasing import barred_credential
 from .sqp import EvalResult
 
 MAX_ANSWERS = 5  # distinct answers to one job without two agreeing: answered as failed
@@ -33,7 +34,7 @@ def source(identity: str) -> str:
     itself (anonymous workers, and site init's shared certificate, which many hosts hold).
     Two processes of one host certificate are one opinion, not two."""
     cred = keys.credential_of_identity(identity)
-    return f"credential:{cred}" if cred and cred not in (keys.ANONYMOUS, SHARED) else identity
+    return barred_credential(cred) if cred and cred not in (keys.ANONYMOUS, SHARED) else identity
 
 
 def same(a: EvalResult, b: EvalResult, tolerance: float = 0.0) -> bool:
