@@ -1,4 +1,7 @@
 """gait2354 as a PyBullet multibody: the ONLY module in gaitopt that imports pybullet.
+(model/body_direct.py drives the same shared library, ENGINE_LIBRARY below, through its C API
+with the same commands, for the compiled rollout loop; Body's methods that talk to the engine are
+grouped under "the engine" so that DirectBody overrides exactly those.)
 
 Structure (link index == PyBullet joint index):
 
@@ -97,6 +100,10 @@ _GRAVITY_WORLD = (0.0, -GRAVITY, 0.0)  # m/s^2, Y up
 _MAX_JOINT_VELOCITY = 1.0e4  # rad/s or m/s; Bullet's default clamp of 100 is lifted
 _TORQUE_JOINTS = list(range(6, N_DOF))
 _JOINT_TYPE = {"prismatic": p.JOINT_PRISMATIC, "revolute": p.JOINT_REVOLUTE}
+#: the shared library behind the pybullet module, whose C API (PhysicsClientC_API.h) model.body_direct
+#: calls: the same engine, reached without the Python layer (pybullet itself is imported only here)
+ENGINE_LIBRARY: str = p.__file__
+VELOCITY_CONTROL, TORQUE_CONTROL = p.VELOCITY_CONTROL, p.TORQUE_CONTROL
 _G0, _G1 = operator.itemgetter(0), operator.itemgetter(1)
 
 
@@ -124,6 +131,35 @@ class Body:
         self.contact_path = contact_path
         self.dt = float(dt)
         self.body_names = BODY_NAMES
+        self._cid = self._bid = None
+        self._build()
+        base_mass = self._dynamics_info(-1)[0]
+        if base_mass != 0.0:
+            raise RuntimeError(f"{type(self).__name__}: the base must stay fixed (mass 0), got mass {base_mass}")
+        info = [self._dynamics_info(i) for i in range(len(LINKS))]
+        self._link_mass = np.array([d[0] for d in info])
+        self._link_inertia = np.array([d[1] for d in info])
+        #: kg, total simulated mass (all links, as PyBullet holds it)
+        self.mass = float(self._link_mass.sum())
+        self._cp_cache = None  # contact point world positions (10 x 3 list) of the current state
+        self._T = np.zeros((4, 6, 4))  # scratch for contact_kinematics
+        # joint_torques path: the joint state last read (None: read again) and the kinematics
+        # of that state (valid while self._fk_valid); invalidated by everything that moves the body
+        self._q = self._qd = None
+        self._fk_valid = False
+        n = len(LINKS)
+        self._origin = np.zeros((n, 3))
+        self._rot = np.zeros((n, 3, 3))
+        self._axis_w = np.zeros((n, 3))
+        self._pos = np.zeros((10, 3))
+        self._vel = np.zeros((10, 3))
+        self._tau_total = np.zeros(N_DOF)
+
+    # ---- the engine: every pybullet call of Body goes through the methods below (model.body_direct
+    # overrides them with the same calls through pybullet's C API) ------------------------------
+    def _build(self) -> None:
+        """Connect a DIRECT client and create the multibody (sets _cid, _bid): fixed step,
+        gravity, LINKS as links without shapes, damping 0, velocity motors off."""
         self._cid = cid = p.connect(p.DIRECT)
         if cid < 0:
             raise RuntimeError("Body: pybullet.connect(DIRECT) failed")
@@ -155,28 +191,13 @@ class Body:
                              physicsClientId=cid)
             p.changeDynamics(bid, i, jointDamping=0.0, maxJointVelocity=_MAX_JOINT_VELOCITY,
                              physicsClientId=cid)
-        base = p.getDynamicsInfo(bid, -1, physicsClientId=cid)
-        if base[0] != 0.0:
-            raise RuntimeError(f"Body: the base must stay fixed (mass 0), got mass {base[0]}")
         p.setJointMotorControlArray(bid, list(range(n)), p.VELOCITY_CONTROL, forces=[0.0] * n,
                                     physicsClientId=cid)
-        info = [p.getDynamicsInfo(bid, i, physicsClientId=cid) for i in range(n)]
-        self._link_mass = np.array([d[0] for d in info])
-        self._link_inertia = np.array([d[2] for d in info])
-        #: kg, total simulated mass (all links, as PyBullet holds it)
-        self.mass = float(self._link_mass.sum())
-        self._cp_cache = None  # contact point world positions (10 x 3 list) of the current state
-        self._T = np.zeros((4, 6, 4))  # scratch for contact_kinematics
-        # joint_torques path: the joint state last read (None: read again) and the kinematics
-        # of that state (valid while self._fk_valid); invalidated by everything that moves the body
-        self._q = self._qd = None
-        self._fk_valid = False
-        self._origin = np.zeros((n, 3))
-        self._rot = np.zeros((n, 3, 3))
-        self._axis_w = np.zeros((n, 3))
-        self._pos = np.zeros((10, 3))
-        self._vel = np.zeros((10, 3))
-        self._tau_total = np.zeros(N_DOF)
+
+    def _dynamics_info(self, link: int) -> tuple[float, np.ndarray]:
+        """(mass kg, local inertia diagonal (3,) kg m^2) of ``link`` (-1 = base) as PyBullet holds it."""
+        d = p.getDynamicsInfo(self._bid, link, physicsClientId=self._cid)
+        return float(d[0]), np.asarray(d[2], dtype=np.float64)
 
     # ---- state ------------------------------------------------------------------------------
     def set_state(self, q, qd) -> None:
@@ -185,10 +206,13 @@ class Body:
         qd = np.asarray(qd, dtype=np.float64)
         if q.shape != (N_DOF,) or qd.shape != (N_DOF,):
             raise ValueError(f"Body.set_state: q and qd must have shape ({N_DOF},), got {q.shape}, {qd.shape}")
+        self._reset_joints(q, qd)
+        self._invalidate()
+
+    def _reset_joints(self, q: np.ndarray, qd: np.ndarray) -> None:
         bid, cid = self._bid, self._cid
         for i, j in enumerate(PB_JOINT):
             p.resetJointState(bid, j, float(q[i]), float(qd[i]), physicsClientId=cid)
-        self._invalidate()
 
     def _invalidate(self) -> None:
         """Forget everything derived from the current state (it changed)."""
@@ -335,7 +359,7 @@ class Body:
 
     def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """World pose of the 12 body frames (JSON order): pos (12,3) [m], quat (12,4) xyzw."""
-        ls = p.getLinkStates(self._bid, BODY_LINKS, computeForwardKinematics=1, physicsClientId=self._cid)
+        ls = self._link_states(BODY_LINKS)
         a = np.array([s[0] + s[1] for s in ls])  # double-precision COM pose (see above)
         quat = a[:, 3:7]
         pos = a[:, 0:3] - np.einsum("nij,nj->ni", quat_to_matrix(quat), BODY_LINK_COM)
@@ -396,6 +420,12 @@ class Body:
         if self._cid is not None:
             p.disconnect(physicsClientId=self._cid)
             self._cid = None
+
+    def bare_steps(self, steps: int) -> None:
+        """``steps`` stepSimulation calls with the torques last set (benchmarks: the engine alone)."""
+        c = self._cid
+        for _ in range(steps):
+            p.stepSimulation(physicsClientId=c)
 
     def __enter__(self) -> "Body":
         return self
@@ -472,10 +502,9 @@ def engine_step_cpu_us(body: "Body", steps: int = 560) -> float:
     body is where it was."""
     sid = body.save()
     try:
-        c = body._cid
+        body.bare_steps(1)  # warm-up (DirectBody: loads or compiles its loop)
         t0 = time.process_time()
-        for _ in range(steps):
-            p.stepSimulation(physicsClientId=c)
+        body.bare_steps(steps)
         return 1e6 * (time.process_time() - t0) / steps
     finally:
         body.restore(sid)

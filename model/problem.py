@@ -60,8 +60,11 @@ class Nominal:
 class GaitProblem:
     """The walking problem. Holds one PyBullet simulator (one per process is enough)."""
 
-    def __init__(self, config: GaitConfig = GaitConfig()):
+    def __init__(self, config: GaitConfig = GaitConfig(), engine: str | None = None):
+        """engine: how the simulator drives PyBullet (model.rollout.Simulator: "capi", the
+        default, or "python"; bitwise the same results, so it is not part of the problem)."""
         self.config = config
+        self.engine = engine
         self.layout = ControlLayout(nodes=config.nodes, duration_s=config.duration_s)
         self.n_steps = int(round(config.duration_s / config.dt_s))
         self._j, self._s = interpolation_table(self.layout, config.dt_s, self.n_steps)
@@ -137,7 +140,7 @@ class GaitProblem:
     @cached_property
     def sim(self):
         from .rollout import Simulator
-        return Simulator(self.config.dt_s, metabolic_params=self.config.metabolics)
+        return Simulator(self.config.dt_s, metabolic_params=self.config.metabolics, engine=self.engine)
 
     @cached_property
     def initial(self) -> InitialState:

@@ -65,13 +65,29 @@ class Simulator:
     """Owns one PyBullet body and the model's parameters; runs stretches of simulation."""
 
     def __init__(self, dt: float, fused: bool = True,
-                 metabolic_params: metabolics.MetabolicParams = metabolics.MetabolicParams()):
+                 metabolic_params: metabolics.MetabolicParams = metabolics.MetabolicParams(),
+                 engine: str | None = None):
         """fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (the same
         equations; a rollout's cost agrees with the numpy path to ~1e-14, not bitwise, and is
         itself bitwise deterministic); False runs the numpy modules (the reference).
-        metabolic_params: the metabolic model's switches and constants (GaitConfig.metabolics)."""
+        metabolic_params: the metabolic model's switches and constants (GaitConfig.metabolics).
+        engine: how PyBullet is driven: "capi" (default when fused: model.body_direct.DirectBody,
+        whole stretches of steps in one compiled call, model.stepper.run_steps) or "python"
+        (model.body.Body through the pybullet module, one Python-level loop pass per step; the
+        default of the numpy path). The two give bitwise the same rollouts
+        (tests/sim/test_body_direct.py)."""
+        engine = engine or ("capi" if fused else "python")
+        if engine not in ("capi", "python"):
+            raise ValueError(f"Simulator: engine must be 'capi' or 'python', got {engine!r}")
+        if engine == "capi" and not fused:
+            raise ValueError("Simulator: engine='capi' needs fused=True (the numpy path steps from Python)")
         self.dt = dt
-        self.body = Body(dt=dt)
+        self.engine = engine
+        if engine == "capi":
+            from .body_direct import DirectBody
+            self.body = DirectBody(dt=dt)
+        else:
+            self.body = Body(dt=dt)
         self.geometry = ExactGeometry()
         self.table = muscle_table()
         self.contact_params = contact.ContactParams()
@@ -191,11 +207,14 @@ class Simulator:
     def _run_fused(self, state: SimState, u_hist: np.ndarray, stop: int, snapshot_at: frozenset,
                    recorder: "Recorder | None") -> tuple[RunEnd, dict]:
         """``run`` with steps 1-6 in ONE compiled call per step (model.stepper.step_all: the
-        body's kinematics, model.fused's step and the generalized contact forces), between one
-        getJointStates and one setJointMotorControlArray + stepSimulation. The state arrays
-        are updated in place by the kernel and copied into every SimState handed out, so
-        snapshots never alias them."""
-        from .stepper import DIVERGED, PELVIS_TORQUE
+        body's kinematics, model.fused's step and the generalized contact forces). engine="capi":
+        the state read, the torque command and the engine step are compiled too, and a whole
+        stretch up to the next snapshot runs as one call (model.stepper.run_steps); with a
+        recorder, and for engine="python", each step is one pass of a Python loop between the
+        body's read_state_into and step_generalized. The two are the same commands in the same
+        order (bitwise the same run). The state arrays are updated in place by the kernel and
+        copied into every SimState handed out, so snapshots never alias them."""
+        from .stepper import DIVERGED, ENGINE_FAILED, PELVIS_TORQUE
         body, dt, fs = self.body, self.dt, self.fused
         if self._stepper is None:
             from .stepper import Stepper
@@ -212,25 +231,46 @@ class Simulator:
             return SimState(k, lm.copy(), a.copy(), bristle.copy(), acc[0:5].copy(), float(acc[5]), float(acc[6]),
                             acc[7:9].copy())
 
-        step = stepper.bind(u_hist, lm, a, bristle)
+        if self.engine == "capi":
+            step, run = stepper.bind_run(body, u_hist, lm, a, bristle)
+        else:
+            step, run = stepper.bind(u_hist, lm, a, bristle), None
         q, qd = stepper.q, stepper.qd
         _, _, _, pos, _, tau_total = body.kernel_buffers()
         read, advance = body.read_state_into, body.step_generalized
         snaps: dict = {}
+
+        def stopped(code: int, n: int) -> tuple[RunEnd, dict]:
+            """The run's end at step n for a step_all / run_steps code other than OK."""
+            if code == DIVERGED:
+                return RunEnd(sim_state(n), q.copy(), qd.copy(), np.full(3, np.nan), True,
+                              f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
+            if code == PELVIS_TORQUE:
+                raise ValueError(f"Simulator: pelvis torques must be 0, got {fs.tau[0:6].tolist()}")
+            if code == ENGINE_FAILED:
+                raise RuntimeError(f"Simulator: the PyBullet C API refused a command at step {n}")
+            raise AssertionError(f"step_all returned {code}")
+
         n = state.step
+        # compiled stretches end where Python must act: at each snapshot (a recorder needs every step)
+        compiled = run is not None and recorder is None
+        ends = sorted(k for k in snapshot_at if n < k < stop) + [stop]
         while n < stop:
             if n in snapshot_at:
                 snaps[n] = self.snapshot(sim_state(n))
+            if compiled:
+                while ends[0] <= n:
+                    ends.pop(0)
+                n, code = run(n, ends[0])
+                body._invalidate()  # the engine moved underneath Body's caches
+                if code:
+                    return stopped(code, n)
+                continue
             read(q, qd)
             a_rec = a.copy() if recorder is not None else None  # the kernel updates a in place
             code = step(n)
             if code:
-                if code == DIVERGED:
-                    return RunEnd(sim_state(n), q.copy(), qd.copy(), np.full(3, np.nan), True,
-                                  f"diverged: joint rates non-finite or above {DIVERGED_RATE:g} at t={n * dt:.3f} s"), snaps
-                if code == PELVIS_TORQUE:
-                    raise ValueError(f"Simulator: pelvis torques must be 0, got {fs.tau[0:6].tolist()}")
-                raise AssertionError(f"step_all returned {code}")
+                return stopped(code, n)
             if recorder is not None:
                 recorder.add(n * dt, q, qd, u_hist[n], a_rec, fs.muscle_output, pos, fs.forces, fs.rates, fs.t_lig)
             advance(tau_total)
@@ -242,14 +282,19 @@ class Simulator:
 
 
 def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: int) -> dict:
-    """Where a fused rollout's step goes: the loop of Simulator._run_fused from ``state`` to
-    ``stop`` with a CPU timer (time.process_time: on a shared machine a wall clock also counts
-    other processes' time slices) around each part, then the
-    body's bare engine step. Returns us per step: state_read (getJointStates into q, qd),
-    kernel (model.stepper.step_all: kinematics, muscles, contact, metabolics, J^T F),
-    motor_and_engine (setJointMotorControlArray + stepSimulation), engine_bare (stepSimulation
-    alone, same body, model.body.engine_step_cpu_us), python_glue (the rest of the loop: total
-    minus the timed parts and minus the timer's own cost, timer_us, measured here), total. Leaves the body wherever the run ended."""
+    """Where a fused rollout's step goes, from ``state`` to ``stop``, CPU us per step
+    (time.process_time: on a shared machine a wall clock also counts other processes' slices).
+
+    Both engines: total_us (the loop a rollout runs), kernel_us (model.stepper.step_all:
+    kinematics, muscles, contact, metabolics, J^T F), engine_bare_us (the body's bare engine
+    step, model.body.engine_step_cpu_us), engine_io_us (state reads + torque commands + loop,
+    beyond the bare engine), timer_us, steps.
+    engine="python": one pass of the per-step loop with a timer around each part, also giving
+    state_read_us (getJointStates), motor_and_engine_us (setJointMotorControlArray +
+    stepSimulation) and python_glue_us (the rest, less the timer's own cost, measured here).
+    engine="capi": one model.stepper.run_steps call (one compiled call cannot be timed part by
+    part): kernel_us = total - (the same loop without step_all, DirectBody.bare_steps(io=True)).
+    Leaves the body wherever the run ended."""
     import time as _t
 
     from .body import engine_step_cpu_us
@@ -260,22 +305,33 @@ def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: i
     if sim._stepper is None:
         sim._stepper = Stepper(sim.fused, body.kernel_tables(), body.kernel_buffers(), CHECK_EVERY, DIVERGED_RATE)
     sp = sim._stepper
+    u_hist = np.ascontiguousarray(u_hist, dtype=np.float64)
     lm, a, z = state.lm.copy(), state.a.copy(), state.bristle.copy()
-    step = sp.bind(np.ascontiguousarray(u_hist, dtype=np.float64), lm, a, z)
-    q, qd = sp.q, sp.qd
-    tau_total = body.kernel_buffers()[5]
-    read, advance, clock = body.read_state_into, body.step_generalized, _t.process_time
+    clock = _t.process_time
     t0 = clock()
     for _ in range(1000):
         clock()
     timer = (clock() - t0) / 1000  # s per clock() read
+    if sim.engine == "capi":
+        _, run = sp.bind_run(body, u_hist, lm, a, z)
+        t0 = clock()
+        n, _ = run(state.step, stop)
+        total = clock() - t0
+        body._invalidate()
+        m = n - state.step
+        k = 1e6 / max(m, 1)
+        io = _engine_io_us(body, 560)
+        engine = engine_step_cpu_us(body, 560)
+        return {"engine": "capi", "kernel_us": total * k - io, "engine_bare_us": engine, "engine_io_us": io - engine,
+                "total_us": total * k, "timer_us": 1e6 * timer, "steps": m}
+    step = sp.bind(u_hist, lm, a, z)
+    q, qd = sp.q, sp.qd
+    tau_total = body.kernel_buffers()[5]
+    read, advance = body.read_state_into, body.step_generalized
     t_read = t_kernel = t_adv = 0.0
     n = state.step
-    snapshot_at: frozenset = frozenset()
     t_start = clock()
     while n < stop:
-        if n in snapshot_at:  # as in the loop (never true here)
-            pass
         t0 = clock()
         read(q, qd)
         t1 = clock()
@@ -289,15 +345,31 @@ def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: i
         t_adv += t3 - t2
         n += 1
     total = clock() - t_start
-    k = 1e6 / max(n - state.step, 1)
-    engine = engine_step_cpu_us(body, 560)
-    # each timed part holds ~1 timer read; 4 reads per step in all
     m = n - state.step
+    k = 1e6 / max(m, 1)
+    # each timed part holds ~1 timer read; 4 reads per step in all
     t_read, t_kernel, t_adv = (x - m * timer for x in (t_read, t_kernel, t_adv))
     total -= 4 * m * timer
-    return {"state_read_us": t_read * k, "kernel_us": t_kernel * k, "motor_and_engine_us": t_adv * k,
-            "engine_bare_us": engine, "python_glue_us": (total - t_read - t_kernel - t_adv) * k,
-            "total_us": total * k, "timer_us": 1e6 * timer, "steps": m}
+    engine = engine_step_cpu_us(body, 560)
+    return {"engine": "python", "state_read_us": t_read * k, "kernel_us": t_kernel * k,
+            "motor_and_engine_us": t_adv * k, "python_glue_us": (total - t_read - t_kernel - t_adv) * k,
+            "engine_bare_us": engine, "engine_io_us": (t_read + t_adv) * k - engine, "total_us": total * k,
+            "timer_us": 1e6 * timer, "steps": m}
+
+
+def _engine_io_us(body, steps: int) -> float:
+    """CPU us per compiled engine step WITH run_steps' state read and torque command
+    (DirectBody.bare_steps(io=True)); state saved and restored."""
+    import time as _t
+    sid = body.save()
+    try:
+        body.bare_steps(1, io=True)
+        t0 = _t.process_time()
+        body.bare_steps(steps, io=True)
+        return 1e6 * (_t.process_time() - t0) / steps
+    finally:
+        body.restore(sid)
+        body.remove(sid)
 
 
 class Recorder:

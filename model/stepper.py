@@ -18,7 +18,15 @@ setJointMotorControlArray ~3 us) and the kernel's arithmetic (the fitted geometr
 more outside the fitted box, where the falling x0 gait spends most of its time); the unboxing of
 the ~60 argument arrays is still ~5 us of the kernel call.
 
-Nothing here imports pybullet: model/body.py reads the state and steps the engine.
+run_steps (later): the state read, the torque command and the engine step are compiled as well,
+through pybullet's C API (model/body_direct.py: the functions come in as ctypes arguments, so this
+module still imports nothing of pybullet and stays cached), and a whole stretch of steps is ONE
+call. Measured (gaitopt bench rollout, 2-core machine, one run, a CI run beside it): 55 us/step
+-> kernel 19.8 + engine 17.8 + C API reads/commands 9.1 = 48.8 us; the same rollout through the
+pybullet module 43.5 ms, through run_steps 29.7 ms (same bits: tests/sim/test_body_direct.py).
+
+Nothing here imports pybullet: model/body.py / model/body_direct.py read the state and step the
+engine (the per-step path), or hand their C functions to run_steps.
 """
 from __future__ import annotations
 
@@ -69,6 +77,70 @@ def step_all(n, check_every, max_rate, u_hist, q, qd,
     return OK
 
 
+#: run_steps also returns ENGINE_FAILED: a C API command answered with an unexpected status
+ENGINE_FAILED = 3
+_ACTUAL_STATE_OK, _STEP_OK = 21, 26  # model.body_direct's ACTUAL_STATE_UPDATE_COMPLETED, STEP_FORWARD_...
+
+
+@numba.njit(**_JIT)
+def run_steps(engine, sm, bid, u_index, js, start, stop, check_every, max_rate, u_hist, q, qd,
+              pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
+              origin, rot, axis_w, pos, vel, tau_total,
+              dt, lm, a, z, lm_next, a_next, z_next, tau, forces, consts, outputs):
+    """Steps start .. stop-1 of a rollout on a model.body_direct.DirectBody, each: read q, qd
+    (b3RequestActualStateCommandInit + b3GetJointState per joint, what getJointStates does), step_all
+    (above), the 23 generalized forces tau_total as TORQUE_CONTROL targets at the engine's u
+    indices u_index (23,) (setJointMotorControlArray), b3InitStepSimulationCommand. engine: the
+    C functions of DirectBody.engine(); sm, bid: its client handle and body id; js (9,): scratch
+    for one b3JointSensorState. Returns (n, code): code OK with n = stop, or step_all's code
+    (DIVERGED, PELVIS_TORQUE) or ENGINE_FAILED at step n, where q, qd hold step n's state and
+    nothing of step n has been applied to the engine."""
+    submit, state_init, joint_state, control_init, set_torque, step_init, status_type = engine
+    js_addr = js.ctypes.data
+    for n in range(start, stop):
+        st = submit(sm, state_init(sm, bid))
+        if status_type(st) != _ACTUAL_STATE_OK:
+            return n, ENGINE_FAILED
+        for i in range(q.shape[0]):
+            joint_state(sm, st, pb_joint[i], js_addr)
+            q[i] = js[0]
+            qd[i] = js[1]
+        code = step_all(n, check_every, max_rate, u_hist, q, qd, pb_joint, parent, prismatic, pivot, axis,
+                        cp_link, cp_local, origin, rot, axis_w, pos, vel, tau_total,
+                        dt, lm, a, z, lm_next, a_next, z_next, tau, forces, consts, outputs)
+        if code != OK:
+            return n, code
+        c = control_init(sm, bid, 1)  # CONTROL_MODE_TORQUE
+        for i in range(tau_total.shape[0]):
+            set_torque(c, u_index[i], tau_total[i])
+        submit(sm, c)
+        if status_type(submit(sm, step_init(sm))) != _STEP_OK:
+            return n + 1, ENGINE_FAILED
+    return stop, OK
+
+
+@numba.njit(**_JIT)
+def bare_steps(engine, sm, bid, u_index, js, tau_total, q, qd, pb_joint, steps, io):
+    """``steps`` b3InitStepSimulationCommand submits (the engine alone, torques as last set);
+    io=True: each with run_steps' state read into q, qd and torque command of tau_total (23,)
+    (everything of a run_steps step except step_all), so profile_steps can tell the kernel's
+    share of a compiled step from the engine's and the C API's."""
+    submit, state_init, joint_state, control_init, set_torque, step_init, status_type = engine
+    js_addr = js.ctypes.data
+    for _ in range(steps):
+        if io:
+            st = submit(sm, state_init(sm, bid))
+            for i in range(q.shape[0]):
+                joint_state(sm, st, pb_joint[i], js_addr)
+                q[i] = js[0]
+                qd[i] = js[1]
+            c = control_init(sm, bid, 1)
+            for i in range(tau_total.shape[0]):
+                set_torque(c, u_index[i], tau_total[i])
+            submit(sm, c)
+        submit(sm, step_init(sm))
+
+
 def compiled_entry(dispatcher, args: tuple):
     """The machine-code entry point of ``dispatcher`` for exactly the types of ``args``
     (compiled, or loaded from numba's cache, once). Calling it skips numba's per-call type
@@ -94,7 +166,7 @@ class Stepper:
         self.tables = kinematic_tables
         self.buffers = kinematic_buffers
         self.check_every, self.max_rate = int(check_every), float(max_rate)
-        self._entry = None
+        self._entry = self._run_entry = None
 
     def bind(self, u_hist: np.ndarray, lm: np.ndarray, a: np.ndarray, z: np.ndarray):
         fs = self.fs
@@ -110,7 +182,21 @@ class Stepper:
         if self._entry is None:
             self._entry = compiled_entry(step_all, (0,) + head + tail)
         entry, args = self._entry, head + tail
+        self._bound = (head, tail)
         return lambda n: entry(n, *args)
 
+    def bind_run(self, body, u_hist: np.ndarray, lm: np.ndarray, a: np.ndarray, z: np.ndarray):
+        """``bind`` for whole stretches on a model.body_direct.DirectBody: returns
+        ``run(start, stop) -> (n, code)``, run_steps over the same buffers (the per-step callable
+        of ``bind`` stays usable for steps that need Python in between, e.g. recording)."""
+        step = self.bind(u_hist, lm, a, z)
+        head, tail = self._bound
+        lead = (body.engine(), body._cid, body._bid, body.u_index, body._js)
+        if self._run_entry is None:
+            self._run_entry = compiled_entry(run_steps, lead + (0, 0) + head + tail)
+        entry = self._run_entry
+        return step, lambda start, stop: entry(*lead, start, stop, *head, *tail)
 
-__all__ = ["step_all", "Stepper", "compiled_entry", "OK", "DIVERGED", "PELVIS_TORQUE"]
+
+__all__ = ["step_all", "run_steps", "bare_steps", "Stepper", "compiled_entry", "OK", "DIVERGED", "PELVIS_TORQUE",
+           "ENGINE_FAILED"]

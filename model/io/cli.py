@@ -177,17 +177,19 @@ def _cfg_dict(cfg) -> dict:
     return to_mapping(cfg)
 
 
-def bench_rollout(config=None, repeats: int = 7, peer: str | None = None) -> dict:
+def bench_rollout(config=None, repeats: int = 7, peer: str | None = None, engine: str = "capi") -> dict:
     """CPU time of full rollouts and of a restart from the snapshot halfway through, the engine
     floor (model.body.EngineFloor: the reference body of the team's engine_floor tool) measured
     in the same run, interleaved with the rollouts (one floor measure after each rollout, so a
     drift of the machine's speed hits both), and a per-step profile. floor_ratio = median
     rollout / median floor; engine_floor_ms is that median (engine_floor_ms_min: the tool's own
-    best-of figure). peer="opensim": also OpenSim's forward simulation (model.peer)."""
+    best-of figure). peer="opensim": also OpenSim's forward simulation (model.peer). engine: how
+    PyBullet is driven (model.rollout.Simulator; "python" is the per-step loop through the
+    pybullet module, for comparison)."""
     from model.body import EngineFloor
     from model.problem import GaitConfig, GaitProblem
     from model.rollout import profile_steps
-    prob = GaitProblem(config or GaitConfig())
+    prob = GaitProblem(config or GaitConfig(), engine=engine)
     x = prob.spec.x0
     prob.evaluate(x)  # warm-up: builds the body and solves the initial state
     floor = EngineFloor()
@@ -232,7 +234,7 @@ def bench_rollout(config=None, repeats: int = 7, peer: str | None = None) -> dic
 
 
 def cmd_bench_rollout(args) -> int:
-    res = bench_rollout(_gait_config(args.config), args.repeats, args.peer)
+    res = bench_rollout(_gait_config(args.config), args.repeats, args.peer, args.engine)
     if args.json:
         print(json.dumps(res))
     else:
@@ -289,4 +291,7 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true")
     b.add_argument("--peer", choices=["opensim"], help="also time OpenSim's forward simulation of the model over "
                    "the same half cycle (needs the optional extra: pip install 'gaitopt[peer]')")
+    b.add_argument("--engine", choices=["capi", "python"], default="capi",
+                   help="drive PyBullet through its C API in compiled stretches (default) or through the "
+                   "pybullet module one step at a time (the same bits; for comparison)")
     b.set_defaults(func=cmd_bench_rollout)

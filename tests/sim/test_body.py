@@ -355,7 +355,7 @@ def test_rollout_cost_matches_external_forces_path():
 
     fast, ref = GaitProblem(GaitConfig()), GaitProblem(GaitConfig())
     try:
-        sim = Simulator(ref.config.dt_s)
+        sim = Simulator(ref.config.dt_s, engine="python")  # the per-step loop through the pybullet module
         sim.body.close()
         sim.body = B.Body(ref.config.dt_s, contact_path="external_forces")
         ref.__dict__["sim"] = sim

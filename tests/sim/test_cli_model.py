@@ -67,9 +67,13 @@ def test_bench_rollout_json(tmp_path):
     assert d["engine_floor_ms"] > 0 and d["engine_floor_ms_min"] <= d["engine_floor_ms"]
     assert abs(d["floor_ratio"] - d["rollout_cpu_ms"] / d["engine_floor_ms"]) < 1e-9 * d["floor_ratio"]
     prof = d["profile_us_per_step"]
-    for key in ("state_read_us", "kernel_us", "motor_and_engine_us", "engine_bare_us", "python_glue_us", "total_us"):
+    assert prof["engine"] == "capi"  # the default engine: one compiled call per stretch of steps
+    for key in ("kernel_us", "engine_bare_us", "engine_io_us", "total_us"):
         assert key in prof, key
     assert prof["steps"] == 120 and prof["kernel_us"] > 0 and prof["engine_bare_us"] > 0
+    # the parts are measured separately, so they need not add up exactly, but the engine alone
+    # cannot cost more than the whole step
+    assert prof["engine_bare_us"] < prof["total_us"]
 
 
 def test_bench_rollout_peer_opensim(tmp_path):
