@@ -44,13 +44,14 @@ from .sqp import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
-FORMAT_VERSION = 6  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
+FORMAT_VERSION = 7  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
 #                    4: per-equality tolerances and the stall test (issue 8 success rule);
 #                    5: Broyden steps between finite-difference gradients (broyden_count);
-#                    6: the feasible line search's candidates (rs_*, sqp/restoration.py)
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)  # 1-5 are migrated on load (radius = max_step; no
+#                    6: the feasible line search's candidates (rs_*, sqp/restoration.py);
+#                    7: the multipliers of the BFGS pair's anchor (lam_prev_*: bfgs + Broyden)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)  # 1-6 are migrated on load (radius = max_step; no
 #                                   residuals; no eq_tol, stall test off; no Broyden steps;
-#                                   no restoration candidates)
+#                                   no restoration candidates; lam_prev = lam)
 #: OptState fields added in version 3; a v1/v2 state had no residuals (n_res = 0) and BFGS only.
 _V3_FIELDS = ("n_res", "res_weight", "r", "jac_res", "fd_rp", "fd_rm", "fb_r", "lm")
 #: OptState fields added in version 4; a v1-v3 state judged feasibility by tol_feasibility alone.
@@ -191,6 +192,10 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
     if migrated6:
         # v1-v5 -> v6: no feasible line search then (restoration_steps defaults to 0, off)
         want = [w for w in want if not w.startswith("rs_")]
+    if version <= 6 and "lam_prev_eq" not in stored and "lam_eq" in stored and "lam_ineq" in stored:
+        # v1-v6 -> v7: every BFGS pair was one step, taken with the multipliers still in
+        # lam_* (the next QP had not run yet), so the anchor's multipliers are those
+        stored["lam_prev_eq"], stored["lam_prev_ineq"] = stored["lam_eq"], stored["lam_ineq"]
     if sorted(stored) != sorted(want):
         missing = sorted(set(want) - set(stored))
         unknown = sorted(set(stored) - set(want))

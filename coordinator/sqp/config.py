@@ -108,11 +108,11 @@ class OptConfig:
         "relative KKT test: converged at a feasible point when max |projected Lagrangian "
         "gradient| <= tol_optimality_rel * max |cost gradient|, 1; 0 = off (default 0)"))
     broyden_steps: int = field(default=0, metadata=doc(
-        "gauss_newton: after a step accepted on finite-difference derivatives, up to this many "
-        "more steps on Jacobians updated by Broyden's rank-one formula (3 evaluations instead "
-        "of n + 1); a failed line search on them refreshes by finite differences; for problems "
-        "whose cost is all residuals (the rest's gradient stays that of the last refresh), "
-        "count; 0 = off (default 0)"))
+        "after a step accepted on finite-difference derivatives, up to this many more steps on "
+        "constraint Jacobians updated by Broyden's rank-one formula (a few evaluations instead "
+        "of n + 1); a failed line search on them refreshes by finite differences; the cost "
+        "gradient (gauss_newton: of the rest) stays that of the last refresh, and bfgs takes its "
+        "update over the whole stretch between two refreshes; count; 0 = off (default 0)"))
     res_target: float = field(default=0.0, metadata=doc(
         "residual target: converged when an accepted iterate has every |r_i| <= res_target, "
         "residual units (a gait feasibility stage's residuals are in units of their "
@@ -133,8 +133,6 @@ class OptConfig:
             raise ConfigError(f"line_search_alphas must be decreasing values in (0, 1], got {a}")
         if not 0 <= self.broyden_steps <= 1000:
             raise ConfigError(f"broyden_steps must be in [0, 1000], got {self.broyden_steps}")
-        if self.broyden_steps and self.hessian != "gauss_newton":
-            raise ConfigError("broyden_steps needs hessian = \"gauss_newton\"")
         if not (self.res_target >= 0 and math.isfinite(self.res_target)):
             raise ConfigError(f"res_target must be finite and >= 0, got {self.res_target}")
         if self.line_search_rounds < 1:

@@ -140,7 +140,10 @@ def complete_gradient(st: OptState) -> OptState:
         # Gauss-Newton: B models only the rest of the Lagrangian, so the residual term's
         # gradient is taken out of y (it is in the Hessian exactly, as 2 w J_r^T J_r).
         rest = grad - res_grad(st, jac_res, st.r) if gn else grad
-        y = rest - jac_eq.T @ st.lam_eq - jac_ineq.T @ st.lam_ineq - st.lag_grad_prev
+        # the multipliers lag_grad_prev was taken with (bfgs: the anchor's, which are st.lam
+        # unless Broyden steps came between; gauss_newton keeps the latest QP's, as it did)
+        lam_e, lam_i = (st.lam_eq, st.lam_ineq) if gn else (st.lam_prev_eq, st.lam_prev_ineq)
+        y = rest - jac_eq.T @ lam_e - jac_ineq.T @ lam_i - st.lag_grad_prev
         B, did = damped_bfgs(B, st.s_prev, y, cfg.bfgs_damping, first=(updates == 0))
         updates += int(did)
     st = dataclasses.replace(st, grad=ro(grad), jac_eq=ro(jac_eq), jac_ineq=ro(jac_ineq),

@@ -49,7 +49,15 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
     cfg = st.config
     step = xn - st.x
     grad = st.grad - res_grad(st, st.jac_res, st.r) if gauss_newton(st) else st.grad
-    lag_prev = grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
+    if not gauss_newton(st) and st.broyden_count > 0:
+        # bfgs on Broyden derivatives: the pair for the next update runs from the anchor (the
+        # last fresh gradient) to the next fresh one; a Broyden "gradient" would put its error in y
+        s_pair, lag_prev = st.s_prev + step, st.lag_grad_prev
+        lam_prev = (st.lam_prev_eq, st.lam_prev_ineq)
+    else:
+        s_pair = step
+        lag_prev = grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
+        lam_prev = (st.lam_eq, st.lam_ineq)
     if gauss_newton(st):
         kw["lm"] = lm_after_step(st, alpha)
     sn = float(np.max(np.abs(step), initial=0.0))
@@ -61,7 +69,8 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
     stall_range = float(np.ptp(history[-w:, 1])) if 0 < w <= len(history) else np.nan
     kw.update(history_feas=ro(feas), stall_range=stall_range)
     kw.update(x=ro(xn), have_base=True, f=float(f), c=ro(c), g=ro(g), r=ro(r), repairs=0,
-              have_prev=True, s_prev=ro(step), lag_grad_prev=ro(lag_prev), iteration=it,
+              have_prev=True, s_prev=ro(s_pair), lag_grad_prev=ro(lag_prev), lam_prev_eq=lam_prev[0],
+              lam_prev_ineq=lam_prev[1], iteration=it,
               phase=Phase.GRADIENT, ls_round=0, last_step_norm=sn, last_alpha=float(alpha),
               fb_have=False, history=ro(history),
               **fd_fresh(st.n, st.n_eq, st.n_ineq, st.n_res))
@@ -78,7 +87,7 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
     ended = convergence.after_step(new, c, g, r)
     if ended is not None:
         return ended
-    if gauss_newton(st) and st.broyden_count < cfg.broyden_steps:
+    if st.broyden_count < cfg.broyden_steps:
         return broyden_direction(st, new)
     return new
 

@@ -91,7 +91,7 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         last_alpha=0.0, have_best=False, best_x=ro(x), best_cost=math.inf, best_violation=math.inf,
         history=ro(z((0, 5))), n_res=nr, res_weight=wr, r=ro(z(nr)), jac_res=ro(z((nr, n))),
         fb_r=ro(z(nr)), lm=float(config.lm_initial), eq_tol=ro(eq_tol), history_feas=ro(z(0)),
-        best_feas=math.inf, stall_range=math.nan, broyden_count=0,
+        best_feas=math.inf, stall_range=math.nan, broyden_count=0, lam_prev_eq=ro(z(me)), lam_prev_ineq=ro(z(mi)),
         rs_alpha=ro(z(0)), rs_x=ro(z((0, n))), rs_f=ro(z(0)), rs_c=ro(z((0, me))),
         rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0, repairs=0,
         poll_gain=math.nan)

@@ -138,7 +138,10 @@ class OptState:
     gradient phase of this iteration is complete). B (n, n): BFGS Lagrangian Hessian.
     lam_eq (n_eq,), lam_ineq (n_ineq,): multipliers from the latest QP; penalty: nu.
     have_prev, s_prev (n,), lag_grad_prev (n,): last step and Lagrangian gradient at the old x
-    with the new multipliers, for the BFGS update.
+    with the new multipliers, for the BFGS update; lam_prev_eq (n_eq,), lam_prev_ineq
+    (n_ineq,): those multipliers. bfgs with Broyden steps: s_prev runs from the last point
+    with finite-difference derivatives (the anchor, whose lag_grad_prev and lam_prev stay), so
+    the update pairs two fresh gradients.
     fd_*: finite-difference bookkeeping of the gradient phase (per variable): done (bool),
     attempt (int64), hp/hm effective +/- steps, fp/cp/gp and fm/cm/gm values at the +/- points.
     d (n,): QP step; merit0, dmerit: merit and its directional derivative at x; ls_round.
@@ -242,6 +245,8 @@ class OptState:
     best_feas: float
     stall_range: float
     broyden_count: int
+    lam_prev_eq: np.ndarray
+    lam_prev_ineq: np.ndarray
     rs_alpha: np.ndarray
     rs_x: np.ndarray
     rs_f: np.ndarray

@@ -217,9 +217,36 @@ def test_version_1_checkpoint_is_migrated():
     back, _ = ck.decode_state(old, "v1.bin")
     assert back.radius == 0.3
     assert ck.state_digest(back) == ck.state_digest(st)
-    header["version"] = 7
-    with pytest.raises(ck.CheckpointError, match="unsupported version 7"):
-        ck.decode_state(ck._pack(header, payload), "v7.bin")
+    header["version"] = 8
+    with pytest.raises(ck.CheckpointError, match="unsupported version 8"):
+        ck.decode_state(ck._pack(header, payload), "v8.bin")
+
+
+def test_version_6_checkpoint_is_migrated():
+    """A checkpoint written before bfgs could take Broyden steps (format 6: no lam_prev_*)
+    loads with the anchor's multipliers = lam_*, which is what the BFGS update then used (every
+    pair was one step, before the next QP): the run goes on bit for bit."""
+    import json
+    import struct
+
+    from coordinator import checkpoint as ck
+    from coordinator import sqp as opt
+    from model.hs071 import HS071
+    from test_optimizer import run
+
+    st = run(HS071(), opt.OptConfig(max_iterations=3))
+    assert np.any(st.lam_ineq != 0)  # a state with real multipliers, not the zeros of init
+    st = dataclasses.replace(st, lam_prev_eq=st.lam_eq, lam_prev_ineq=st.lam_ineq)
+    data = ck.encode_state(st)
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    header = json.loads(data[16:16 + hlen])
+    payload = data[16 + hlen:-32]
+    header["version"] = 6
+    del header["fields"]["lam_prev_eq"], header["fields"]["lam_prev_ineq"]
+    back, _ = ck.decode_state(ck._pack(header, payload), "v6.bin")
+    assert back.lam_prev_ineq.tobytes() == st.lam_ineq.tobytes()
+    assert back.lam_prev_eq.tobytes() == st.lam_eq.tobytes()
+    assert ck.state_digest(back) == ck.state_digest(st)
 
 
 def test_version_2_checkpoint_is_migrated():

@@ -163,8 +163,42 @@ def test_broyden_steps_reach_the_same_answer_with_fewer_evaluations():
         assert st.status == "converged" and st.reason == "residual_target", st.message
         np.testing.assert_allclose(st.x, 1.0, atol=1e-5)
     assert fast.evaluations < plain.evaluations, (fast.evaluations, plain.evaluations)
-    with pytest.raises(Exception, match="gauss_newton"):
-        dataclasses.replace(ROSEN, hessian="bfgs", broyden_steps=2).validate()
+
+
+def test_bfgs_broyden_steps_reach_hs071_and_pair_fresh_gradients():
+    """bfgs + broyden_steps (the final walking stage's use: no residuals, constraints): the
+    known hs071 optimum, bitwise repeatable; and every BFGS pair runs between two points with
+    fresh derivatives: after an accepted Broyden step s_prev is the whole way from the anchor
+    (the last point with finite-difference derivatives), with the anchor's multipliers kept.
+    (Whether it saves gradients depends on what limits the steps: on hs071 plain BFGS is
+    superlinear and needs 7 gradients against 8; the walking stage is measured in its run.)"""
+    from model.hs071 import F_STAR, HS071, X_STAR
+    cfg = opt.OptConfig(max_iterations=200, tol_optimality=1e-6, tol_feasibility=1e-8, central=True,
+                        fd_step=1e-6, broyden_steps=2)
+    p = HS071()
+    st = opt.init(p.spec, cfg)
+    anchor, checked, broyden_accepts = None, 0, 0
+    for _ in range(500):
+        batch = opt.ask(st)
+        if batch is None:
+            break
+        before = st
+        st = opt.tell(st, [opt.EvalResult.from_evaluation(p.evaluate(r.point(batch.base_x)))
+                           for r in batch.requests])
+        if st.iteration > before.iteration:  # a step was accepted
+            if before.broyden_count == 0:
+                anchor = (before.x, before.lam_ineq)
+                assert np.array_equal(st.s_prev, st.x - before.x)
+            else:
+                broyden_accepts += 1
+                np.testing.assert_allclose(st.s_prev, st.x - anchor[0], rtol=0, atol=1e-14)
+                assert np.array_equal(st.lam_prev_ineq, anchor[1])
+                checked += 1
+    assert st.status == "converged", st.message
+    np.testing.assert_allclose(st.x, X_STAR, atol=1e-3)
+    assert st.f == pytest.approx(F_STAR, rel=1e-6)
+    assert checked > 0 and broyden_accepts > 0
+    assert fingerprint(run(HS071(), cfg)) == fingerprint(run(HS071(), cfg))
 
 
 def test_broyden_state_is_deterministic_and_checkpointed():
