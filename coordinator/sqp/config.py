@@ -42,6 +42,9 @@ class OptConfig:
         "(one extra evaluation; N&W algorithm 18.3) (default true)"))
     armijo: float = field(default=1e-4, metadata=doc(
         "sufficient-decrease fraction of the merit's directional derivative, 1 (default 1e-4)"))
+    bfgs_scaling: str = field(default="shanno_phua", metadata=doc(
+        "bfgs: B before its first update: \"shanno_phua\" (y'y / s'y * I, N&W eq. 6.20) or "
+        "\"none\" (hessian_initial * I kept) (default shanno_phua)"))
     bfgs_damping: float = field(default=0.2, metadata=doc(
         "Powell damping threshold theta: damp when s^T y < theta s^T B s, 1 (default 0.2)"))
     hessian_initial: float = field(default=1.0, metadata=doc(
@@ -139,6 +142,8 @@ class OptConfig:
             raise ConfigError(f"line_search_rounds must be >= 1, got {self.line_search_rounds}")
         if not 0 < self.armijo < 0.5:
             raise ConfigError(f"armijo must be in (0, 0.5), got {self.armijo}")
+        if self.bfgs_scaling not in ("shanno_phua", "none"):
+            raise ConfigError(f"bfgs_scaling must be \"shanno_phua\" or \"none\", got {self.bfgs_scaling!r}")
         if not 0 < self.bfgs_damping < 1:
             raise ConfigError(f"bfgs_damping must be in (0, 1), got {self.bfgs_damping}")
         if not 0 <= self.fd_max_retries <= 3:

@@ -144,7 +144,8 @@ def complete_gradient(st: OptState) -> OptState:
         # unless Broyden steps came between; gauss_newton keeps the latest QP's, as it did)
         lam_e, lam_i = (st.lam_eq, st.lam_ineq) if gn else (st.lam_prev_eq, st.lam_prev_ineq)
         y = rest - jac_eq.T @ lam_e - jac_ineq.T @ lam_i - st.lag_grad_prev
-        B, did = damped_bfgs(B, st.s_prev, y, cfg.bfgs_damping, first=(updates == 0))
+        B, did = damped_bfgs(B, st.s_prev, y, cfg.bfgs_damping,
+                             first=(updates == 0 and cfg.bfgs_scaling == "shanno_phua"))
         updates += int(did)
     st = dataclasses.replace(st, grad=ro(grad), jac_eq=ro(jac_eq), jac_ineq=ro(jac_ineq),
                              jac_res=ro(jac_res), B=ro(B), bfgs_updates=updates, b_reset=False,

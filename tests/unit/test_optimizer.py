@@ -415,3 +415,28 @@ def test_relative_kkt_test_and_its_numbers():
     assert ref.stationarity_value == ref.kkt_optimality <= ref.stationarity_limit == 1e-6
     stopped = opt.result(run(HS071(), opt.OptConfig(max_iterations=3)))
     assert not stopped.success and stopped.stationarity_test == "" and stopped.reason == "max_iterations"
+
+
+def test_bfgs_scaling_none_keeps_the_initial_hessian_scale():
+    """[optimizer] bfgs_scaling = "none": the first BFGS update is a rank-2 change of
+    hessian_initial * I (the default "shanno_phua" replaces B by y'y / s'y * I first: on the
+    walking final stage that put 2.7e7 on all 810 directions); hs071 still converges."""
+    from model.configtools import ConfigError
+    cfg = opt.OptConfig(hessian_initial=3.0, bfgs_scaling="none", max_iterations=200, tol_optimality=1e-6)
+    p = HS071()
+    st = opt.init(p.spec, cfg)
+    while st.bfgs_updates == 0 and st.status == "running":
+        b = opt.ask(st)
+        st = opt.tell(st, [opt.EvalResult.from_evaluation(p.evaluate(r.point(b.base_x))) for r in b.requests])
+    w = np.linalg.eigvalsh(st.B)
+    assert np.sum(np.isclose(w, 3.0, rtol=1e-12)) >= st.n - 2  # a rank-2 change of 3 I
+    sp = dataclasses.replace(cfg, bfgs_scaling="shanno_phua")
+    st2 = opt.init(p.spec, sp)
+    while st2.bfgs_updates == 0 and st2.status == "running":
+        b = opt.ask(st2)
+        st2 = opt.tell(st2, [opt.EvalResult.from_evaluation(p.evaluate(r.point(b.base_x))) for r in b.requests])
+    assert not np.any(np.isclose(np.linalg.eigvalsh(st2.B), 3.0, rtol=1e-9))  # rescaled first
+    done = run(p, cfg)
+    assert done.status == "converged" and done.f == pytest.approx(F_STAR, rel=1e-6)
+    with pytest.raises(ConfigError, match="bfgs_scaling"):
+        opt.OptConfig(bfgs_scaling="oren").validate()
