@@ -98,6 +98,10 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
             raise ConfigError(f"--resume: {frozen_path} not found (no run to resume in {run_dir})")
         cfg = runconfig.load_run_config(frozen_path)
         if requested is not None:
+            if not requested.x0_from and cfg.x0_from:
+                # no --x0-from and none in the file: the run's own start stands (x0 is read
+                # only when a run starts; a different one is still a conflict, below)
+                requested = dataclasses.replace(requested, x0_from=cfg.x0_from)
             runconfig.check_resume_compatible(cfg, requested)
             cfg = runconfig.merge_for_resume(cfg, requested)  # timing-only keys may change
     else:

@@ -92,10 +92,24 @@ def test_gauss_newton_stages_through_workers(tmp_path, procs):
     assert s2["success"] and s2["iterations"] > 0 and s2["cost"] == pytest.approx(f2, rel=1e-8)
     np.testing.assert_allclose(s2["x"], x2, atol=1e-6)
 
-    # the same stage from --x0-from on the command line gives the same bits
-    c, ws, _ = _run(procs, _write(tmp_path, "gn3.toml", spread=0.25), tmp_path / "stage2b", 2, "d",
-                    "--x0-from", str(tmp_path / "one"))
-    _finish(procs, c, ws)
+    # the same stage from --x0-from on the command line gives the same bits, also when it is
+    # killed and resumed with its --config but without repeating --x0-from (the run's start
+    # stands); a different --x0-from on resume is refused, naming the key
+    gn3 = _write(tmp_path, "gn3.toml", spread=0.25)
+    c, ws, port = _run(procs, gn3, tmp_path / "stage2b", 2, "d", "--x0-from", str(tmp_path / "one"))
+    wait_for(lambda: len(list((tmp_path / "stage2b" / "checkpoints").glob("*.bin"))) >= 1
+             if (tmp_path / "stage2b" / "checkpoints").is_dir() else False,
+             "a checkpoint", timeout=120, procs=procs)
+    c.send_signal(signal.SIGKILL)
+    c.wait()
+    other = procs.start("cd3", "coordinator", "--run-dir", str(tmp_path / "stage2b"), "--listen",
+                        f"tcp/127.0.0.1:{port}", "--config", str(gn3), "--resume", "--x0-from",
+                        str(tmp_path / "two"))
+    assert wait_exit(other, procs=procs) != 0
+    assert "conflicting config" in procs.logs() and "x0_from: run has" in procs.logs()
+    c2 = procs.start("cd2", "coordinator", "--run-dir", str(tmp_path / "stage2b"), "--listen",
+                     f"tcp/127.0.0.1:{port}", "--config", str(gn3), "--resume")
+    _finish(procs, c2, ws)
     assert read_result(tmp_path / "stage2b")["x_sha256"] == s2["x_sha256"]
 
 
