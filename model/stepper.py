@@ -83,37 +83,55 @@ _ACTUAL_STATE_OK, _STEP_OK = 21, 26  # model.body_direct's ACTUAL_STATE_UPDATE_C
 
 
 @numba.njit(**_JIT)
+def _read_state(engine, sm, bid, pb_joint, js, q, qd):
+    """q, qd (23,) from the engine (what getJointStates does: b3RequestActualStateCommandInit +
+    submit + b3GetJointState per joint into js (9,)); False if the engine refused."""
+    submit, state_init, joint_state, status_type = engine[0], engine[1], engine[2], engine[6]
+    st = submit(sm, state_init(sm, bid))
+    if status_type(st) != _ACTUAL_STATE_OK:
+        return False
+    js_addr = js.ctypes.data
+    for i in range(q.shape[0]):
+        joint_state(sm, st, pb_joint[i], js_addr)
+        q[i] = js[0]
+        qd[i] = js[1]
+    return True
+
+
+@numba.njit(**_JIT)
+def _command_torques(engine, sm, bid, u_index, tau_total):
+    """tau_total (23,) as TORQUE_CONTROL targets at the engine's u indices (what
+    setJointMotorControlArray does: b3JointControlCommandInit2, one
+    b3JointControlSetDesiredForceTorque per joint, submit)."""
+    submit, control_init, set_torque = engine[0], engine[3], engine[4]
+    c = control_init(sm, bid, 1)  # CONTROL_MODE_TORQUE
+    for i in range(tau_total.shape[0]):
+        set_torque(c, u_index[i], tau_total[i])
+    submit(sm, c)
+
+
+@numba.njit(**_JIT)
 def run_steps(engine, sm, bid, u_index, js, start, stop, check_every, max_rate, u_hist, q, qd,
               pb_joint, parent, prismatic, pivot, axis, cp_link, cp_local,
               origin, rot, axis_w, pos, vel, tau_total,
               dt, lm, a, z, lm_next, a_next, z_next, tau, forces, consts, outputs):
     """Steps start .. stop-1 of a rollout on a model.body_direct.DirectBody, each: read q, qd
-    (b3RequestActualStateCommandInit + b3GetJointState per joint, what getJointStates does), step_all
-    (above), the 23 generalized forces tau_total as TORQUE_CONTROL targets at the engine's u
-    indices u_index (23,) (setJointMotorControlArray), b3InitStepSimulationCommand. engine: the
-    C functions of DirectBody.engine(); sm, bid: its client handle and body id; js (9,): scratch
-    for one b3JointSensorState. Returns (n, code): code OK with n = stop, or step_all's code
-    (DIVERGED, PELVIS_TORQUE) or ENGINE_FAILED at step n, where q, qd hold step n's state and
-    nothing of step n has been applied to the engine."""
-    submit, state_init, joint_state, control_init, set_torque, step_init, status_type = engine
-    js_addr = js.ctypes.data
+    (``_read_state``), step_all (above), the 23 generalized forces tau_total as torque targets
+    (``_command_torques``, u_index (23,): the engine's u index of each coordinate),
+    b3InitStepSimulationCommand. engine: the C functions of DirectBody.engine(); sm, bid: its
+    client handle and body id; js (9,): scratch for one b3JointSensorState. Returns (n, code):
+    code OK with n = stop, or step_all's code (DIVERGED, PELVIS_TORQUE) or ENGINE_FAILED at
+    step n, where q, qd hold step n's state and nothing of step n has been applied."""
+    submit, step_init, status_type = engine[0], engine[5], engine[6]
     for n in range(start, stop):
-        st = submit(sm, state_init(sm, bid))
-        if status_type(st) != _ACTUAL_STATE_OK:
+        if not _read_state(engine, sm, bid, pb_joint, js, q, qd):
             return n, ENGINE_FAILED
-        for i in range(q.shape[0]):
-            joint_state(sm, st, pb_joint[i], js_addr)
-            q[i] = js[0]
-            qd[i] = js[1]
         code = step_all(n, check_every, max_rate, u_hist, q, qd, pb_joint, parent, prismatic, pivot, axis,
                         cp_link, cp_local, origin, rot, axis_w, pos, vel, tau_total,
                         dt, lm, a, z, lm_next, a_next, z_next, tau, forces, consts, outputs)
         if code != OK:
             return n, code
-        c = control_init(sm, bid, 1)  # CONTROL_MODE_TORQUE
-        for i in range(tau_total.shape[0]):
-            set_torque(c, u_index[i], tau_total[i])
-        submit(sm, c)
+        _command_torques(engine, sm, bid, u_index, tau_total)
         if status_type(submit(sm, step_init(sm))) != _STEP_OK:
             return n + 1, ENGINE_FAILED
     return stop, OK
@@ -125,19 +143,11 @@ def bare_steps(engine, sm, bid, u_index, js, tau_total, q, qd, pb_joint, steps, 
     io=True: each with run_steps' state read into q, qd and torque command of tau_total (23,)
     (everything of a run_steps step except step_all), so profile_steps can tell the kernel's
     share of a compiled step from the engine's and the C API's."""
-    submit, state_init, joint_state, control_init, set_torque, step_init, status_type = engine
-    js_addr = js.ctypes.data
+    submit, step_init = engine[0], engine[5]
     for _ in range(steps):
         if io:
-            st = submit(sm, state_init(sm, bid))
-            for i in range(q.shape[0]):
-                joint_state(sm, st, pb_joint[i], js_addr)
-                q[i] = js[0]
-                qd[i] = js[1]
-            c = control_init(sm, bid, 1)
-            for i in range(tau_total.shape[0]):
-                set_torque(c, u_index[i], tau_total[i])
-            submit(sm, c)
+            _read_state(engine, sm, bid, pb_joint, js, q, qd)
+            _command_torques(engine, sm, bid, u_index, tau_total)
         submit(sm, step_init(sm))
 
 

@@ -54,6 +54,15 @@ def _finish(procs, coord, ws):
         wait_exit(w, procs=procs)
 
 
+def _kill_after_checkpoints(procs, coord, run_dir, n):
+    """kill -9 the coordinator once run_dir holds n checkpoints."""
+    ck_dir = run_dir / "checkpoints"
+    wait_for(lambda: len(list(ck_dir.glob("*.bin"))) >= n if ck_dir.is_dir() else False,
+             f"{n} checkpoint(s) in {run_dir.name}", timeout=120, procs=procs)
+    coord.send_signal(signal.SIGKILL)
+    coord.wait()
+
+
 def test_gauss_newton_stages_through_workers(tmp_path, procs):
     from model.lsq import LsqConfig, LsqSphere
     x_star, f_star = LsqSphere(LsqConfig(n=12, spread=0.5, weight=5.0)).solution()
@@ -67,11 +76,7 @@ def test_gauss_newton_stages_through_workers(tmp_path, procs):
 
     # two workers, killed coordinator (kill -9 after a few checkpoints) and --resume
     c, ws, port = _run(procs, cfg, tmp_path / "two", 2, "b")
-    wait_for(lambda: len(list((tmp_path / "two" / "checkpoints").glob("*.bin"))) >= 2
-             if (tmp_path / "two" / "checkpoints").is_dir() else False,
-             "two checkpoints", timeout=120, procs=procs)
-    c.send_signal(signal.SIGKILL)
-    c.wait()
+    _kill_after_checkpoints(procs, c, tmp_path / "two", 2)
     c2 = procs.start("cb2", "coordinator", "--run-dir", str(tmp_path / "two"), "--listen",
                      f"tcp/127.0.0.1:{port}", "--resume")
     _finish(procs, c2, ws)
@@ -97,11 +102,7 @@ def test_gauss_newton_stages_through_workers(tmp_path, procs):
     # stands); a different --x0-from on resume is refused, naming the key
     gn3 = _write(tmp_path, "gn3.toml", spread=0.25)
     c, ws, port = _run(procs, gn3, tmp_path / "stage2b", 2, "d", "--x0-from", str(tmp_path / "one"))
-    wait_for(lambda: len(list((tmp_path / "stage2b" / "checkpoints").glob("*.bin"))) >= 1
-             if (tmp_path / "stage2b" / "checkpoints").is_dir() else False,
-             "a checkpoint", timeout=120, procs=procs)
-    c.send_signal(signal.SIGKILL)
-    c.wait()
+    _kill_after_checkpoints(procs, c, tmp_path / "stage2b", 1)
     other = procs.start("cd3", "coordinator", "--run-dir", str(tmp_path / "stage2b"), "--listen",
                         f"tcp/127.0.0.1:{port}", "--config", str(gn3), "--resume", "--x0-from",
                         str(tmp_path / "two"))
