@@ -82,6 +82,9 @@ class OptConfig:
         "box trust region (max_step > 0): after an accepted step with alpha < 1/4, the next "
         "radius is twice that step's max |x change| (default false: the radius changes only "
         "on failed line searches and full steps)"))
+    radius_keep: float = field(default=0.0, metadata=doc(
+        "radius_to_step: the next radius is at least this fraction of the current one (a short "
+        "step then shrinks the box by at most this factor), 1; 0 = twice the step alone (default 0)"))
     secant_repairs: int = field(default=0, metadata=doc(
         "after a line-search round without an acceptable point: up to this many rank-one "
         "(Broyden) corrections of grad and the constraint Jacobians along the shortest "
@@ -164,6 +167,8 @@ class OptConfig:
         if not (self.poll_step > 0 and math.isfinite(self.poll_step)) or not (
                 self.poll_margin >= 0 and math.isfinite(self.poll_margin)):
             raise ConfigError("poll_step must be > 0 and poll_margin >= 0 (finite)")
+        if not (0.0 <= self.radius_keep <= 1.0):
+            raise ConfigError(f"radius_keep must be in [0, 1], got {self.radius_keep}")
         if not 0 <= self.secant_repairs <= 100:
             raise ConfigError(f"secant_repairs must be in 0..100, got {self.secant_repairs}")
         if not 0 <= self.restoration_steps <= 20:

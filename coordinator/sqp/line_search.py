@@ -82,7 +82,10 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
         # shrink to a fraction of the step when the model predicted poorly), so that it picks
         # the best direction there instead of a long one cut back by alpha (06i: alpha 1/128
         # on every iteration, |d| 2.5e-2, steps 2e-4).
-        kw["radius"] = max(RADIUS_MIN_FRACTION * cfg.max_step, min(st.radius, 2.0 * sn))
+        # radius_keep > 0: at most that much smaller (08g: the first step after each gradient
+        # crossed the curvature limit at alpha 1/32, the box fell to 2.5e-5 from 8e-4 and took
+        # four full steps to regrow, where the gains are)
+        kw["radius"] = max(RADIUS_MIN_FRACTION * cfg.max_step, min(st.radius, max(2.0 * sn, cfg.radius_keep * st.radius)))
     new = dataclasses.replace(st, **kw)
     ended = convergence.after_step(new, c, g, r)
     if ended is not None:

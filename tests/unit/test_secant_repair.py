@@ -5,6 +5,7 @@ OptConfig.secant_repairs allows, each time with a new QP step from the same x.""
 import dataclasses
 
 import numpy as np
+import pytest
 
 from coordinator import sqp as opt
 from coordinator.sqp.line_search import line_search_failed, secant_repair
@@ -61,3 +62,18 @@ def test_a_short_accepted_step_shrinks_the_trust_box_to_twice_it_when_asked():
         full = accept(dataclasses.replace(st, radius=0.01), {}, 1.0, xn, 0.99,
                       np.array([0.01, -0.02]), np.zeros(0), np.zeros(0))
         assert full.radius == 0.02  # a full step widens it as before
+
+
+def test_radius_keep_bounds_how_far_a_short_step_shrinks_the_box():
+    """radius_keep = k: after a short accepted step the box is max(2 x the step, k x the box)
+    (never wider than it was); k = 0 is the old rule; k outside [0, 1] is refused."""
+    from coordinator.sqp.line_search import accept
+    from model.configtools import ConfigError
+    xn_step = np.array([0.0, 3e-4, -1e-4, 0.0, 0.0, 0.0])
+    for keep, radius, want in ((0.0, 8e-3, 6e-4), (0.5, 8e-3, 4e-3), (0.5, 1e-3, 6e-4), (1.0, 8e-3, 8e-3)):
+        cfg = opt.OptConfig(max_step=0.1, radius_to_step=True, radius_keep=keep)
+        st = dataclasses.replace(_state(0), config=cfg, radius=radius)
+        new = accept(st, {}, 1 / 32, st.x + xn_step, 0.99, np.array([0.01, -0.02]), np.zeros(0), np.zeros(0))
+        assert new.radius == pytest.approx(want, rel=1e-12), (keep, radius)
+    with pytest.raises(ConfigError, match="radius_keep"):
+        opt.OptConfig(radius_keep=1.5).validate()
