@@ -31,7 +31,7 @@ def test_stage_config_loads(path):
 def test_default_chain_stages_exist():
     text = (WALKING / "chain.sh").read_text()
     default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
-    assert default[-1].split(":")[1] == "06j_band_final"  # it ends on the paper's problem
+    assert default[-1].split(":")[1] == "08g_broyden_final"  # it ends on the paper's problem
     for entry in default:
         conf = entry.split(":")[1] if ":" in entry else entry
         assert (WALKING / f"{conf}.toml").is_file(), entry
@@ -53,6 +53,20 @@ def test_final_stage_is_the_papers_problem():
             assert getattr(gait, f) == getattr(default, f), f
     assert 0 < gait.terminal_band < 1
     assert default.nodes == 15 and default.duration_s == 0.56 and default.ligament_weight == 0.001
+
+
+def test_the_broyden_final_stages_change_only_the_optimizer():
+    """08g / 08h / 08j differ from 06j_band_final in [optimizer] keys only (Broyden steps, the
+    first BFGS scaling, the trust box rule): the problem they solve is the same."""
+    base = load_run_config(WALKING / "06j_band_final.toml")
+    for name, extra in (("08g_broyden_final", {"broyden_steps", "bfgs_scaling"}),
+                        ("08h_broyden10_final", {"broyden_steps", "bfgs_scaling"}),
+                        ("08j_keep_final", {"broyden_steps", "bfgs_scaling", "radius_keep"})):
+        cfg = load_run_config(WALKING / f"{name}.toml")
+        assert problem_section(cfg) == problem_section(base), name
+        assert cfg.problem == base.problem and cfg.seed == base.seed, name
+        a, b = vars(base.optimizer), vars(cfg.optimizer)
+        assert {k for k in a if a[k] != b[k]} == extra, name
 
 
 def test_chain_skips_a_retry_of_a_stage_that_succeeded(tmp_path):
