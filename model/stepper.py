@@ -120,8 +120,9 @@ def run_steps(engine, sm, bid, u_index, js, start, stop, check_every, max_rate, 
     (``_command_torques``, u_index (23,): the engine's u index of each coordinate),
     b3InitStepSimulationCommand. engine: the C functions of DirectBody.engine(); sm, bid: its
     client handle and body id; js (9,): scratch for one b3JointSensorState. Returns (n, code):
-    code OK with n = stop, or step_all's code (DIVERGED, PELVIS_TORQUE) or ENGINE_FAILED at
-    step n, where q, qd hold step n's state and nothing of step n has been applied."""
+    code OK with n = stop; step_all's code (DIVERGED, PELVIS_TORQUE) at step n, where q, qd
+    hold step n's state and nothing of step n has been applied; or ENGINE_FAILED when the
+    engine refused a command of step n (a state read or the step itself)."""
     submit, step_init, status_type = engine[0], engine[5], engine[6]
     for n in range(start, stop):
         if not _read_state(engine, sm, bid, pb_joint, js, q, qd):
@@ -133,7 +134,7 @@ def run_steps(engine, sm, bid, u_index, js, start, stop, check_every, max_rate, 
             return n, code
         _command_torques(engine, sm, bid, u_index, tau_total)
         if status_type(submit(sm, step_init(sm))) != _STEP_OK:
-            return n + 1, ENGINE_FAILED
+            return n, ENGINE_FAILED
     return stop, OK
 
 
