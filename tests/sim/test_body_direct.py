@@ -140,3 +140,26 @@ def test_a_recorded_run_is_the_unrecorded_one(problems):
     assert len(rec.trajectory().t) == 200
     assert _bits(end.q) == _bits(end_rec.q) and _bits(end.state.energy) == _bits(end_rec.state.energy)
     assert _bits(end.state.lm) == _bits(end_rec.state.lm)
+
+
+def test_a_refused_engine_command_is_a_clear_error_not_a_wrong_rollout():
+    """run_steps checks the status of every state read and step: a body id the engine does not
+    know makes the read fail, and Simulator.run raises naming the step (nothing is simulated
+    on garbage)."""
+    cfg = GaitConfig()
+    prob = GaitProblem(cfg)
+    try:
+        sim, init = prob.sim, prob.initial
+        u_hist, a0 = prob._excitations(prob.spec.x0)
+        start = sim.start(init.q, init.qd, a0)
+        good = sim.body._bid
+        sim.body._bid = good + 99
+        try:
+            with pytest.raises(RuntimeError, match="refused a command at step 0"):
+                sim.run(start, u_hist, 50)
+        finally:
+            sim.body._bid = good
+        end, _ = sim.run(sim.start(init.q, init.qd, a0), u_hist, 50)  # and the body still works
+        assert not end.diverged and end.state.step == 50
+    finally:
+        prob.close()
