@@ -53,6 +53,10 @@ class OptConfig:
         "initial L1 merit / elastic penalty nu, cost units per constraint unit (default 10)"))
     penalty_max_increases: int = field(default=4, metadata=doc(
         "x10 increases of nu per QP while elastic variables are needed, count (default 4)"))
+    qp_hold_bounds: bool = field(default=False, metadata=doc(
+        "solve each QP first with the steps of the controls that sit at a bound and stayed there "
+        "in the last step held at it (qp_fixed.py; the full KKT conditions are checked, wrong "
+        "guesses released, the full QP is the fallback) (default false)"))
     qp_tol: float = field(default=1e-10, metadata=doc(
         "relative tolerance of the interior-point QP solver, 1 (default 1e-10)"))
     qp_max_iterations: int = field(default=200, metadata=doc(

@@ -11,6 +11,7 @@ import numpy as np
 from .bfgs import hessian, res_grad
 from .qp import solve_qp
 from .qp_conic import solve_qp_clarabel_first
+from .qp_fixed import solve_held_first
 from .state import end, feas_ratio, max_violation, merit, ro, viol1
 from .types import OptState, Phase, Status
 
@@ -36,14 +37,37 @@ def qp_data(st: OptState) -> tuple:
     return H, A, C, lo, hi
 
 
+#: a control within this of its bound counts as on it (x is clipped into the bounds, but a
+#: step's arithmetic leaves ~1e-17 there)
+ON_BOUND = 1e-12
+
+
+def held_guess(st: OptState, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """(hold_lo, hold_hi) (N,) bool for qp_fixed.solve_held_first: the step variables of
+    controls on a bound that the last QP step left on it (d_i = 0 there; at a run's start d
+    is 0, so every control on a bound is guessed). Slack variables are never held.
+    Measured (08j, 383 J/m): 543 of 810 held, the guess right at once, QP 4.5 s -> 0.2 s CPU."""
+    n = st.n
+    d = np.asarray(st.d)
+    lo, hi = np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)
+    lo[:n] = (st.x - st.lower <= ON_BOUND) & (d <= ON_BOUND)
+    hi[:n] = (st.upper - st.x <= ON_BOUND) & (d >= -ON_BOUND)
+    return lo, hi
+
+
 def solve_elastic(st: OptState, data: tuple, nu: float, c: np.ndarray, g: np.ndarray):
     """(QPResult, step d (n,), L1 violation of the linearisation c + Jc d, g + Jg d)."""
     H, A, C, lo, hi = data
     n, k = st.n, 2 * st.n_eq + st.n_ineq
     q = np.concatenate([st.grad, np.full(k, nu)])
     solver = solve_qp_clarabel_first if st.config.qp_solver == "clarabel" else solve_qp
-    r = solver(H, q, A, -c, C, -g, lo, hi, tol=st.config.qp_tol,
-               max_iter=st.config.qp_max_iterations)
+    if st.config.qp_hold_bounds:
+        hold_lo, hold_hi = held_guess(st, q.shape[0])
+        r = solve_held_first(solver, H, q, A, -c, C, -g, lo, hi, hold_lo, hold_hi,
+                             st.config.qp_tol, st.config.qp_max_iterations)
+    else:
+        r = solver(H, q, A, -c, C, -g, lo, hi, tol=st.config.qp_tol,
+                   max_iter=st.config.qp_max_iterations)
     d = np.clip(r.z[:n], lo[:n], hi[:n])
     return r, d, viol1(c + st.jac_eq @ d, g + st.jac_ineq @ d)
 
