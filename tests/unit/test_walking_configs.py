@@ -62,12 +62,16 @@ def test_the_broyden_final_stages_change_only_the_optimizer():
     for name, extra in (("08g_broyden_final", {"broyden_steps", "bfgs_scaling"}),
                         ("08h_broyden10_final", {"broyden_steps", "bfgs_scaling"}),
                         ("08j_keep_final", {"broyden_steps", "bfgs_scaling", "radius_keep"}),
-                        ("08m_hold_final", {"broyden_steps", "bfgs_scaling", "radius_keep", "qp_hold_bounds"})):
+                        ("08m_hold_final", {"broyden_steps", "bfgs_scaling", "radius_keep", "qp_hold_bounds",
+                                            "stall_window"})):
         cfg = load_run_config(WALKING / f"{name}.toml")
         assert problem_section(cfg) == problem_section(base), name
         assert cfg.problem == base.problem and cfg.seed == base.seed, name
         a, b = vars(base.optimizer), vars(cfg.optimizer)
         assert {k for k in a if a[k] != b[k]} == extra, name
+        # a stall window that spans as many gradients as 06j's: 20 x (1 + Broyden steps)
+        if name == "08m_hold_final":
+            assert b["stall_window"] >= a["stall_window"] * (1 + b["broyden_steps"])
 
 
 def test_chain_skips_a_retry_of_a_stage_that_succeeded(tmp_path):
