@@ -14,11 +14,13 @@
 # ankle plantarflexed (the soleus still active at toe-off), so the chain goes on: the left
 # plantarflexors' initial activations bounded in a penalty stage (08a_pushoff_cap), ten times the
 # paper's cost with that bound (08c_pushoff_cost), the bound's feasibility again (08e), and the
-# paper's problem once more with Broyden steps between gradients and a trust box that a short
-# step only halves (08j_keep_final: ~2.5x the progress per rollout of 08g_broyden_final there,
-# which had ~3x that of 06j's form; 08k:...:retry repeats it). Sessions 6 and 7 ran 06m -> 08a
-# -> 08c -> 08e -> 08f (06j) -> 08g -> 08j stage by stage; this exact chain from scratch has not
-# been run end to end. Other stages for STAGES=...: the homotopy of a
+# paper's problem once more with Broyden steps between gradients, a trust box that a short
+# step only halves, QPs solved with the controls on their bounds held there, and a stall window
+# as long in gradients as 06j's (08m_hold_final; 08n:...:retry repeats it). Per minute on 2
+# workers there: 06j's form 0.3-0.5 J/m, 08g (Broyden steps) ~0.4, 08j (+ the box rule) 0.5,
+# 08m (+ held bounds: a QP 7x cheaper) 1.3. Sessions 6 and 7 ran 06m -> 08a -> 08c -> 08e -> 08f
+# (06j) -> 08g -> 08j -> 08m stage by stage; this exact chain from scratch has not been run end
+# to end. Other stages for STAGES=...: the homotopy of a
 # tracking weight (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two
 # segments), 05_restore:01n_shooting4 (feasibility over four segments), 05m_shooting_paper (an
 # SQP over four segments), the exact-equality forms 06_paper / 06c / 06d / 06f (each ends on a
@@ -45,7 +47,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08j_keep_final 08k:08j_keep_final:retry}"
+stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08m_hold_final 08n:08m_hold_final:retry}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
