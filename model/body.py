@@ -496,15 +496,16 @@ class EngineFloor:
             self._cid = None
 
 
-def engine_step_cpu_us(body: "Body", steps: int = 560) -> float:
+def engine_step_cpu_us(body: "Body", steps: int = 560, **options) -> float:
     """CPU us per bare stepSimulation of ``body`` itself (the torques last set, no reads, no
-    kernels): the engine's share of a rollout step. The state is saved and restored, so the
-    body is where it was."""
+    kernels): the engine's share of a rollout step. ``options`` go to ``body.bare_steps``
+    (DirectBody: io=True adds a compiled step's state read and torque command). The state is
+    saved and restored, so the body is where it was."""
     sid = body.save()
     try:
-        body.bare_steps(1)  # warm-up (DirectBody: loads or compiles its loop)
+        body.bare_steps(1, **options)  # warm-up (DirectBody: loads or compiles its loop)
         t0 = time.process_time()
-        body.bare_steps(steps)
+        body.bare_steps(steps, **options)
         return 1e6 * (time.process_time() - t0) / steps
     finally:
         body.restore(sid)

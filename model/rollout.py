@@ -320,7 +320,7 @@ def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: i
         body._invalidate()
         m = n - state.step
         k = 1e6 / max(m, 1)
-        io = _engine_io_us(body, 560)
+        io = engine_step_cpu_us(body, 560, io=True)  # the same loop without step_all
         engine = engine_step_cpu_us(body, 560)
         return {"engine": "capi", "kernel_us": total * k - io, "engine_bare_us": engine, "engine_io_us": io - engine,
                 "total_us": total * k, "timer_us": 1e6 * timer, "steps": m}
@@ -355,21 +355,6 @@ def profile_steps(sim: "Simulator", state: SimState, u_hist: np.ndarray, stop: i
             "motor_and_engine_us": t_adv * k, "python_glue_us": (total - t_read - t_kernel - t_adv) * k,
             "engine_bare_us": engine, "engine_io_us": (t_read + t_adv) * k - engine, "total_us": total * k,
             "timer_us": 1e6 * timer, "steps": m}
-
-
-def _engine_io_us(body, steps: int) -> float:
-    """CPU us per compiled engine step WITH run_steps' state read and torque command
-    (DirectBody.bare_steps(io=True)); state saved and restored."""
-    import time as _t
-    sid = body.save()
-    try:
-        body.bare_steps(1, io=True)
-        t0 = _t.process_time()
-        body.bare_steps(steps, io=True)
-        return 1e6 * (_t.process_time() - t0) / steps
-    finally:
-        body.restore(sid)
-        body.remove(sid)
 
 
 class Recorder:
