@@ -44,14 +44,16 @@ from .sqp import EvalResult, OptConfig, OptState, batch_key
 
 MAGIC = b"GAITCKPT"
 FORMAT = "gaitopt-optstate"
-FORMAT_VERSION = 7  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
+FORMAT_VERSION = 8  # 2: OptState.radius (adaptive box trust region); 3: least-squares residuals;
 #                    4: per-equality tolerances and the stall test (issue 8 success rule);
 #                    5: Broyden steps between finite-difference gradients (broyden_count);
 #                    6: the feasible line search's candidates (rs_*, sqp/restoration.py);
-#                    7: the multipliers of the BFGS pair's anchor (lam_prev_*: bfgs + Broyden)
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)  # 1-6 are migrated on load (radius = max_step; no
+#                    7: the multipliers of the BFGS pair's anchor (lam_prev_*: bfgs + Broyden);
+#                    8: the phase a max_iterations stop cut off (stopped_phase, for extend)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)  # 1-7 are migrated on load (radius = max_step; no
 #                                   residuals; no eq_tol, stall test off; no Broyden steps;
-#                                   no restoration candidates; lam_prev = lam)
+#                                   no restoration candidates; lam_prev = lam; stopped_phase
+#                                   derived where it can be)
 #: OptState fields added in version 3; a v1/v2 state had no residuals (n_res = 0) and BFGS only.
 _V3_FIELDS = ("n_res", "res_weight", "r", "jac_res", "fd_rp", "fd_rm", "fb_r", "lm")
 #: OptState fields added in version 4; a v1-v3 state judged feasibility by tol_feasibility alone.
@@ -196,6 +198,9 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         # v1-v6 -> v7: every BFGS pair was one step, taken with the multipliers still in
         # lam_* (the next QP had not run yet), so the anchor's multipliers are those
         stored["lam_prev_eq"], stored["lam_prev_ineq"] = stored["lam_eq"], stored["lam_ineq"]
+    derive_stop = version <= 7 and "stopped_phase" not in stored
+    if derive_stop:
+        stored["stopped_phase"] = ""  # set below, once the arrays are read
     if sorted(stored) != sorted(want):
         missing = sorted(set(want) - set(stored))
         unknown = sorted(set(stored) - set(want))
@@ -259,6 +264,14 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
             a.setflags(write=False)
             kw[k] = a
         kw["rs_step"] = 0
+    if derive_stop and kw["status"] == "stopped" and kw["reason"] == "max_iterations" \
+            and not np.any(kw["fd_done"]):
+        # v1-v7 -> v8: that code stopped right after accepting a step (the gradient's
+        # perturbations all still to do), so a gradient at x is a valid way on; with Broyden
+        # steps configured the longer run would have taken one first, so an extension of such
+        # a state is not bit for bit the longer run (one made from a v8 state is). A stop right
+        # after a gradient keeps "" (its direction was not kept): extend refuses it.
+        kw["stopped_phase"] = "gradient"
     extra = header.get("extra", {})
     return OptState(**kw), extra if isinstance(extra, dict) else {}
 

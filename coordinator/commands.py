@@ -31,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="hs071 only: artificial delay per evaluation, s (timing, not numbers)")
     p.add_argument("--x0-from", metavar="PATH", help="start from another run's result.json "
                    "(or RUN_DIR, or a .npy of the controls); overrides the config's x0_from")
+    p.add_argument("--max-iterations", type=int, metavar="N", help="override [optimizer] "
+                   "max_iterations; with --resume, a run that stopped at its old limit goes on "
+                   "to N (the same steps as a run started with N)")
     _security_args(p)
     p.set_defaults(func=_coordinator)
 
@@ -84,7 +87,8 @@ def _coordinator(args: argparse.Namespace) -> int:
     opts = CoordinatorOptions(run_dir=args.run_dir, config=args.config, problem=args.problem,
                               listen=tuple(args.listen or ()), connect=tuple(args.connect or ()),
                               resume=resume, eval_delay_s=args.eval_delay,
-                              x0_from=args.x0_from, site=args.site, insecure=args.insecure)
+                              x0_from=args.x0_from, max_iterations=args.max_iterations,
+                              site=args.site, insecure=args.insecure)
     try:
         return run_coordinator(opts)
     except RunFailed as exc:

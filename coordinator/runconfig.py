@@ -15,7 +15,9 @@ in, so the frozen copy of a run (``run_config_to_toml``) is explicit.
 
 Resume rule (``check_resume_compatible``): everything that changes the numbers of a run must be
 identical. Allowed to differ are only the keys of ``TIMING_ONLY`` (they change when and where
-things run, never the bits of x): every [server] key and [hs071] eval_delay_s.
+things run, never the bits of x): every [server] key and [hs071] eval_delay_s, and
+``EXTENDABLE``: [optimizer] max_iterations, which only says where a run stops (a run it stopped
+goes on from there, ``coordinator.sqp.extend``: 400 then 200 more are the bits of 600).
 """
 from __future__ import annotations
 
@@ -34,6 +36,8 @@ from model.registry import PROBLEMS, config_class
 from .sqp import OptConfig
 
 TIMING_ONLY = ("server.*", "hs071.eval_delay_s")
+#: keys a resume may change although they are not timing: where the run stops
+EXTENDABLE = ("optimizer.max_iterations",)
 #: [server] keys that did nothing and were removed; the frozen config.toml of an older run
 #: still holds them, so they are dropped on reading instead of refused as unknown
 RETIRED_SERVER_KEYS = frozenset({"status_interval_s"})
@@ -219,7 +223,7 @@ def check_resume_compatible(frozen: RunConfig, requested: RunConfig) -> None:
     a, b = _flat(_relevant(frozen)), _flat(_relevant(requested))
     diffs = []
     for k in sorted(set(a) | set(b)):
-        if _timing_only(k):
+        if _timing_only(k) or k in EXTENDABLE:
             continue
         va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
         if va != vb:
@@ -229,12 +233,14 @@ def check_resume_compatible(frozen: RunConfig, requested: RunConfig) -> None:
 
 
 def merge_for_resume(frozen: RunConfig, requested: RunConfig) -> RunConfig:
-    """The frozen config with the requested TIMING_ONLY values ([server], hs071.eval_delay_s);
-    call ``check_resume_compatible`` first."""
+    """The frozen config with the requested TIMING_ONLY values ([server], hs071.eval_delay_s)
+    and EXTENDABLE ones (max_iterations); call ``check_resume_compatible`` first."""
     sections = dict(frozen.sections)
     if "hs071" in sections and "hs071" in requested.sections and \
             "eval_delay_s" in requested.sections["hs071"]:
         t = dict(sections["hs071"])
         t["eval_delay_s"] = requested.sections["hs071"]["eval_delay_s"]
         sections["hs071"] = MappingProxyType(t)
-    return dataclasses.replace(frozen, server=requested.server, sections=MappingProxyType(sections))
+    optimizer = dataclasses.replace(frozen.optimizer, max_iterations=requested.optimizer.max_iterations)
+    return dataclasses.replace(frozen, server=requested.server, optimizer=optimizer,
+                               sections=MappingProxyType(sections))

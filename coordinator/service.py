@@ -65,6 +65,7 @@ class CoordinatorOptions:
     eval_delay_s: float | None = None
     linger_s: float = 0.5
     x0_from: str | None = None  # overrides the config's x0_from (frozen into config.toml)
+    max_iterations: int | None = None  # overrides [optimizer] max_iterations (on --resume: extends)
     site: Path | None = None  # --site (else [server] site, else $GAITOPT_SITE)
     insecure: bool = False  # --insecure: plain TCP on a network address
 
@@ -93,6 +94,16 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
         if requested is None:
             raise ConfigError("--x0-from needs --config or --problem")
         requested = dataclasses.replace(requested, x0_from=str(Path(opts.x0_from).resolve()))
+    if opts.max_iterations is not None:
+        if requested is None and opts.resume and frozen_path.exists():
+            requested = runconfig.load_run_config(frozen_path)
+        if requested is None:
+            raise ConfigError("--max-iterations needs --config, --problem or --resume")
+        try:
+            optimizer = dataclasses.replace(requested.optimizer, max_iterations=opts.max_iterations)
+        except ConfigError as exc:
+            raise ConfigError(f"--max-iterations: {exc}") from None
+        requested = dataclasses.replace(requested, optimizer=optimizer)
     if opts.resume:
         if not frozen_path.exists():
             raise ConfigError(f"--resume: {frozen_path} not found (no run to resume in {run_dir})")
@@ -183,6 +194,28 @@ def _fin(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
+def _extend(state, cfg, run_dir: Path, log):
+    """The resumed state under the config's max_iterations when it changed (runconfig.EXTENDABLE):
+    a run that limit stopped goes on where it stopped (sqp.extend); the frozen config.toml
+    then records the new limit, so that a later plain --resume keeps it."""
+    limit = cfg.optimizer.max_iterations
+    if state.config.max_iterations == limit:
+        return state
+    try:
+        new = opt.extend(state, limit)
+    except ValueError as exc:
+        raise RunFailed(f"--resume with max_iterations {limit}: {exc}") from None
+    if new.status != state.status:
+        what = f"the run stopped at iteration {state.iteration} goes on (phase {new.phase})"
+    elif state.status == "running":
+        what = f"the run (at iteration {state.iteration}) now stops at {limit}"
+    else:
+        what = f"the run stays ended ({state.status}: {state.message})"
+    log(f"max_iterations {state.config.max_iterations} -> {limit}: {what}")
+    atomic_write(run_dir / "config.toml", runconfig.run_config_to_toml(cfg).encode())
+    return new
+
+
 def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     on_iteration: Callable[[dict], None] | None = None,
                     open_session: Callable | None = None) -> int:
@@ -215,6 +248,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
             if state.problem_digest != spec.digest:
                 raise RunFailed(f"{path}: checkpoint is for problem digest {state.problem_digest[:16]}, "
                                 f"the run config gives {spec.digest[:16]}")
+            state = _extend(state, cfg, run_dir, log)
     x0 = None
     if state is None and cfg.x0_from:
         from .warmstart import load_x0, recorded_x0

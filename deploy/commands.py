@@ -23,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     so.add_argument("--quiet", action="store_true", help="no progress lines")
     so.add_argument("--x0-from", metavar="PATH", help="start from another run's result.json "
                     "(or RUN_DIR, or a .npy of the controls); overrides the config's x0_from")
+    so.add_argument("--max-iterations", type=int, metavar="N", help="override [optimizer] "
+                    "max_iterations; with --resume, a run that stopped at its old limit goes on to N")
     so.set_defaults(func=_solve)
 
 
@@ -64,7 +66,7 @@ def _solve(args: argparse.Namespace) -> int:
     try:
         return solve(args.config, args.problem, args.workers, run_dir, args.eval_delay,
                      resume=args.resume, quiet=args.quiet, listen=args.listen,
-                     x0_from=args.x0_from)
+                     x0_from=args.x0_from, max_iterations=args.max_iterations)
     except RunFailed as exc:
         print(f"gaitopt solve: {exc}", file=sys.stderr)
         return 1

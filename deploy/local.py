@@ -38,7 +38,8 @@ def progress_line(row: dict) -> str:
 
 def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
           eval_delay_s: float | None = None, resume: bool = False, quiet: bool = False,
-          listen: str | None = None, x0_from: str | None = None) -> int:
+          listen: str | None = None, x0_from: str | None = None,
+          max_iterations: int | None = None) -> int:
     """Run one optimization with ``workers`` local workers; the coordinator's exit code.
     ``listen``: the coordinator's endpoint (default: a free loopback port, so several solves
     can run side by side); the workers connect to it."""
@@ -73,7 +74,8 @@ def solve(config: Path | None, problem: str | None, workers: int, run_dir: Path,
     try:
         rc = run_coordinator(CoordinatorOptions(run_dir=run_dir, config=config, problem=problem,
                                                 listen=(endpoint,), resume=resume,
-                                                eval_delay_s=eval_delay_s, x0_from=x0_from),
+                                                eval_delay_s=eval_delay_s, x0_from=x0_from,
+                                                max_iterations=max_iterations),
                              stop=stop, on_iteration=show)
     finally:
         done.set()

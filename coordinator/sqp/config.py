@@ -16,7 +16,8 @@ class OptConfig:
     """SQP settings (TOML section [optimizer])."""
 
     max_iterations: int = field(default=50, metadata=doc(
-        "maximum number of accepted SQP steps, count (default 50)"))
+        "maximum number of accepted SQP steps, count (default 50); may be raised on --resume "
+        "(`--max-iterations`): a run stopped by it goes on where it stopped"))
     fd_step: float = field(default=1e-4, metadata=doc(
         "finite-difference step h, units of x (default 1e-4); -h where x + h > upper"))
     central: bool = field(default=False, metadata=doc(

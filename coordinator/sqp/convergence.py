@@ -1,7 +1,8 @@
 """When a run ends, and why: the tests after a new QP direction at a fresh finite-difference
 gradient (KKT, relative KKT, small step, max_iterations), the tests after an accepted step
 (stall, residual target, max_iterations), and ``stationarity``, which recomputes the test
-that ended a converged run for its report.
+that ended a converged run for its report; ``at_limit`` and ``extend``: the max_iterations
+stop, and going on past it.
 
 The success rule (issue 8): a run is a success only when it is feasible at the returned x
 (``state.feasible``) AND one of STATIONARITY_TESTS passed; stopping for any other reason
@@ -9,6 +10,7 @@ The success rule (issue 8): a run is a success only when it is feasible at the r
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -45,9 +47,7 @@ def after_gradient(st: OptState) -> OptState:
                        f"{st.kkt_optimality:.3g})")
         return end(st, Status.STOPPED, "small_step",
                    f"QP step {dn:.3g} below tol_step but infeasible ({st.kkt_feasibility:.3g})")
-    if st.iteration >= cfg.max_iterations:
-        return end(st, Status.STOPPED, "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
-    return st
+    return at_limit(st)
 
 
 def after_step(new: OptState, c, g, r) -> OptState | None:
@@ -72,9 +72,40 @@ def after_step(new: OptState, c, g, r) -> OptState | None:
         return end(new, Status.CONVERGED, "residual_target",
                    f"residual target met at iteration {it}: max |r_i| {rmax:.3g} <= "
                    f"res_target {cfg.res_target:g}")
-    if it >= cfg.max_iterations:
-        return end(new, Status.STOPPED, "max_iterations", f"max_iterations = {cfg.max_iterations} reached")
     return None
+
+
+def at_limit(st: OptState) -> OptState:
+    """``st`` stopped for max_iterations when its iteration count has reached it, else ``st``.
+    Applied to the state the run would go on with (a line search on a new direction, a
+    gradient to take), which it keeps as ``stopped_phase`` beside its data: ``extend`` then
+    continues from exactly there, so a run stopped and extended takes the steps of a run
+    started with the larger limit, bit for bit."""
+    cfg = st.config
+    if st.status != Status.RUNNING or st.iteration < cfg.max_iterations:
+        return st
+    return end(st, Status.STOPPED, "max_iterations", f"max_iterations = {cfg.max_iterations} reached",
+               stopped_phase=str(st.phase))
+
+
+def extend(st: OptState, max_iterations: int) -> OptState:
+    """``st`` under a new max_iterations: a run that limit had stopped goes on in the phase
+    it was cut off in (``stopped_phase``) when the new limit lies beyond its iteration; any
+    other state only takes the new limit (a running run stops at it, an ended one stays
+    ended). ValueError: a negative limit, or a stop recorded without its phase (a checkpoint
+    of format 7 stopped right after a gradient: start a new stage from its x instead)."""
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 0:
+        raise ValueError(f"max_iterations must be an integer >= 0, got {max_iterations!r}")
+    new = dataclasses.replace(st, config=dataclasses.replace(st.config, max_iterations=max_iterations))
+    reopen = st.status == Status.STOPPED and st.reason == "max_iterations" and max_iterations > st.iteration
+    if not reopen:
+        return new
+    if not st.stopped_phase:
+        raise ValueError(f"cannot extend this run past iteration {st.iteration}: its checkpoint does "
+                         "not record the phase max_iterations stopped it in (written by an older "
+                         "version right after a gradient); start a new run from its x (--x0-from)")
+    return dataclasses.replace(new, status=Status.RUNNING, reason="", message="",
+                               phase=st.stopped_phase, stopped_phase="")
 
 
 def stationarity(state: OptState) -> tuple[str, float, float]:

@@ -90,9 +90,9 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
     ended = convergence.after_step(new, c, g, r)
     if ended is not None:
         return ended
-    if st.broyden_count < cfg.broyden_steps:
-        return broyden_direction(st, new)
-    return new
+    # the limit is judged on what comes next (a Broyden step's direction, else a gradient),
+    # which a stopped state keeps, so that extending it continues exactly there
+    return convergence.at_limit(broyden_direction(st, new) if st.broyden_count < cfg.broyden_steps else new)
 
 
 def tell_line_search(st: OptState, batch: Batch, results, usable, kw: dict) -> OptState:

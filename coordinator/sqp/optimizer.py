@@ -22,7 +22,7 @@ Method (Nocedal & Wright, Numerical Optimization 2006, chapter 18, "line-search 
 * gradients by forward (optionally central) differences, one request per variable, each point
   built by ``model.api.perturb`` so the worker computes the very same bits.
 
-This module is ``init / ask / tell / result / summary``; the phase handlers behind ``tell``
+This module is ``init / ask / tell / result / summary`` (and ``extend``: a larger max_iterations); the phase handlers behind ``tell``
 are by concern in this package: fd.py (the gradient phase), bfgs.py (the QP's Hessian),
 direction.py (the QP step), line_search.py (trial points, acceptance, second-order
 correction), convergence.py (when a run ends, and the success rule); config.py holds the
@@ -41,14 +41,14 @@ import numpy as np
 from model.api import ProblemSpec, value_error
 
 from . import poll, restoration
-from .convergence import stationarity
+from .convergence import extend, stationarity
 from .fd import fd_fresh, gradient_plan, tell_gradient
 from .line_search import accept, alphas, line_search_failed, soc_point, tell_line_search, tell_soc, trial_point
 from .qp import blas_single_thread
 from .state import feas_ratio, feasible, max_violation, ro
 from .types import Batch, EvalResult, OptConfig, OptResult, OptState, Phase, Request, Status
 
-__all__ = ["init", "ask", "tell", "result", "summary", "stationarity"]
+__all__ = ["init", "ask", "tell", "result", "summary", "stationarity", "extend"]
 
 
 def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | None = None) -> OptState:
@@ -94,7 +94,7 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         best_feas=math.inf, stall_range=math.nan, broyden_count=0, lam_prev_eq=ro(z(me)), lam_prev_ineq=ro(z(mi)),
         rs_alpha=ro(z(0)), rs_x=ro(z((0, n))), rs_f=ro(z(0)), rs_c=ro(z((0, me))),
         rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0, repairs=0,
-        poll_gain=math.nan)
+        poll_gain=math.nan, stopped_phase="")
 
 
 def ask(state: OptState) -> Batch | None:

@@ -163,6 +163,8 @@ class OptState:
     rs_r (k, n_res); rs_step: corrections made so far in this round.
     repairs: secant repairs of the derivatives made at this x (line_search.secant_repair).
     poll_gain: best relative cost gain of a feasible point of the last poll (poll.py; NaN: none).
+    stopped_phase: the phase a max_iterations stop cut off ("" for any other state): where
+    ``optimizer.extend`` picks the run up, so that 400 + 200 iterations are the bits of 600.
     """
 
     config: OptConfig
@@ -256,6 +258,7 @@ class OptState:
     rs_step: int
     repairs: int
     poll_gain: float
+    stopped_phase: str
 
     def __post_init__(self):
         # transitions may write phase/status as the plain strings; the state holds the enums

@@ -114,6 +114,33 @@ def test_gauss_newton_stages_through_workers(tmp_path, procs):
     assert read_result(tmp_path / "stage2b")["x_sha256"] == s2["x_sha256"]
 
 
+def test_a_stopped_run_extended_on_resume_is_the_longer_run(tmp_path, procs):
+    """`--max-iterations 3` stops a run at its iteration 3; `--resume --max-iterations 60` (a
+    coordinator with 2 other workers, no --config) takes it on from there to the x_sha256 of a
+    run started with 60, records the new limit in the frozen config.toml, and says so."""
+    cfg = _write(tmp_path, "gn.toml")
+    c, ws, _ = _run(procs, cfg, tmp_path / "straight", 1, "s")
+    _finish(procs, c, ws)
+    straight = read_result(tmp_path / "straight")
+    assert straight["success"] and straight["iterations"] > 3
+    run = tmp_path / "ext"
+    c, ws, port = _run(procs, cfg, run, 1, "x", "--max-iterations", "3")
+    _finish(procs, c, ws)
+    short = read_result(run)
+    assert short["status"] == "stopped" and short["iterations"] == 3 and not short["success"]
+    assert "max_iterations = 3" in (run / "config.toml").read_text()
+    c2 = procs.start("cx2", "coordinator", "--run-dir", str(run), "--listen", f"tcp/127.0.0.1:{port}",
+                     "--resume", "--max-iterations", "60")
+    ws2 = [procs.start(f"wx2{i}", "worker", "--connect", f"tcp/127.0.0.1:{port}", "--id", f"wx2{i}")
+           for i in range(2)]
+    _finish(procs, c2, ws2)
+    longer = read_result(run)
+    assert longer["success"] and longer["x_sha256"] == straight["x_sha256"]
+    assert longer["iterations"] == straight["iterations"] and longer["evaluations"] == straight["evaluations"]
+    assert "max_iterations = 60" in (run / "config.toml").read_text()
+    assert "max_iterations 3 -> 60: the run stopped at iteration 3 goes on" in procs.log_of(c2)
+
+
 def test_x0_from_is_checked(tmp_path, procs):
     bad = tmp_path / "bad.npy"
     np.save(bad, np.zeros(3))

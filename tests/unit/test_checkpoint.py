@@ -217,9 +217,9 @@ def test_version_1_checkpoint_is_migrated():
     back, _ = ck.decode_state(old, "v1.bin")
     assert back.radius == 0.3
     assert ck.state_digest(back) == ck.state_digest(st)
-    header["version"] = 8
-    with pytest.raises(ck.CheckpointError, match="unsupported version 8"):
-        ck.decode_state(ck._pack(header, payload), "v8.bin")
+    header["version"] = 9
+    with pytest.raises(ck.CheckpointError, match="unsupported version 9"):
+        ck.decode_state(ck._pack(header, payload), "v9.bin")
 
 
 def test_version_6_checkpoint_is_migrated():

@@ -1,6 +1,8 @@
 """Run config: TOML round trip, errors naming key and file, resume conflicts, digest."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from coordinator import runconfig as rc
@@ -82,13 +84,19 @@ def test_resume_conflicts_list_every_differing_key(tmp_path):
     merged = rc.merge_for_resume(frozen, timing)
     assert merged.server.batch_size == 16 and rc.problem_section(merged)["eval_delay_s"] == 0.0
     assert merged.optimizer == frozen.optimizer
+    # max_iterations only says where the run stops (EXTENDABLE): a resume may change it
+    longer = rc.load_run_config(write(tmp_path, FULL.replace("max_iterations = 7", "max_iterations = 70"), "l.toml"))
+    rc.check_resume_compatible(frozen, longer)
+    merged = rc.merge_for_resume(frozen, longer)
+    assert merged.optimizer == dataclasses.replace(frozen.optimizer, max_iterations=70)
     other = rc.load_run_config(write(tmp_path, FULL.replace("seed = 4", "seed = 5")
-                                     .replace("max_iterations = 7", "max_iterations = 8"), "o.toml"))
+                                     .replace("max_iterations = 7", "max_iterations = 8")
+                                     .replace("fd_step = 1e-5", "fd_step = 2e-5"), "o.toml"))
     with pytest.raises(ConfigError) as exc:
         rc.check_resume_compatible(frozen, other)
     msg = str(exc.value)
-    assert "seed: run has 4, requested 5" in msg and "optimizer.max_iterations: run has 7, requested 8" in msg
-    assert "batch_size" not in msg
+    assert "seed: run has 4, requested 5" in msg and "optimizer.fd_step: run has 1e-05, requested 2e-05" in msg
+    assert "batch_size" not in msg and "max_iterations" not in msg
     assert rc.digest(other) != rc.digest(frozen)
     # another problem's section is never used: it may differ
     with_gait = rc.load_run_config(write(tmp_path, FULL + "\n[gait]\nnodes = 15\n", "g.toml"))
