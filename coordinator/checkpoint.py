@@ -50,6 +50,7 @@ FORMAT_VERSION = 8  # 2: OptState.radius (adaptive box trust region); 3: least-s
 #                    6: the feasible line search's candidates (rs_*, sqp/restoration.py);
 #                    7: the multipliers of the BFGS pair's anchor (lam_prev_*: bfgs + Broyden);
 #                    8: the phase a max_iterations stop cut off (stopped_phase, for extend)
+#                       and the gradients since the last full one (fd_since_full)
 READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)  # 1-7 are migrated on load (radius = max_step; no
 #                                   residuals; no eq_tol, stall test off; no Broyden steps;
 #                                   no restoration candidates; lam_prev = lam; stopped_phase
@@ -198,6 +199,11 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         # v1-v6 -> v7: every BFGS pair was one step, taken with the multipliers still in
         # lam_* (the next QP had not run yet), so the anchor's multipliers are those
         stored["lam_prev_eq"], stored["lam_prev_ineq"] = stored["lam_eq"], stored["lam_ineq"]
+    no_reuse = version <= 8 and "fd_since_full" not in stored
+    if no_reuse:
+        # written before fd_reuse_held (default 0, off): the next gradient takes every column
+        stored["fd_since_full"] = -1
+        want = [w for w in want if w != "fd_col_held"]
     derive_stop = version <= 7 and "stopped_phase" not in stored
     if derive_stop:
         stored["stopped_phase"] = ""  # set below, once the arrays are read
@@ -272,6 +278,10 @@ def decode_state(data: bytes, name: str = "<bytes>") -> tuple[OptState, dict]:
         # a state is not bit for bit the longer run (one made from a v8 state is). A stop right
         # after a gradient keeps "" (its direction was not kept): extend refuses it.
         kw["stopped_phase"] = "gradient"
+    if no_reuse:
+        held = np.zeros(int(kw["n"]), dtype=bool)
+        held.setflags(write=False)
+        kw["fd_col_held"] = held
     extra = header.get("extra", {})
     return OptState(**kw), extra if isinstance(extra, dict) else {}
 

@@ -101,6 +101,7 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
             raise ConfigError("--max-iterations needs --config, --problem or --resume")
         try:
             optimizer = dataclasses.replace(requested.optimizer, max_iterations=opts.max_iterations)
+            optimizer.validate()
         except ConfigError as exc:
             raise ConfigError(f"--max-iterations: {exc}") from None
         requested = dataclasses.replace(requested, optimizer=optimizer)

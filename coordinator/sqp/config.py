@@ -54,6 +54,10 @@ class OptConfig:
         "initial L1 merit / elastic penalty nu, cost units per constraint unit (default 10)"))
     penalty_max_increases: int = field(default=4, metadata=doc(
         "x10 increases of nu per QP while elastic variables are needed, count (default 4)"))
+    fd_reuse_held: int = field(default=0, metadata=doc(
+        "bfgs: a gradient skips the perturbations of the controls on a bound that the last step "
+        "left there with a multiplier holding them (their derivative columns carried over), "
+        "except every fd_reuse_held-th gradient, which takes all, count; 0 = off (default 0)"))
     qp_hold_bounds: bool = field(default=False, metadata=doc(
         "solve each QP first with the steps of the controls that sit at a bound and stayed there "
         "in the last step held at it (qp_fixed.py; the full KKT conditions are checked, wrong "
@@ -176,6 +180,11 @@ class OptConfig:
             raise ConfigError(f"radius_keep must be in [0, 1], got {self.radius_keep}")
         if not 0 <= self.secant_repairs <= 100:
             raise ConfigError(f"secant_repairs must be in 0..100, got {self.secant_repairs}")
+        if self.fd_reuse_held < 0 or self.fd_reuse_held == 1:
+            raise ConfigError(f"fd_reuse_held must be 0 (off) or >= 2, got {self.fd_reuse_held}")
+        if self.fd_reuse_held and self.hessian != "bfgs":
+            raise ConfigError("fd_reuse_held needs hessian = \"bfgs\" (the Gauss-Newton gradient "
+                              "is rebuilt from the residual Jacobian, every column of it)")
         if not 0 <= self.restoration_steps <= 20:
             raise ConfigError(f"restoration_steps must be in 0..20, got {self.restoration_steps}")
         if not (0 < self.restoration_target <= 1):

@@ -11,7 +11,7 @@ from model.api import perturb
 
 from . import convergence
 from .bfgs import damped_bfgs, gauss_newton, res_grad
-from .direction import new_direction
+from .direction import held_guess, new_direction
 from .state import end, ro, update_best
 from .types import Batch, OptState, Status
 
@@ -38,10 +38,36 @@ def fd_plan(xi: float, li: float, ui: float, h: float, central: bool, attempt: i
     return (cands[attempt - 1], None) if attempt - 1 < len(cands) else None
 
 
+def reused_columns(st: OptState) -> np.ndarray:
+    """(n,) bool: the variables whose derivative columns this gradient carries over instead of
+    perturbing (OptConfig.fd_reuse_held): on a bound the last step left them on (the QP's
+    held guess, direction.held_guess) with the Lagrangian gradient pushing against it (a
+    positive bound multiplier), between full gradients. Why: in the final walking stage 551 of
+    810 controls sit on a bound there (08n, 368 J/m: their perturbations are 551 of a
+    gradient's 1063 rollouts) and the QP holds them at it, so their columns only enter through
+    the check that they should stay; a full gradient every fd_reuse_held-th time renews them.
+    Depends on the state alone, so ask and tell (and a resumed coordinator) agree."""
+    k = st.config.fd_reuse_held
+    if k <= 0 or not 0 <= st.fd_since_full < k - 1:
+        return np.zeros(st.n, dtype=bool)
+    lo, hi = held_guess(st, st.n)
+    lag = st.grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
+    # only columns taken while the variable already sat on its bound (fd_col_held): a column
+    # from before it got there is from a far point (tests/unit/test_fd_reuse.py: reusing those
+    # took 15 iterations against 10)
+    return ((lo & (lag > 0.0)) | (hi & (lag < 0.0))) & st.fd_col_held
+
+
+def _on_bound(st: OptState) -> np.ndarray:
+    """(n,) bool: on a bound that the last step left it on (direction.held_guess)."""
+    lo, hi = held_guess(st, st.n)
+    return lo | hi
+
+
 def gradient_plan(st: OptState) -> list[tuple[int, float, float | None]]:
     cfg = st.config
     out = []
-    for i in np.flatnonzero(~st.fd_done).tolist():
+    for i in np.flatnonzero(~st.fd_done & ~reused_columns(st)).tolist():
         plan = fd_plan(float(st.x[i]), float(st.lower[i]), float(st.upper[i]), cfg.fd_step,
                         cfg.central, int(st.fd_attempt[i]), cfg.fd_max_retries)
         assert plan is not None  # exhausted variables end the run in tell
@@ -96,7 +122,7 @@ def tell_gradient(st: OptState, batch: Batch, results, usable, kw: dict) -> OptS
                     f"iteration {st.iteration}: finite difference failed for every step tried "
                     f"at {names}{more}", **kw)
     st = dataclasses.replace(st, **kw)
-    if not np.all(done):
+    if not np.all(done | reused_columns(st)):
         return st  # ask() now returns the retries
     return complete_gradient(st)
 
@@ -122,7 +148,8 @@ def complete_gradient(st: OptState) -> OptState:
     ``convergence.after_gradient``."""
     cfg = st.config
     central = st.fd_hm != 0.0
-    den = np.where(central, st.fd_hp - st.fd_hm, st.fd_hp)
+    reuse = reused_columns(st)
+    den = np.where(reuse, 1.0, np.where(central, st.fd_hp - st.fd_hm, st.fd_hp))
     f0 = np.where(central, st.fd_fm, st.f)
     grad = (st.fd_fp - f0) / den
     c0 = np.where(central[:, None], st.fd_cm, st.c[None, :])
@@ -131,6 +158,10 @@ def complete_gradient(st: OptState) -> OptState:
     jac_ineq = ((st.fd_gp - g0) / den[:, None]).T.copy()
     r0 = np.where(central[:, None], st.fd_rm, st.r[None, :])
     jac_res = ((st.fd_rp - r0) / den[:, None]).T.copy()
+    if reuse.any():  # the columns not perturbed: those of the derivatives at hand
+        grad = np.where(reuse, st.grad, grad)
+        for new_j, old_j in ((jac_eq, st.jac_eq), (jac_ineq, st.jac_ineq), (jac_res, st.jac_res)):
+            new_j[:, reuse] = old_j[:, reuse]
     B = np.array(st.B)
     updates = st.bfgs_updates
     gn = gauss_newton(st)
@@ -149,5 +180,6 @@ def complete_gradient(st: OptState) -> OptState:
         updates += int(did)
     st = dataclasses.replace(st, grad=ro(grad), jac_eq=ro(jac_eq), jac_ineq=ro(jac_ineq),
                              jac_res=ro(jac_res), B=ro(B), bfgs_updates=updates, b_reset=False,
-                             broyden_count=0)
+                             broyden_count=0, fd_since_full=st.fd_since_full + 1 if reuse.any() else 0,
+                             fd_col_held=ro(reuse | _on_bound(st), bool))
     return convergence.after_gradient(new_direction(st))

@@ -94,7 +94,8 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
         best_feas=math.inf, stall_range=math.nan, broyden_count=0, lam_prev_eq=ro(z(me)), lam_prev_ineq=ro(z(mi)),
         rs_alpha=ro(z(0)), rs_x=ro(z((0, n))), rs_f=ro(z(0)), rs_c=ro(z((0, me))),
         rs_g=ro(z((0, mi))), rs_r=ro(z((0, nr))), rs_step=0, repairs=0,
-        poll_gain=math.nan, stopped_phase="")
+        poll_gain=math.nan, fd_since_full=-1,
+        fd_col_held=ro(z(n, bool), bool), stopped_phase="")
 
 
 def ask(state: OptState) -> Batch | None:

@@ -163,6 +163,9 @@ class OptState:
     rs_r (k, n_res); rs_step: corrections made so far in this round.
     repairs: secant repairs of the derivatives made at this x (line_search.secant_repair).
     poll_gain: best relative cost gain of a feasible point of the last poll (poll.py; NaN: none).
+    fd_since_full: gradients completed since the last one that perturbed every variable (-1:
+    none yet; OptConfig.fd_reuse_held); fd_col_held (n,) bool: variable i's derivative column
+    was last taken by finite differences with i held on a bound (fd.reused_columns).
     stopped_phase: the phase a max_iterations stop cut off ("" for any other state): where
     ``optimizer.extend`` picks the run up, so that 400 + 200 iterations are the bits of 600.
     """
@@ -258,6 +261,8 @@ class OptState:
     rs_step: int
     repairs: int
     poll_gain: float
+    fd_since_full: int
+    fd_col_held: np.ndarray
     stopped_phase: str
 
     def __post_init__(self):
