@@ -234,13 +234,16 @@ def check_resume_compatible(frozen: RunConfig, requested: RunConfig) -> None:
 
 def merge_for_resume(frozen: RunConfig, requested: RunConfig) -> RunConfig:
     """The frozen config with the requested TIMING_ONLY values ([server], hs071.eval_delay_s)
-    and EXTENDABLE ones (max_iterations); call ``check_resume_compatible`` first."""
+    and a higher max_iterations (EXTENDABLE); call ``check_resume_compatible`` first."""
     sections = dict(frozen.sections)
     if "hs071" in sections and "hs071" in requested.sections and \
             "eval_delay_s" in requested.sections["hs071"]:
         t = dict(sections["hs071"])
         t["eval_delay_s"] = requested.sections["hs071"]["eval_delay_s"]
         sections["hs071"] = MappingProxyType(t)
-    optimizer = dataclasses.replace(frozen.optimizer, max_iterations=requested.optimizer.max_iterations)
+    # a --config file's limit only raises the run's (a service restarted with its original
+    # file, or a file without the key, must not undo an extension); --max-iterations sets it
+    optimizer = dataclasses.replace(frozen.optimizer, max_iterations=max(
+        frozen.optimizer.max_iterations, requested.optimizer.max_iterations))
     return dataclasses.replace(frozen, server=requested.server, optimizer=optimizer,
                                sections=MappingProxyType(sections))

@@ -94,17 +94,6 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
         if requested is None:
             raise ConfigError("--x0-from needs --config or --problem")
         requested = dataclasses.replace(requested, x0_from=str(Path(opts.x0_from).resolve()))
-    if opts.max_iterations is not None:
-        if requested is None and opts.resume and frozen_path.exists():
-            requested = runconfig.load_run_config(frozen_path)
-        if requested is None:
-            raise ConfigError("--max-iterations needs --config, --problem or --resume")
-        try:
-            optimizer = dataclasses.replace(requested.optimizer, max_iterations=opts.max_iterations)
-            optimizer.validate()
-        except ConfigError as exc:
-            raise ConfigError(f"--max-iterations: {exc}") from None
-        requested = dataclasses.replace(requested, optimizer=optimizer)
     if opts.resume:
         if not frozen_path.exists():
             raise ConfigError(f"--resume: {frozen_path} not found (no run to resume in {run_dir})")
@@ -123,6 +112,21 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
             raise ConfigError(f"{run_dir} already holds a run ({frozen_path}); use --resume "
                               f"or another --run-dir")
         cfg = requested  # frozen into config.toml by run_coordinator once the session is up
+    if opts.max_iterations is not None:  # exactly this limit (runconfig.EXTENDABLE on resume)
+        optimizer = dataclasses.replace(cfg.optimizer, max_iterations=opts.max_iterations)
+        try:
+            optimizer.validate()
+        except ConfigError as exc:
+            raise ConfigError(f"--max-iterations: {exc}") from None
+        cfg = dataclasses.replace(cfg, optimizer=optimizer)
+    if opts.resume:
+        frozen = runconfig.load_run_config(frozen_path)
+        if frozen.optimizer.max_iterations != cfg.optimizer.max_iterations:
+            # record the new limit, and only it (the [server] keys of this resume stay its own),
+            # so that a later resume keeps it even before a checkpoint carries it
+            kept = dataclasses.replace(frozen, optimizer=dataclasses.replace(
+                frozen.optimizer, max_iterations=cfg.optimizer.max_iterations))
+            atomic_write(frozen_path, runconfig.run_config_to_toml(kept).encode())
     section = _problem_section(cfg)
     if opts.eval_delay_s is not None:
         # Timing only, not numbers: a runtime override, never frozen into config.toml.
@@ -195,10 +199,10 @@ def _fin(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def _extend(state, cfg, run_dir: Path, log):
-    """The resumed state under the config's max_iterations when it changed (runconfig.EXTENDABLE):
-    a run that limit stopped goes on where it stopped (sqp.extend); the frozen config.toml
-    then records the new limit, so that a later plain --resume keeps it."""
+def _extend(state, cfg, log):
+    """The resumed state under the config's max_iterations when it changed (runconfig.EXTENDABLE;
+    _prepare has recorded it in the frozen config.toml): a run that limit stopped goes on where
+    it stopped (sqp.extend)."""
     limit = cfg.optimizer.max_iterations
     if state.config.max_iterations == limit:
         return state
@@ -213,7 +217,6 @@ def _extend(state, cfg, run_dir: Path, log):
     else:
         what = f"the run stays ended ({state.status}: {state.message})"
     log(f"max_iterations {state.config.max_iterations} -> {limit}: {what}")
-    atomic_write(run_dir / "config.toml", runconfig.run_config_to_toml(cfg).encode())
     return new
 
 
@@ -249,7 +252,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
             if state.problem_digest != spec.digest:
                 raise RunFailed(f"{path}: checkpoint is for problem digest {state.problem_digest[:16]}, "
                                 f"the run config gives {spec.digest[:16]}")
-            state = _extend(state, cfg, run_dir, log)
+            state = _extend(state, cfg, log)
     x0 = None
     if state is None and cfg.x0_from:
         from .warmstart import load_x0, recorded_x0

@@ -51,7 +51,10 @@ def reused_columns(st: OptState) -> np.ndarray:
     if k <= 0 or not 0 <= st.fd_since_full < k - 1:
         return np.zeros(st.n, dtype=bool)
     lo, hi = held_guess(st, st.n)
-    lag = st.grad - st.jac_eq.T @ st.lam_eq - st.jac_ineq.T @ st.lam_ineq
+    # einsum, not BLAS: ask() runs outside qp.blas_single_thread and tell() inside, and a
+    # threaded BLAS sum may round differently, flipping a sign and so the batch itself
+    lag = (st.grad - np.einsum("ij,i->j", st.jac_eq, st.lam_eq)
+           - np.einsum("ij,i->j", st.jac_ineq, st.lam_ineq))
     # only columns taken while the variable already sat on its bound (fd_col_held): a column
     # from before it got there is from a far point (tests/unit/test_fd_reuse.py: reusing those
     # took 15 iterations against 10)

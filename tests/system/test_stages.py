@@ -139,6 +139,14 @@ def test_a_stopped_run_extended_on_resume_is_the_longer_run(tmp_path, procs):
     assert longer["iterations"] == straight["iterations"] and longer["evaluations"] == straight["evaluations"]
     assert "max_iterations = 60" in (run / "config.toml").read_text()
     assert "max_iterations 3 -> 60: the run stopped at iteration 3 goes on" in procs.log_of(c2)
+    # a restart with a file of a lower limit (a service's original file) keeps the run's 60
+    low = tmp_path / "low.toml"
+    low.write_text(cfg.read_text().replace("max_iterations = 60", "max_iterations = 3"))
+    c3 = procs.start("cx3", "coordinator", "--run-dir", str(run), "--listen", f"tcp/127.0.0.1:{port}",
+                     "--resume", "--config", str(low))
+    assert wait_exit(c3, procs=procs) == 0, procs.log_of(c3)
+    assert "max_iterations = 60" in (run / "config.toml").read_text()
+    assert read_result(run)["x_sha256"] == straight["x_sha256"]
 
 
 def test_x0_from_is_checked(tmp_path, procs):

@@ -89,6 +89,9 @@ def test_resume_conflicts_list_every_differing_key(tmp_path):
     rc.check_resume_compatible(frozen, longer)
     merged = rc.merge_for_resume(frozen, longer)
     assert merged.optimizer == dataclasses.replace(frozen.optimizer, max_iterations=70)
+    # ... but a file's lower limit (a service restarted with its original file after an
+    # extension, or a file without the key) never undoes one; --max-iterations sets it exactly
+    assert rc.merge_for_resume(merged, frozen).optimizer.max_iterations == 70
     other = rc.load_run_config(write(tmp_path, FULL.replace("seed = 4", "seed = 5")
                                      .replace("max_iterations = 7", "max_iterations = 8")
                                      .replace("fd_step = 1e-5", "fd_step = 2e-5"), "o.toml"))
