@@ -51,8 +51,8 @@ def reused_columns(st: OptState) -> np.ndarray:
     if k <= 0 or not 0 <= st.fd_since_full < k - 1:
         return np.zeros(st.n, dtype=bool)
     lo, hi = held_guess(st, st.n)
-    # einsum, not BLAS: ask() runs outside qp.blas_single_thread and tell() inside, and a
-    # threaded BLAS sum may round differently, flipping a sign and so the batch itself
+    # einsum, not BLAS: the mask decides the batch itself, so its signs must not depend on a
+    # BLAS library's threading or kernel choice (ask and tell also run on one BLAS thread)
     lag = (st.grad - np.einsum("ij,i->j", st.jac_eq, st.lam_eq)
            - np.einsum("ij,i->j", st.jac_ineq, st.lam_ineq))
     # only columns taken while the variable already sat on its bound (fd_col_held): a column

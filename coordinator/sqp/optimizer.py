@@ -99,7 +99,14 @@ def init(spec: ProblemSpec, config: OptConfig = OptConfig(), x0: np.ndarray | No
 
 
 def ask(state: OptState) -> Batch | None:
-    """The evaluations needed next (None once the run has ended). Pure and deterministic."""
+    """The evaluations needed next (None once the run has ended). Pure and deterministic; on
+    one BLAS thread like ``tell``, which rebuilds this batch to pair the results with it (a
+    trial point corrected by lstsq, restoration.points, must come out the same bits in both)."""
+    with blas_single_thread():
+        return _ask(state)
+
+
+def _ask(state: OptState) -> Batch | None:
     if state.status != Status.RUNNING:
         return None
     reqs: list[Request] = []
