@@ -46,6 +46,10 @@ class OptConfig:
     bfgs_scaling: str = field(default="shanno_phua", metadata=doc(
         "bfgs: B before its first update: \"shanno_phua\" (y'y / s'y * I, N&W eq. 6.20) or "
         "\"none\" (hessian_initial * I kept) (default shanno_phua)"))
+    bfgs_reset_below: float = field(default=0.0, metadata=doc(
+        "bfgs: a step on fresh finite-difference derivatives accepted only at an alpha below "
+        "this restarts B from hessian_initial * I for the directions after it, 1; 0 = off "
+        "(default 0)"))
     bfgs_damping: float = field(default=0.2, metadata=doc(
         "Powell damping threshold theta: damp when s^T y < theta s^T B s, 1 (default 0.2)"))
     hessian_initial: float = field(default=1.0, metadata=doc(
@@ -180,6 +184,8 @@ class OptConfig:
             raise ConfigError(f"radius_keep must be in [0, 1], got {self.radius_keep}")
         if not 0 <= self.secant_repairs <= 100:
             raise ConfigError(f"secant_repairs must be in 0..100, got {self.secant_repairs}")
+        if not 0.0 <= self.bfgs_reset_below <= 1.0:
+            raise ConfigError(f"bfgs_reset_below must be in [0, 1], got {self.bfgs_reset_below}")
         if self.fd_reuse_held < 0 or self.fd_reuse_held == 1:
             raise ConfigError(f"fd_reuse_held must be 0 (off) or >= 2, got {self.fd_reuse_held}")
         if self.fd_reuse_held and self.hessian != "bfgs":

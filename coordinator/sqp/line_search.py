@@ -60,6 +60,15 @@ def accept(st: OptState, kw: dict, alpha: float, xn: np.ndarray, f: float, c, g,
         lam_prev = (st.lam_eq, st.lam_ineq)
     if gauss_newton(st):
         kw["lm"] = lm_after_step(st, alpha)
+    elif st.broyden_count == 0 and alpha < cfg.bfgs_reset_below:
+        # The model B predicted so poorly on fresh derivatives that only a short piece of its
+        # step was acceptable: restart it (its pair for the next update still runs from here).
+        # Measured on 08q (365.7 J/m, B's diagonal grown from 1e4 to a median 1.3e6, max
+        # 2.8e10): the step of the learned B was accepted at alpha 1/64 and gained 5e-5 J/m in
+        # 41 rollouts; from the same gradient, B = 1e4 I gave a full step of 1e-3 and 0.06 J/m
+        # in 19 (cosine between the two directions 0.12). This step's pair still updates the new
+        # B at the next gradient.
+        kw.update(B=ro(cfg.hessian_initial * np.eye(st.n)), bfgs_updates=0)
     sn = float(np.max(np.abs(step), initial=0.0))
     it = st.iteration + 1
     row = np.array([[it, f, max_violation(c, g), sn, alpha]])

@@ -117,3 +117,32 @@ def test_bad_settings_are_refused():
         opt.OptConfig(fd_reuse_held=-2).validate()
     with pytest.raises(ConfigError, match="needs hessian"):
         opt.OptConfig(fd_reuse_held=3, hessian="gauss_newton").validate()
+
+
+def test_bfgs_reset_below_restarts_b_after_a_short_step_on_fresh_derivatives():
+    """[optimizer] bfgs_reset_below (in this file beside fd_reuse_held: the final stage's other
+    per-gradient economy): a step on fresh derivatives accepted at an alpha below it leaves
+    B = hessian_initial I for the directions after it; others leave B alone; the extended
+    Rosenbrock function is still solved (to x = 1) with the reset on every short step."""
+    from test_gauss_newton import _Rosenbrock
+    p = _Rosenbrock(6)
+    for thr in (0.0, 1.0):
+        cfg = opt.OptConfig(max_iterations=500, tol_optimality=1e-8, central=True, fd_step=1e-6,
+                            bfgs_reset_below=thr, stall_window=0)
+        st, resets, kept = opt.init(p.spec, cfg), 0, 0
+        eye = cfg.hessian_initial * np.eye(p.spec.n)
+        while (b := opt.ask(st)) is not None:
+            prev = st
+            st = opt.tell(st, [opt.EvalResult.from_evaluation(p.evaluate(r.point(b.base_x))) for r in b.requests])
+            if st.iteration > prev.iteration and prev.broyden_count == 0 and prev.iteration > 0:
+                if st.last_alpha < thr:
+                    assert np.array_equal(st.B, eye) and st.bfgs_updates == 0
+                    resets += 1
+                elif not prev.b_reset:
+                    assert np.array_equal(st.B, prev.B)
+                    kept += 1
+        assert st.status == "converged", st.message
+        np.testing.assert_allclose(st.x, np.ones(p.spec.n), atol=1e-6)
+        assert (resets > 0) == (thr > 0) and kept > 0
+    with pytest.raises(ConfigError, match="bfgs_reset_below must be in"):
+        opt.OptConfig(bfgs_reset_below=1.5).validate()

@@ -56,7 +56,7 @@ def test_final_stage_is_the_papers_problem():
 
 
 def test_the_broyden_final_stages_change_only_the_optimizer():
-    """08g / 08h / 08j / 08m / 08p differ from 06j_band_final in [optimizer] keys only (Broyden steps, the
+    """08g / 08h / 08j / 08m / 08p / 08r differ from 06j_band_final in [optimizer] keys only (Broyden steps, the
     first BFGS scaling, the trust box rule): the problem they solve is the same."""
     base = load_run_config(WALKING / "06j_band_final.toml")
     for name, extra in (("08g_broyden_final", {"broyden_steps", "bfgs_scaling"}),
@@ -65,14 +65,16 @@ def test_the_broyden_final_stages_change_only_the_optimizer():
                         ("08m_hold_final", {"broyden_steps", "bfgs_scaling", "radius_keep", "qp_hold_bounds",
                                             "stall_window"}),
                         ("08p_reuse_final", {"broyden_steps", "bfgs_scaling", "radius_keep", "qp_hold_bounds",
-                                             "stall_window", "fd_reuse_held"})):
+                                             "stall_window", "fd_reuse_held"}),
+                        ("08r_reset_final", {"broyden_steps", "bfgs_scaling", "radius_keep", "qp_hold_bounds",
+                                             "stall_window", "bfgs_reset_below"})):
         cfg = load_run_config(WALKING / f"{name}.toml")
         assert problem_section(cfg) == problem_section(base), name
         assert cfg.problem == base.problem and cfg.seed == base.seed, name
         a, b = vars(base.optimizer), vars(cfg.optimizer)
         assert {k for k in a if a[k] != b[k]} == extra, name
         # a stall window that spans as many gradients as 06j's: 20 x (1 + Broyden steps)
-        if name in ("08m_hold_final", "08p_reuse_final"):
+        if name in ("08m_hold_final", "08p_reuse_final", "08r_reset_final"):
             assert b["stall_window"] >= a["stall_window"] * (1 + b["broyden_steps"])
 
 
