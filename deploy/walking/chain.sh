@@ -16,11 +16,13 @@
 # paper's cost with that bound (08c_pushoff_cost), the bound's feasibility again (08e), and the
 # paper's problem once more with Broyden steps between gradients, a trust box that a short
 # step only halves, QPs solved with the controls on their bounds held there, and a stall window
-# as long in gradients as 06j's (08m_hold_final; 08n:...:retry repeats it). Per minute on 2
-# workers there: 06j's form 0.3-0.5 J/m, 08g (Broyden steps) ~0.4, 08j (+ the box rule) 0.5,
-# 08m (+ held bounds: a QP 7x cheaper) 1.3. Sessions 6 and 7 ran 06m -> 08a -> 08c -> 08e -> 08f
-# (06j) -> 08g -> 08j -> 08m stage by stage; this exact chain from scratch has not been run end
-# to end. Other stages for STAGES=...: the homotopy of a
+# as long in gradients as 06j's, and B restarted after a short step on fresh derivatives
+# (08r_reset_final = 08m_hold_final + bfgs_reset_below; 08s:...:retry repeats it). Per minute on
+# 2 workers there: 06j's form 0.3-0.5 J/m, 08g (Broyden steps) ~0.4, 08j (+ the box rule) 0.5,
+# 08m (+ held bounds: a QP 7x cheaper) 1.3 at 381 J/m, 0.06 at 366; 08r 31x 08m's gain over the
+# same 15 minutes from 08q's 365.67 J/m (1 worker each). Sessions 6-8 ran 06m -> 08a -> 08c ->
+# 08e -> 08f (06j) -> 08g -> 08j -> 08m -> 08n, 08q (08m again) -> 08r stage by stage; this exact
+# chain from scratch has not been run end to end. Other stages for STAGES=...: the homotopy of a
 # tracking weight (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two
 # segments), 05_restore:01n_shooting4 (feasibility over four segments), 05m_shooting_paper (an
 # SQP over four segments), the exact-equality forms 06_paper / 06c / 06d / 06f (each ends on a
@@ -47,7 +49,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08m_hold_final 08n:08m_hold_final:retry}"
+stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08r_reset_final 08s:08r_reset_final:retry}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
