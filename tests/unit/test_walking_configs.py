@@ -31,7 +31,7 @@ def test_stage_config_loads(path):
 def test_default_chain_stages_exist():
     text = (WALKING / "chain.sh").read_text()
     default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
-    assert default[-1].split(":")[1] == "08m_hold_final"  # it ends on the paper's problem
+    assert default[-1].split(":")[1] == "08r_reset_final"  # it ends on the paper's problem
     for entry in default:
         conf = entry.split(":")[1] if ":" in entry else entry
         assert (WALKING / f"{conf}.toml").is_file(), entry
