@@ -16,6 +16,6 @@ def test_profiles_the_next_gradient_tell(tmp_path, capsys):
     assert st.status != opt.Status.RUNNING  # finished: the tool continues it past max_iterations
     ck.save_checkpoint(tmp_path, st)
     (tmp_path / "config.toml").write_text('problem = "hs071"\n')
-    assert main([str(tmp_path), "--top", "12"]) == 0
+    assert main([str(tmp_path), "--top", "40"]) == 0  # the top 12 by cumulative time varies under load
     out = capsys.readouterr().out
     assert f"gradient tell of {p.spec.n} results" in out and "solve_qp" in out
