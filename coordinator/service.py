@@ -97,7 +97,7 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
     if opts.resume:
         if not frozen_path.exists():
             raise ConfigError(f"--resume: {frozen_path} not found (no run to resume in {run_dir})")
-        cfg = runconfig.load_run_config(frozen_path)
+        cfg = frozen = runconfig.load_run_config(frozen_path)
         if requested is not None:
             if not requested.x0_from and cfg.x0_from:
                 # no --x0-from and none in the file: the run's own start stands (x0 is read
@@ -119,14 +119,12 @@ def _prepare(opts: CoordinatorOptions, log) -> tuple[Any, dict]:
         except ConfigError as exc:
             raise ConfigError(f"--max-iterations: {exc}") from None
         cfg = dataclasses.replace(cfg, optimizer=optimizer)
-    if opts.resume:
-        frozen = runconfig.load_run_config(frozen_path)
-        if frozen.optimizer.max_iterations != cfg.optimizer.max_iterations:
-            # record the new limit, and only it (the [server] keys of this resume stay its own),
-            # so that a later resume keeps it even before a checkpoint carries it
-            kept = dataclasses.replace(frozen, optimizer=dataclasses.replace(
-                frozen.optimizer, max_iterations=cfg.optimizer.max_iterations))
-            atomic_write(frozen_path, runconfig.run_config_to_toml(kept).encode())
+    if opts.resume and frozen.optimizer.max_iterations != cfg.optimizer.max_iterations:
+        # record the new limit, and only it (the [server] keys of this resume stay its own),
+        # so that a later resume keeps it even before a checkpoint carries it
+        kept = dataclasses.replace(frozen, optimizer=dataclasses.replace(
+            frozen.optimizer, max_iterations=cfg.optimizer.max_iterations))
+        atomic_write(frozen_path, runconfig.run_config_to_toml(kept).encode())
     section = _problem_section(cfg)
     if opts.eval_delay_s is not None:
         # Timing only, not numbers: a runtime override, never frozen into config.toml.
