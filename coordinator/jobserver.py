@@ -173,7 +173,8 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self._snap_at = 0.0
         self._closed = threading.Event()
         self.refresh_status()
-        threading.Thread(target=self._status_loop, name="status", daemon=True).start()
+        self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
+        self._status_thread.start()
         self._declare(session)
 
     def _declare(self, session: Session) -> None:
@@ -246,6 +247,9 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
 
     def close(self) -> None:
         self._closed.set()
+        # joined before the session closes: a reply in progress is a zenoh call, and a thread
+        # left inside one when the interpreter finalizes aborts it (protocol/transport.py)
+        self._status_thread.join(timeout=5.0)
         if self._own_session:
             self.session.close()
         if self._log_window[2]:

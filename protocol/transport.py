@@ -6,14 +6,21 @@ Zenoh.
   manager that always closes (a session left open can hang the interpreter at exit).
 - ``ZenohSession.serve``: nothing is done inside a zenoh callback: a daemon pump thread reads
   the queryable's channel and forwards each query to the owner's queue as an ``Incoming``.
+  A session still open when the interpreter exits is closed by an atexit hook, and its pump
+  threads joined: a daemon thread still blocked in a zenoh call when finalization starts is
+  ended by pthread_exit, whose forced unwind pyo3 catches, and the process aborts with
+  "FATAL: exception not rethrown" (SIGABRT after a finished run; tests/unit/test_transport_exit.py).
 - a router from a zenohd config file, and the bare request rate ``query_floor_rps`` that
   `gaitopt bench dispatch` compares the job server with.
 """
 from __future__ import annotations
 
+import atexit
 import json
 import queue
 import threading
+import time
+import weakref
 from typing import Any, Mapping, Sequence
 
 import zenoh
@@ -21,6 +28,11 @@ import zenoh
 from .session import ClosesOnExit, Incoming, LivelinessEvent, Reply
 
 DEFAULT_LEASE_MS = 2000  # link lease: a silent peer is declared dead after ~this (notes 1.5)
+# How long close() waits for the pump threads to leave their zenoh call, s. Closing the
+# session ends their recv() within a millisecond here; the bound is for a machine so loaded
+# that a thread is not scheduled for seconds (2 s was exceeded once under CI beside a solve).
+CLOSE_JOIN_S = 30.0
+_OPEN: "weakref.WeakSet[ZenohSession]" = weakref.WeakSet()  # sessions not closed yet
 
 
 def make_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (),
@@ -53,6 +65,7 @@ class ZenohSession(ClosesOnExit):
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._lock = threading.Lock()
+        _OPEN.add(self)
 
     @property
     def zid(self) -> str:
@@ -164,11 +177,26 @@ class ZenohSession(ClosesOnExit):
             except Exception:
                 pass
         try:
-            self._z.close()
+            self._z.close()  # ends every pump's recv() (undeclare cannot while recv holds it)
         except Exception:
             pass
+        deadline = time.monotonic() + CLOSE_JOIN_S
         for t in self._threads:
-            t.join(timeout=2.0)
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
+        _OPEN.discard(self)
+
+    @property
+    def threads_alive(self) -> int:
+        """Pump threads still running (0 once close() has returned normally)."""
+        return sum(t.is_alive() for t in self._threads)
+
+
+@atexit.register
+def _close_open_sessions() -> None:
+    # atexit runs before the interpreter starts finalizing (daemon threads still run normally),
+    # so the pumps can still leave their zenoh calls and exit (see the module docstring).
+    for s in list(_OPEN):
+        s.close()
 
 
 def router_config_from_file(path: str, listen: Sequence[str] = (),
