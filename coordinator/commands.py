@@ -64,6 +64,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     pr = sub.add_parser("problems", help="list the problems a worker can evaluate")
     pr.set_defaults(func=_problems)
 
+    lg = sub.add_parser("ledger", help="what runs cost: CPU-hours, wall, workers, iterations, "
+                                       "rollouts, where the CPU went",
+                        description="Read from the runs' iteration logs and result.json files "
+                                    "(running runs included). A directory of runs (a chain's "
+                                    "BASE_DIR, e.g. runs/walking) is listed in the order its "
+                                    "runs started, with the total.")
+    lg.add_argument("paths", nargs="+", type=Path, metavar="RUN_DIR_OR_BASE_DIR")
+    lg.add_argument("--json", action="store_true", help="print the ledger as JSON")
+    lg.set_defaults(func=_ledger)
+
 
 def _security_args(p: argparse.ArgumentParser, role: str = "coordinator") -> None:
     p.add_argument("--site", type=Path, metavar="DIR",
@@ -129,6 +139,18 @@ def _status(args: argparse.Namespace) -> int:
         print(f"gaitopt status: {why}", file=sys.stderr)
         return 1
     print(json.dumps(doc, indent=1) if args.json else format_table(doc))
+    return 0
+
+
+def _ledger(args: argparse.Namespace) -> int:
+    from model.configtools import ConfigError
+
+    from . import ledger
+    try:
+        doc = ledger.ledger([ledger.read_run(d) for d in ledger.find_runs(args.paths)])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    print(json.dumps(doc, indent=1) if args.json else ledger.format_ledger(doc))
     return 0
 
 

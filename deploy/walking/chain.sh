@@ -42,7 +42,8 @@
 # The first stage starts from X0: "guess" (default: `gaitopt model guess`, static optimisation
 # along the measured half cycle, written once to BASE_DIR/guess.npy), "none" (the problem's
 # constant x0) or a path (result.json, RUN_DIR or .npy).
-# Stop any time with Ctrl-C / SIGTERM (the running stage checkpoints).
+# Stop any time with Ctrl-C / SIGTERM (the running stage checkpoints). `gaitopt ledger BASE_DIR`
+# (printed at the end, and any time while it runs) says what each stage cost.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ./deploy/setup.sh
@@ -94,3 +95,5 @@ for entry in $stages; do
     prev="$dir"
 done
 echo "chain: finished; the last stage's result: $prev/result.json (gaitopt report $prev)" >&2
+# what it cost, stage by stage (CPU-hours, wall, rollouts, where the CPU went)
+.venv/bin/gaitopt ledger "$base" >&2
