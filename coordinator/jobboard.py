@@ -21,6 +21,7 @@ bits; what matters is accepting exactly one):
 """
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass
 from typing import Mapping
@@ -56,6 +57,10 @@ class JobBoard:
         self.n_jobs = int(n_jobs)
         self.lease_timeout_s = float(lease_timeout_s)
         self._queued: set[int] = set(range(n_jobs))
+        # the queued indices as a min-heap, so a lease takes the lowest ones without sorting
+        # the whole queue (that sort was ~170 us per lease of a 2000-job batch); entries of
+        # jobs no longer queued are skipped when they surface
+        self._heap: list[int] = list(range(n_jobs))
         self._holder: dict[int, str] = {}  # index -> worker holding the current lease
         self._deadline: dict[int, float] = {}  # index -> lease deadline
         self._past: dict[int, set[str]] = {i: set() for i in range(n_jobs)}  # every leaseholder
@@ -101,6 +106,11 @@ class JobBoard:
         s.last_seen = max(s.last_seen, float(now))
         return s
 
+    def _enqueue(self, index: int) -> None:
+        if index not in self._queued:
+            self._queued.add(index)
+            heapq.heappush(self._heap, index)
+
     def _release(self, index: int) -> None:
         w = self._holder.pop(index, None)
         self._deadline.pop(index, None)
@@ -118,7 +128,18 @@ class JobBoard:
         if max_jobs <= 0:
             return []
         ex, me = self._exclude, source(worker_id)
-        picked = [i for i in sorted(self._queued) if me not in ex.get(i, ())][:max_jobs]
+        picked, passed_over = [], []
+        while self._heap and len(picked) < max_jobs:
+            i = heapq.heappop(self._heap)
+            if i not in self._queued:  # leased, done or already taken: a stale entry
+                continue
+            if me in ex.get(i, ()):
+                passed_over.append(i)  # still queued, for another worker
+                continue
+            self._queued.discard(i)
+            picked.append(i)
+        for i in passed_over:
+            heapq.heappush(self._heap, i)
         if len(picked) < max_jobs:
             overdue = sorted(i for i, t in self._deadline.items()
                              if (t <= now or self._holder[i] in take_from)
@@ -175,7 +196,7 @@ class JobBoard:
         if index in self._done_by:
             return
         self._release(index)
-        self._queued.add(index)
+        self._enqueue(index)
         self._exclude[index] = frozenset(exclude)
 
     def expire(self, now: float) -> list[int]:
@@ -184,7 +205,7 @@ class JobBoard:
         gone = sorted(i for i, t in self._deadline.items() if t <= now)
         for i in gone:
             self._release(i)
-            self._queued.add(i)
+            self._enqueue(i)
         return gone
 
     def worker_lost(self, worker_id: str) -> list[int]:
@@ -192,7 +213,7 @@ class JobBoard:
         mine = sorted(i for i, w in self._holder.items() if w == worker_id)
         for i in mine:
             self._release(i)
-            self._queued.add(i)
+            self._enqueue(i)
         return mine
 
     def restore_results(self, results: Mapping[int, EvalResult]) -> None:

@@ -13,6 +13,10 @@ from dataclasses import dataclass
 from typing import Iterable
 
 TOKEN_BYTES = 16  # 128 bits from the OS's CSPRNG
+# tokens drawn from the CSPRNG per read: one getrandom call costs ~30 us on the 2-core VM,
+# about a fifth of the job server's CPU per lease at batch size 1; slices of one larger read
+# are as unpredictable (each byte is used once)
+POOL_TOKENS = 256
 
 
 @dataclass(frozen=True)
@@ -27,6 +31,13 @@ class LeaseRec:
 class LeaseTokens:
     def __init__(self):
         self._by_token: dict[str, LeaseRec] = {}
+        self._pool, self._at = b"", 0
+
+    def _new_token(self) -> str:
+        if self._at >= len(self._pool):
+            self._pool, self._at = secrets.token_bytes(TOKEN_BYTES * POOL_TOKENS), 0
+        self._at += TOKEN_BYTES
+        return self._pool[self._at - TOKEN_BYTES:self._at].hex()
 
     def __len__(self) -> int:
         return len(self._by_token)
@@ -35,7 +46,7 @@ class LeaseTokens:
         """A new token for a lease of ``indices`` of batch ``batch_id`` to ``identity``."""
         while len(self._by_token) >= max(1, cap):
             self._by_token.pop(next(iter(self._by_token)))
-        token = secrets.token_hex(TOKEN_BYTES)
+        token = self._new_token()
         self._by_token[token] = LeaseRec(identity, int(batch_id), frozenset(int(i) for i in indices))
         return token
 

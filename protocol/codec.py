@@ -74,6 +74,10 @@ SCHEMA: dict[type, tuple[tuple[str, str], ...]] = {
     m.AckBatch: (("run_id", "str"), ("batch_id", "int"), ("acks", "acks"), ("lease", "lease?")),
 }
 _NESTED = {"results": m.ResultMsg, "acks": m.Ack}  # field code -> the message type of its items
+#: per message type: (field name, code, "Type.field" for error messages, byte limit of a str),
+#: built once (formatting the names per field per message was a fifth of a decode's time)
+_PLAN = {cls: tuple((fname, code, f"{cls.__name__}.{fname}", MAX_STR_FIELD.get(fname, MAX_STR))
+                    for fname, code in fields) for cls, fields in SCHEMA.items()}
 MAX_ITEMS = 1 << 16  # results / acks in one message
 
 
@@ -96,7 +100,7 @@ def _put_arr(out: list[bytes], value, where: str) -> None:
         raise ProtocolError(f"{where}: expected a 1-D array, got shape {a.shape}")
     if a.size > MAX_ARRAY:
         raise ProtocolError(f"{where}: array of {a.size} floats exceeds {MAX_ARRAY}")
-    if not np.all(np.isfinite(a)):
+    if a.size and not np.isfinite(a).all():
         raise ProtocolError(f"{where}: array holds non-finite values")
     out.append(_U32.pack(a.size))
     out.append(a.astype("<f8", copy=False).tobytes())
@@ -165,6 +169,36 @@ def _put(out: list[bytes], code: str, value, where: str) -> None:
         raise AssertionError(code)
 
 
+def _put_str(out: list[bytes], value, where: str, limit: int) -> None:
+    if not isinstance(value, str):
+        raise ProtocolError(f"{where}: expected str, got {type(value).__name__}")
+    b = value.encode("utf-8")
+    if len(b) > limit:
+        raise ProtocolError(f"{where}: {len(b)} bytes exceeds the limit of {limit}")
+    out.append(_U32.pack(len(b)))
+    out.append(b)
+
+
+def _put_f64(out: list[bytes], value, where: str, limit: int) -> None:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ProtocolError(f"{where}: must be finite, got {v!r}")
+    out.append(_F64.pack(v))
+
+
+def _generic_writer(code: str):
+    def put(out: list[bytes], value, where: str, limit: int) -> None:
+        _put(out, code, value, where)
+    return put
+
+
+#: the codes written by a function of their own (the rest by _put)
+_WRITERS = {"str": _put_str, "f64": _put_f64,
+            "arr": lambda out, value, where, limit: _put_arr(out, value, where)}
+_ENCODE_PLAN = {cls: tuple((fname, _WRITERS.get(code) or _generic_writer(code), where, limit)
+                           for fname, code, where, limit in plan) for cls, plan in _PLAN.items()}
+
+
 def encode(msg) -> bytes:
     """The bytes of ``msg`` (one of protocol.messages.MESSAGE_TYPES)."""
     cls = type(msg)
@@ -173,10 +207,9 @@ def encode(msg) -> bytes:
     if msg.VERSION != m.VERSION:
         raise ProtocolError(f"{_name(cls)}.VERSION: is {msg.VERSION}, this codec speaks {m.VERSION}")
     out = [_HEADER.pack(MAGIC, m.VERSION, TYPE_IDS[cls])]
-    for fname, code in SCHEMA[cls]:
-        where = f"{_name(cls)}.{fname}"
+    for fname, put, where, limit in _ENCODE_PLAN[cls]:
         try:
-            _put(out, code, getattr(msg, fname), where)
+            put(out, getattr(msg, fname), where, limit)
         except struct.error as exc:  # an int out of its wire range
             raise ProtocolError(f"{where}: {exc}") from None
     data = b"".join(out)
@@ -211,22 +244,33 @@ class _Reader:
         self.pos += n
         return b
 
+    def _need(self, n: int, where: str) -> None:
+        if n < 0 or self.pos + n > len(self.data):
+            raise ProtocolError(f"{where}: truncated (need {n} bytes at offset {self.pos}, "
+                                f"have {len(self.data) - self.pos})")
+
     def unpack(self, st: struct.Struct, where: str):
-        return st.unpack(self.take(st.size, where))
+        self._need(st.size, where)
+        v = st.unpack_from(self.data, self.pos)
+        self.pos += st.size
+        return v
 
     def arr(self, where: str) -> np.ndarray:
         (count,) = self.unpack(_U32, where)
         if count > MAX_ARRAY:
             raise ProtocolError(f"{where}: array count {count} exceeds {MAX_ARRAY}")
-        a = np.frombuffer(self.take(8 * count, where), dtype="<f8").astype(np.float64)
-        if not np.all(np.isfinite(a)):
+        if count == 0:
+            return np.empty(0, dtype=np.float64)
+        self._need(8 * count, where)
+        a = np.frombuffer(self.data, dtype="<f8", count=count, offset=self.pos).astype(np.float64)
+        self.pos += 8 * count
+        if not np.isfinite(a).all():
             raise ProtocolError(f"{where}: array holds non-finite values")
         return a
 
-    def field(self, code: str, where: str):
+    def field(self, code: str, where: str, limit: int = MAX_STR):
         if code == "str":
             (n,) = self.unpack(_U32, where)
-            limit = _str_limit(where)
             if n > limit:
                 raise ProtocolError(f"{where}: {n} bytes exceeds the limit of {limit}")
             raw = self.take(n, where)
@@ -281,14 +325,72 @@ class _Reader:
                 raise ProtocolError(f"{where}: item count {count} exceeds {MAX_ITEMS}")
             items = []
             for i in range(count):
-                (n,) = self.unpack(_U32, f"{where}[{i}]")
-                raw = self.take(n, f"{where}[{i}]")
+                if self.pos + 4 > len(self.data):
+                    self.unpack(_U32, f"{where}[{i}]")  # raises: truncated
+                (n,) = self.unpack(_U32, where)
+                if n < 0 or self.pos + n > len(self.data):
+                    self.take(n, f"{where}[{i}]")  # raises: truncated
+                raw = self.take(n, where)
                 try:
                     items.append(decode(raw, _NESTED[code]))
                 except ProtocolError as exc:
                     raise ProtocolError(f"{where}[{i}]: {exc}") from None
             return tuple(items)
         raise AssertionError(code)  # pragma: no cover
+
+
+def _read_str(r: _Reader, where: str, limit: int) -> str:
+    data, pos = r.data, r.pos
+    if pos + 4 > len(data):
+        r._need(4, where)
+    (n,) = _U32.unpack_from(data, pos)
+    r.pos = pos = pos + 4
+    if n > limit:
+        raise ProtocolError(f"{where}: {n} bytes exceeds the limit of {limit}")
+    if pos + n > len(data):
+        r._need(n, where)
+    r.pos = pos + n
+    try:
+        return data[pos:pos + n].decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(f"{where}: not valid utf-8 ({exc.reason})") from None
+
+
+def _read_int(r: _Reader, where: str, limit: int) -> int:
+    pos = r.pos
+    if pos + 8 > len(r.data):
+        r._need(8, where)
+    r.pos = pos + 8
+    return _I64.unpack_from(r.data, pos)[0]
+
+
+def _read_f64(r: _Reader, where: str, limit: int) -> float:
+    pos = r.pos
+    if pos + 8 > len(r.data):
+        r._need(8, where)
+    r.pos = pos + 8
+    (v,) = _F64.unpack_from(r.data, pos)
+    if not math.isfinite(v):
+        raise ProtocolError(f"{where}: must be finite, got {v!r}")
+    return v
+
+
+def _read_arr(r: _Reader, where: str, limit: int) -> np.ndarray:
+    return r.arr(where)
+
+
+#: the codes read by a function of their own (the rest by _Reader.field)
+_READERS = {"str": _read_str, "int": _read_int, "f64": _read_f64, "arr": _read_arr}
+
+
+def _generic_reader(code: str):
+    def read(r: _Reader, where: str, limit: int):
+        return r.field(code, where, limit)
+    return read
+
+
+_DECODE_PLAN = {cls: tuple((fname, _READERS.get(code) or _generic_reader(code), where, limit)
+                           for fname, code, where, limit in plan) for cls, plan in _PLAN.items()}
 
 
 def decode(data: bytes, expect: type | tuple[type, ...] | None = None):
@@ -316,8 +418,8 @@ def decode(data: bytes, expect: type | tuple[type, ...] | None = None):
             raise ProtocolError(f"header: got {_name(cls)}, expected {names}")
     r = _Reader(data, _HEADER.size)
     kwargs = {}
-    for fname, code in SCHEMA[cls]:
-        kwargs[fname] = r.field(code, f"{_name(cls)}.{fname}")
+    for fname, read, where, limit in _DECODE_PLAN[cls]:
+        kwargs[fname] = read(r, where, limit)
     if r.pos != len(data):
         raise ProtocolError(f"{_name(cls)}: {len(data) - r.pos} trailing bytes after the last field")
     return cls(**kwargs)

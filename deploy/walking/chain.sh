@@ -96,4 +96,4 @@ for entry in $stages; do
 done
 echo "chain: finished; the last stage's result: $prev/result.json (gaitopt report $prev)" >&2
 # what it cost, stage by stage (CPU-hours, wall, rollouts, where the CPU went)
-.venv/bin/gaitopt ledger "$base" >&2
+.venv/bin/gaitopt ledger "$base" >&2 || echo "chain: no ledger of $base (see above)" >&2

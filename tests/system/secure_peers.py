@@ -48,13 +48,15 @@ def try_or_none(fn):
 
 
 def encode_unchecked(msg) -> bytes:
-    """Encode ``msg`` as a hostile peer would: without this side's length limits."""
-    saved = codec.MAX_STR
-    codec.MAX_STR = 1 << 30
+    """Encode ``msg`` as a hostile peer would: without this side's length limits (the string
+    limits of codec's per-type encoding plans raised for the one call)."""
+    saved = codec._ENCODE_PLAN
+    codec._ENCODE_PLAN = {cls: tuple((f, put, where, 1 << 30) for f, put, where, _ in plan)
+                          for cls, plan in saved.items()}
     try:
         return codec.encode(msg)
     finally:
-        codec.MAX_STR = saved
+        codec._ENCODE_PLAN = saved
 
 
 def hs071_through_router(procs, tmp_path, site: site_mod.Site, zenohd: str | None = None):

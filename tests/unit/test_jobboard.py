@@ -116,3 +116,50 @@ def test_renew_extends_deadlines():
     assert b.renew("a", 1.5) == [0]
     assert b.expire(2.5) == [] and b.next_deadline() == 3.5
     assert b.expire(3.5) == [0] and b.next_deadline() is None
+
+
+def _reference_lease(b: JobBoard, worker: str, now: float, k: int, take_from=frozenset()) -> list[int]:
+    """What lease must hand out, by its docstring's rule, computed from the board's state by
+    sorting (the form lease had before its heap): queued jobs lowest index first (none
+    excluded for this worker), then overdue or taken-from leases, lowest index first."""
+    from coordinator.verify import source
+    me = source(worker)
+    picked = [i for i in sorted(b._queued) if me not in b._exclude.get(i, ())][:k]
+    if len(picked) < k:
+        overdue = sorted(i for i, t in b._deadline.items()
+                         if (t <= now or b._holder[i] in take_from)
+                         and b._holder[i] != worker and me not in b._exclude.get(i, ()))
+        picked += overdue[:k - len(picked)]
+    return picked
+
+
+def test_lease_order_matches_the_sorted_rule_under_random_traffic():
+    rng = np.random.default_rng(7)
+    workers = ["w1", "w2", "w3"]
+    for trial in range(20):
+        n = int(rng.integers(1, 60))
+        b = JobBoard("r", 1, trial, n, lease_timeout_s=5.0)
+        now = 0.0
+        for _ in range(400):
+            now += float(rng.uniform(0.0, 2.0))
+            op = rng.integers(0, 6)
+            w = workers[int(rng.integers(0, 3))]
+            if op <= 1:
+                k = int(rng.integers(0, 6))
+                want = _reference_lease(b, w, now, k)
+                assert b.lease(w, now, k) == want
+            elif op == 2 and b._holder:
+                i = sorted(b._holder)[int(rng.integers(0, len(b._holder)))]
+                b.complete(i, b._holder[i], res(float(i)), now)
+            elif op == 3:
+                b.expire(now)
+            elif op == 4 and n:
+                i = int(rng.integers(0, n))
+                b.requeue(i, exclude=frozenset({w}) if rng.random() < 0.5 else frozenset())
+            elif op == 5:
+                b.worker_lost(w)
+            if b.done():
+                break
+        # every job not done is queued or leased exactly once
+        assert b._queued.isdisjoint(b._holder)
+        assert b._queued | set(b._holder) | set(b._done_by) == set(range(n))

@@ -135,6 +135,26 @@ def test_header_layout_is_explicit():
     assert data == b"GOPT" + struct.pack("<HB", m.VERSION, 10) + struct.pack("<I", 2) + b"hi"
 
 
+def test_result_layout_field_by_field():
+    # the module docstring's layout written out by hand for every field code of a ResultMsg
+    # (str, int, f64, arr, bool), so a faster encoder or decoder cannot change the wire format
+    eq = np.array([1.5, -2.0])
+    msg = m.ResultMsg(run_id="r", batch_id=7, index=3, worker_id="w1", cost=2.25, eq=eq,
+                      ineq=np.zeros(0), ok=True, reason="", cpu_s=0.5, res=np.array([4.0]), token="t")
+
+    def s(x: str) -> bytes:
+        return struct.pack("<I", len(x.encode())) + x.encode()
+    want = (b"GOPT" + struct.pack("<HB", m.VERSION, 8) + s("r") + struct.pack("<qq", 7, 3) + s("w1")
+            + struct.pack("<d", 2.25) + struct.pack("<I2d", 2, 1.5, -2.0) + struct.pack("<I", 0)
+            + b"\x01" + s("") + struct.pack("<d", 0.5) + struct.pack("<Id", 1, 4.0) + s("t"))
+    assert codec.encode(msg) == want
+    back = codec.decode(want, m.ResultMsg)
+    assert (back.run_id, back.batch_id, back.index, back.worker_id, back.cost, back.ok, back.reason,
+            back.cpu_s, back.token) == ("r", 7, 3, "w1", 2.25, True, "", 0.5, "t")
+    assert back.eq.tolist() == [1.5, -2.0] and back.ineq.shape == (0,) and back.res.tolist() == [4.0]
+    assert back.eq.flags.writeable and back.eq.dtype == np.float64
+
+
 def test_arrays_travel_as_little_endian_float64():
     msg = SAMPLES[3]
     data = codec.encode(msg)
