@@ -110,9 +110,9 @@ class ResultIntake:
                 err = f"ResultBatch.results[{i}]: {e}" if e else ""
         if err:
             return self._reject(inc, err)
-        bound, ident = [], None
+        bound, ident, cred = [], None, keys.credential_of(inc.key)
         for i, r in enumerate(rb.results):
-            b, why = self._holder_of(r, "result_without_lease", keys.credential_of(inc.key))
+            b, why = self._holder_of(r, "result_without_lease", cred)
             if b is None:
                 return self._reject(inc, f"ResultBatch.results[{i}]: {why[0]}", refused=why[1])
             if ident is not None and b.worker_id != ident:
@@ -124,7 +124,10 @@ class ResultIntake:
         if ident is not None and ident in self.barred and not all(
                 m.is_worker_error(r.ok, r.reason) for r in bound):
             return self._reject(inc, "this worker is barred", refused="barred")
-        acks = [self._take_result(r) for r in bound]
+        acks = [self._take_result(r, each=False) for r in bound]
+        if self.cur is not None and ident is not None:  # what _take_result left to the end
+            self.cur.board.renew(ident, time.monotonic())
+        self._update_jobs()
         if self.journal is not None and self._pending_journal:
             self._flush_journal()  # durable before the acks
         reply = codec.encode(m.AckBatch(run_id=self.s.run_id, batch_id=rb.batch_id, acks=tuple(acks)))
@@ -138,10 +141,12 @@ class ResultIntake:
         self._pending_journal = []
         self.journal.append_many(key, items)
 
-    def _take_result(self, r: m.ResultMsg) -> m.Ack:
+    def _take_result(self, r: m.ResultMsg, each: bool = True) -> m.Ack:
         """Take one validated result whose worker_id is its lease's holder (see _result_error,
         _holder_of); the Ack to send. Accepted results are queued for the journal (the caller
-        flushes before it acks)."""
+        flushes before it acks). each=False (a ResultBatch, all of one worker): the renewal
+        of the worker's other leases and the status's job counts are left to the caller, once
+        for the batch (per result they were a tenth of the job server's CPU per job)."""
         if m.is_worker_error(r.ok, r.reason):
             return self._take_worker_error(r)
         cur = self.cur
@@ -160,7 +165,7 @@ class ResultIntake:
                     return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
                                  status="accepted")
             verdict = cur.board.complete(r.index, r.worker_id, res, now)
-            if verdict in ("accepted", "duplicate", "late"):
+            if each and verdict in ("accepted", "duplicate", "late"):
                 # Progress is a sign of life: the deadlines of the worker's other leased jobs
                 # run from now (a lease of several long jobs must not expire while it works).
                 cur.board.renew(r.worker_id, now)
@@ -176,5 +181,6 @@ class ResultIntake:
                 self.status.late_results += 1
             else:
                 self.status.unknown_results += 1
-        self._update_jobs()
+        if each:
+            self._update_jobs()
         return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status=verdict)
