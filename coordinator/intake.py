@@ -21,6 +21,17 @@ from protocol.session import Incoming
 from .sqp import EvalResult
 
 
+#: the verdicts on a result of the current batch that are a sign of its worker's progress
+PROGRESS = ("accepted", "duplicate", "late")
+
+
+def shows_progress(results, acks, current_batch: int) -> bool:
+    """True when some result of the current batch got a PROGRESS verdict: only then are the
+    worker's other leases renewed (late results of an earlier batch, unknown ones and worker
+    errors renew nothing, so replaying old results cannot keep a stalled lease alive)."""
+    return any(r.batch_id == current_batch and a.status in PROGRESS for r, a in zip(results, acks))
+
+
 class ResultIntake:
     def _holder_of(self, r: m.ResultMsg, kind: str, cred: str | None):
         """(r with worker_id = the identity its lease token was given to, None), or (None,
@@ -125,7 +136,10 @@ class ResultIntake:
                 m.is_worker_error(r.ok, r.reason) for r in bound):
             return self._reject(inc, "this worker is barred", refused="barred")
         acks = [self._take_result(r, each=False) for r in bound]
-        if self.cur is not None and ident is not None:  # what _take_result left to the end
+        # what _take_result left to the end: a sign of life renews the worker's other leases
+        # only when some result of the current batch counted (accepted, duplicate or late), as
+        # per result before; replaying an old batch's results must not keep leases alive
+        if self.cur is not None and ident is not None and shows_progress(bound, acks, self.cur.batch.seq):
             self.cur.board.renew(ident, time.monotonic())
         self._update_jobs()
         if self.journal is not None and self._pending_journal:
@@ -165,7 +179,7 @@ class ResultIntake:
                     return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index,
                                  status="accepted")
             verdict = cur.board.complete(r.index, r.worker_id, res, now)
-            if each and verdict in ("accepted", "duplicate", "late"):
+            if each and verdict in PROGRESS:
                 # Progress is a sign of life: the deadlines of the worker's other leased jobs
                 # run from now (a lease of several long jobs must not expire while it works).
                 cur.board.renew(r.worker_id, now)

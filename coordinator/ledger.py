@@ -8,7 +8,10 @@ apart from ``read_run``: rows in, a JSON-ready dict out.
 CPU counted: the workers' CPU of accepted results (rollouts, prefix restarts, the job's
 handling inside the worker) and the coordinator's tell (QP, quasi-Newton updates, linear
 algebra). Not counted: the coordinator's dispatch between tells (leases, results, its zenoh
-threads: `gaitopt bench dispatch` gives it per job) and rejected or duplicated results.
+threads: `gaitopt bench dispatch` gives it per job), rejected or duplicated results, and the
+results of a batch interrupted by a kill that its resumed run restored from the journal (their
+CPU was spent before the kill, and no iteration row holds it), so a resumed run's CPU is a
+slight undercount.
 Wall ("active"): the time batches were served, told and checkpointed, so the pauses of a run
 interrupted and resumed later are left out; "span" is first row to last row, pauses included.
 """
@@ -85,9 +88,6 @@ def read_run(run_dir: Path) -> dict:
     """run_ledger of one run directory (its iteration log and result.json). ValueError naming
     the file when result.json is not JSON; a killed writer's iteration log is read up to its
     last whole record (coordinator.iterlog)."""
-    from . import iterlog
-    log = run_dir / "iterations.mcap"
-    rows = list(iterlog.read_iterations(log)) if log.is_file() else []
     res_path = run_dir / "result.json"
     result = None
     if res_path.is_file():
@@ -95,14 +95,31 @@ def read_run(run_dir: Path) -> dict:
             result = json.loads(res_path.read_text())
         except ValueError as exc:
             raise ValueError(f"{res_path}: not a JSON result ({exc})") from None
-    return run_ledger(run_dir.name, rows, result)
+        if not isinstance(result, dict):
+            raise ValueError(f"{res_path}: not a JSON result (a {type(result).__name__}, not an object)")
+    rows, why = _rows(run_dir)
+    out = run_ledger(run_dir.name, rows, result)
+    out["log_error"] = why
+    return out
+
+
+def _rows(run_dir: Path) -> tuple[list, str]:
+    """The iteration rows of a run and "" , or [] and why its log cannot be read (a file cut
+    inside its magic bytes, say: that run counts as without rows, the others still count)."""
+    from . import iterlog
+    log = run_dir / "iterations.mcap"
+    if not log.is_file():
+        return [], ""
+    try:
+        return list(iterlog.read_iterations(log)), ""
+    except ValueError as exc:
+        return [], f"{log}: {exc}"
 
 
 def find_runs(paths: Sequence[Path]) -> list[Path]:
     """Run directories named, or held one level below a named directory (a chain's BASE_DIR),
     the latter ordered by when they started (their first iteration row, else their config's
     modification time): the order chain.sh ran them. ValueError naming a path that is neither."""
-    from . import iterlog
     out: list[Path] = []
     for p in paths:
         p = Path(p)
@@ -116,14 +133,11 @@ def find_runs(paths: Sequence[Path]) -> list[Path]:
             raise ValueError(f"{p}: neither a run directory (config.toml) nor a directory of runs")
 
         def started(d: Path) -> float:
-            log = d / "iterations.mcap"
-            if log.is_file():
-                rows = iterlog.read_iterations(log)
-                if rows:
-                    return float(rows[0].get("time", 0.0))
-            return (d / "config.toml").stat().st_mtime
+            rows, _ = _rows(d)
+            return float(rows[0].get("time", 0.0)) if rows else (d / "config.toml").stat().st_mtime
         out.extend(sorted(subs, key=lambda d: (started(d), d.name)))
-    return out
+    seen: set[Path] = set()  # a run named twice (or with its base dir) is counted once
+    return [d for d in out if not (d.resolve() in seen or seen.add(d.resolve()))]
 
 
 def format_ledger(doc: Mapping) -> str:
@@ -150,6 +164,9 @@ def format_ledger(doc: Mapping) -> str:
                      + ", ".join(t["runs_without_cpu"]))
     if t["unfinished"]:
         lines.append("unfinished: " + ", ".join(t["unfinished"]))
+    for r in doc["runs"]:
+        if r.get("log_error"):
+            lines.append(f"{r['name']}: iteration log not read: {r['log_error']}")
     lines.append("CPU h = workers' CPU of accepted results + the coordinator's tell; active h leaves "
                  "out pauses between resumes; grad/other/tell: shares of CPU h")
     return "\n".join(lines)

@@ -9,7 +9,7 @@ Zenoh.
   A session still open when the interpreter exits is closed by an atexit hook, and its pump
   threads joined: a daemon thread still blocked in a zenoh call when finalization starts is
   ended by pthread_exit, whose forced unwind pyo3 catches, and the process aborts with
-  "FATAL: exception not rethrown" (SIGABRT after a finished run; tests/unit/test_transport_exit.py).
+  "FATAL: exception not rethrown" (SIGABRT after a finished run; tests/system/test_transport_exit.py).
 - a router from a zenohd config file, and the bare request rate ``query_floor_rps`` that
   `gaitopt bench dispatch` compares the job server with.
 """
@@ -65,6 +65,7 @@ class ZenohSession(ClosesOnExit):
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._lock = threading.Lock()
+        self._close_done = threading.Event()  # set once close() has joined the pumps
         _OPEN.add(self)
 
     @property
@@ -167,10 +168,14 @@ class ZenohSession(ClosesOnExit):
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent, never raises)."""
         with self._lock:
-            if self._closed:
-                return
+            closing_elsewhere = self._closed
             self._closed = True
             entities, self._entities = self._entities, []
+        if closing_elsewhere:
+            # another thread is closing it (or has): wait until it is done, so the atexit hook
+            # cannot return while that close still joins pumps inside recv()
+            self._close_done.wait(CLOSE_JOIN_S + 5.0)
+            return
         for e in reversed(entities):
             try:
                 e.undeclare()
@@ -182,8 +187,10 @@ class ZenohSession(ClosesOnExit):
             pass
         deadline = time.monotonic() + CLOSE_JOIN_S
         for t in self._threads:
-            t.join(timeout=max(0.0, deadline - time.monotonic()))
+            if t is not threading.current_thread():
+                t.join(timeout=max(0.0, deadline - time.monotonic()))
         _OPEN.discard(self)
+        self._close_done.set()
 
     @property
     def threads_alive(self) -> int:

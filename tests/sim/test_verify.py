@@ -120,3 +120,11 @@ def test_gait_rollouts_are_bitwise_equal_across_processes():
         assert p.returncode == 0, p.stderr
         out.append(p.stdout.strip().splitlines()[-1])
     assert len(out[0]) == 64 and out[0] == out[1]
+
+
+def test_lease_tokens_are_distinct_across_a_refill_of_their_pool():
+    from coordinator.leasetokens import POOL_TOKENS, TOKEN_BYTES
+    t = LeaseTokens()
+    toks = [t.issue("w", 1, [i], cap=10 ** 6) for i in range(3 * POOL_TOKENS + 5)]
+    assert len(set(toks)) == len(toks)
+    assert all(len(x) == 2 * TOKEN_BYTES and int(x, 16) >= 0 for x in toks)

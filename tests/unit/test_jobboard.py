@@ -142,12 +142,23 @@ def test_lease_order_matches_the_sorted_rule_under_random_traffic():
         now = 0.0
         for _ in range(400):
             now += float(rng.uniform(0.0, 2.0))
-            op = rng.integers(0, 6)
+            op = rng.integers(0, 9)
             w = workers[int(rng.integers(0, 3))]
             if op <= 1:
                 k = int(rng.integers(0, 6))
                 want = _reference_lease(b, w, now, k)
                 assert b.lease(w, now, k) == want
+            elif op == 6:  # a lease taking from a worker (reassignment)
+                k, take = int(rng.integers(1, 6)), frozenset({workers[int(rng.integers(0, 3))]})
+                want = _reference_lease(b, w, now, k, take)
+                assert b.lease(w, now, k, take_from=take) == want
+            elif op == 7 and n:  # a former holder's result for a job queued again (stale heap entry)
+                i = int(rng.integers(0, n))
+                if b.is_queued(i) and b._past[i]:
+                    b.complete(i, sorted(b._past[i])[0], res(float(i)), now)
+            elif op == 8 and n:  # results restored from the journal
+                i = int(rng.integers(0, n))
+                b.restore_results({i: res(float(i))})
             elif op == 2 and b._holder:
                 i = sorted(b._holder)[int(rng.integers(0, len(b._holder)))]
                 b.complete(i, b._holder[i], res(float(i)), now)
@@ -160,6 +171,7 @@ def test_lease_order_matches_the_sorted_rule_under_random_traffic():
                 b.worker_lost(w)
             if b.done():
                 break
-        # every job not done is queued or leased exactly once
+        # every job not done is queued or leased exactly once, and the heap stays bounded
+        assert len(b._heap) <= 2 * n + 1
         assert b._queued.isdisjoint(b._holder)
         assert b._queued | set(b._holder) | set(b._done_by) == set(range(n))

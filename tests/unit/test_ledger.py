@@ -85,3 +85,17 @@ def test_bad_paths_and_a_corrupt_result_are_named(tmp_path):
     assert ledger.find_runs([tmp_path]) == [run]
     with pytest.raises(ValueError, match=r"result.json: not a JSON result"):
         ledger.read_run(run)
+
+
+def test_an_unreadable_log_a_non_object_result_and_a_run_named_twice(tmp_path):
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "config.toml").write_text('problem = "hs071"\n')
+    (run / "iterations.mcap").write_bytes(b"\x89MC")  # cut inside the magic bytes
+    r = ledger.read_run(run)
+    assert r["state"] == "not started" and "iterations.mcap" in r["log_error"]
+    assert "iteration log not read" in ledger.format_ledger(ledger.ledger([r]))
+    assert ledger.find_runs([run, tmp_path, run]) == [run]
+    (run / "result.json").write_text("[]")
+    with pytest.raises(ValueError, match="not an object"):
+        ledger.read_run(run)
