@@ -20,7 +20,6 @@ from protocol.session import Incoming
 
 from .sqp import EvalResult
 
-
 #: the verdicts on a result of the current batch that are a sign of its worker's progress
 PROGRESS = ("accepted", "duplicate", "late")
 
