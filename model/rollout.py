@@ -66,7 +66,7 @@ class Simulator:
 
     def __init__(self, dt: float, fused: bool = True,
                  metabolic_params: metabolics.MetabolicParams = metabolics.MetabolicParams(),
-                 engine: str | None = None):
+                 engine: str | None = None, engine_library: str | None = None):
         """fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (the same
         equations; a rollout's cost agrees with the numpy path to ~1e-14, not bitwise, and is
         itself bitwise deterministic); False runs the numpy modules (the reference).
@@ -75,7 +75,12 @@ class Simulator:
         whole stretches of steps in one compiled call, model.stepper.run_steps) or "python"
         (model.body.Body through the pybullet module, one Python-level loop pass per step; the
         default of the numpy path). The two give bitwise the same rollouts
-        (tests/sim/test_body_direct.py)."""
+        (tests/sim/test_body_direct.py). With engine None and fused, a library without the C
+        API the compiled loop needs (another pybullet build, say) falls back to "python" with
+        a RuntimeWarning naming what was missing (``engine_note``): the same bits, slower; an
+        explicit engine="capi" raises instead. engine_library: the shared library holding
+        PyBullet's C API (default: the pybullet module's own, model.body_direct.ENGINE_LIBRARY)."""
+        chosen = engine
         engine = engine or ("capi" if fused else "python")
         if engine not in ("capi", "python"):
             raise ValueError(f"Simulator: engine must be 'capi' or 'python', got {engine!r}")
@@ -83,10 +88,19 @@ class Simulator:
             raise ValueError("Simulator: engine='capi' needs fused=True (the numpy path steps from Python)")
         self.dt = dt
         self.engine = engine
+        self.engine_note = ""
+        self.body = None
         if engine == "capi":
-            from .body_direct import DirectBody
-            self.body = DirectBody(dt=dt)
-        else:
+            from .body_direct import ENGINE_LIBRARY, DirectBody
+            try:
+                self.body = DirectBody(dt=dt, library=engine_library or ENGINE_LIBRARY)
+            except (RuntimeError, OSError) as exc:
+                if chosen == "capi":
+                    raise
+                import warnings
+                self.engine, self.engine_note = "python", f"C API engine unavailable ({exc}); using the pybullet module (same results, slower)"
+                warnings.warn(f"model.rollout.Simulator: {self.engine_note}", RuntimeWarning, stacklevel=2)
+        if self.body is None:
             self.body = Body(dt=dt)
         self.geometry = ExactGeometry()
         self.table = muscle_table()

@@ -163,3 +163,26 @@ def test_a_refused_engine_command_is_a_clear_error_not_a_wrong_rollout():
         assert not end.diverged and end.state.step == 50
     finally:
         prob.close()
+
+
+def test_a_library_without_the_c_api_falls_back_to_the_python_engine(problems):
+    """Default engine, a shared library lacking the C functions (libm stands for another
+    pybullet build): a RuntimeWarning naming the missing function, the pybullet-module engine,
+    and the same rollout bits as that engine; asked for explicitly, "capi" refuses."""
+    libm = ctypes.util.find_library("m")
+    assert libm is not None
+    _, ref = problems
+    cfg = GaitConfig()
+    with pytest.warns(RuntimeWarning, match="has no C function b3"):
+        sim = Simulator(cfg.dt_s, metabolic_params=cfg.metabolics, engine_library=libm)
+    try:
+        assert sim.engine == "python" and type(sim.body) is Body and "same results" in sim.engine_note
+        init = ref.initial
+        u_hist, a0 = ref._excitations(ref.spec.x0)
+        end, _ = sim.run(sim.start(init.q, init.qd, a0), u_hist, 120)
+        end_ref, _ = ref.sim.run(ref.sim.start(init.q, init.qd, a0), u_hist, 120)
+        assert _bits(end.q) == _bits(end_ref.q) and _bits(end.state.lm) == _bits(end_ref.state.lm)
+    finally:
+        sim.close()
+    with pytest.raises(RuntimeError, match="has no C function"):
+        Simulator(cfg.dt_s, engine="capi", engine_library=libm)
