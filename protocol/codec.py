@@ -89,10 +89,6 @@ def _name(cls: type) -> str:
     return cls.__name__
 
 
-def _str_limit(where: str) -> int:
-    return MAX_STR_FIELD.get(where.rsplit(".", 1)[-1], MAX_STR)
-
-
 # ----------------------------------------------------------------------------- encoding
 def _put_arr(out: list[bytes], value, where: str) -> None:
     a = np.asarray(value, dtype=np.float64)
@@ -107,28 +103,13 @@ def _put_arr(out: list[bytes], value, where: str) -> None:
 
 
 def _put(out: list[bytes], code: str, value, where: str) -> None:
-    if code == "str":
-        if not isinstance(value, str):
-            raise ProtocolError(f"{where}: expected str, got {type(value).__name__}")
-        b = value.encode("utf-8")
-        limit = _str_limit(where)
-        if len(b) > limit:
-            raise ProtocolError(f"{where}: {len(b)} bytes exceeds the limit of {limit}")
-        out.append(_U32.pack(len(b)))
-        out.append(b)
-    elif code == "int":
+    """The codes without a writer of their own (str, f64 and arr: _WRITERS)."""
+    if code == "int":
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise ProtocolError(f"{where}: expected int, got {value!r}")
         out.append(_I64.pack(int(value)))
     elif code == "bool":
         out.append(b"\x01" if bool(value) else b"\x00")
-    elif code == "f64":
-        v = float(value)
-        if not math.isfinite(v):
-            raise ProtocolError(f"{where}: must be finite, got {v!r}")
-        out.append(_F64.pack(v))
-    elif code == "arr":
-        _put_arr(out, value, where)
     elif code == "jobs":
         if len(value) > MAX_JOBS:
             raise ProtocolError(f"{where}: {len(value)} jobs exceeds {MAX_JOBS}")
@@ -269,29 +250,12 @@ class _Reader:
         return a
 
     def field(self, code: str, where: str, limit: int = MAX_STR):
-        if code == "str":
-            (n,) = self.unpack(_U32, where)
-            if n > limit:
-                raise ProtocolError(f"{where}: {n} bytes exceeds the limit of {limit}")
-            raw = self.take(n, where)
-            try:
-                return raw.decode("utf-8")
-            except UnicodeDecodeError as exc:
-                raise ProtocolError(f"{where}: not valid utf-8 ({exc.reason})") from None
-        if code == "int":
-            return self.unpack(_I64, where)[0]
+        """The codes without a reader of their own (str, int, f64 and arr: _READERS)."""
         if code == "bool":
             b = self.take(1, where)[0]
             if b not in (0, 1):
                 raise ProtocolError(f"{where}: bool byte must be 0 or 1, got {b}")
             return b == 1
-        if code == "f64":
-            (v,) = self.unpack(_F64, where)
-            if not math.isfinite(v):
-                raise ProtocolError(f"{where}: must be finite, got {v!r}")
-            return v
-        if code == "arr":
-            return self.arr(where)
         if code == "jobs":
             (count,) = self.unpack(_U32, where)
             if count > MAX_JOBS:
