@@ -147,7 +147,7 @@ def _ledger(args: argparse.Namespace) -> int:
 
     from . import ledger
     try:
-        doc = ledger.ledger([ledger.read_run(d) for d in ledger.find_runs(args.paths)])
+        doc = ledger.ledger(ledger.read_runs(args.paths))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     print(json.dumps(doc, indent=1) if args.json else ledger.format_ledger(doc))

@@ -88,19 +88,32 @@ def read_run(run_dir: Path) -> dict:
     """run_ledger of one run directory (its iteration log and result.json). ValueError naming
     the file when result.json is not JSON; a killed writer's iteration log is read up to its
     last whole record (coordinator.iterlog)."""
+    return _read_run(run_dir, _result(run_dir))[0]
+
+
+def _result(run_dir: Path) -> dict | None:
+    """The run's result.json, None before it has one; ValueError naming the file if it is not
+    a JSON object."""
     res_path = run_dir / "result.json"
-    result = None
-    if res_path.is_file():
-        try:
-            result = json.loads(res_path.read_text())
-        except ValueError as exc:
-            raise ValueError(f"{res_path}: not a JSON result ({exc})") from None
-        if not isinstance(result, dict):
-            raise ValueError(f"{res_path}: not a JSON result (a {type(result).__name__}, not an object)")
+    if not res_path.is_file():
+        return None
+    try:
+        result = json.loads(res_path.read_text())
+    except ValueError as exc:
+        raise ValueError(f"{res_path}: not a JSON result ({exc})") from None
+    if not isinstance(result, dict):
+        raise ValueError(f"{res_path}: not a JSON result (a {type(result).__name__}, not an object)")
+    return result
+
+
+def _read_run(run_dir: Path, result) -> tuple[dict, float]:
+    """(run_ledger of the run, when it started: its first iteration row, else its config's
+    modification time, s since the epoch)."""
     rows, why = _rows(run_dir)
     out = run_ledger(run_dir.name, rows, result)
-    out["log_error"] = why
-    return out
+    out["path"], out["log_error"] = str(run_dir), why
+    started = float(rows[0].get("time", 0.0)) if rows else (run_dir / "config.toml").stat().st_mtime
+    return out, started
 
 
 def _rows(run_dir: Path) -> tuple[list, str]:
@@ -116,28 +129,42 @@ def _rows(run_dir: Path) -> tuple[list, str]:
         return [], f"{log}: {exc}"
 
 
-def find_runs(paths: Sequence[Path]) -> list[Path]:
-    """Run directories named, or held one level below a named directory (a chain's BASE_DIR),
-    the latter ordered by when they started (their first iteration row, else their config's
-    modification time): the order chain.sh ran them. ValueError naming a path that is neither."""
-    out: list[Path] = []
+def _groups(paths: Sequence[Path]) -> list[tuple[bool, list[Path]]]:
+    """(from a base dir, its run dirs) per named path; ValueError naming a path that is
+    neither a run directory nor a directory holding some."""
+    out = []
     for p in paths:
         p = Path(p)
         if is_run_dir(p):
-            out.append(p)
+            out.append((False, [p]))
             continue
         if not p.is_dir():
             raise ValueError(f"{p}: no such directory")
-        subs = [d for d in p.iterdir() if d.is_dir() and is_run_dir(d)]
+        subs = sorted(d for d in p.iterdir() if d.is_dir() and is_run_dir(d))
         if not subs:
             raise ValueError(f"{p}: neither a run directory (config.toml) nor a directory of runs")
+        out.append((True, subs))
+    return out
 
-        def started(d: Path) -> float:
-            rows, _ = _rows(d)
-            return float(rows[0].get("time", 0.0)) if rows else (d / "config.toml").stat().st_mtime
-        out.extend(sorted(subs, key=lambda d: (started(d), d.name)))
-    seen: set[Path] = set()  # a run named twice (or with its base dir) is counted once
-    return [d for d in out if not (d.resolve() in seen or seen.add(d.resolve()))]
+
+def read_runs(paths: Sequence[Path]) -> list[dict]:
+    """read_run of every run directory named, or held one level below a named directory (a
+    chain's BASE_DIR), each read once; a base dir's runs in the order they started (their
+    first iteration row, else their config's modification time: the order chain.sh ran
+    them); a run named twice (or with its base dir) once."""
+    out, seen = [], set()
+    for from_base, dirs in _groups(paths):
+        docs = []
+        for d in dirs:
+            if d.resolve() in seen:
+                continue
+            seen.add(d.resolve())
+            doc, started = _read_run(d, _result(d))
+            docs.append((started, d.name, doc))
+        if from_base:
+            docs.sort(key=lambda t: (t[0], t[1]))
+        out.extend(doc for _, _, doc in docs)
+    return out
 
 
 def format_ledger(doc: Mapping) -> str:

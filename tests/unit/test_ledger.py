@@ -75,16 +75,15 @@ def test_rows_without_cpu_fields_are_flagged_not_counted_as_zero_silently():
 
 def test_bad_paths_and_a_corrupt_result_are_named(tmp_path):
     with pytest.raises(ValueError, match="no such directory"):
-        ledger.find_runs([tmp_path / "missing"])
+        ledger.read_runs([tmp_path / "missing"])
     with pytest.raises(ValueError, match="neither a run directory"):
-        ledger.find_runs([tmp_path])
+        ledger.read_runs([tmp_path])
     run = tmp_path / "r"
     run.mkdir()
     (run / "config.toml").write_text('problem = "hs071"\n')
     (run / "result.json").write_text("{not json")
-    assert ledger.find_runs([tmp_path]) == [run]
     with pytest.raises(ValueError, match=r"result.json: not a JSON result"):
-        ledger.read_run(run)
+        ledger.read_runs([tmp_path])
 
 
 def test_an_unreadable_log_a_non_object_result_and_a_run_named_twice(tmp_path):
@@ -95,7 +94,7 @@ def test_an_unreadable_log_a_non_object_result_and_a_run_named_twice(tmp_path):
     r = ledger.read_run(run)
     assert r["state"] == "not started" and "iterations.mcap" in r["log_error"]
     assert "iteration log not read" in ledger.format_ledger(ledger.ledger([r]))
-    assert ledger.find_runs([run, tmp_path, run]) == [run]
+    assert [r["path"] for r in ledger.read_runs([run, tmp_path, run])] == [str(run)]
     (run / "result.json").write_text("[]")
     with pytest.raises(ValueError, match="not an object"):
         ledger.read_run(run)
