@@ -1,4 +1,5 @@
-"""The committed walking result (results/walking, issue 8) still holds with the current model:
+"""The committed walking results (results/walking, the published one, and results/walking-chain,
+what `deploy/walking/chain.sh` gave from scratch; issue 8) still hold with the current model:
 its 810 controls, simulated in single shooting on the paper's problem (the default [gait]
 config), meet every one of the 90 terminal constraints within the tolerances (0.5 deg, 0.05
 rad/s, 0.01; the run held them within half of that plus 1e-4), give the cost result.json
@@ -16,21 +17,22 @@ from model.problem import GaitConfig, GaitProblem
 from model.symmetry import constraint_names
 from model.terminal import check
 
-OUT = Path(__file__).resolve().parents[2] / "results" / "walking"
+RESULTS = Path(__file__).resolve().parents[2] / "results"
 
 
-@pytest.fixture(scope="module")
-def rollout():
+@pytest.fixture(scope="module", params=["walking", "walking-chain"])
+def rollout(request):
+    out = RESULTS / request.param
     p = GaitProblem(GaitConfig())
-    x = np.load(OUT / "controls.npy")
+    x = np.load(out / "controls.npy")
     assert x.shape == (810,) and x.dtype == np.float64
     ev = p.evaluate(x)
-    yield p, x, ev
+    yield p, x, ev, out
     p.close()
 
 
 def test_committed_controls_meet_the_terminal_constraints(rollout):
-    p, _, ev = rollout
+    p, _, ev, _ = rollout
     assert ev.ok, ev.reason
     chk = check(constraint_names(), p.terminal_eq(ev.eq))
     assert chk.met, chk.summary()
@@ -38,16 +40,16 @@ def test_committed_controls_meet_the_terminal_constraints(rollout):
 
 
 def test_committed_result_is_a_converged_success_and_reproduces(rollout):
-    _, x, ev = rollout
-    r = json.loads((OUT / "result.json").read_text())
+    _, x, ev, out = rollout
+    r = json.loads((out / "result.json").read_text())
     assert r["success"] is True and r["status"] == "converged"
-    assert r["stationarity"]["test"] in ("stall", "kkt", "kkt_relative")
+    assert r["stationarity"]["test"] in ("stall", "kkt", "kkt_relative", "poll")
     assert r["stationarity"]["value"] <= r["stationarity"]["limit"]
     assert np.asarray(r["x"], dtype=np.float64)[:810].tobytes() == x.tobytes()
     assert ev.cost == pytest.approx(r["cost"], rel=1e-9)
-    sim = json.loads((OUT / "simulate.json").read_text())
+    sim = json.loads((out / "simulate.json").read_text())
     assert sim["cost"] == pytest.approx(ev.cost, rel=1e-9)
-    gait = tomllib.loads((OUT / "config.toml").read_text())["gait"]
+    gait = tomllib.loads((out / "config.toml").read_text())["gait"]
     # the paper's problem: no tracking, no residual weights, one segment, the band form only
     assert gait.get("tracking_weight", 0.0) == 0.0 and gait.get("feasibility_weight", 0.0) == 0.0
     assert not gait.get("shooting_nodes") and gait["nodes"] == 15 and gait["duration_s"] == 0.56
