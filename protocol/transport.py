@@ -30,7 +30,8 @@ from .session import ClosesOnExit, Incoming, LivelinessEvent, Reply
 DEFAULT_LEASE_MS = 2000  # link lease: a silent peer is declared dead after ~this (notes 1.5)
 # How long close() waits for the pump threads to leave their zenoh call, s. Closing the
 # session ends their recv() within a millisecond here; the bound is for a machine so loaded
-# that a thread is not scheduled for seconds (2 s was exceeded once under CI beside a solve).
+# that a thread is not scheduled for seconds (a thread left inside recv() at exit aborts the
+# process, so waiting longer is the cheaper failure).
 CLOSE_JOIN_S = 30.0
 _OPEN: "weakref.WeakSet[ZenohSession]" = weakref.WeakSet()  # sessions not closed yet
 
