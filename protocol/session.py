@@ -7,14 +7,19 @@ logic without processes or sockets).
   items, to the caller's thread-safe ``queue.Queue``; the owner replies from its own thread
   with ``Incoming.reply`` (which always finalizes the query). Nothing runs in a callback.
 - ``Session.request(key, payload, timeout)``: one query; an empty reply set, an error reply or
-  a timeout are failures (``Reply.data is None`` and ``Reply.reason`` says why).
+  a timeout are failures (``Reply.data is None`` and ``Reply.reason`` says why). It returns
+  within its timeout plus a short grace, whatever the transport does.
 - liveliness tokens, and a watcher that forwards their appearing / vanishing to a queue.
-- ``StopFlag``: SIGTERM/SIGINT set an event instead of raising, so loops end and close cleanly.
+- ``StopFlag``: SIGTERM/SIGINT set an event instead of raising, so loops end and close cleanly;
+  a process still running STOP_GRACE_S after the signal prints every thread's stack and exits
+  1, and SIGUSR1 prints them at any time (how to see where a service hangs).
 """
 from __future__ import annotations
 
+import faulthandler
 import queue
 import signal
+import sys
 import threading
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -115,19 +120,37 @@ class ClosesOnExit:
         self.close()
 
 
-class StopFlag:
-    """An event set by SIGTERM/SIGINT (installed only in the main thread)."""
+#: s a service may take to stop after SIGTERM/SIGINT before it prints every thread's stack and
+#: exits 1: systemd's default TimeoutStopSec (90 s), after which it would SIGKILL without a word.
+#: A worker's own stop path is bounded by ~66 s (three result deliveries at its 10 s request
+#: timeout plus transport.REQUEST_GRACE_S, then close()'s 30 s join: worker/service.py,
+#: protocol/transport.py), so this is only reached by a hang.
+STOP_GRACE_S = 90.0
 
-    def __init__(self, install: bool = True):
+
+class StopFlag:
+    """An event set by SIGTERM/SIGINT (installed only in the main thread). The first signal
+    also arms a watchdog (faulthandler's own thread, so it fires even if the main thread is
+    stuck in a call that never returns): if the process is still alive ``grace_s`` later it
+    prints every thread's stack to stderr and exits with status 1. SIGUSR1 prints the stacks
+    at any time and the process carries on (``kill -USR1 PID``). ``grace_s=None``: no
+    watchdog."""
+
+    def __init__(self, install: bool = True, grace_s: float | None = STOP_GRACE_S):
         self.event = threading.Event()
         self.signal_name = ""
+        self.grace_s = grace_s
         if install and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, self._on_signal)
+            faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
 
     def _on_signal(self, signum, _frame) -> None:
+        first = not self.event.is_set()
         self.signal_name = signal.Signals(signum).name
         self.event.set()
+        if first and self.grace_s is not None:
+            faulthandler.dump_traceback_later(self.grace_s, exit=True, file=sys.stderr)
 
     def is_set(self) -> bool:
         return self.event.is_set()

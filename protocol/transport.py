@@ -33,6 +33,10 @@ DEFAULT_LEASE_MS = 2000  # link lease: a silent peer is declared dead after ~thi
 # that a thread is not scheduled for seconds (a thread left inside recv() at exit aborts the
 # process, so waiting longer is the cheaper failure).
 CLOSE_JOIN_S = 30.0
+# How long after its own timeout a request stops waiting for zenoh to end the query, s: the
+# query's end normally comes at its timeout; this bounds a query the transport lost.
+REQUEST_GRACE_S = 2.0
+_QUERY_END = object()  # queued by a query's drop callback: no more replies
 _OPEN: "weakref.WeakSet[ZenohSession]" = weakref.WeakSet()  # sessions not closed yet
 
 
@@ -100,21 +104,36 @@ class ZenohSession(ClosesOnExit):
         self._start(pump, f"serve:{key}")
 
     def request(self, key: str, payload: bytes = b"", timeout: float = 5.0) -> Reply:
-        """One query on ``key``; the first OK reply's bytes, or None with the reason."""
+        """One query on ``key``; the first OK reply's bytes, or None with the reason. Returns
+        within ``timeout`` + REQUEST_GRACE_S even if zenoh never ends the query."""
         if self._closed:
             return Reply(None, "session closed")
+        replies: "queue.SimpleQueue" = queue.SimpleQueue()
+        # Replies are queued by zenoh's own thread (indirect=False: no extra thread hop) and
+        # read here with our deadline: iterating zenoh's reply channel waits for the query's
+        # end without a bound of ours, and a worker once waited there > 120 s after SIGTERM
+        # (CI, tests/system/test_zenohd.py), so it never reached its stop check.
+        handler = zenoh.handlers.Callback(replies.put, lambda: replies.put(_QUERY_END), indirect=False)
         try:
-            replies = self._z.get(key, payload=payload, timeout=float(timeout))
-            errors = []
-            for r in replies:
-                if r.ok is not None:
-                    return Reply(r.ok.payload.to_bytes())
-                try:
-                    errors.append(r.err.payload.to_string())
-                except Exception:
-                    errors.append("unreadable error reply")
+            self._z.get(key, payload=payload, timeout=float(timeout), handler=handler)
         except Exception as exc:  # session closing, bad key
             return Reply(None, f"query failed: {exc}")
+        deadline = time.monotonic() + float(timeout) + REQUEST_GRACE_S
+        errors = []
+        while True:
+            try:
+                r = replies.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                return Reply(None, f"no end of the query on {key} {timeout + REQUEST_GRACE_S:g} s "
+                                   "after it was sent (zenoh lost it)")
+            if r is _QUERY_END:
+                break
+            if r.ok is not None:
+                return Reply(r.ok.payload.to_bytes())
+            try:
+                errors.append(r.err.payload.to_string())
+            except Exception:
+                errors.append("unreadable error reply")
         if errors:
             return Reply(None, "error reply: " + "; ".join(errors))
         return Reply(None, f"no reply on {key} (nothing answers, or it went away)")

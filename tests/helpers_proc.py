@@ -100,6 +100,9 @@ def wait_exit(p: subprocess.Popen, timeout: float = DEADLINE_S, procs: Procs | N
     try:
         return p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
+        if str(p.args[0]).endswith("gaitopt"):  # its services print every thread's stack on SIGUSR1
+            os.kill(p.pid, signal.SIGUSR1)
+            time.sleep(2.0)
         raise AssertionError(f"process {p.args} did not exit in {timeout} s\n"
                              + (procs.logs() if procs else "")) from None
 
