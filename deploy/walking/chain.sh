@@ -5,10 +5,7 @@
 # local minimum 2.5x off tolerance), the same fit over four shooting segments (01n_shooting4:
 # boundary states as variables, defects as residuals) and one single-shooting polish
 # (02_polish = 01f_feasible again: a feasible point), the paper's cost as a penalty stage over
-# four segments (04m_penalty; run twice, 04m2 from the first's end with a fresh BFGS matrix, as
-# the stage-by-stage path did: from scratch the first ended on the stall test at 3.963 after its
-# steps had collapsed to 1e-6 at iteration ~245, still 10 % above the path's 3.60; then 100x the
-# residual weight: 04n_penalty100, whose controls
+# four segments (04m_penalty, then 100x the residual weight: 04n_penalty100, whose controls
 # already met every constraint in single shooting), then the paper's problem itself with its 90
 # terminal constraints held within half the tolerances (06j_band_final: Clarabel QP, central
 # differences; it ends on the stall test or at the accuracy limit of its line search, so it runs
@@ -54,7 +51,7 @@ cd "$(dirname "$0")/../.."
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
-stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04m2:04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08r_reset_final 08s:08r_reset_final:retry}"
+stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08r_reset_final 08s:08r_reset_final:retry}"
 x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
