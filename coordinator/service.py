@@ -41,6 +41,13 @@ from .jobserver import JobServer, Served
 from .profile import profile
 from .status import RunState
 
+#: s the coordinator may take to stop after SIGTERM before it prints its stacks and exits 1
+#: (StopFlag): below its unit's TimeoutStopSec = 30 (deploy/systemd/gaitopt-coordinator.service),
+#: whose SIGKILL would say nothing. A stop ends the batch at once; what can hold it is a tell
+#: in progress (a QP: seconds, 11-32 s for 05m_shooting_paper's). Nothing is lost either way:
+#: the last iteration's checkpoint and the journal resume the run.
+STOP_GRACE_S = 25.0
+
 
 class RunFailed(RuntimeError):
     """The run cannot go on (bad run dir, unreadable checkpoints...); the message says why."""
@@ -228,7 +235,7 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
     def log(text: str) -> None:
         print(f"[coordinator] {text}", file=sys.stderr, flush=True)
 
-    stop = stop or StopFlag()
+    stop = stop or StopFlag(grace_s=STOP_GRACE_S)
     cfg, section = _prepare(opts, log)
     run_dir = opts.run_dir
     spec = problem_spec(cfg.problem, section, f"{run_dir / 'config.toml'}")

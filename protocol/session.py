@@ -5,7 +5,8 @@ logic without processes or sockets).
 
 - ``Session.serve(key, tag, inbox)``: a queryable whose queries are handed, as ``Incoming``
   items, to the caller's thread-safe ``queue.Queue``; the owner replies from its own thread
-  with ``Incoming.reply`` (which always finalizes the query). Nothing runs in a callback.
+  with ``Incoming.reply`` (which always finalizes the query). No gaitopt logic runs in a
+  transport callback (a request's replies are only queued there).
 - ``Session.request(key, payload, timeout)``: one query; an empty reply set, an error reply or
   a timeout are failures (``Reply.data is None`` and ``Reply.reason`` says why). It returns
   within its timeout plus a short grace, whatever the transport does.
@@ -122,9 +123,7 @@ class ClosesOnExit:
 
 #: s a service may take to stop after SIGTERM/SIGINT before it prints every thread's stack and
 #: exits 1: systemd's default TimeoutStopSec (90 s), after which it would SIGKILL without a word.
-#: A worker's own stop path is bounded by ~66 s (three result deliveries at its 10 s request
-#: timeout plus transport.REQUEST_GRACE_S, then close()'s 30 s join: worker/service.py,
-#: protocol/transport.py), so this is only reached by a hang.
+#: The services pass their own, below their units' TimeoutStopSec (deploy/systemd/).
 STOP_GRACE_S = 90.0
 
 
@@ -134,30 +133,43 @@ class StopFlag:
     stuck in a call that never returns): if the process is still alive ``grace_s`` later it
     prints every thread's stack to stderr and exits with status 1. SIGUSR1 prints the stacks
     at any time and the process carries on (``kill -USR1 PID``). ``grace_s=None``: no
-    watchdog."""
+    watchdog.
+
+    The handler takes no lock: Python runs it in the main thread between bytecodes, possibly
+    while that thread holds the Event's own lock inside ``wait()``, so ``Event.set()`` there
+    can deadlock (seen: 8 of 20 SIGTERMs hung a loop of ``wait(0)``). It sets a flag and puts
+    the signal on a SimpleQueue (whose put is reentrant); a helper thread sets the Event."""
 
     def __init__(self, install: bool = True, grace_s: float | None = STOP_GRACE_S):
         self.event = threading.Event()
         self.signal_name = ""
         self.grace_s = grace_s
+        self._signalled = False
+        self._signals: "queue.SimpleQueue[int]" = queue.SimpleQueue()
         if install and threading.current_thread() is threading.main_thread():
+            threading.Thread(target=self._relay, name="stop-signal", daemon=True).start()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, self._on_signal)
             faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
 
     def _on_signal(self, signum, _frame) -> None:
-        first = not self.event.is_set()
+        first = not self._signalled
         self.signal_name = signal.Signals(signum).name
-        self.event.set()
+        self._signalled = True
         if first and self.grace_s is not None:
             faulthandler.dump_traceback_later(self.grace_s, exit=True, file=sys.stderr)
+        self._signals.put(signum)
+
+    def _relay(self) -> None:
+        self._signals.get()
+        self.event.set()
 
     def is_set(self) -> bool:
-        return self.event.is_set()
+        return self._signalled or self.event.is_set()
 
     def set(self) -> None:
         self.event.set()
 
     def wait(self, seconds: float) -> bool:
         """Sleep up to ``seconds``, waking early when stopped; True if stopped."""
-        return self.event.wait(max(0.0, seconds))
+        return self._signalled or self.event.wait(max(0.0, seconds))

@@ -6,6 +6,7 @@ Zenoh.
   manager that always closes (a session left open can hang the interpreter at exit).
 - ``ZenohSession.serve``: nothing is done inside a zenoh callback: a daemon pump thread reads
   the queryable's channel and forwards each query to the owner's queue as an ``Incoming``.
+  The one callback is ``request``'s, which only queues a reply for the caller's thread.
   A session still open when the interpreter exits is closed by an atexit hook, and its pump
   threads joined: a daemon thread still blocked in a zenoh call when finalization starts is
   ended by pthread_exit, whose forced unwind pyo3 catches, and the process aborts with
@@ -104,36 +105,44 @@ class ZenohSession(ClosesOnExit):
         self._start(pump, f"serve:{key}")
 
     def request(self, key: str, payload: bytes = b"", timeout: float = 5.0) -> Reply:
-        """One query on ``key``; the first OK reply's bytes, or None with the reason. Returns
-        within ``timeout`` + REQUEST_GRACE_S even if zenoh never ends the query."""
+        """One query on ``key``; the first OK reply's bytes, or None with the reason. It waits
+        for zenoh to end the query (its replies come then anyway: consolidation), but never
+        longer than ``timeout`` + REQUEST_GRACE_S from the call."""
         if self._closed:
             return Reply(None, "session closed")
+        deadline = time.monotonic() + float(timeout) + REQUEST_GRACE_S
         replies: "queue.SimpleQueue" = queue.SimpleQueue()
-        # Replies are queued by zenoh's own thread (indirect=False: no extra thread hop) and
-        # read here with our deadline: iterating zenoh's reply channel waits for the query's
-        # end without a bound of ours, and a worker once waited there > 120 s after SIGTERM
-        # (CI, tests/system/test_zenohd.py), so it never reached its stop check.
+        # zenoh's own thread queues the replies and the query's end (indirect=False: no extra
+        # thread hop; it only needs the GIL for a put); they are read here with our deadline.
+        # Iterating zenoh's reply channel has no bound of ours: a worker once sat > 120 s
+        # after SIGTERM without reaching its stop check (CI, tests/system/test_zenohd.py).
         handler = zenoh.handlers.Callback(replies.put, lambda: replies.put(_QUERY_END), indirect=False)
         try:
             self._z.get(key, payload=payload, timeout=float(timeout), handler=handler)
         except Exception as exc:  # session closing, bad key
             return Reply(None, f"query failed: {exc}")
-        deadline = time.monotonic() + float(timeout) + REQUEST_GRACE_S
+        ok: bytes | None = None
         errors = []
         while True:
             try:
                 r = replies.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
+            except queue.Empty:  # the query never ended: take what came
+                if ok is not None:
+                    return Reply(ok)
                 return Reply(None, f"no end of the query on {key} {timeout + REQUEST_GRACE_S:g} s "
                                    "after it was sent (zenoh lost it)")
             if r is _QUERY_END:
                 break
             if r.ok is not None:
-                return Reply(r.ok.payload.to_bytes())
+                if ok is None:
+                    ok = r.ok.payload.to_bytes()
+                continue
             try:
                 errors.append(r.err.payload.to_string())
             except Exception:
                 errors.append("unreadable error reply")
+        if ok is not None:
+            return Reply(ok)
         if errors:
             return Reply(None, "error reply: " + "; ".join(errors))
         return Reply(None, f"no reply on {key} (nothing answers, or it went away)")

@@ -100,8 +100,13 @@ def wait_exit(p: subprocess.Popen, timeout: float = DEADLINE_S, procs: Procs | N
     try:
         return p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
-        if str(p.args[0]).endswith("gaitopt"):  # its services print every thread's stack on SIGUSR1
-            os.kill(p.pid, signal.SIGUSR1)
+        if any(str(a).endswith("/gaitopt") for a in p.args):
+            # gaitopt's services print every thread's stack on SIGUSR1 (the process group:
+            # `solve`'s and `--processes`' children too; each was started as a session leader)
+            try:
+                os.killpg(p.pid, signal.SIGUSR1)
+            except (ProcessLookupError, PermissionError):
+                pass
             time.sleep(2.0)
         raise AssertionError(f"process {p.args} did not exit in {timeout} s\n"
                              + (procs.logs() if procs else "")) from None

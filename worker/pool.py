@@ -10,7 +10,7 @@ import time
 
 from protocol.session import StopFlag
 
-from .service import WorkerConfig, run_worker
+from .service import STOP_GRACE_S, WorkerConfig, run_worker
 
 
 def _die_with_parent() -> None:
@@ -73,7 +73,8 @@ class Supervisor:
         stop_workers(self.children)
 
 def stop_workers(children: list, timeout: float = 30.0) -> None:
-    """SIGTERM every child, wait up to ``timeout`` s, then kill what is left."""
+    """SIGTERM every child, wait up to ``timeout`` s, then kill what is left (after SIGUSR1:
+    each prints its stacks first, so a child that hung says where)."""
     import signal
 
     for p in children:
@@ -85,7 +86,15 @@ def stop_workers(children: list, timeout: float = 30.0) -> None:
     end = time.monotonic() + timeout
     for p in children:
         p.join(timeout=max(0.1, end - time.monotonic()))
-    for p in children:
+    hung = [p for p in children if p.is_alive()]
+    for p in hung:
+        try:
+            os.kill(p.pid, signal.SIGUSR1)
+        except ProcessLookupError:
+            pass
+    if hung:
+        time.sleep(1.0)
+    for p in hung:
         if p.is_alive():
             p.kill()
             p.join(timeout=5)
@@ -95,7 +104,7 @@ def run_pool(config: WorkerConfig, processes: int, problem_factory=None) -> int:
     opens no zenoh session). SIGTERM/SIGINT are passed on; 0 if every child exits 0."""
     if processes <= 1:
         return run_worker(config, problem_factory)
-    stop = StopFlag()
+    stop = StopFlag(grace_s=STOP_GRACE_S)
     sup = Supervisor(config, processes, problem_factory)
     try:
         while not stop.wait(0.5):

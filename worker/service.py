@@ -30,6 +30,12 @@ from .evaluate import BatchContext, ProblemCache, evaluate_job
 
 #: s of evaluation after which a worker sends the results it holds even if its lease is not done
 RESULT_FLUSH_S = 0.5
+#: s a worker may take to stop after SIGTERM before it prints its stacks and exits 1 (StopFlag):
+#: below its unit's TimeoutStopSec = 120 (deploy/systemd/gaitopt-worker@.service). A stop takes
+#: well under a second when the coordinator answers; with the coordinator unreachable it tries
+#: each pending delivery three times at request_timeout_s (10 s) before giving the jobs up,
+#: which can exceed this, and then the watchdog ends it: nothing is lost, the leases expire.
+STOP_GRACE_S = 100.0
 
 
 @dataclass(frozen=True)
@@ -337,5 +343,5 @@ class Worker:
 
 def run_worker(config: WorkerConfig, problem_factory=None) -> int:
     """Entry point of one worker process (also the target of spawned children)."""
-    stop = StopFlag()
+    stop = StopFlag(grace_s=STOP_GRACE_S)
     return Worker(config, stop, problem_factory).run()

@@ -32,6 +32,11 @@ PROGRAM = textwrap.dedent("""
     if sys.argv[2] == "hang":
         stop.wait(60)
         stuck_in_a_call_that_ignores_the_flag()
+    elif sys.argv[2] == "spin":  # the signal lands while wait() holds the Event's own lock
+        t = time.monotonic()
+        while not stop.wait(0) and time.monotonic() - t < 60:
+            pass
+        print("stopped by", stop.signal_name, flush=True)
     else:
         stop.wait(60)
         print("stopped by", stop.signal_name, flush=True)
@@ -45,11 +50,20 @@ def _start(*args: str) -> subprocess.Popen:
     return p
 
 
+def _finish(p: subprocess.Popen, timeout: float = 30) -> tuple[str, str]:
+    try:
+        return p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+
+
 def test_a_process_that_hangs_after_sigterm_prints_its_stacks_and_exits_1():
     p = _start("1.0", "hang")
     t0 = time.monotonic()
     p.send_signal(signal.SIGTERM)
-    out, err = p.communicate(timeout=30)
+    out, err = _finish(p)
     took = time.monotonic() - t0
     assert p.returncode == 1, (p.returncode, err[-2000:])
     assert took < 20, took  # 1 s of grace, not the 60 s the loop would take
@@ -59,10 +73,23 @@ def test_a_process_that_hangs_after_sigterm_prints_its_stacks_and_exits_1():
 def test_a_process_that_stops_in_time_exits_0_without_a_dump():
     p = _start("30.0", "stop")
     p.send_signal(signal.SIGTERM)
-    out, err = p.communicate(timeout=30)
+    out, err = _finish(p)
     assert p.returncode == 0, (p.returncode, err[-2000:])
     assert "stopped by SIGTERM" in out
     assert "Thread" not in err and "Timeout" not in err, err[-2000:]
+
+
+def test_sigterm_during_wait_never_deadlocks_the_handler():
+    """A handler that set the Event itself deadlocked when the signal came while wait() held
+    the Event's lock: 8 of 20 processes spinning on wait(0) hung (the review's measurement).
+    Each of these must stop by its flag, well before its watchdog (30 s)."""
+    procs = [_start("30.0", "spin") for _ in range(12)]
+    for p in procs:
+        time.sleep(0.05)  # let it spin
+        p.send_signal(signal.SIGTERM)
+    for p in procs:
+        out, err = _finish(p)
+        assert p.returncode == 0 and "stopped by SIGTERM" in out, (p.returncode, out, err[-2000:])
 
 
 def test_sigusr1_prints_a_workers_stacks_and_it_carries_on(tmp_path):
