@@ -114,8 +114,8 @@ class ZenohSession(ClosesOnExit):
         replies: "queue.SimpleQueue" = queue.SimpleQueue()
         # zenoh's own thread queues the replies and the query's end (indirect=False: no extra
         # thread hop; it only needs the GIL for a put); they are read here with our deadline.
-        # Iterating zenoh's reply channel has no bound of ours: a worker once sat > 120 s
-        # after SIGTERM without reaching its stop check (CI, tests/system/test_zenohd.py).
+        # Iterating zenoh's reply channel had no bound of ours: a query zenoh never ended
+        # would hold the caller (a stopping worker, too) for as long as that lasted.
         handler = zenoh.handlers.Callback(replies.put, lambda: replies.put(_QUERY_END), indirect=False)
         try:
             self._z.get(key, payload=payload, timeout=float(timeout), handler=handler)
