@@ -60,6 +60,17 @@ if [ "$x0" = "guess" ]; then
 elif [ "$x0" = "none" ]; then
     x0=""
 fi
+# say when a stage ended without success (an internal stage that missed its target, or a
+# final one that stopped): the chain goes on from its end, and the user should know it did
+outcome() {
+    .venv/bin/python - "$1/result.json" "$2" <<'PY' >&2 || true
+import json, sys
+r = json.load(open(sys.argv[1]))
+if not r.get("success"):
+    why = str(r.get("message") or "no message")[:240]
+    print(f"chain: {sys.argv[2]} ended without success ({why}); the chain goes on from its end")
+PY
+}
 prev=""
 first=1
 for entry in $stages; do
@@ -93,6 +104,7 @@ for entry in $stages; do
         .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" \
             ${start:+--x0-from "$start"} "$@"
     fi
+    [ -f "$dir/result.json" ] && outcome "$dir" "$stage"
     prev="$dir"
 done
 echo "chain: finished; the last stage's result: $prev/result.json (gaitopt report $prev)" >&2

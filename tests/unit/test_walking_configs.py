@@ -95,3 +95,25 @@ def test_chain_skips_a_retry_of_a_stage_that_succeeded(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "chain: a done" in out.stderr and "chain: b skipped (retry): " in out.stderr
     assert not (base / "b").exists()
+
+
+def test_chain_says_when_a_stage_ended_without_success(tmp_path):
+    """A stage whose result.json says success false (02_polish that missed its target, say) is
+    named with its message; one that succeeded is not."""
+    import json
+    import subprocess
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "s.toml").write_text('problem = "hs071"\n')
+    base = tmp_path / "runs"
+    for name, ok in (("a", False), ("b", True)):
+        (base / name).mkdir(parents=True)
+        (base / name / "result.json").write_text(json.dumps(
+            {"success": ok, "message": f"iteration 16: line search found no acceptable point ({name})"}))
+    env = {**__import__("os").environ, "STAGES": "a:s b:s", "CONFIG_DIR": str(conf), "X0": "none"}
+    out = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert ("chain: a ended without success (iteration 16: line search found no acceptable point "
+            "(a)); the chain goes on from its end") in out.stderr, out.stderr
+    assert "chain: b ended without success" not in out.stderr, out.stderr
