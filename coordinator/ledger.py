@@ -88,7 +88,7 @@ def read_run(run_dir: Path) -> dict:
     """run_ledger of one run directory (its iteration log and result.json). ValueError naming
     the file when result.json is not JSON; a killed writer's iteration log is read up to its
     last whole record (coordinator.iterlog)."""
-    return _read_run(run_dir, _result(run_dir))[0]
+    return _read_run(run_dir)[0]
 
 
 def _result(run_dir: Path) -> dict | None:
@@ -106,11 +106,11 @@ def _result(run_dir: Path) -> dict | None:
     return result
 
 
-def _read_run(run_dir: Path, result) -> tuple[dict, float]:
+def _read_run(run_dir: Path) -> tuple[dict, float]:
     """(run_ledger of the run, when it started: its first iteration row, else its config's
     modification time, s since the epoch)."""
     rows, why = _rows(run_dir)
-    out = run_ledger(run_dir.name, rows, result)
+    out = run_ledger(run_dir.name, rows, _result(run_dir))
     out["path"], out["log_error"] = str(run_dir), why
     started = float(rows[0].get("time", 0.0)) if rows else (run_dir / "config.toml").stat().st_mtime
     return out, started
@@ -159,7 +159,7 @@ def read_runs(paths: Sequence[Path]) -> list[dict]:
             if d.resolve() in seen:
                 continue
             seen.add(d.resolve())
-            doc, started = _read_run(d, _result(d))
+            doc, started = _read_run(d)
             docs.append((started, d.name, doc))
         if from_base:
             docs.sort(key=lambda t: (t[0], t[1]))

@@ -60,15 +60,16 @@ if [ "$x0" = "guess" ]; then
 elif [ "$x0" = "none" ]; then
     x0=""
 fi
-# say when a stage ended without success (an internal stage that missed its target, or a
-# final one that stopped): the chain goes on from its end, and the user should know it did
-outcome() {
-    .venv/bin/python - "$1/result.json" "$2" <<'PY' >&2 || true
+# succeeded RESULT_JSON: exit 0 if that stage succeeded, else 1 after printing its message (the
+# retry rule below, and the notice after each stage: the chain goes on from a stage's end
+# either way, and the user should know when it was not a success)
+succeeded() {
+    .venv/bin/python - "$1" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))
 if not r.get("success"):
-    why = str(r.get("message") or "no message")[:240]
-    print(f"chain: {sys.argv[2]} ended without success ({why}); the chain goes on from its end")
+    print(str(r.get("message") or "no message")[:240])
+    sys.exit(1)
 PY
 }
 prev=""
@@ -87,9 +88,7 @@ for entry in $stages; do
     cfg="${CONFIG_DIR:-deploy/walking}/${conf}.toml"
     dir="$base/$stage"
     [ -f "$cfg" ] || { echo "chain: no stage config $cfg" >&2; exit 2; }
-    if [ -n "$retry" ] && [ -n "$prev" ] && .venv/bin/python -c \
-            'import json, sys; sys.exit(0 if json.load(open(sys.argv[1])).get("success") else 1)' \
-            "$prev/result.json"; then
+    if [ -n "$retry" ] && [ -n "$prev" ] && succeeded "$prev/result.json" > /dev/null; then
         echo "chain: $stage skipped (retry): $prev succeeded" >&2
         continue
     fi
@@ -104,7 +103,9 @@ for entry in $stages; do
         .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" \
             ${start:+--x0-from "$start"} "$@"
     fi
-    [ -f "$dir/result.json" ] && outcome "$dir" "$stage"
+    if [ -f "$dir/result.json" ] && ! why=$(succeeded "$dir/result.json"); then
+        echo "chain: $stage ended without success ($why); the chain goes on from its end" >&2
+    fi
     prev="$dir"
 done
 echo "chain: finished; the last stage's result: $prev/result.json (gaitopt report $prev)" >&2
