@@ -43,6 +43,11 @@
 # The first stage starts from X0: "guess" (default: `gaitopt model guess`, static optimisation
 # along the measured half cycle, written once to BASE_DIR/guess.npy), "none" (the problem's
 # constant x0) or a path (result.json, RUN_DIR or .npy).
+# RUNNER (default "solve": `gaitopt solve`, the coordinator with its own local workers) set to
+# "coordinator" runs each stage as the coordinator service alone (`gaitopt coordinator`), for
+# workers started as services of their own (`gaitopt worker --connect ENDPOINT`, on this host or
+# others: a worker carries on from one stage's run to the next); give the endpoint after --,
+# e.g. `RUNNER=coordinator deploy/walking/chain.sh runs/walking -- --listen tcp/127.0.0.1:7463`.
 # Stop any time with Ctrl-C / SIGTERM (the running stage checkpoints). `gaitopt ledger BASE_DIR`
 # (printed at the end, and any time while it runs) says what each stage cost.
 set -euo pipefail
@@ -53,6 +58,8 @@ base="${1:-runs/walking}"
 [ "${1:-}" = "--" ] && shift
 stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08r_reset_final 08s:08r_reset_final:retry}"
 x0="${X0:-guess}"
+runner="${RUNNER:-solve}"
+case "$runner" in solve|coordinator) ;; *) echo "chain: RUNNER must be solve or coordinator, got '$runner'" >&2; exit 2 ;; esac
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
     x0="$base/guess.npy"
@@ -96,11 +103,11 @@ for entry in $stages; do
         echo "chain: $stage done ($dir/result.json); skipped" >&2
     elif [ -f "$dir/config.toml" ]; then
         echo "chain: $stage interrupted; resuming $dir" >&2
-        .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" --resume \
+        .venv/bin/gaitopt "$runner" --config "$cfg" --run-dir "$dir" --resume \
             ${start:+--x0-from "$start"} "$@"
     else
         echo "chain: $stage starting in $dir${start:+ from $start}" >&2
-        .venv/bin/gaitopt solve --config "$cfg" --run-dir "$dir" \
+        .venv/bin/gaitopt "$runner" --config "$cfg" --run-dir "$dir" \
             ${start:+--x0-from "$start"} "$@"
     fi
     if [ -f "$dir/result.json" ] && ! why=$(succeeded "$dir/result.json"); then
