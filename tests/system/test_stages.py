@@ -192,6 +192,45 @@ def test_chain_script_runs_skips_and_resumes(tmp_path):
     assert read_result(base / "s2")["x_sha256"] == r2["x_sha256"]
 
 
+def test_chain_as_services_gives_the_same_bits(tmp_path, procs):
+    """RUNNER=coordinator: each stage is the coordinator service alone, and one worker service
+    (2 processes, started before the chain) serves both stages' runs in turn; the stages end
+    with the same x_sha256 as the same chain under `gaitopt solve` (determinism across the
+    two ways of running it). A RUNNER that is neither is refused by name."""
+    import os
+    import signal
+    import subprocess
+
+    from helpers_proc import REPO
+    cdir = tmp_path / "stages"
+    cdir.mkdir()
+    _write(cdir, "s1.toml", spread=0.5)
+    _write(cdir, "s2.toml", spread=0.25)
+    script = str(REPO / "deploy" / "walking" / "chain.sh")
+    env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2", X0="none")
+    ref = tmp_path / "solved"
+    out = subprocess.run([script, str(ref), "--", "--workers", "1", "--quiet"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    port = free_port()
+    worker = procs.start("wsvc", "worker", "--connect", f"tcp/127.0.0.1:{port}", "--processes", "2",
+                         "--id", "svc")
+    base = tmp_path / "services"
+    out = subprocess.run([script, str(base), "--", "--listen", f"tcp/127.0.0.1:{port}"],
+                         env=dict(env, RUNNER="coordinator"), capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:] + procs.logs()
+    for s in ("s1", "s2"):
+        assert read_result(base / s)["x_sha256"] == read_result(ref / s)["x_sha256"], s
+    log = procs.log_of(worker)
+    assert log.count("serving run s1-") >= 1 and log.count("serving run s2-") >= 1, log
+    worker.send_signal(signal.SIGTERM)
+    assert wait_exit(worker, procs=procs) == 0, procs.logs()
+    bad = subprocess.run([script, str(tmp_path / "bad")], env=dict(env, RUNNER="slurm"),
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "RUNNER must be solve or coordinator, got 'slurm'" in bad.stderr
+
+
 GAIT_TRACKING = """problem = "gait"
 [optimizer]
 hessian = "gauss_newton"
