@@ -1,5 +1,6 @@
-"""The committed walking results (results/walking, the published one, and results/walking-chain,
-what `deploy/walking/chain.sh` gave from scratch; issue 8) still hold with the current model:
+"""The committed walking results (results/walking, what `deploy/walking/chain.sh` gave from
+scratch, and results/walking-staged, a better optimum from a longer stage-by-stage path; issue
+8) still hold with the current model:
 its 810 controls, simulated in single shooting on the paper's problem (the default [gait]
 config), meet every one of the 90 terminal constraints within the tolerances (0.5 deg, 0.05
 rad/s, 0.01; the run held them within half of that plus 1e-4), give the cost result.json
@@ -20,7 +21,7 @@ from model.terminal import check
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 
 
-@pytest.fixture(scope="module", params=["walking", "walking-chain"])
+@pytest.fixture(scope="module", params=["walking", "walking-staged"])
 def rollout(request):
     out = RESULTS / request.param
     p = GaitProblem(GaitConfig())
