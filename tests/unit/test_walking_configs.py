@@ -117,3 +117,26 @@ def test_chain_says_when_a_stage_ended_without_success(tmp_path):
     assert ("chain: a ended without success (iteration 16: line search found no acceptable point "
             "(a)); the chain goes on from its end") in out.stderr, out.stderr
     assert "chain: b ended without success" not in out.stderr, out.stderr
+
+
+def test_published_result_is_the_chains_default_run():
+    """results/walking is what chain.sh's default stages give (issue 8: one documented command
+    reproduces it): its ledger names exactly the default stages that ran (a retry runs only
+    after a stage without success, and the final stage succeeded), and its frozen run config is
+    the final stage's config as it is now, but for where it started. An edit of the final
+    stage, or of the default list, that the published result did not come from fails here."""
+    import dataclasses
+    import json
+    text = (WALKING / "chain.sh").read_text()
+    default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
+    out = WALKING.parents[1] / "results" / "walking"
+    ran = [r["name"] for r in json.loads((out / "ledger.json").read_text())["runs"]]
+    assert ran == [e.split(":")[0] for e in default if not e.endswith(":retry")]
+    final = default[-1] if not default[-1].endswith(":retry") else next(
+        e for e in reversed(default) if not e.endswith(":retry"))
+    name, conf = (final.split(":") + [final])[:2]
+    assert ran[-1] == name
+    published = load_run_config(out / "config.toml")
+    now = load_run_config(WALKING / f"{conf}.toml")
+    assert dataclasses.replace(published, x0_from=now.x0_from) == now
+    assert published.x0_from.endswith(f"/{ran[-2]}/result.json")
