@@ -4,7 +4,8 @@
 # writes OUT_DIR/controls.npy (the 810 controls of the run's x), config.toml and result.json
 # (the run's, copied), simulate.json (`gaitopt simulate --controls controls.npy --json`: the
 # numbers the README reports, from the committed controls and the current model) and report/
-# (`gaitopt report`: Figs. 4-9, Table 1, terminal constraints, walk check).
+# (`gaitopt report`: Figs. 4-9, Table 1, terminal constraints, walk check), and ledger.txt /
+# ledger.json (`gaitopt ledger` of the chain's base dir, RUN_DIR's parent: what each stage cost).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ./deploy/setup.sh
@@ -28,4 +29,7 @@ PY
 # a run served by `gaitopt coordinator` (not `solve`) has no recording yet
 [ -f "$run/best.mcap" ] || .venv/bin/gaitopt record "$run"
 .venv/bin/gaitopt report "$run" --out "$out/report"
+base="$(dirname "$run")"
+.venv/bin/gaitopt ledger "$base" > "$out/ledger.txt"
+.venv/bin/gaitopt ledger "$base" --json > "$out/ledger.json"
 echo "published $run -> $out"

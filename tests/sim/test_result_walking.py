@@ -55,3 +55,37 @@ def test_committed_result_is_a_converged_success_and_reproduces(rollout):
     assert gait.get("tracking_weight", 0.0) == 0.0 and gait.get("feasibility_weight", 0.0) == 0.0
     assert not gait.get("shooting_nodes") and gait["nodes"] == 15 and gait["duration_s"] == 0.56
     assert 0 < gait["terminal_band"] <= 0.5
+
+
+def test_publish_writes_what_results_walking_holds(tmp_path):
+    """deploy/walking/publish.sh on a finished final stage (here results/walking's own config
+    and result, in a chain base dir of one run) writes the same controls, a simulate.json with
+    the run's cost, the report with the same walk check, and the base dir's ledger; a run
+    without result.json is refused by name."""
+    import shutil
+    import subprocess
+    src = RESULTS / "walking"
+    run = tmp_path / "base" / "08r_reset_final"
+    run.mkdir(parents=True)
+    for f in ("config.toml", "result.json"):
+        shutil.copy(src / f, run / f)
+    script = str(RESULTS.parent / "deploy" / "walking" / "publish.sh")
+    out = tmp_path / "out"
+    p = subprocess.run([script, str(run), str(out)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert np.load(out / "controls.npy").tobytes() == np.load(src / "controls.npy").tobytes()
+    r = json.loads((src / "result.json").read_text())
+    assert json.loads((out / "simulate.json").read_text())["cost"] == pytest.approx(r["cost"], rel=1e-9)
+    walk = json.loads((out / "report" / "walk_check.json").read_text())
+    assert walk["walks"] is True
+    committed = json.loads((src / "report" / "walk_check.json").read_text())["criteria"]
+    assert [(c["name"], c["ok"]) for c in walk["criteria"]] == [(c["name"], c["ok"]) for c in committed]
+    # the same to rounding (the committed report was recorded on another machine)
+    assert [c["value"] for c in walk["criteria"]] == pytest.approx([c["value"] for c in committed], rel=1e-9)
+    ledger = json.loads((out / "ledger.json").read_text())
+    assert [x["name"] for x in ledger["runs"]] == ["08r_reset_final"]
+    assert "08r_reset_final" in (out / "ledger.txt").read_text()
+    (tmp_path / "unfinished").mkdir()
+    p = subprocess.run([script, str(tmp_path / "unfinished"), str(tmp_path / "o2")],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2 and "unfinished/result.json missing (run not finished)" in p.stderr
