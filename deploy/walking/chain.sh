@@ -10,8 +10,9 @@
 # terminal constraints held within half the tolerances (06j_band_final: Clarabel QP, central
 # differences; it ends on the stall test or at the accuracy limit of its line search, so it runs
 # up to three times, each from the previous run's end with a fresh BFGS matrix and trust box,
-# until one succeeds: 06k, 06l, NAME:CONFIG:retry). That point (06m, 322.8 J/m) keeps its swing
-# ankle plantarflexed (the soleus still active at toe-off), so the chain goes on: the left
+# until one succeeds: 06k, 06l, NAME:CONFIG:retry). On the staged path that point (06m, 322.8
+# J/m) kept its swing ankle plantarflexed (the soleus still active at toe-off), so the chain goes
+# on (from scratch 06j ends elsewhere, at 423 J/m, and the stages after it still apply): the left
 # plantarflexors' initial activations bounded in a penalty stage (08a_pushoff_cap), ten times the
 # paper's cost with that bound (08c_pushoff_cost), the bound's feasibility again (08e), and the
 # paper's problem once more with Broyden steps between gradients, a trust box that a short
@@ -31,7 +32,8 @@
 # A stage is NAME or NAME:CONFIG (CONFIG.toml run in BASE_DIR/NAME: one config used twice), or
 # NAME:CONFIG:retry (run only when the stage before it did not succeed).
 #
-#   deploy/walking/chain.sh [BASE_DIR] [-- extra gaitopt solve options, e.g. --workers 8]
+#   deploy/walking/chain.sh [BASE_DIR] [-- extra options of gaitopt solve, e.g. --workers 8,
+#                                         or of gaitopt coordinator with RUNNER=coordinator]
 #
 # Each stage is an ordinary run of the product in BASE_DIR/<stage> (default BASE_DIR:
 # runs/walking), warm-started from the previous stage's result.json (recorded there as
@@ -52,14 +54,14 @@
 # (printed at the end, and any time while it runs) says what each stage cost.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+runner="${RUNNER:-solve}"
+case "$runner" in solve|coordinator) ;; *) echo "chain: RUNNER must be solve or coordinator, got '$runner'" >&2; exit 2 ;; esac
 ./deploy/setup.sh
 base="${1:-runs/walking}"
 [ $# -gt 0 ] && shift
 [ "${1:-}" = "--" ] && shift
 stages="${STAGES:-01_track 01f_feasible 01n_shooting4 02_polish:01f_feasible 04m_penalty 04n_penalty100 06j_band_final 06k:06j_band_final:retry 06l:06j_band_final:retry 08a_pushoff_cap 08c_pushoff_cost 08e:08a_pushoff_cap 08r_reset_final 08s:08r_reset_final:retry}"
 x0="${X0:-guess}"
-runner="${RUNNER:-solve}"
-case "$runner" in solve|coordinator) ;; *) echo "chain: RUNNER must be solve or coordinator, got '$runner'" >&2; exit 2 ;; esac
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
     x0="$base/guess.npy"

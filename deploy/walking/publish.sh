@@ -5,7 +5,8 @@
 # (the run's, copied), simulate.json (`gaitopt simulate --controls controls.npy --json`: the
 # numbers the README reports, from the committed controls and the current model) and report/
 # (`gaitopt report`: Figs. 4-9, Table 1, terminal constraints, walk check), and ledger.txt /
-# ledger.json (`gaitopt ledger` of the chain's base dir, RUN_DIR's parent: what each stage cost).
+# ledger.json (`gaitopt ledger` of the chain's base dir, RUN_DIR's parent: what each run in it
+# cost, so keep one chain per base dir).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ./deploy/setup.sh

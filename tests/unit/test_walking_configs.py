@@ -121,21 +121,26 @@ def test_chain_says_when_a_stage_ended_without_success(tmp_path):
 
 def test_published_result_is_the_chains_default_run():
     """results/walking is what chain.sh's default stages give (issue 8: one documented command
-    reproduces it): its ledger names exactly the default stages that ran (a retry runs only
-    after a stage without success, and the final stage succeeded), and its frozen run config is
-    the final stage's config as it is now, but for where it started. An edit of the final
-    stage, or of the default list, that the published result did not come from fails here."""
+    reproduces it): its ledger names the default stages in order, every one that is not a
+    retry and any retry (which runs only after a stage without success), and its frozen run
+    config is the config of the stage that ran last as it is now, but for where it started.
+    An edit of that stage's config, or of the default list, that the published result did not
+    come from fails here. (The earlier stages' frozen configs were not kept with the result.)"""
     import dataclasses
     import json
     text = (WALKING / "chain.sh").read_text()
     default = re.search(r'stages="\$\{STAGES:-([^}]*)\}"', text).group(1).split()
     out = WALKING.parents[1] / "results" / "walking"
     ran = [r["name"] for r in json.loads((out / "ledger.json").read_text())["runs"]]
-    assert ran == [e.split(":")[0] for e in default if not e.endswith(":retry")]
-    final = default[-1] if not default[-1].endswith(":retry") else next(
-        e for e in reversed(default) if not e.endswith(":retry"))
-    name, conf = (final.split(":") + [final])[:2]
-    assert ran[-1] == name
+    expected = iter(default)
+    for got in ran:  # the defaults in order; only a retry may be left out
+        entry = next(expected)
+        while entry.endswith(":retry") and entry.split(":")[0] != got:
+            entry = next(expected)
+        assert entry.split(":")[0] == got, (got, entry)
+    assert all(e.endswith(":retry") for e in expected), "a default stage did not run"
+    final = next(e for e in default if e.split(":")[0] == ran[-1])
+    conf = final.split(":")[1] if ":" in final else final
     published = load_run_config(out / "config.toml")
     now = load_run_config(WALKING / f"{conf}.toml")
     assert dataclasses.replace(published, x0_from=now.x0_from) == now
