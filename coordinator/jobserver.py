@@ -91,6 +91,8 @@ class Served:
     peer_rate_per_s: float = 0.0  # coordinator.ratelimit: 0 = no limit
     peer_burst: int = 1
     barred_path: Any = None  # pathlib.Path of the run's barred.json (kept across a resume), or None
+    numerics_path: Any = None  # pathlib.Path of the run's numerics.json (kept across a resume), or None
+    mixed_numerics: bool = False  # lease to workers of any floating-point environment
 
 
 @dataclass
@@ -116,6 +118,23 @@ HANDLERS: dict[type, str] = {
     m.RunQuery: "_on_run", m.LeaseRequest: "_on_lease", m.BatchQuery: "_on_batch",
     m.ResultMsg: "_on_result", m.ResultBatch: "_on_result_batch",
 }
+
+
+def load_numerics(path: Any) -> str | None:
+    """The run's floating-point environment digest recorded in ``path`` (numerics.json; None
+    if the file does not exist: the first worker to ask for work sets it); ValueError naming
+    the file when it is not such a record."""
+    if path is None or not Path(path).exists():
+        return None
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: unreadable numerics record ({exc}); fix or remove it") from None
+    fp = data.get("numerics") if isinstance(data, dict) else None
+    if not isinstance(fp, str) or not 0 < len(fp) <= 64:
+        raise ValueError(f"{path}: expected {{\"numerics\": DIGEST, ...}}; fix or remove it "
+                         "(removed, the next worker to ask for work sets it)")
+    return fp
 
 
 def load_barred(path: Any) -> set[str]:
@@ -160,6 +179,9 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         # identities whose answers other workers contradicted; kept in the run dir, so a
         # resumed coordinator does not take a liar back
         self.barred: set[str] = load_barred(served.barred_path)
+        # the floating-point environment this run's results come from (model/numerics.py);
+        # kept in the run dir, so a resumed run goes on with the same bits
+        self.status.numerics = load_numerics(served.numerics_path)
         self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
         self._next_forget = 0.0
         self.status.max_workers = served.max_workers

@@ -7,6 +7,7 @@ the rules are protocol/messages.py's "Binding" and the module doc of jobserver.p
 """
 from __future__ import annotations
 
+import json
 import math
 import time
 from typing import Any
@@ -15,6 +16,7 @@ import numpy as np
 
 from protocol import codec, keys
 from protocol import messages as m
+from protocol.files import atomic_write
 from protocol.session import Incoming
 
 from .sqp import EvalResult
@@ -45,7 +47,33 @@ class LeasingServer:
         if ident in self.barred or barred_credential(cred) in self.barred:
             return self._reject(inc, "this worker is barred: its answers were contradicted by "
                                      "two other workers", refused="barred")
+        why = self._numerics_refusal(ident, req.numerics)
+        if why:
+            return self._reject(inc, why, refused="numerics")
         inc.reply(self._lease_answer(ident, req.host, req.max_jobs))
+
+    def _numerics_refusal(self, ident: str, numerics: str) -> str:
+        """Why worker ``ident`` may not take jobs of this run for its floating-point
+        environment digest (model/numerics.py), or "". The first worker to ask sets the
+        run's digest (kept in numerics.json); the others must match it, unless [server]
+        mixed_numerics: their results would differ in the last bits from the run's."""
+        if not numerics:
+            return f"{m.NUMERICS_MISMATCH}LeaseRequest.numerics: empty (a worker must send its digest)"
+        if self.status.numerics is None:
+            self.status.numerics = numerics
+            if self.s.numerics_path is not None:
+                atomic_write(self.s.numerics_path, json.dumps(
+                    {"numerics": numerics, "first_worker": ident, "time": round(time.time(), 3)}).encode())
+            self.log(f"floating-point environment of this run: {numerics} (set by worker {ident})")
+            return ""
+        if numerics == self.status.numerics or self.s.mixed_numerics:
+            return ""
+        where = f" ({self.s.numerics_path})" if self.s.numerics_path is not None else ""
+        return (f"{m.NUMERICS_MISMATCH}this worker's floating-point environment {numerics} differs "
+                f"from the run's {self.status.numerics}{where}: its results would not agree bit for "
+                "bit with the run's (libm, numpy or library versions differ; `python -m "
+                "model.numerics` prints a host's digest). Run it where the digest matches, or "
+                "set [server] mixed_numerics = true (the run is then not bitwise reproducible)")
 
     def _lease_answer(self, worker_id: str, host: str, max_jobs: int) -> bytes:
         """The encoded Lease or NoWork for worker identity ``worker_id`` (keys.worker_identity:

@@ -80,6 +80,10 @@ class ServerConfig:
         "limit, 1/s (default 1000: an honest worker polls at most ~20/s plus its results)"))
     peer_burst: int = field(default=2000, metadata=doc(
         "queries a peer may send at once before peer_rate_per_s applies, count (default 2000)"))
+    mixed_numerics: bool = field(default=False, metadata=doc(
+        "lease also to workers whose floating-point environment (model/numerics.py) differs "
+        "from the run's; their results differ in the last bits, so the run is no longer "
+        "bitwise reproducible, true/false (default false)"))
 
     def validate(self) -> None:
         if not self.lease_timeout_s > 0:

@@ -306,7 +306,9 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                         verify_wait_s=float(server_cfg.verify_wait_s),
                         peer_rate_per_s=float(server_cfg.peer_rate_per_s),
                         peer_burst=int(server_cfg.peer_burst),
-                        barred_path=run_dir / "barred.json")
+                        barred_path=run_dir / "barred.json",
+                        numerics_path=run_dir / "numerics.json",
+                        mixed_numerics=bool(server_cfg.mixed_numerics))
         journal = checkpoint.Journal(run_dir)
         ilog = iterlog.IterationLog(run_dir / "iterations.mcap",
                                     metadata={"run_id": run_id, "problem": cfg.problem,
@@ -385,6 +387,9 @@ def run_coordinator(opts: CoordinatorOptions, stop: StopFlag | None = None,
                     "run_id", "rejected_messages", "duplicate_results", "late_results",
                     "unknown_results", "expired_leases", "lost_workers", "worker_errors",
                     "refused", "forgotten_workers", "verification")}
+                # the floating-point environment the result's bits come from (model/numerics.py):
+                # a rerun elsewhere reproduces them only where `python -m model.numerics` agrees
+                doc["numerics"] = st.numerics
                 doc["profile"] = profile(iterlog.read_iterations(run_dir / "iterations.mcap"))
                 atomic_write(run_dir / "result.json", (json.dumps(doc, indent=1) + "\n").encode())
                 st.state = (RunState.CONVERGED if res.success else

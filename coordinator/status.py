@@ -93,6 +93,7 @@ class Status:
     unverified_jobs: int = 0  # chosen jobs answered once because no other worker could
     barred_workers: list = field(default_factory=list)  # identities whose answers were contradicted
     max_workers: int = 1024  # most workers tracked at once
+    numerics: str | None = None  # digest of the floating-point environment of the run's workers
     started: float = field(default_factory=time.time)
     _accepts: collections.deque = field(default_factory=collections.deque)
 
@@ -206,6 +207,7 @@ class Status:
                              "unverified_jobs": self.unverified_jobs,
                              "barred_workers": list(self.barred_workers)},
             "refused": dict(sorted(self.refused.items())),
+            "numerics": self.numerics,
             "uptime_s": round(time.time() - self.started, 3),
             "time": round(time.time(), 3),
         }
@@ -240,6 +242,7 @@ def format_table(doc: dict) -> str:
            f"   unverified {v.get('unverified_jobs', 0)}   barred {', '.join(v.get('barred_workers') or []) or '-'}"]
           if (v := doc.get("verification") or {}) else []),
         f"workers    {doc.get('live_workers', 0)} live"
+        + (f"   numerics {doc['numerics']}" if doc.get("numerics") else "")
         + (f"   access control reloaded {doc['access_reloads']}x" if doc.get("access_reloads") else "")
         + (f"   refused {sum(doc['refused'].values())} without a valid lease/key "
            f"({', '.join(f'{k} {v}' for k, v in doc['refused'].items())})" if doc.get("refused") else ""),

@@ -60,7 +60,7 @@ SCHEMA: dict[type, tuple[tuple[str, str], ...]] = {
                       ("phase", "str"), ("problem", "str"), ("problem_digest", "str"),
                       ("problem_config_toml", "str"), ("base_x", "arr"), ("n_jobs", "int")),
     m.LeaseRequest: (("run_id", "str"), ("worker_id", "str"), ("host", "str"),
-                     ("max_jobs", "int"), ("worker_key", "str")),
+                     ("max_jobs", "int"), ("worker_key", "str"), ("numerics", "str")),
     m.Lease: (("run_id", "str"), ("batch_id", "int"), ("iteration", "int"),
               ("jobs", "jobs"), ("token", "str"), ("worker", "str")),
     m.NoWork: (("run_id", "str"), ("retry_s", "f64"), ("reason", "str")),

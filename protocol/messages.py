@@ -38,11 +38,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VERSION = 5  # 2 was spoken by two lines of development (ResultMsg.res / lease tokens); 3 = both:
+VERSION = 6  # 2 was spoken by two lines of development (ResultMsg.res / lease tokens); 3 = both:
 #            residual arrays and lease tokens, also on every result of a ResultBatch; 4: without
 #            LeaseRequest.known_batch and Lease.deadline_s (sent, never read by the other side);
 #            5: the same messages on credential-bound keys (a v4 worker's RunQuery is refused
-#            with the version in the reason, so a mixed deployment says so at discovery)
+#            with the version in the reason, so a mixed deployment says so at discovery);
+#            6: LeaseRequest.numerics (the worker's floating-point environment, model/numerics.py)
 
 JOB_KINDS = ("base", "perturb", "point")
 
@@ -104,13 +105,16 @@ class BatchAnnounce:
 @dataclass(frozen=True)
 class LeaseRequest:
     """A worker asks for up to ``max_jobs`` jobs. worker_key: the worker process's secret (32-64
-    hex chars, made once per process, sent nowhere else)."""
+    hex chars, made once per process, sent nowhere else). numerics: the digest of its
+    floating-point environment (model.numerics.fingerprint); a run leases only to workers of
+    one digest, whose results agree bit for bit."""
 
     run_id: str
     worker_id: str
     host: str
     max_jobs: int
     worker_key: str = ""
+    numerics: str = ""
     VERSION: int = VERSION
 
 
@@ -183,6 +187,9 @@ WORKER_ERROR = "worker error: "
 #: Prefix of an ErrorReply.reason meaning "over this peer's query rate, nothing was done": the
 #: sender waits and sends the same message again (coordinator/ratelimit.py).
 RATE_LIMITED = "rate limited: "
+#: the start of an ErrorReply.reason to a LeaseRequest whose numerics differ from the run's: the
+#: worker is fine and so is the run, they just cannot share bits (the worker waits and asks again)
+NUMERICS_MISMATCH = "numerics mismatch: "
 
 
 def is_worker_error(ok: bool, reason: str) -> bool:

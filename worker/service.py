@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from model.numerics import fingerprint
 from protocol import codec, keys
 from protocol import messages as m
 from protocol import site as site_mod
@@ -36,6 +37,8 @@ RESULT_FLUSH_S = 0.5
 #: each pending delivery three times at request_timeout_s (10 s) before giving the jobs up,
 #: which can exceed this, and then the watchdog ends it: nothing is lost, the leases expire.
 STOP_GRACE_S = 100.0
+#: a worker refused for its floating-point environment asks again after this, s
+NUMERICS_RETRY_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,10 @@ class Worker:
         # control lets our session use only keys with it, so it proves nothing we could forge
         self.cred = self.site.worker_credential() if self.site is not None else keys.ANONYMOUS
         self.problems = ProblemCache(problem_factory)
+        # our floating-point environment: a run leases only to workers whose results agree
+        # bit for bit (model/numerics.py)
+        self.numerics = fingerprint()
+        self._numerics_refused: str | None = None  # the run that refused us for it (said once)
         self._open_session = open_session or site_mod.open_role_session
         self.stop = stop
         self.session: Session | None = None
@@ -311,7 +318,7 @@ class Worker:
         """A LeaseRequest's reply (Lease, NoWork or ErrorReply), or None when none came; after
         five in a row without one, the run is looked up again (resumed, or a new one)."""
         req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id, host=self.cfg.host,
-                             max_jobs=self.cfg.max_jobs, worker_key=self.key)
+                             max_jobs=self.cfg.max_jobs, worker_key=self.key, numerics=self.numerics)
         rep = self._query(keys.lease(self.run_id, self.cred), req, (m.Lease, m.NoWork))
         if rep is not None:
             self._lease_failures = 0
@@ -327,6 +334,14 @@ class Worker:
         back in the same round trip), wait out a NoWork, forget the run on a refusal."""
         if isinstance(rep, m.ErrorReply) and rep.reason.startswith(m.RATE_LIMITED):
             self.stop.wait(0.2)  # over our query rate: ask again later, the run is fine
+            return
+        if isinstance(rep, m.ErrorReply) and rep.reason.startswith(m.NUMERICS_MISMATCH):
+            # nothing is wrong with us or the run; we just cannot share its bits: say so once,
+            # then ask now and then (the run may be restarted to accept us)
+            if self._numerics_refused != self.run_id:
+                self.log(f"lease refused: {rep.reason}; asking again every {NUMERICS_RETRY_S:g} s")
+                self._numerics_refused = self.run_id
+            self.stop.wait(NUMERICS_RETRY_S)
             return
         if isinstance(rep, m.ErrorReply):
             self.log(f"lease refused: {rep.reason}")
