@@ -29,6 +29,10 @@ the name of the certificate its session authenticated with, enforced by the acce
 the coordinator knows a worker as ``keys.bound_identity(credential, identity)`` (that is what
 Lease.worker says), and a token is honoured only on the key of the credential its lease was
 given to.
+Since VERSION 6 a LeaseRequest carries the worker's floating-point environment digest
+(``numerics``, model/numerics.py): a run leases only to workers of its digest (the first
+worker's), so its results agree bit for bit whichever worker computed them; another gets an
+ErrorReply starting with NUMERICS_MISMATCH.
 
 Status is JSON (a dict), not a binary message: it is for people and scripts.
 """
