@@ -5,7 +5,9 @@ its 810 controls, simulated in single shooting on the paper's problem (the defau
 config), meet every one of the 90 terminal constraints within the tolerances (0.5 deg, 0.05
 rad/s, 0.01; the run held them within half of that plus 1e-4), give the cost result.json
 reports (rel 1e-9: the rollout is deterministic) and the numbers simulate.json holds, and the
-run said success only with a stationarity test named. A model change that breaks the result
+run said success only with a stationarity test named. Where this host's floating-point
+environment is the run's (result.json "numerics", model/numerics.py), the cost must be the
+very same bits. A model change that breaks the result
 fails here instead of silently."""
 import json
 import tomllib
@@ -48,6 +50,9 @@ def test_committed_result_is_a_converged_success_and_reproduces(rollout):
     assert r["stationarity"]["value"] <= r["stationarity"]["limit"]
     assert np.asarray(r["x"], dtype=np.float64)[:810].tobytes() == x.tobytes()
     assert ev.cost == pytest.approx(r["cost"], rel=1e-9)
+    from model.numerics import fingerprint
+    if r.get("numerics") == fingerprint():  # the run's floating-point environment: its very bits
+        assert ev.cost == r["cost"]
     sim = json.loads((out / "simulate.json").read_text())
     assert sim["cost"] == pytest.approx(ev.cost, rel=1e-9)
     gait = tomllib.loads((out / "config.toml").read_text())["gait"]
