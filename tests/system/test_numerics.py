@@ -39,6 +39,22 @@ def _digest(env_extra: dict | None = None) -> str:
     return out.stdout.strip()
 
 
+def _start_odd(procs, port):
+    """A worker whose glibc ignores FMA: another floating-point environment on this host."""
+    return procs.start("odd", "worker", "--connect", f"tcp/127.0.0.1:{port}", "--id", "odd",
+                       extra_env=NO_FMA)
+
+
+def _finish(procs, coord, workers, run_dir) -> dict:
+    """The run's end (exit 0), then SIGTERM to the workers (exit 0): its result.json."""
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    for w in workers:
+        w.send_signal(signal.SIGTERM)
+    for w in workers:
+        assert wait_exit(w, procs=procs) == 0, procs.logs()
+    return read_result(run_dir)
+
+
 @needs_fma
 def test_digest_names_the_environment():
     from model.numerics import fingerprint
@@ -58,16 +74,10 @@ def test_a_worker_of_other_numerics_is_refused(tmp_path, procs, reference):
     good = start_worker(procs, "good", port)
     # the first worker to ask sets the run's digest: let the matching one be first
     wait_for(lambda: (run_dir / "numerics.json").exists(), "numerics.json", procs=procs)
-    odd = procs.start("odd", "worker", "--connect", f"tcp/127.0.0.1:{port}", "--id", "odd",
-                      extra_env=NO_FMA)
+    odd = _start_odd(procs, port)
     wait_for(lambda: "numerics mismatch" in procs.log_of(odd), "the odd worker refused", procs=procs)
     assert coord.poll() is None, "the run ended before the odd worker asked"
-    assert wait_exit(coord, procs=procs) == 0, procs.logs()
-    for w in (good, odd):
-        w.send_signal(signal.SIGTERM)
-    for w in (good, odd):
-        assert wait_exit(w, procs=procs) == 0, procs.logs()
-    res = read_result(run_dir)
+    res = _finish(procs, coord, (good, odd), run_dir)
     assert res["x_sha256"] == reference["x_sha256"]
     assert res["numerics"] == fingerprint()
     assert json.loads((run_dir / "numerics.json").read_text())["numerics"] == fingerprint()
@@ -88,16 +98,10 @@ def test_mixed_numerics_lets_it_work(tmp_path, procs):
     text = open(cfg[1]).read() + "mixed_numerics = true\n"
     open(cfg[1], "w").write(text)
     coord = start_coordinator(procs, "coord", run_dir, port, *cfg)
-    odd = procs.start("odd", "worker", "--connect", f"tcp/127.0.0.1:{port}", "--id", "odd",
-                      extra_env=NO_FMA)
+    odd = _start_odd(procs, port)
     wait_for(lambda: (run_dir / "numerics.json").exists(), "numerics.json", procs=procs)
     good = start_worker(procs, "good", port)
-    assert wait_exit(coord, procs=procs) == 0, procs.logs()
-    for w in (good, odd):
-        w.send_signal(signal.SIGTERM)
-    for w in (good, odd):
-        assert wait_exit(w, procs=procs) == 0, procs.logs()
-    res = read_result(run_dir)
+    res = _finish(procs, coord, (good, odd), run_dir)
     assert res["success"] and res["server"]["refused"].get("numerics", 0) == 0
     assert res["numerics"] == _digest(NO_FMA)  # the first worker's
     assert "numerics mismatch" not in procs.log_of(good)
