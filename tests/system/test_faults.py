@@ -13,6 +13,7 @@ import pytest
 
 from helpers_proc import GAITOPT, StatusClient, free_port, read_result, wait_exit, wait_for, write_hs071_config
 from hs071_runs import hs071_config, start_coordinator, start_worker, status_until
+from model.numerics import fingerprint
 
 pytestmark = pytest.mark.slow
 
@@ -144,7 +145,7 @@ def test_lease_whose_reply_was_lost_is_requeued(tmp_path, procs, reference):
         from protocol import keys
         wkey = "ab" * 16
         client.session.token(keys.worker_token(doc["run_id"], keys.worker_identity("ghost", wkey)))
-        ask = codec.encode(m.LeaseRequest(run_id=doc["run_id"], worker_id="ghost", host="test",
+        ask = codec.encode(m.LeaseRequest(numerics=fingerprint(), run_id=doc["run_id"], worker_id="ghost", host="test",
                                           max_jobs=1, worker_key=wkey))
         key = keys.lease(doc["run_id"])
 
@@ -279,7 +280,7 @@ def test_a_job_that_loses_three_workers_is_answered_as_failed(tmp_path, procs):
             tok = client.session.token(keys.worker_token(rid, ident))
             status_until(client, lambda d: any(w["identity"] == keys.bound_identity(keys.ANONYMOUS, ident) and w["alive"]
                                                 for w in d["workers"]), f"{wid} seen", procs)
-            rep = client.request(keys.lease(rid), codec.encode(m.LeaseRequest(
+            rep = client.request(keys.lease(rid), codec.encode(m.LeaseRequest(numerics=fingerprint(),
                 run_id=rid, worker_id=wid, host="test", max_jobs=1, worker_key=wkey)))
             lease = codec.decode(rep.data, m.Lease)
             assert [j.index for j in lease.jobs] == [0]  # the lowest queued job, again

@@ -18,6 +18,7 @@ import pytest
 
 from helpers_proc import free_port, read_result, wait_exit, wait_for, write_hs071_config
 from hs071_runs import hs071_config, run_hs071
+from model.numerics import fingerprint
 from protocol import codec, keys
 from protocol import messages as m
 from protocol.transport import open_session
@@ -64,7 +65,7 @@ def test_attacks_against_a_tls_coordinator(tmp_path, procs, site, secure_referen
             open_session("client", connect=(f"tcp/127.0.0.1:{port}",))
         # (5) a certificate of the wrong role reads and sends nothing on the work keys, and a
         # worker certificate reads no status
-        lease_req = m.LeaseRequest(run_id=rid, worker_id="g", host="h", max_jobs=8,
+        lease_req = m.LeaseRequest(numerics=fingerprint(), run_id=rid, worker_id="g", host="h", max_jobs=8,
                                    worker_key=secrets.token_hex(16))
         assert guest.ask(keys.lease(rid, SHARED), lease_req, 2.0) is None
         assert guest.ask(keys.batch(rid, 0), m.BatchQuery(run_id=rid, batch_id=0, worker_id="g"), 2.0) is None
@@ -185,7 +186,7 @@ def test_result_batches_need_the_tokens_of_their_leases(tmp_path, procs, site, s
             wkey = secrets.token_hex(16)
             idents.append(keys.worker_identity(f"bat{k}", wkey))
             mallory.session.token(keys.worker_token(rid, idents[-1], SHARED))
-            req = m.LeaseRequest(run_id=rid, worker_id=f"bat{k}", host="h", max_jobs=8, worker_key=wkey)
+            req = m.LeaseRequest(numerics=fingerprint(), run_id=rid, worker_id=f"bat{k}", host="h", max_jobs=8, worker_key=wkey)
             leases.append(wait_for(lambda: isinstance(r := mallory.ask(keys.lease(rid, SHARED), req), m.Lease) and r,
                                    f"a lease for bat{k}", procs=procs))
         l0, l1 = leases
@@ -325,7 +326,7 @@ def test_a_query_flood_is_rate_limited_per_peer(tmp_path, procs, site, secure_re
     try:
         rid = wait_for(lambda: (d := admin.status()) and d["state"] == "waiting" and d,
                        "state waiting", procs=procs)["run_id"]
-        req = codec.encode(m.LeaseRequest(run_id=rid, worker_id="flood", host="h", max_jobs=8,
+        req = codec.encode(m.LeaseRequest(numerics=fingerprint(), run_id=rid, worker_id="flood", host="h", max_jobs=8,
                                           worker_key=secrets.token_hex(16)))
         pending = [mallory.session._z.get(keys.lease(rid, SHARED), payload=req, timeout=30.0) for _ in range(600)]
         pending += [mallory.session._z.get(keys.result(rid, SHARED), payload=b"GOPT" + bytes(40), timeout=30.0)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from helpers_proc import GAITOPT, free_port, read_result, wait_exit, wait_for, write_hs071_config
+from model.numerics import fingerprint
 from protocol import codec, keys
 from protocol import messages as m
 from protocol import site as site_mod
@@ -318,12 +319,12 @@ def test_the_certificate_not_the_payload_says_which_worker_answered(tmp_path, pr
         pa.session.token(keys.worker_token(rid, ia, "a.1"))
         pb.session.token(keys.worker_token(rid, ib, "b.1"))
         pb.session.token(keys.worker_token(rid, keys.worker_identity("posing", kb), "a.1"))  # denied
-        req_a = m.LeaseRequest(run_id=rid, worker_id="wa", host="ha", max_jobs=1, worker_key=ka)
+        req_a = m.LeaseRequest(numerics=fingerprint(), run_id=rid, worker_id="wa", host="ha", max_jobs=1, worker_key=ka)
         lease = wait_for(lambda: isinstance(r := pa.ask(keys.lease(rid, "a.1"), req_a), m.Lease) and r,
                          "a lease for a", procs=procs)
         assert lease.worker == keys.bound_identity("a.1", ia)
         # b on a's keys: the access control drops it, nothing answers
-        req_b = m.LeaseRequest(run_id=rid, worker_id="wb", host="hb", max_jobs=1, worker_key=kb)
+        req_b = m.LeaseRequest(numerics=fingerprint(), run_id=rid, worker_id="wb", host="hb", max_jobs=1, worker_key=kb)
         assert pb.ask(keys.lease(rid, "a.1"), req_b, 2.0) is None
         job = lease.jobs[0]
         res = m.ResultMsg(run_id=rid, batch_id=lease.batch_id, index=job.index, worker_id="wa",

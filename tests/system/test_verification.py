@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from helpers_proc import GAITOPT, free_port, read_result, wait_exit, wait_for
+from model.numerics import fingerprint
 from protocol import keys
 from protocol import messages as m
 from protocol import site as site_mod
@@ -42,7 +43,7 @@ class Liar:
         self.thread.start()
 
     def _loop(self):
-        req = m.LeaseRequest(run_id=self.rid, worker_id="liar", host="h", max_jobs=8, worker_key=self.key)
+        req = m.LeaseRequest(numerics=fingerprint(), run_id=self.rid, worker_id="liar", host="h", max_jobs=8, worker_key=self.key)
         while not self.stop.is_set():
             rep = self.peer.ask(keys.lease(self.rid, self.cred), req)
             if isinstance(rep, m.ErrorReply):

@@ -17,6 +17,7 @@ import pytest
 from coordinator import sqp
 from coordinator.jobserver import JobServer, Served
 from coordinator.service import CoordinatorOptions, run_coordinator
+from model.numerics import fingerprint
 from model.registry import make_problem
 from protocol import codec, keys
 from protocol import messages as m
@@ -150,7 +151,7 @@ def test_the_job_server_refuses_garbage_and_keeps_serving():
     with hub.open() as coord, hub.open() as client:
         srv = JobServer(Served(run_id="r1", problem="hs071", problem_toml="", spec=spec,
                                lease_timeout_s=30.0, batch_size=1), coord, stop, log=lambda t: None)
-        good = m.LeaseRequest(run_id="r1", worker_id="w", host="h", max_jobs=1)
+        good = m.LeaseRequest(numerics=fingerprint(), run_id="r1", worker_id="w", host="h", max_jobs=1)
         res = m.ResultMsg(run_id="r1", batch_id=0, index=0, worker_id="w", cost=1.0, eq=np.zeros(1),
                           ineq=np.zeros(1), ok=True, reason="", cpu_s=0.0)
         attacks = [
@@ -231,7 +232,7 @@ def test_barred_workers_are_kept_in_the_run_dir(tmp_path):
     with hub.open() as coord, hub.open() as client:
         srv = JobServer(served, coord, stop, log=lambda t: None)
         assert srv.barred == {liar} and srv.status.barred_workers == [liar]
-        req = m.LeaseRequest(run_id="r1", worker_id="liar", host="h", max_jobs=1, worker_key=wkey)
+        req = m.LeaseRequest(numerics=fingerprint(), run_id="r1", worker_id="liar", host="h", max_jobs=1, worker_key=wkey)
         got = {}
 
         def ask():

@@ -41,6 +41,9 @@ SAMPLES = [
 ]
 _R2 = SAMPLES[8]
 SAMPLES += [
+    # version 6: the worker's floating-point environment digest (model/numerics.py)
+    m.LeaseRequest(run_id="run-1", worker_id="w-1", host="node-a", max_jobs=8,
+                   numerics="74c2043434a4ddef"),
     m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1",
                   results=(_R2, dataclasses.replace(_R2, index=5, ok=False, reason="fell", cost=2.0))),
     m.ResultBatch(run_id="run-1", batch_id=7, worker_id="w-1", results=()),
