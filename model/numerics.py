@@ -4,9 +4,9 @@ Why: the same controls give bitwise-equal rollouts only where the elementary fun
 bitwise-equal results, and they do not everywhere. glibc's libm picks its exp, log, pow, sin,
 cos, ... variant by CPU feature (an FMA build where the CPU has FMA), numpy dispatches its own
 SIMD loops by CPU (AVX2, AVX-512), and PyBullet and our compiled kernels call that libm.
-Measured on the development machines (issue 8 note, session 11): every one of 15 libm
-functions except sqrt changed its bits for some of 200,000 inputs when glibc was told to ignore
-FMA (GLIBC_TUNABLES=glibc.cpu.hwcaps=-FMA), and so did a 0.56 s rollout's cost (478.04702073890553
+Measured on the development machines (issue 8 note, session 11): of 16 libm functions tried,
+all but sqrt changed their bits for some of 200,000 inputs when glibc was told to ignore FMA
+(GLIBC_TUNABLES=glibc.cpu.hwcaps=-FMA), and so did a 0.56 s rollout's cost (478.04702073890553
 -> 478.0470207389048 J/m); the published walking result, computed on another machine, gives a
 third value here. Workers whose digests differ would return different bits for the same job, so
 a run that mixed them would depend on which worker got which job, and redundant evaluation would
