@@ -46,7 +46,7 @@ from . import sqp as opt
 from .intake import ResultIntake
 from .jobboard import JobBoard
 from .leasetokens import LeaseTokens
-from .leasing import LeasingServer, invalid_requests
+from .leasing import DIGEST, LeasingServer, invalid_requests
 from .ratelimit import TokenBuckets
 from .sqp import EvalResult
 from .status import RunState, Status
@@ -131,7 +131,7 @@ def load_numerics(path: Any) -> str | None:
     except (OSError, ValueError) as exc:
         raise ValueError(f"{path}: unreadable numerics record ({exc}); fix or remove it") from None
     fp = data.get("numerics") if isinstance(data, dict) else None
-    if not isinstance(fp, str) or not 0 < len(fp) <= 64:
+    if not isinstance(fp, str) or not DIGEST.fullmatch(fp):
         raise ValueError(f"{path}: expected {{\"numerics\": DIGEST, ...}}; fix or remove it "
                          "(removed, the next worker to ask for work sets it)")
     return fp

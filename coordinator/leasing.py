@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from typing import Any
 
@@ -22,6 +23,9 @@ from protocol.session import Incoming
 from .sqp import EvalResult
 
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
+#: a floating-point environment digest as model.numerics.fingerprint makes it (16 hex digits;
+#: up to 64, a whole sha256, accepted); anything else never reaches a log or numerics.json
+DIGEST = re.compile(r"[0-9a-f]{16,64}")
 
 
 def barred_credential(cred: str) -> str:
@@ -57,8 +61,9 @@ class LeasingServer:
         environment digest (model/numerics.py), or "". The first worker to ask sets the
         run's digest (kept in numerics.json); the others must match it, unless [server]
         mixed_numerics: their results would differ in the last bits from the run's."""
-        if not numerics:
-            return f"{m.NUMERICS_MISMATCH}LeaseRequest.numerics: empty (a worker must send its digest)"
+        if not DIGEST.fullmatch(numerics):
+            shown = "empty" if not numerics else f"{numerics[:40]!r} is not 16-64 lowercase hex digits"
+            return f"{m.NUMERICS_MISMATCH}LeaseRequest.numerics: {shown} (a worker sends its digest)"
         if self.status.numerics is None:
             self.status.numerics = numerics
             if self.s.numerics_path is not None:

@@ -111,9 +111,10 @@ def test_a_corrupt_numerics_record_is_refused_by_name(tmp_path):
     from coordinator.jobserver import load_numerics
     p = tmp_path / "numerics.json"
     assert load_numerics(p) is None
-    p.write_text('{"numerics": "abc"}')
-    assert load_numerics(p) == "abc"
-    for bad in ("{", "[1]", '{"numerics": 3}', '{"numerics": ""}'):
+    p.write_text('{"numerics": "74c2043434a4ddef"}')
+    assert load_numerics(p) == "74c2043434a4ddef"
+    for bad in ("{", "[1]", '{"numerics": 3}', '{"numerics": ""}', '{"numerics": "abc"}',
+                '{"numerics": "74C2043434A4DDEF"}', '{"numerics": "74c2043434a4ddef\\n[coordinator] x"}'):
         p.write_text(bad)
         with pytest.raises(ValueError, match="numerics.json"):
             load_numerics(p)
@@ -135,3 +136,32 @@ def test_a_rollout_s_bits_follow_the_digest():
     here, again, other = cost(), cost(), cost(NO_FMA)
     assert here == again
     assert other != here and abs(other - here) < 1e-9 * here  # the last bits only
+
+
+def test_the_run_digest_is_set_once_and_checked(tmp_path):
+    """The lease gate's logic (coordinator/leasing.py), on a bare object: the first valid digest
+    becomes the run's (numerics.json written), the same digest passes, another is refused with
+    both named, mixed_numerics lets it pass, and a malformed one (empty, not hex, too long) is
+    refused without being logged or recorded."""
+    from types import SimpleNamespace
+
+    from coordinator.leasing import LeasingServer
+    from coordinator.status import Status
+    from protocol import messages as m
+    logged = []
+    srv = LeasingServer()
+    srv.status = Status(run_id="r", problem="hs071")
+    srv.s = SimpleNamespace(numerics_path=tmp_path / "numerics.json", mixed_numerics=False)
+    srv.log = logged.append
+    for bad in ("", "xyz", "ABCDEF0123456789", "a" * 65, "0123456789abcdef\nforged line"):
+        why = srv._numerics_refusal("w", bad)
+        assert why.startswith(m.NUMERICS_MISMATCH + "LeaseRequest.numerics: "), why
+    assert srv.status.numerics is None and not (tmp_path / "numerics.json").exists() and not logged
+    assert srv._numerics_refusal("w1", "0123456789abcdef") == ""
+    assert json.loads((tmp_path / "numerics.json").read_text())["numerics"] == "0123456789abcdef"
+    assert srv._numerics_refusal("w2", "0123456789abcdef") == ""
+    why = srv._numerics_refusal("w3", "fedcba9876543210")
+    assert why.startswith(m.NUMERICS_MISMATCH) and "fedcba9876543210" in why and "0123456789abcdef" in why
+    srv.s.mixed_numerics = True
+    assert srv._numerics_refusal("w3", "fedcba9876543210") == ""
+    assert srv.status.numerics == "0123456789abcdef" and len(logged) == 1
