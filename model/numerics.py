@@ -21,6 +21,7 @@ rollout's arithmetic is the same function of its inputs (up to code paths these 
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import platform
@@ -108,9 +109,10 @@ def _version(dist: str) -> str:
         return "absent"
 
 
+@functools.cache  # a process's environment does not change: computed once, whoever asks
 def fingerprint() -> str:
     """16 hex digits naming this process's floating-point environment (see the module doc);
-    ~20 ms once numba's cache holds the compiled loops."""
+    ~20 ms the first time once numba's cache holds the compiled loops."""
     h = hashlib.sha256()
     h.update("|".join((platform.machine(), platform.python_version(), np.__version__,
                        numba.__version__, _version("pybullet"))).encode())

@@ -13,7 +13,7 @@ import sys
 
 import pytest
 
-from helpers_proc import REPO, read_result, wait_exit, wait_for
+from helpers_proc import REPO, free_port, read_result, wait_exit, wait_for
 from hs071_runs import hs071_config, start_coordinator, start_worker
 
 pytestmark = pytest.mark.slow
@@ -65,7 +65,6 @@ def test_digest_names_the_environment():
 
 @needs_fma
 def test_a_worker_of_other_numerics_is_refused(tmp_path, procs, reference):
-    from helpers_proc import free_port
     from model.numerics import fingerprint
     port = free_port()
     run_dir = tmp_path / "run"
@@ -91,7 +90,6 @@ def test_a_worker_of_other_numerics_is_refused(tmp_path, procs, reference):
 
 @needs_fma
 def test_mixed_numerics_lets_it_work(tmp_path, procs):
-    from helpers_proc import free_port
     port = free_port()
     run_dir = tmp_path / "run"
     cfg = hs071_config(tmp_path, extra="")
