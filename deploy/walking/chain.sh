@@ -26,8 +26,9 @@
 # chain from scratch ran once to its end: a walking gait at 478 J/m in 4.0 CPU-hours, another
 # local optimum (results/walking, the published result; the path's 363.78 J/m:
 # results/walking-staged). Other stages for STAGES=...: the homotopy of a tracking weight
-# (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two segments), 05_restore:01n_shooting4 (feasibility over four segments), 05m_shooting_paper (an
-# SQP over four segments), the exact-equality forms 06_paper / 06c / 06d / 06f (each ends on a
+# (02_w1 03_w0.3 04_w0.1 05_w0.03), 01g_band (dead zone), 01m_shooting (two segments),
+# 05_restore:01n_shooting4 (feasibility over four segments), 05m_shooting_paper (an SQP over
+# four segments), the exact-equality forms 06_paper / 06c / 06d / 06f (each ends on a
 # failed line search at a feasible point), 06g_band_clarabel (06h with tol_feasibility 1e-6).
 # A stage is NAME or NAME:CONFIG (CONFIG.toml run in BASE_DIR/NAME: one config used twice), or
 # NAME:CONFIG:retry (run only when the stage before it did not succeed).
