@@ -150,6 +150,8 @@ def cmd_simulate(args) -> int:
     if ev.ok:
         from .walkcheck import walk_check
         out["walk_check"] = walk_check(traj).to_json()
+    if getattr(args, "stability", False):
+        out["stability"] = _stability(cfg, x)
     if args.out:
         from .record import write_trajectory_mcap
         from .record_run import git_commit
@@ -169,7 +171,37 @@ def cmd_simulate(args) -> int:
             print(f"tracking: {out['tracking_rms_deg']:.2f} deg RMS ({out['tracking_cost']:.6g} of the cost); "
                   f"paper's cost {out['paper_cost']:.6g} J/m")
         print("metabolic (J per half cycle): " + ", ".join(f"{k} {v:.1f}" for k, v in metabolic.items()))
+        if "stability" in out:
+            st = out["stability"]
+            for foot, r in st["feet"].items():
+                print(f"contact step, {foot} foot: largest spectral radius {r['max_rho']:.4f} at t = {r['at_s']:.3f} s"
+                      f" ({'UNSTABLE: perturbations grow ' + format(r['max_growth_per_s'], '.0f') + '/s' if r['max_growth_per_s'] else 'stable'});"
+                      f" unstable in {100 * r['unstable_fraction']:.0f} % of {st['samples']} samples")
+            h = st["half_step"]
+            print(f"at dt = {h['dt_s']:g} s: cost {h['cost']:.6g} ({h['cost_change']:+.2%}), max violation {h['max_violation']:.4g}")
     return 0 if ev.ok else 1
+
+
+def _stability(cfg, x: np.ndarray) -> dict:
+    """simulate --stability: the explicit contact step's spectral radius along the rollout
+    (model.stability) and the same controls at half the step (a step-size check)."""
+    import dataclasses
+    from model.problem import GaitProblem
+    from model.stability import rollout_stability
+    prob = GaitProblem(cfg)
+    try:
+        out = rollout_stability(prob, x, every=max(1, int(round(0.005 / cfg.dt_s))))
+    finally:
+        prob.close()
+    half = GaitProblem(dataclasses.replace(cfg, dt_s=cfg.dt_s / 2))
+    try:
+        ev = half.evaluate(x)
+        c = half.constraints_of(ev)
+    finally:
+        half.close()
+    out["half_step"] = {"dt_s": cfg.dt_s / 2, "cost": ev.cost, "cost_change": ev.cost / out["cost"] - 1.0,
+                        "max_violation": float(np.max(np.abs(c), initial=0.0)), "ok": ev.ok}
+    return out
 
 
 def _cfg_dict(cfg) -> dict:
@@ -267,6 +299,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--controls", help=".npy float64 vector of the 810 controls (default: the initial guess)")
     sim.add_argument("--out", help="write the trajectory as MCAP here")
     sim.add_argument("--json", action="store_true")
+    sim.add_argument("--stability", action="store_true",
+                     help="also report the explicit contact step's stability along the rollout "
+                          "(spectral radius per foot, model.stability) and the cost at half the step")
     sim.set_defaults(func=cmd_simulate)
     rec = sub.add_parser("record", help="simulate a finished run's x and write RUN_DIR/best.mcap")
     rec.add_argument("run_dir")

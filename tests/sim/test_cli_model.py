@@ -117,3 +117,28 @@ def test_model_guess_writes_controls_simulate_accepts(tmp_path):
     sim = _run("simulate", "--controls", str(tmp_path / "g.npy"), "--json")
     assert json.loads(sim.stdout)["cost"] == d["replay"]["cost"]  # the same controls, the same bits
 
+
+
+def test_simulate_stability_reports_each_foot_and_the_half_step(tmp_path):
+    from model.problem import GaitConfig, GaitProblem
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT)
+    info = json.loads(_run("model", "info", "--config", str(cfg), "--json").stdout)
+    x = np.full(info["controls"], 0.1)
+    np.save(tmp_path / "x.npy", x)
+    out = _run("simulate", "--config", str(cfg), "--controls", str(tmp_path / "x.npy"), "--json", "--stability")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    st = d["stability"]
+    assert set(st["feet"]) == {"right", "left"} and st["cost"] == d["cost"]
+    assert st["samples"] == 24  # every 5 ms of 0.12 s
+    for r in st["feet"].values():
+        assert r["max_rho"] >= 1.0 - 1e-9 and 0.0 <= r["unstable_fraction"] <= 1.0 and 0.0 <= r["at_s"] < 0.12
+    # the half step: the same controls at dt / 2, as a direct evaluation gives them
+    half = GaitProblem(GaitConfig(duration_s=0.12, nodes=4, dt_s=0.0005))
+    try:
+        assert st["half_step"]["dt_s"] == 0.0005 and st["half_step"]["cost"] == half.evaluate(x).cost
+    finally:
+        half.close()
+    text = _run("simulate", "--config", str(cfg), "--controls", str(tmp_path / "x.npy"), "--stability")
+    assert "right foot: largest spectral radius" in text.stdout and "at dt = 0.0005 s: cost" in text.stdout
