@@ -55,7 +55,10 @@ Parameters (ContactParams) and why:
 - b_max = 400 N s/m, F_b = 50 N: damping ratio ~0.2 of the body-weight mode at the static load
   (beta = 298 N s/m vs critical 2 sqrt(36.9e3 * 15 kg) = 1488); beta dt / m < 2 for the toes at
   dt = 1 ms (explicit force application in PyBullet stays stable); at light load it acts as
-  Hunt-Crossley with c = 8 s/m, so touch-down does not rebound.
+  Hunt-Crossley with c = 8 s/m, so touch-down does not rebound. That bound holds per point but
+  not for the loaded foot as a whole: its points share the hind foot and toes, whose
+  point-space inverse inertia reaches 6.9 1/kg, so with several points near b_max the step
+  is unstable (model.stability: spectral radius up to 1.9 per step in a flat-footed stance).
 - l_h = 1 cm, mu = 0.8: horizontal stiffness 14.7 kN/m per point at the static load (Simbody's
   default friction spring is 20 kN/m); static friction coefficient of a shoe/foot on a floor.
 - v_eps = 1 mm/s: smoothing of |v| in (C5); below it the bristle barely yields.
