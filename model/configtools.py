@@ -96,7 +96,10 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "config") -
     for f in dataclasses.fields(cls):
         if f.name in data:
             kwargs[f.name] = _coerce(data[f.name], hints[f.name], f"{where}.{f.name}")
-    obj = cls(**kwargs)
+    try:  # a dataclass that checks itself on construction (__post_init__) gets the place too
+        obj = cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
     check = getattr(obj, "validate", None)
     if callable(check):
         try:

@@ -90,10 +90,11 @@ Symbols
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from .configtools import ConfigError, doc
 from .gait2354 import GRAVITY
 
 _BODY_MASS = 75.1646  # kg, gait2354 total (model/data/GAIT2354_SUMMARY.md)
@@ -106,30 +107,35 @@ YIELD_RATE_FLOOR = 1e-9
 
 @dataclass(frozen=True)
 class ContactParams:
-    """Constants of Eqs. (C1)-(C5); units in the names' comments, reasons in the module doc."""
+    """Constants of Eqs. (C1)-(C6) (TOML table [gait.contact]); reasons in the module doc."""
 
-    f_ref: float = _BODY_MASS * GRAVITY / 5.0  # N, a fifth of body weight (147.4 N)
-    h_ref: float = -0.010  # m, penetration at which Fe = f_ref (heel-pad compression ~1 cm)
-    decay: float = 0.004  # m, exponential decay length lam
-    b_max: float = 400.0  # N s/m, damping saturation (toe explicit stability at dt = 1 ms)
-    f_b: float = 50.0  # N, half-saturation load of the damping
-    eps: float = 0.1  # -, softplus scale of the normal damping factor (C3)
-    slip_length: float = 0.010  # m, l_h
-    mu: float = 0.8  # -, friction coefficient (sliding force mu Fe)
-    k_air: float = 1000.0  # 1/s, bristle relaxation rate off the ground
-    f_air: float = 2.0  # N, load scale of the follow rate
-    v_eps: float = 0.001  # m/s, smoothing speed of |v| in the bristle yield rate (C5)
-    friction_sharpness: float = 4.0  # -, p of the smooth Coulomb saturation (C6)
+    f_ref: float = field(default=_BODY_MASS * GRAVITY / 5.0, metadata=doc(
+        "elastic normal force F_ref at h_ref, N (default 147.4: a fifth of body weight)"))
+    h_ref: float = field(default=-0.010, metadata=doc(
+        "penetration at which Fe = F_ref, m (default -0.010: heel-pad compression ~1 cm)"))
+    decay: float = field(default=0.004, metadata=doc("exponential decay length lam of (C1), m (default 0.004)"))
+    b_max: float = field(default=400.0, metadata=doc(
+        "damping saturation of (C2), N s/m (default 400; model.stability: explicit step unstable "
+        "in a fully loaded foot above ~260 at dt 1 ms)"))
+    f_b: float = field(default=50.0, metadata=doc("half-saturation load F_b of the damping (C2), N (default 50)"))
+    eps: float = field(default=0.1, metadata=doc("softplus scale of the normal damping factor (C3), 1 (default 0.1)"))
+    slip_length: float = field(default=0.010, metadata=doc("friction spring length l_h of (C4), m (default 0.010)"))
+    mu: float = field(default=0.8, metadata=doc("friction coefficient (sliding force mu Fe), 1 (default 0.8)"))
+    k_air: float = field(default=1000.0, metadata=doc("bristle relaxation rate off the ground (C5), 1/s (default 1000)"))
+    f_air: float = field(default=2.0, metadata=doc("load scale F_air of that relaxation (C5), N (default 2)"))
+    v_eps: float = field(default=0.001, metadata=doc("smoothing speed of |v| in the yield rate (C5), m/s (default 0.001)"))
+    friction_sharpness: float = field(default=4.0, metadata=doc(
+        "exponent p of the smooth Coulomb saturation (C6), 1 (default 4, in [1, 64])"))
 
     def __post_init__(self):
         for name in ("f_ref", "decay", "b_max", "f_b", "eps", "slip_length", "mu", "k_air",
                      "f_air", "v_eps", "friction_sharpness"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"ContactParams.{name} must be finite and > 0, got {v!r}")
+                raise ConfigError(f"contact.{name} must be finite and > 0, got {v!r}")
         # (|Fb|/(mu Fy))^p must not overflow where the saturation matters (ratio up to 1e9)
         if not 1.0 <= self.friction_sharpness <= 64.0:
-            raise ValueError(f"ContactParams.friction_sharpness must be in [1, 64], got {self.friction_sharpness!r}")
+            raise ConfigError(f"contact.friction_sharpness must be in [1, 64], got {self.friction_sharpness!r}")
 
 
 def _check(name, arr, cols):

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .configtools import ConfigError, doc
+from .contact import ContactParams
 from .gait2354 import COORDINATES, MUSCLES
 from .metabolics import MetabolicParams
 
@@ -78,6 +79,9 @@ class GaitConfig:
     metabolics: MetabolicParams = field(default_factory=MetabolicParams, metadata=doc(
         "table [gait.metabolics]: switches and constants of the metabolic model (default: OpenSim "
         "Bhargava2004MuscleMetabolicsProbe's defaults, model.metabolics)"))
+    contact: ContactParams = field(default_factory=ContactParams, metadata=doc(
+        "table [gait.contact]: constants of the foot-ground contact, Eqs. (C1)-(C6) (default: "
+        "model.contact's, the published results' model)"))
 
     def validate(self) -> None:
         if not 0.05 <= self.duration_s <= 5.0:

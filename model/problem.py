@@ -37,6 +37,7 @@ import numpy as np
 
 from .api import Evaluation, ProblemSpec, failed, perturb
 from .configtools import ConfigError, to_mapping
+from .contact import ContactParams
 from .controls import ControlLayout, excitation_history, interpolation_table
 from .gait2354 import COORDINATES, MODEL_VERSION, MUSCLE_MIRROR, MUSCLES, N_MUSCLES
 from .gaitconfig import STAGE_DEFAULTS, TRACKED_DEFAULT, GaitConfig  # noqa: F401 (re-exported)
@@ -130,6 +131,8 @@ class GaitProblem:
         for k, v in STAGE_DEFAULTS.items():  # the paper's problem keeps the digest it always had
             if getattr(self.config, k) == v:
                 cfg.pop(k, None)
+        if self.config.contact == ContactParams():  # the contact table came later: same rule
+            cfg.pop("contact", None)
         if self.config.feasibility_weight > 0:  # residuals in tolerance units since d9a0361+1
             cfg["feasibility_residuals"] = "per-tolerance"
         blob = json.dumps({"problem": "gait", "config": cfg, "model": MODEL_VERSION,
@@ -140,7 +143,8 @@ class GaitProblem:
     @cached_property
     def sim(self):
         from .rollout import Simulator
-        return Simulator(self.config.dt_s, metabolic_params=self.config.metabolics, engine=self.engine)
+        return Simulator(self.config.dt_s, metabolic_params=self.config.metabolics,
+                         contact_params=self.config.contact, engine=self.engine)
 
     @cached_property
     def initial(self) -> InitialState:

@@ -66,8 +66,9 @@ class Simulator:
 
     def __init__(self, dt: float, fused: bool = True,
                  metabolic_params: metabolics.MetabolicParams = metabolics.MetabolicParams(),
-                 engine: str | None = None, engine_library: str | None = None):
-        """fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (the same
+                 engine: str | None = None, engine_library: str | None = None,
+                 contact_params: contact.ContactParams | None = None):
+        """contact_params: model.contact's constants (default ContactParams()). fused: run steps 2-6 through the compiled kernel model.fused.FusedStep (the same
         equations; a rollout's cost agrees with the numpy path to ~1e-14, not bitwise, and is
         itself bitwise deterministic); False runs the numpy modules (the reference).
         metabolic_params: the metabolic model's switches and constants (GaitConfig.metabolics).
@@ -104,7 +105,7 @@ class Simulator:
             self.body = Body(dt=dt)
         self.geometry = ExactGeometry()
         self.table = muscle_table()
-        self.contact_params = contact.ContactParams()
+        self.contact_params = contact_params if contact_params is not None else contact.ContactParams()
         self.metabolic_params = metabolic_params
         self.masses = metabolics.muscle_masses(self.table, metabolic_params)
         self.basal_w = float(metabolics.basal_rate(self.body.mass, metabolic_params))

@@ -186,6 +186,7 @@ def _stability(cfg, x: np.ndarray) -> dict:
     """simulate --stability: the explicit contact step's spectral radius along the rollout
     (model.stability) and the same controls at half the step (a step-size check)."""
     import dataclasses
+
     from model.problem import GaitProblem
     from model.stability import rollout_stability
     prob = GaitProblem(cfg)

@@ -205,3 +205,44 @@ def test_shapes_and_params_are_checked():
         ContactParams(decay=0.0)
     with pytest.raises(ValueError, match="friction_sharpness"):
         ContactParams(friction_sharpness=65.0)
+
+
+def test_a_gait_contact_table_reaches_both_rollout_paths_and_the_problem_digest(tmp_path):
+    """[gait.contact] in a run TOML: its constants reach the compiled kernel and the numpy
+    reference step alike (the same cost to 1e-9), change the rollout, and change the problem's
+    digest (so a checkpoint of the default model cannot be resumed under it); the default
+    table leaves the digest the published runs have. A bad value names its place."""
+    from coordinator.runconfig import load_run_config, problem_section
+    from model.configtools import ConfigError
+    from model.problem import GaitConfig, GaitProblem
+    from model.registry import make_problem
+    from model.rollout import Simulator
+
+    short = "problem = \"gait\"\n[gait]\nduration_s = 0.2\nnodes = 5\n"
+    (tmp_path / "soft.toml").write_text(short + "[gait.contact]\nb_max = 150.0\n")
+    (tmp_path / "default.toml").write_text(short + "[gait.contact]\nb_max = 400.0\n")
+    (tmp_path / "bad.toml").write_text(short + "[gait.contact]\nb_max = -1.0\n")
+    probs = {n: make_problem("gait", problem_section(load_run_config(str(tmp_path / f"{n}.toml"))))
+             for n in ("soft", "default")}
+    plain = GaitProblem(GaitConfig(duration_s=0.2, nodes=5))
+    try:
+        soft = probs["soft"]
+        assert soft.sim.contact_params.b_max == 150.0 and soft.config.contact == ContactParams(b_max=150.0)
+        x = np.full(soft.spec.n, 0.1)
+        cost = soft.evaluate(x).cost
+        assert cost != plain.evaluate(x).cost
+        # the numpy reference loop with the same constants
+        ref = Simulator(soft.config.dt_s, fused=False, contact_params=ContactParams(b_max=150.0))
+        try:
+            u_hist, a0 = soft._excitations(x)
+            end, _ = ref.run(ref.start(soft.initial.q, soft.initial.qd, a0), u_hist, soft.n_steps)
+            assert soft._finish(end, a0).cost == pytest.approx(cost, rel=1e-9)
+        finally:
+            ref.close()
+        assert soft.spec.digest != plain.spec.digest
+        assert probs["default"].spec.digest == plain.spec.digest
+    finally:
+        for p in (*probs.values(), plain):
+            p.close()
+    with pytest.raises(ConfigError, match=r"contact.*b_max.*-1"):
+        make_problem("gait", problem_section(load_run_config(str(tmp_path / "bad.toml"))))
