@@ -43,8 +43,8 @@
 # --resume from its latest checkpoint, the next one starts fresh. STAGES="01_track 02_w1" limits
 # the stages run (the first of them starts from X0, below); CONFIG_DIR (default deploy/walking)
 # is where the stage configs are read.
-# The first stage starts from X0: "guess" (default: `gaitopt model guess`, static optimisation
-# along the measured half cycle, written once to BASE_DIR/guess.npy), "none" (the problem's
+# The first stage starts from X0: "guess" (default: `gaitopt model guess` on the first stage's
+# config, static optimisation along the measured half cycle, written once to BASE_DIR/guess.npy), "none" (the problem's
 # constant x0) or a path (result.json, RUN_DIR or .npy).
 # RUNNER (default "solve": `gaitopt solve`, the coordinator with its own local workers) set to
 # "coordinator" runs each stage as the coordinator service alone (`gaitopt coordinator`), for
@@ -66,7 +66,12 @@ x0="${X0:-guess}"
 mkdir -p "$base"
 if [ "$x0" = "guess" ]; then
     x0="$base/guess.npy"
-    [ -f "$x0" ] || .venv/bin/gaitopt model guess --out "$x0"
+    # the guess is made on the first stage's model ([gait], e.g. a [gait.contact] table there)
+    first_entry="${stages%% *}"
+    first_conf="${first_entry#*:}"
+    first_conf="${CONFIG_DIR:-deploy/walking}/${first_conf%:retry}.toml"
+    [ -f "$first_conf" ] || { echo "chain: no stage config $first_conf" >&2; exit 2; }
+    [ -f "$x0" ] || .venv/bin/gaitopt model guess --config "$first_conf" --out "$x0"
 elif [ "$x0" = "none" ]; then
     x0=""
 fi

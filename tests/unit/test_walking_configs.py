@@ -145,3 +145,32 @@ def test_published_result_is_the_chains_default_run():
     now = load_run_config(WALKING / f"{conf}.toml")
     assert dataclasses.replace(published, x0_from=now.x0_from) == now
     assert published.x0_from.endswith(f"/{ran[-2]}/result.json")
+
+
+def test_chain_makes_its_guess_on_the_first_stages_model(tmp_path):
+    """X0=guess (the default): BASE_DIR/guess.npy is `gaitopt model guess` on the first stage's
+    config, so a [gait.contact] table there shapes the starting point too; the default chain's
+    first stage (01_track) gives the same bytes as a guess without a config, as it always had."""
+    import json
+    import subprocess
+
+    from helpers_proc import GAITOPT
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "s.toml").write_text('problem = "gait"\n[gait]\n[gait.contact]\nb_max = 200.0\n')
+    base = tmp_path / "runs"
+    (base / "a").mkdir(parents=True)
+    (base / "a" / "result.json").write_text(json.dumps({"success": True}))  # the stage is skipped
+    env = {**__import__("os").environ, "STAGES": "a:s", "CONFIG_DIR": str(conf)}
+    env.pop("X0", None)
+    out = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    for name, extra in (("soft", ["--config", str(conf / "s.toml")]), ("default", []),
+                        ("track", ["--config", str(WALKING / "01_track.toml")])):
+        r = subprocess.run([GAITOPT, "model", "guess", *extra, "--out", str(tmp_path / f"{name}.npy")],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+    made = (base / "guess.npy").read_bytes()
+    assert made == (tmp_path / "soft.npy").read_bytes() != (tmp_path / "default.npy").read_bytes()
+    assert (tmp_path / "track.npy").read_bytes() == (tmp_path / "default.npy").read_bytes()
