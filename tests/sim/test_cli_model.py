@@ -24,12 +24,18 @@ def test_model_info_json():
     assert len(d["control_names"]) == 810 and d["control_names"][-1] == "a0[INTOBL_l]"
 
 
-def test_simulate_json_fields_and_controls_file(tmp_path):
+def _short_run(tmp_path):
+    """(config path, controls x) of the short problem, the controls saved as tmp_path/x.npy."""
     cfg = tmp_path / "short.toml"
     cfg.write_text(SHORT)
     info = json.loads(_run("model", "info", "--config", str(cfg), "--json").stdout)
     x = np.full(info["controls"], 0.1)
     np.save(tmp_path / "x.npy", x)
+    return cfg, x
+
+
+def test_simulate_json_fields_and_controls_file(tmp_path):
+    cfg, _ = _short_run(tmp_path)
     out = _run("simulate", "--config", str(cfg), "--controls", str(tmp_path / "x.npy"), "--json")
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
@@ -121,11 +127,7 @@ def test_model_guess_writes_controls_simulate_accepts(tmp_path):
 
 def test_simulate_stability_reports_each_foot_and_the_half_step(tmp_path):
     from model.problem import GaitConfig, GaitProblem
-    cfg = tmp_path / "short.toml"
-    cfg.write_text(SHORT)
-    info = json.loads(_run("model", "info", "--config", str(cfg), "--json").stdout)
-    x = np.full(info["controls"], 0.1)
-    np.save(tmp_path / "x.npy", x)
+    cfg, x = _short_run(tmp_path)
     out = _run("simulate", "--config", str(cfg), "--controls", str(tmp_path / "x.npy"), "--json", "--stability")
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
