@@ -30,7 +30,7 @@ def test_default_is_the_papers_problem(probs):
     base, trk = probs
     cfg = GaitConfig(**SHORT)
     # the digest as it was computed before these fields existed
-    old = {k: v for k, v in to_mapping(cfg).items() if k not in STAGE_DEFAULTS}
+    old = {k: v for k, v in to_mapping(cfg).items() if k not in STAGE_DEFAULTS and k != "contact"}
     from importlib import resources
 
     from model.gait2354 import MODEL_VERSION
