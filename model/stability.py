@@ -69,19 +69,17 @@ def contact_gains(params: contact.ContactParams, pos: np.ndarray, vel: np.ndarra
                                        ("dF_dz", (N_POINTS, 3, 2)), ("dz_dpos", (N_POINTS, 2, 3)),
                                        ("dz_dvel", (N_POINTS, 2, 3)), ("dz_dz", (N_POINTS, 2, 2)))}
 
-    def both(p_, v_, z_):
-        return contact.contact_forces(params, p_, v_, z_), contact.bristle_step(params, p_, v_, z_, dt)
-
-    for name, base, h, nd in (("pos", pos, _GAIN_STEP_POS, 3), ("vel", vel, _GAIN_STEP_VEL, 3),
-                              ("z", z, _GAIN_STEP_POS, 2)):
-        for j in range(nd):
-            plus, minus = base.copy(), base.copy()
-            plus[:, j] += h
-            minus[:, j] -= h
-            args_p = {"pos": pos, "vel": vel, "z": z, name: plus}
-            args_m = {"pos": pos, "vel": vel, "z": z, name: minus}
-            fp, zp = both(args_p["pos"], args_p["vel"], args_p["z"])
-            fm, zm = both(args_m["pos"], args_m["vel"], args_m["z"])
+    state = {"pos": pos, "vel": vel, "z": z}
+    for name, h in (("pos", _GAIN_STEP_POS), ("vel", _GAIN_STEP_VEL), ("z", _GAIN_STEP_POS)):
+        for j in range(state[name].shape[1]):
+            sides = []
+            for sign in (1.0, -1.0):
+                moved = dict(state)
+                moved[name] = state[name].copy()
+                moved[name][:, j] += sign * h
+                sides.append((contact.contact_forces(params, moved["pos"], moved["vel"], moved["z"]),
+                              contact.bristle_step(params, moved["pos"], moved["vel"], moved["z"], dt)))
+            (fp, zp), (fm, zm) = sides
             out[f"dF_d{name}"][:, :, j] = (fp - fm) / (2 * h)
             out[f"dz_d{name}"][:, :, j] = (zp - zm) / (2 * h)
     return out
