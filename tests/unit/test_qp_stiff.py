@@ -3,23 +3,26 @@
 tolerance units), q of order 1, the max_step box +-0.2. Before the fix the bound slacks were
 recomputed as z - lo, reached exactly 0 on strongly active bounds (mu ~ 1e-18) and the run
 ended in NaN; and the dual residual was judged against tol x (1 + |q|), which the rounding of
-H z alone exceeds. Checked against the KKT conditions and against L-BFGS-B's objective."""
+H z alone exceeds. Checked against the KKT conditions and against the optimum of an
+independent method: the same QP as a bounded least-squares problem (H = A^T A with A = [sqrt(2)
+J; I]), solved by scipy's active-set BVLS."""
 import numpy as np
 import pytest
-from scipy.optimize import minimize
+from scipy.optimize import lsq_linear
 
 from coordinator.sqp.qp import solve_qp
 
 
 def _problem(seed, N=200, k=60):
+    """(H, q, lo, hi, J): H = 2 J^T J + I of a random stiff J (k, N), q (N,), the +-0.2 box."""
     rng = np.random.default_rng(seed)
     J = rng.normal(size=(k, N)) * 10 ** rng.uniform(0, 4, size=(k, 1)) * 10 ** rng.uniform(-2, 1, size=(1, N))
-    return 2 * J.T @ J + np.eye(N), rng.normal(size=N) * 3, np.full(N, -0.2), np.full(N, 0.2)
+    return 2 * J.T @ J + np.eye(N), rng.normal(size=N) * 3, np.full(N, -0.2), np.full(N, 0.2), J
 
 
 @pytest.mark.parametrize("seed", [0, 1, 5])
 def test_stiff_box_qp_converges_to_its_kkt_point(seed):
-    H, q, lo, hi = _problem(seed)
+    H, q, lo, hi, J = _problem(seed)
     N = q.size
     r = solve_qp(H, q, np.zeros((0, N)), np.zeros(0), np.zeros((0, N)), np.zeros(0), lo, hi,
                  tol=1e-9, max_iter=200)
@@ -35,8 +38,12 @@ def test_stiff_box_qp_converges_to_its_kkt_point(seed):
     assert np.all(grad[at_lo] >= -1e-7 * scale) and np.all(grad[at_hi] <= 1e-7 * scale)
     assert at_lo.any() or at_hi.any()  # the box is active: the case that broke
 
+    # 0.5 z^T H z + q^T z = 0.5 |A z - b|^2 - 0.5 |q|^2 with A = [sqrt(2) J; I], b = [0; -q]
+    A = np.vstack([np.sqrt(2.0) * J, np.eye(N)])
+    b = np.concatenate([np.zeros(J.shape[0]), -q])
+    ref = lsq_linear(A, b, bounds=(lo, hi), method="bvls", tol=1e-14)
+
     def f(x):
-        return 0.5 * x @ H @ x + q @ x, H @ x + q
-    ref = minimize(f, np.zeros(N), jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                   options={"maxiter": 20000, "ftol": 1e-15, "gtol": 1e-12})
-    assert f(z)[0] <= ref.fun + 1e-9 * abs(ref.fun)
+        return 0.5 * x @ H @ x + q @ x
+    # within 1e-7 of the exact optimum (measured 1e-9 to 1.1e-8 relative over these seeds)
+    assert abs(f(z) - f(ref.x)) <= 1e-7 * abs(f(ref.x))
