@@ -157,23 +157,37 @@ def test_x0_from_is_checked(tmp_path, procs):
     assert "needs 12" in procs.log_of(c)
 
 
-def test_chain_script_runs_skips_and_resumes(tmp_path):
-    """deploy/walking/chain.sh on two small stages: runs both (the second warm-started from the
-    first), then a second call skips them; a stage with config.toml but no result.json is
-    resumed."""
+@pytest.fixture(scope="module")
+def solved_chain(tmp_path_factory):
+    """deploy/walking/chain.sh under `gaitopt solve` (one worker) on two small stages and a
+    NAME:CONFIG repeat: (base dir, env, command, first call's result, x_sha256 per stage as
+    first written). Shared by the script test and the services test (the reference bits)."""
     import os
-    import shutil
     import subprocess
 
     from helpers_proc import REPO
-    cdir = tmp_path / "stages"
+    root = tmp_path_factory.mktemp("chain")
+    cdir = root / "stages"
     cdir.mkdir()
     _write(cdir, "s1.toml", spread=0.5)
     _write(cdir, "s2.toml", spread=0.25)
     env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2 again:s2", X0="none")
-    base = tmp_path / "chain"
+    base = root / "chain"
     cmd = [str(REPO / "deploy" / "walking" / "chain.sh"), str(base), "--", "--workers", "1", "--quiet"]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    sha = {s: read_result(base / s)["x_sha256"] for s in ("s1", "s2", "again")
+           if (base / s / "result.json").exists()}
+    return {"base": base, "env": env, "cmd": cmd, "first": out, "sha": sha}
+
+
+def test_chain_script_runs_skips_and_resumes(solved_chain):
+    """deploy/walking/chain.sh on two small stages: runs both (the second warm-started from the
+    first), then a second call skips them; a stage with config.toml but no result.json is
+    resumed."""
+    import shutil
+    import subprocess
+
+    base, env, cmd, out = (solved_chain[k] for k in ("base", "env", "cmd", "first"))
     assert out.returncode == 0, out.stderr[-3000:]
     r1, r2 = read_result(base / "s1"), read_result(base / "s2")
     assert r1["success"] and r2["success"]
@@ -189,29 +203,20 @@ def test_chain_script_runs_skips_and_resumes(tmp_path):
     shutil.rmtree(base / "s2" / "checkpoints")
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "resuming" in out.stderr, out.stderr[-3000:]
-    assert read_result(base / "s2")["x_sha256"] == r2["x_sha256"]
+    assert read_result(base / "s2")["x_sha256"] == solved_chain["sha"]["s2"]
 
 
-def test_chain_as_services_gives_the_same_bits(tmp_path, procs):
+def test_chain_as_services_gives_the_same_bits(tmp_path, procs, solved_chain):
     """RUNNER=coordinator: each stage is the coordinator service alone, and one worker service
     (2 processes, started before the chain) serves both stages' runs in turn; the stages end
     with the same x_sha256 as the same chain under `gaitopt solve` (determinism across the
-    two ways of running it). A RUNNER that is neither is refused by name."""
-    import os
-    import signal
+    two ways of running it; solved_chain's first call). A RUNNER that is neither is refused by
+    name."""
     import subprocess
 
-    from helpers_proc import REPO
-    cdir = tmp_path / "stages"
-    cdir.mkdir()
-    _write(cdir, "s1.toml", spread=0.5)
-    _write(cdir, "s2.toml", spread=0.25)
-    script = str(REPO / "deploy" / "walking" / "chain.sh")
-    env = dict(os.environ, CONFIG_DIR=str(cdir), STAGES="s1 s2", X0="none")
-    ref = tmp_path / "solved"
-    out = subprocess.run([script, str(ref), "--", "--workers", "1", "--quiet"], env=env,
-                         capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
+    assert solved_chain["first"].returncode == 0, solved_chain["first"].stderr[-3000:]
+    script = solved_chain["cmd"][0]
+    env = dict(solved_chain["env"], STAGES="s1 s2")
     port = free_port()
     worker = procs.start("wsvc", "worker", "--connect", f"tcp/127.0.0.1:{port}", "--processes", "2",
                          "--id", "svc")
@@ -221,7 +226,7 @@ def test_chain_as_services_gives_the_same_bits(tmp_path, procs):
                          timeout=300)
     assert out.returncode == 0, out.stderr[-3000:] + procs.logs()
     for s in ("s1", "s2"):
-        assert read_result(base / s)["x_sha256"] == read_result(ref / s)["x_sha256"], s
+        assert read_result(base / s)["x_sha256"] == solved_chain["sha"][s], s
     log = procs.log_of(worker)
     assert log.count("serving run s1-") >= 1 and log.count("serving run s2-") >= 1, log
     worker.send_signal(signal.SIGTERM)
