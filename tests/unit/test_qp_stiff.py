@@ -13,16 +13,23 @@ from scipy.optimize import lsq_linear
 from coordinator.sqp.qp import solve_qp
 
 
-def _problem(seed, N=200, k=60):
-    """(H, q, lo, hi, J): H = 2 J^T J + I of a random stiff J (k, N), q (N,), the +-0.2 box."""
+def _jacobian_and_q(seed, N=200, k=60):
+    """A random stiff J (k, N) (row scales 1..1e4, column scales 0.01..10) and q (N,)."""
     rng = np.random.default_rng(seed)
     J = rng.normal(size=(k, N)) * 10 ** rng.uniform(0, 4, size=(k, 1)) * 10 ** rng.uniform(-2, 1, size=(1, N))
-    return 2 * J.T @ J + np.eye(N), rng.normal(size=N) * 3, np.full(N, -0.2), np.full(N, 0.2), J
+    return J, rng.normal(size=N) * 3
+
+
+def _problem(seed, N=200, k=60):
+    """(H, q, lo, hi): H = 2 J^T J + I of _jacobian_and_q's J, its q, the +-0.2 box."""
+    J, q = _jacobian_and_q(seed, N, k)
+    return 2 * J.T @ J + np.eye(N), q, np.full(N, -0.2), np.full(N, 0.2)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 5])
 def test_stiff_box_qp_converges_to_its_kkt_point(seed):
-    H, q, lo, hi, J = _problem(seed)
+    H, q, lo, hi = _problem(seed)
+    J, _ = _jacobian_and_q(seed)
     N = q.size
     r = solve_qp(H, q, np.zeros((0, N)), np.zeros(0), np.zeros((0, N)), np.zeros(0), lo, hi,
                  tol=1e-9, max_iter=200)
