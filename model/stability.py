@@ -48,10 +48,10 @@ LOADED_N = 1.0
 
 
 def one_point_criterion(w: float, k: float, c: float, dt: float) -> float:
-    """The larger of the two sides of (S1), c w dt and c w dt + k w dt^2 / 2 (dimensionless):
-    the explicit spring-damper step of one point is stable iff it is below 2.
-    w 1/kg, k N/m, c N s/m, dt s."""
-    return max(c * w * dt, c * w * dt + 0.5 * k * w * dt * dt)
+    """c w dt + k w dt^2 / 2 of (S1) (dimensionless; with k >= 0 it bounds c w dt too): the
+    explicit spring-damper step of one point is stable iff it is below 2.
+    w 1/kg, k N/m >= 0, c N s/m, dt s."""
+    return c * w * dt + 0.5 * k * w * dt * dt
 
 
 def contact_gains(params: contact.ContactParams, pos: np.ndarray, vel: np.ndarray,
@@ -178,19 +178,19 @@ def rollout_stability(problem, x: np.ndarray, every: int = 5) -> dict:
     continues the state of the last, and the probe restores the body). Returns per foot the
     largest spectral radius rho of its step map, the time (s) where it occurs, its growth rate
     log(rho) / dt (1/s, 0 unless unstable), and the fraction of samples with rho > 1 +
-    UNSTABLE_MARGIN; plus ``cost`` of the
-    rollout, ``samples`` and ``dt_s``.
+    UNSTABLE_MARGIN; plus ``cost`` of the rollout (a diverged one: the failed evaluation's cost),
+    ``samples`` and ``dt_s``.
     """
     sim, dt = problem.sim, problem.config.dt_s
     u_hist, a0 = problem._excitations(problem._check_x(x))
     init = problem.initial
     state = sim.start(init.q, init.qd, a0)
     worst = {name: {"rho": 1.0, "t_s": 0.0, "growth_per_s": 0.0, "unstable": 0} for name, _ in FEET}
-    n = 0
+    n, end = 0, None
     for k in range(0, problem.n_steps, every):
         if k > state.step:
             end, _ = sim.run(state, u_hist, k)
-            if end.diverged:
+            if end.diverged:  # finish from where it stopped: nothing left to probe
                 break
             state = end.state
         q, qd = sim.body.get_state()
@@ -203,7 +203,8 @@ def rollout_stability(problem, x: np.ndarray, every: int = 5) -> dict:
                 w.update(rho=r["rho"], t_s=k * dt,
                          growth_per_s=r["growth_per_s"] if r["rho"] > 1.0 + UNSTABLE_MARGIN else 0.0)
         n += 1
-    end, _ = sim.run(state, u_hist, problem.n_steps)
+    if end is None or not end.diverged:
+        end, _ = sim.run(state, u_hist, problem.n_steps)
     ev = problem._finish(end, a0, None) if problem.tracking is None else problem.evaluate(x)
     feet = {name: {"max_rho": w["rho"], "at_s": w["t_s"], "max_growth_per_s": w["growth_per_s"],
                    "unstable_fraction": w["unstable"] / max(n, 1)} for name, w in worst.items()}

@@ -151,7 +151,7 @@ def cmd_simulate(args) -> int:
         from .walkcheck import walk_check
         out["walk_check"] = walk_check(traj).to_json()
     if getattr(args, "stability", False):
-        out["stability"] = _stability(cfg, x)
+        out["stability"] = _stability(prob, x)
     if args.out:
         from .record import write_trajectory_mcap
         from .record_run import git_commit
@@ -182,18 +182,16 @@ def cmd_simulate(args) -> int:
     return 0 if ev.ok else 1
 
 
-def _stability(cfg, x: np.ndarray) -> dict:
-    """simulate --stability: the explicit contact step's spectral radius along the rollout
-    (model.stability) and the same controls at half the step (a step-size check)."""
+def _stability(prob, x: np.ndarray) -> dict:
+    """simulate --stability: the explicit contact step's spectral radius along the rollout of
+    the problem just simulated (model.stability; it starts its own rollout) and the same
+    controls at half the step (a step-size check)."""
     import dataclasses
 
     from model.problem import GaitProblem
     from model.stability import rollout_stability
-    prob = GaitProblem(cfg)
-    try:
-        out = rollout_stability(prob, x, every=max(1, int(round(0.005 / cfg.dt_s))))
-    finally:
-        prob.close()
+    cfg = prob.config
+    out = rollout_stability(prob, x, every=max(1, int(round(0.005 / cfg.dt_s))))
     half = GaitProblem(dataclasses.replace(cfg, dt_s=cfg.dt_s / 2))
     try:
         ev = half.evaluate(x)
