@@ -8,7 +8,6 @@ and ``log``.
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -43,7 +42,7 @@ class ResultIntake:
         if cred is None or keys.credential_of_identity(rec.identity) != cred:
             return None, (f"ResultMsg.token: the lease was given to a session of another worker "
                           f"credential than this result's key ({cred})", "result_wrong_credential")
-        return dataclasses.replace(r, worker_id=rec.identity), None
+        return m.answered_by(r, rec.identity), None
 
     def _take_worker_error(self, r: m.ResultMsg) -> m.Ack:
         """The worker could not evaluate (see protocol.messages.WORKER_ERROR): its jobs go back
@@ -63,14 +62,16 @@ class ResultIntake:
         self._update_jobs()
         return m.Ack(run_id=self.s.run_id, batch_id=r.batch_id, index=r.index, status="requeued")
 
-    def _result_error(self, r: m.ResultMsg) -> str:
-        """Why ``r`` must be refused ("" if it may be taken)."""
-        err = self._check_run_worker(r.run_id, r.worker_id)
+    def _result_error(self, r: m.ResultMsg, checked: bool = False) -> str:
+        """Why ``r`` must be refused ("" if it may be taken). checked: its run and worker id
+        are a ResultBatch's, checked once for the batch."""
+        err = "" if checked else self._check_run_worker(r.run_id, r.worker_id)
         spec = self.s.spec
         if not err and m.is_worker_error(r.ok, r.reason):
             return ""
         if not err:
-            field, why = value_error(spec, r.cost, r.eq, r.ineq, r.res, r.ok)
+            # finite: a decoded message holds finite numbers only (protocol.codec)
+            field, why = value_error(spec, r.cost, r.eq, r.ineq, r.res, r.ok, finite=True)
             if field:
                 err = f"ResultMsg.{field}: {why}"
             elif r.cpu_s < 0:
@@ -116,7 +117,7 @@ class ResultIntake:
                 err = (f"ResultBatch.results[{i}]: run/batch/worker ({r.run_id}, {r.batch_id}, {r.worker_id}) "
                        f"differ from the batch's ({rb.run_id}, {rb.batch_id}, {rb.worker_id})")
             else:
-                e = self._result_error(r)
+                e = self._result_error(r, checked=True)
                 err = f"ResultBatch.results[{i}]: {e}" if e else ""
         if err:
             return self._reject(inc, err)

@@ -6,6 +6,7 @@ simulation) are fields of ``Evaluation``, never exceptions.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Protocol
 
@@ -76,28 +77,40 @@ def perturb(x: np.ndarray, index: int, step: float) -> np.ndarray:
     return xp
 
 
-def value_error(sizes: Any, cost: float, eq, ineq, res, ok: bool = True) -> tuple[str, str]:
+def value_error(sizes: Any, cost: float, eq, ineq, res, ok: bool = True,
+                finite: bool = False) -> tuple[str, str]:
     """Why these values cannot be an evaluation of a problem of these ``sizes`` (anything with
     n_eq, n_ineq, n_res: a ProblemSpec, the optimizer's state), as (field, what is wrong), or
     ("", "") when they can: eq must be (n_eq,) and ineq (n_ineq,); an ok
     evaluation's res must be (n_res,) and every number of it finite (field "values"); a failed
     one (ok False) carries placeholders, whose sizes alone are checked. The one rule the worker
     (its problem's answers), the job server (answers off the wire) and the optimizer (what it
-    is told) apply, each wording the refusal for its side."""
-    eq, ineq = np.asarray(eq, dtype=np.float64), np.asarray(ineq, dtype=np.float64)
+    is told) apply, each wording the refusal for its side. finite=True: the numbers are known
+    to be finite already (decoded by protocol.codec, which refuses any other), so only the
+    sizes are checked."""
+    # (np.asarray only where a value is not a float64 array already, ndarray.all rather than
+    # np.all, and no finiteness test the codec made already: the job server runs this on
+    # every result it takes, where it was ~18 us of ~110 us per result)
+    eq, ineq = _f64(eq), _f64(ineq)
     if eq.shape != (sizes.n_eq,):
         return "eq", f"shape {eq.shape}, the problem has n_eq={sizes.n_eq}"
     if ineq.shape != (sizes.n_ineq,):
         return "ineq", f"shape {ineq.shape}, the problem has n_ineq={sizes.n_ineq}"
     if not ok:
         return "", ""
-    res = np.asarray(res, dtype=np.float64)
+    res = _f64(res)
     if res.shape != (sizes.n_res,):
         return "res", f"shape {res.shape}, the problem has n_res={sizes.n_res}"
-    if not (np.isfinite(cost) and np.all(np.isfinite(eq)) and np.all(np.isfinite(ineq))
-            and np.all(np.isfinite(res))):
+    if finite:
+        return "", ""
+    if not (math.isfinite(cost) and np.isfinite(eq).all() and np.isfinite(ineq).all()
+            and np.isfinite(res).all()):
         return "values", "non-finite value in an ok result"
     return "", ""
+
+
+def _f64(a) -> np.ndarray:
+    return a if type(a) is np.ndarray and a.dtype == np.float64 else np.asarray(a, dtype=np.float64)
 
 
 def failed(spec: ProblemSpec, reason: str, info: Mapping[str, float] | None = None) -> Evaluation:

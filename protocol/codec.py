@@ -381,9 +381,14 @@ def decode(data: bytes, expect: type | tuple[type, ...] | None = None):
             names = "|".join(c.__name__ for c in allowed)
             raise ProtocolError(f"header: got {_name(cls)}, expected {names}")
     r = _Reader(data, _HEADER.size)
-    kwargs = {}
+    # The message is built the way its frozen dataclass __init__ would (every field of the
+    # schema, no __post_init__: tests/unit/test_protocol.py holds both for every type), by
+    # filling its __dict__: __init__'s object.__setattr__ per field was a fifth of a decode.
+    msg = object.__new__(cls)
+    fields = msg.__dict__
     for fname, read, where, limit in _DECODE_PLAN[cls]:
-        kwargs[fname] = read(r, where, limit)
+        fields[fname] = read(r, where, limit)
+    fields["VERSION"] = version
     if r.pos != len(data):
         raise ProtocolError(f"{_name(cls)}: {len(data) - r.pos} trailing bytes after the last field")
-    return cls(**kwargs)
+    return msg

@@ -183,6 +183,17 @@ class ResultMsg:
     VERSION: int = VERSION
 
 
+def answered_by(r: ResultMsg, worker_id: str) -> ResultMsg:
+    """``r`` with ``worker_id`` replaced: what dataclasses.replace(r, worker_id=...) gives (a
+    shallow copy; ResultMsg has no __post_init__ to run), without its per-call field
+    introspection, which was ~7 us of the job server's ~110 us per result (it binds every
+    result to the holder of its lease token)."""
+    out = object.__new__(ResultMsg)
+    out.__dict__.update(r.__dict__)
+    out.__dict__["worker_id"] = worker_id
+    return out
+
+
 #: Reason prefix of a ResultMsg that reports a failure of the WORKER (the problem could not be
 #: built, an exception, a wrong-sized answer), not an outcome of the model at that x. The
 #: coordinator never accepts such a result as the job's answer: it requeues the job for

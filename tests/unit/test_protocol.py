@@ -128,6 +128,32 @@ def test_round_trip(msg):
     assert codec.encode(back) == data
 
 
+def test_decoded_messages_are_what_their_constructor_builds():
+    """decode fills a message's __dict__ instead of calling its __init__ (protocol.codec): that
+    is the same object only while every message type's schema names all its fields and no type
+    has a __post_init__. Both are held here; the instance dicts are compared whole (nested
+    messages included, through their own decode)."""
+    for cls, schema in codec.SCHEMA.items():
+        names = [f.name for f in dataclasses.fields(cls) if f.name != "VERSION"]
+        assert names == [n for n, _ in schema], cls.__name__
+        assert not hasattr(cls, "__post_init__"), cls.__name__
+        assert cls.__dataclass_params__.frozen, cls.__name__
+
+    def built(msg):  # the message through its constructor, from its own field values
+        return type(msg)(**{f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)})
+
+    for msg in SAMPLES:
+        back = codec.decode(codec.encode(msg))
+        again = built(back)
+        assert list(vars(back)) == list(vars(again)), type(msg).__name__
+        assert _same(back, again) and back.VERSION == again.VERSION == m.VERSION
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            back.VERSION = 0
+    r = m.answered_by(SAMPLES[8], "w-2.0123456789abcdef")
+    assert vars(r) == {**vars(dataclasses.replace(SAMPLES[8], worker_id="w-2.0123456789abcdef"))}
+    assert SAMPLES[8].worker_id == "w-1"  # a copy: the original is unchanged
+
+
 def test_every_message_type_is_sampled():
     assert {type(s) for s in SAMPLES} == set(m.MESSAGE_TYPES) == set(codec.TYPE_IDS)
 
