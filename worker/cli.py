@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="worker id (default host-pid; with --processes N, NAME-0 .. NAME-N-1)")
     p.add_argument("--max-jobs", type=int, default=64, metavar="K",
                    help="jobs asked per lease (the coordinator caps it at its batch_size; default 64)")
+    p.add_argument("--reopen-after", type=float, default=60.0, metavar="S",
+                   help="reopen the zenoh session after S seconds of queries without any reply "
+                        "(a wedged transport never recovers by itself; default 60, 0 = never)")
     p.add_argument("--verbose", action="store_true", help="log connection attempts and shutdown")
     p.add_argument("--site", default=None, metavar="DIR",
                    help="site directory (`gaitopt site init`): TLS with the worker certificate "
@@ -42,6 +45,8 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--processes must be >= 1 (or 0 = one per CPU), got {args.processes}")
     if args.max_jobs < 1:
         raise ConfigError(f"--max-jobs must be >= 1, got {args.max_jobs}")
+    if not args.reopen_after >= 0:  # (NaN too)
+        raise ConfigError(f"--reopen-after must be >= 0 s (0 = never), got {args.reopen_after}")
     wid = args.id or default_worker_id()
     try:
         keys.check_id(wid, "--id")
@@ -53,6 +58,6 @@ def _run(args: argparse.Namespace) -> int:
         site.check("worker")
     site_mod.check_endpoints(tuple(args.connect), site, args.insecure)
     cfg = WorkerConfig(connect=tuple(args.connect), worker_id=wid, host=socket.gethostname(),
-                       max_jobs=args.max_jobs, verbose=args.verbose,
+                       max_jobs=args.max_jobs, verbose=args.verbose, reopen_after_s=args.reopen_after,
                        site=str(site.dir) if site else "", insecure=args.insecure)
     return run_pool(cfg, args.processes)

@@ -17,6 +17,7 @@ import re
 import secrets
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -39,6 +40,9 @@ RESULT_FLUSH_S = 0.5
 STOP_GRACE_S = 100.0
 #: a worker refused for its floating-point environment asks again after this, s
 NUMERICS_RETRY_S = 5.0
+#: s an abandoned session's close may take (in a thread of its own) before the worker goes on
+#: without waiting for it: a wedged transport can hold zenoh's close as long as it holds reads
+ABANDON_CLOSE_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,7 @@ class WorkerConfig:
     verbose: bool = False
     site: str = ""  # site directory: TLS with the worker certificate + access control
     insecure: bool = False  # allow plain tcp/ on a non-loopback address
+    reopen_after_s: float = 60.0
 
 
 def default_worker_id(suffix: str = "") -> str:
@@ -110,6 +115,8 @@ class Worker:
         self.ctx: BatchContext | None = None
         self.jobs_done = 0
         self._lease_failures = 0  # lease requests in a row without a reply
+        self._failing_since: float | None = None  # when the first query of a streak without reply was sent
+        self.reopened = 0  # sessions renewed by the reopen_after_s watchdog
         self._error_backoff = _Backoff(0.5, max(0.5, config.backoff_max_s))
 
     def log(self, text: str, always: bool = True) -> None:
@@ -138,15 +145,47 @@ class Worker:
         return False
 
     def _query(self, key: str, msg, expect, timeout: float | None = None):
-        """Send msg, decode the reply as one of ``expect`` (+ ErrorReply); None on no reply."""
+        """Send msg, decode the reply as one of ``expect`` (+ ErrorReply); None on no reply
+        (after reopen_after_s of those in a row, the session is renewed first)."""
+        if self.session is None:  # a renewal that was stopped before it connected
+            return None
+        sent = time.monotonic()
         rep = self.session.request(key, codec.encode(msg), timeout or self.cfg.request_timeout_s)
         if rep.data is None:
+            if self._failing_since is None:
+                self._failing_since = sent
+            silent = time.monotonic() - self._failing_since
+            if 0 < self.cfg.reopen_after_s <= silent and not self.stop.is_set():
+                self._renew_session(silent, rep.reason)
             return None
+        self._failing_since = None
         try:
             return codec.decode(rep.data, expect + (m.ErrorReply,))
         except codec.ProtocolError as exc:
             self.log(f"bad reply on {key}: {exc}")
             return None
+
+    def _renew_session(self, silent_s: float, reason: str) -> None:
+        """Close the session (in a thread of its own, waited for ABANDON_CLOSE_S at most) and
+        open a new one, with our liveliness token for the run we serve declared on it. Nothing
+        the run depends on is lost: our identity (key) stays, jobs leased to us are requeued
+        by the coordinator when the old token goes, and results still to deliver are sent
+        again over the new session (the coordinator answers them as usual: accepted, late or
+        duplicate)."""
+        self.reopened += 1
+        self.log(f"no reply from the coordinator for {silent_s:.0f} s ({reason}); reopening the "
+                 f"zenoh session (a wedged transport does not recover by itself)")
+        old, self.session, self.token = self.session, None, None
+        closer = threading.Thread(target=old.close, name="close-abandoned", daemon=True)
+        closer.start()
+        closer.join(ABANDON_CLOSE_S)
+        if closer.is_alive():
+            self.log(f"the old session did not close within {ABANDON_CLOSE_S:g} s; left behind")
+        self._failing_since = None
+        if not self._open():
+            return  # stopped meanwhile; run() ends and closes nothing more
+        if self.run_id is not None:
+            self.token = self.session.token(keys.worker_token(self.run_id, self.identity, self.cred))
 
     def _discover(self) -> bool:
         info = self._query(keys.RUN, m.RunQuery(worker_id=self.cfg.worker_id), (m.RunInfo,),
@@ -311,7 +350,8 @@ class Worker:
         finally:
             self.log(f"stopping ({self.stop.signal_name or 'done'}); {self.jobs_done} jobs accepted",
                      always=self.cfg.verbose or bool(self.stop.signal_name))
-            self.session.close()
+            if self.session is not None:
+                self.session.close()
         return 0
 
     def _request_lease(self):

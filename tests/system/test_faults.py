@@ -111,6 +111,42 @@ def test_coordinator_killed_and_resumed(tmp_path, procs, reference):
     assert "resuming from" in log, log
     assert all(w.poll() is None for w in workers)  # the workers carried on without restart
 
+def test_a_worker_without_replies_reopens_its_session_and_serves_on(tmp_path, procs, reference):
+    """--reopen-after S: a worker whose queries get no reply for S s closes its zenoh session
+    and opens a new one. (Why: after both ends were frozen at once, one of two workers here
+    kept a transport that zenoh still called open while neither end read it: it never
+    recovered by itself.) The coordinator is frozen past a query's 10 s timeout: the watchdog
+    worker renews its session meanwhile, and once thawed it serves on over the new session
+    (same identity, more jobs accepted) to the reference bits; a worker with the watchdog off
+    (0) never renews."""
+    port = free_port()
+    run_dir = tmp_path / "run"
+    coord = start_coordinator(procs, "coord", run_dir, port, *hs071_config(tmp_path), "--eval-delay", "0.2")
+    renewing = start_worker(procs, "renewing", port, "--reopen-after", "3")
+    plain = start_worker(procs, "plain", port, "--reopen-after", "0")
+    client = StatusClient(f"tcp/127.0.0.1:{port}")
+    try:
+        def done_by(d, wid):
+            return sum(w["jobs_done"] for w in d["workers"] if w["id"] == wid)
+        before = status_until(client, lambda d: d["iteration"] >= 1 and done_by(d, "renewing") > 0,
+                              "iteration 1 with a result of the renewing worker", procs)
+        coord.send_signal(signal.SIGSTOP)
+        try:
+            wait_for(lambda: "reopening the zenoh session" in procs.log_of(renewing),
+                     "the renewing worker to reopen its session", timeout=60.0, procs=procs)
+        finally:
+            coord.send_signal(signal.SIGCONT)
+        status_until(client, lambda d: done_by(d, "renewing") > done_by(before, "renewing") + 1
+                      and any(w["id"] == "renewing" and w["alive"] for w in d["workers"]),
+                      "more results of the renewing worker, over its new session", procs)
+    finally:
+        client.close()
+    assert wait_exit(coord, procs=procs) == 0, procs.logs()
+    assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
+    assert renewing.poll() is None and plain.poll() is None  # both carried on
+    assert "reopening" not in procs.log_of(plain), procs.log_of(plain)
+
+
 def test_worker_joining_mid_run_gets_work(tmp_path, procs, reference):
     port = free_port()
     run_dir = tmp_path / "run"
