@@ -22,8 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-jobs", type=int, default=64, metavar="K",
                    help="jobs asked per lease (the coordinator caps it at its batch_size; default 64)")
     p.add_argument("--reopen-after", type=float, default=60.0, metavar="S",
-                   help="reopen the zenoh session after S seconds of queries without any reply "
-                        "(a wedged transport never recovers by itself; default 60, 0 = never)")
+                   help="reopen the zenoh session after S seconds of queries that ran into their "
+                        "10 s timeout unanswered (a wedged transport never recovers by itself; "
+                        "default 60, 0 = never, else >= 10)")
     p.add_argument("--verbose", action="store_true", help="log connection attempts and shutdown")
     p.add_argument("--site", default=None, metavar="DIR",
                    help="site directory (`gaitopt site init`): TLS with the worker certificate "
@@ -45,8 +46,9 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--processes must be >= 1 (or 0 = one per CPU), got {args.processes}")
     if args.max_jobs < 1:
         raise ConfigError(f"--max-jobs must be >= 1, got {args.max_jobs}")
-    if not args.reopen_after >= 0:  # (NaN too)
-        raise ConfigError(f"--reopen-after must be >= 0 s (0 = never), got {args.reopen_after}")
+    if not (args.reopen_after == 0 or args.reopen_after >= WorkerConfig.request_timeout_s):  # (NaN too)
+        raise ConfigError(f"--reopen-after must be 0 (never) or >= the {WorkerConfig.request_timeout_s:g} s "
+                          f"query timeout, got {args.reopen_after}")
     wid = args.id or default_worker_id()
     try:
         keys.check_id(wid, "--id")

@@ -43,6 +43,8 @@ NUMERICS_RETRY_S = 5.0
 #: s an abandoned session's close may take (in a thread of its own) before the worker goes on
 #: without waiting for it: a wedged transport can hold zenoh's close as long as it holds reads
 ABANDON_CLOSE_S = 10.0
+#: a failed query that took at least this fraction of its timeout ran into it (see reopen_after_s)
+TIMED_OUT = 0.9
 
 
 @dataclass(frozen=True)
@@ -50,7 +52,14 @@ class WorkerConfig:
     """connect: zenoh endpoints of the coordinator (or a router), e.g. ("tcp/127.0.0.1:7447",).
     worker_id: unique name (key chars only). max_jobs: jobs asked per lease (the coordinator
     caps it at its batch_size). request_timeout_s: per query, s. backoff_max_s: longest wait
-    between attempts while the coordinator is unreachable, s."""
+    between attempts while the coordinator is unreachable, s. reopen_after_s: s of queries
+    that ran into their timeout without a reply (from the send of the first of them on, none
+    answered since) after which the worker closes its zenoh session and opens a new one,
+    default 60, 0 = never, else at least request_timeout_s: a transport wedged inside zenoh
+    (one of two workers here, after both ends were frozen at once; zenoh issues 1886, 2806)
+    stays "connected", takes queries and never answers them, for good. Queries that fail at
+    once (nothing answers: the coordinator is down and zenoh knows it) neither start nor end
+    such a stretch; zenoh reconnects those sessions by itself."""
 
     connect: tuple[str, ...]
     worker_id: str
@@ -92,6 +101,9 @@ class Worker:
         module-level function: spawned children import it). open_session: the session opener
         (``protocol.site.open_role_session``'s signature; an in-process transport in tests)."""
         keys.check_id(config.worker_id, "worker id")
+        if not (config.reopen_after_s == 0 or config.reopen_after_s >= config.request_timeout_s):
+            raise ValueError(f"WorkerConfig.reopen_after_s: {config.reopen_after_s} s; must be 0 (never) "
+                             f"or at least request_timeout_s ({config.request_timeout_s} s)")
         self.cfg = config
         # This process's secret: sent only in lease requests; the coordinator knows us by
         # the identity derived from it (protocol/messages.py, "Binding").
@@ -115,7 +127,7 @@ class Worker:
         self.ctx: BatchContext | None = None
         self.jobs_done = 0
         self._lease_failures = 0  # lease requests in a row without a reply
-        self._failing_since: float | None = None  # when the first query of a streak without reply was sent
+        self._failing_since: float | None = None  # send time of the first timed-out query since a reply
         self.reopened = 0  # sessions renewed by the reopen_after_s watchdog
         self._error_backoff = _Backoff(0.5, max(0.5, config.backoff_max_s))
 
@@ -146,17 +158,20 @@ class Worker:
 
     def _query(self, key: str, msg, expect, timeout: float | None = None):
         """Send msg, decode the reply as one of ``expect`` (+ ErrorReply); None on no reply
-        (after reopen_after_s of those in a row, the session is renewed first)."""
+        (queries that time out for reopen_after_s renew the session first: WorkerConfig)."""
         if self.session is None:  # a renewal that was stopped before it connected
             return None
+        timeout = timeout or self.cfg.request_timeout_s
         sent = time.monotonic()
-        rep = self.session.request(key, codec.encode(msg), timeout or self.cfg.request_timeout_s)
+        rep = self.session.request(key, codec.encode(msg), timeout)
         if rep.data is None:
-            if self._failing_since is None:
-                self._failing_since = sent
-            silent = time.monotonic() - self._failing_since
-            if 0 < self.cfg.reopen_after_s <= silent and not self.stop.is_set():
-                self._renew_session(silent, rep.reason)
+            now = time.monotonic()
+            if now - sent >= TIMED_OUT * timeout:  # it went out and nothing came back
+                if self._failing_since is None:
+                    self._failing_since = sent
+                silent = now - self._failing_since
+                if 0 < self.cfg.reopen_after_s <= silent and not self.stop.is_set():
+                    self._renew_session(silent, rep.reason)
             return None
         self._failing_since = None
         try:
@@ -185,7 +200,12 @@ class Worker:
         if not self._open():
             return  # stopped meanwhile; run() ends and closes nothing more
         if self.run_id is not None:
-            self.token = self.session.token(keys.worker_token(self.run_id, self.identity, self.cred))
+            try:
+                self.token = self.session.token(keys.worker_token(self.run_id, self.identity, self.cred))
+            except Exception as exc:  # noqa: BLE001 - the run is looked up (and the token declared) again
+                self.log(f"could not declare our liveliness token on the new session ({exc}); "
+                         "looking the run up again")
+                self.run_id, self.ctx = None, None
 
     def _discover(self) -> bool:
         info = self._query(keys.RUN, m.RunQuery(worker_id=self.cfg.worker_id), (m.RunInfo,),
@@ -348,7 +368,8 @@ class Worker:
                 back.reset()
                 self._take(rep)
         finally:
-            self.log(f"stopping ({self.stop.signal_name or 'done'}); {self.jobs_done} jobs accepted",
+            renewed = f"; session reopened {self.reopened} time(s)" if self.reopened else ""
+            self.log(f"stopping ({self.stop.signal_name or 'done'}); {self.jobs_done} jobs accepted{renewed}",
                      always=self.cfg.verbose or bool(self.stop.signal_name))
             if self.session is not None:
                 self.session.close()

@@ -5,6 +5,7 @@ all of them. (Split from test_system.py.)"""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -111,40 +112,71 @@ def test_coordinator_killed_and_resumed(tmp_path, procs, reference):
     assert "resuming from" in log, log
     assert all(w.poll() is None for w in workers)  # the workers carried on without restart
 
-def test_a_worker_without_replies_reopens_its_session_and_serves_on(tmp_path, procs, reference):
-    """--reopen-after S: a worker whose queries get no reply for S s closes its zenoh session
-    and opens a new one. (Why: after both ends were frozen at once, one of two workers here
-    kept a transport that zenoh still called open while neither end read it: it never
-    recovered by itself.) The coordinator is frozen past a query's 10 s timeout: the watchdog
-    worker renews its session meanwhile, and once thawed it serves on over the new session
-    (same identity, more jobs accepted) to the reference bits; a worker with the watchdog off
-    (0) never renews."""
+def test_a_worker_whose_queries_go_unanswered_reopens_its_session(tmp_path, procs):
+    """--reopen-after S over real zenoh. (Why: after both ends were frozen at once, one of two
+    workers here kept a transport that zenoh still called open, that took its queries and
+    that neither end read any more; it never recovered by itself.) The coordinator here is a
+    stand-in on a real session that finds the run for the worker but takes its lease requests
+    without ever answering them, so they run into their 10 s timeout over a link that stays up,
+    as on that wedged transport. With S = 10 the worker closes its session after the first
+    such timeout and opens a new one: its liveliness token goes and comes back (the new
+    session's), and the stand-in hears the worker's queries again, over the new session. A
+    worker with S = 0 keeps its session. Tokens, queries and the worker's log are observed
+    from outside; the mechanics alone are tests/unit/test_worker_reopen.py."""
+    import queue
+    import time
+
+    from protocol import codec, keys
+    from protocol import messages as m
+    from protocol.session import LivelinessEvent
+    from protocol.transport import open_session
+
     port = free_port()
-    run_dir = tmp_path / "run"
-    coord = start_coordinator(procs, "coord", run_dir, port, *hs071_config(tmp_path), "--eval-delay", "0.2")
-    renewing = start_worker(procs, "renewing", port, "--reopen-after", "3")
-    plain = start_worker(procs, "plain", port, "--reopen-after", "0")
-    client = StatusClient(f"tcp/127.0.0.1:{port}")
-    try:
-        def done_by(d, wid):
-            return sum(w["jobs_done"] for w in d["workers"] if w["id"] == wid)
-        before = status_until(client, lambda d: d["iteration"] >= 1 and done_by(d, "renewing") > 0,
-                              "iteration 1 with a result of the renewing worker", procs)
-        coord.send_signal(signal.SIGSTOP)
-        try:
-            wait_for(lambda: "reopening the zenoh session" in procs.log_of(renewing),
-                     "the renewing worker to reopen its session", timeout=60.0, procs=procs)
-        finally:
-            coord.send_signal(signal.SIGCONT)
-        status_until(client, lambda d: done_by(d, "renewing") > done_by(before, "renewing") + 1
-                      and any(w["id"] == "renewing" and w["alive"] for w in d["workers"]),
-                      "more results of the renewing worker, over its new session", procs)
-    finally:
-        client.close()
-    assert wait_exit(coord, procs=procs) == 0, procs.logs()
-    assert read_result(run_dir)["x_sha256"] == reference["x_sha256"]
-    assert renewing.poll() is None and plain.poll() is None  # both carried on
-    assert "reopening" not in procs.log_of(plain), procs.log_of(plain)
+    inbox: queue.Queue = queue.Queue()
+    held, events, asked = [], [], []  # unanswered queries; (alive, worker); (time, tag, worker)
+    with open_session("peer", listen=(f"tcp/127.0.0.1:{port}",)) as s:
+        s.serve(keys.RUN, "run", inbox)
+        s.serve(keys.lease_all("r1"), "lease", inbox)
+        s.watch_liveliness(keys.workers_all("r1"), "live", inbox)
+        renewing = start_worker(procs, "renewing", port, "--reopen-after", "10")
+        plain = start_worker(procs, "plain", port, "--reopen-after", "0")
+
+        def pump(until):
+            while True:
+                try:
+                    item = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    if until():
+                        return
+                    continue
+                if isinstance(item, LivelinessEvent):
+                    events.append((item.alive, keys.worker_of_token(item.key)[1].split(".")[0]))
+                elif item.tag == "run":
+                    asked.append((time.monotonic(), "run", codec.decode(item.payload).worker_id))
+                    item.reply(codec.encode(m.RunInfo(run_id="r1", problem="hs071", state="running")))
+                else:  # a lease request: taken, never answered
+                    asked.append((time.monotonic(), "lease", codec.decode(item.payload).worker_id))
+                    held.append(item)
+
+        def renewed():
+            return [e for e in events if e[1] == "renewing"] == [(True, "renewing"), (False, "renewing"),
+                                                                 (True, "renewing")]
+        deadline = time.monotonic() + 60.0
+        pump(lambda: renewed() or time.monotonic() > deadline)
+        assert renewed(), (events, procs.logs())
+        back = time.monotonic()
+        pump(lambda: any(t > back and w == "renewing" for t, _, w in asked) or time.monotonic() > deadline)
+        assert any(t > back and w == "renewing" for t, _, w in asked), (asked, procs.logs())
+        for item in held:
+            item.drop()
+    assert "reopening the zenoh session" in procs.log_of(renewing)
+    assert [e for e in events if e[1] == "plain"] == [(True, "plain")], events  # never renewed
+    assert "reopening" not in procs.log_of(plain)
+    for w in (renewing, plain):
+        w.send_signal(signal.SIGTERM)
+        assert wait_exit(w, procs=procs) == 0, procs.logs()
+    # (it went on renewing while nothing answered, once per 10 s stretch)
+    assert re.search(r"session reopened [1-9]\d* time\(s\)", procs.log_of(renewing)), procs.log_of(renewing)
 
 
 def test_worker_joining_mid_run_gets_work(tmp_path, procs, reference):
