@@ -87,6 +87,40 @@ if not r.get("success"):
     sys.exit(1)
 PY
 }
+# contact_check DIR STAGE: the explicit contact step's stability along the stage's x (`gaitopt
+# simulate --stability`, ~10 s, kept in DIR/stability.json); a warning where the step
+# amplifies perturbations: finite differences there are unreliable and the stages after it
+# can stall (README, "Where the mission stands"). It never stops the chain.
+contact_check() {
+    if [ ! -f "$1/stability.json" ]; then
+        .venv/bin/gaitopt simulate --config "$1/config.toml" --controls "$1/result.json" \
+            --stability --json > "$1/stability.json.part" 2> /dev/null || true  # (1: a fall; the JSON says)
+        if [ -s "$1/stability.json.part" ]; then mv "$1/stability.json.part" "$1/stability.json"
+        else rm -f "$1/stability.json.part"; fi
+    fi
+    .venv/bin/python - "$1" "$2" <<'PY' || true
+import json, sys
+where, stage = sys.argv[1], sys.argv[2]
+try:
+    st = json.load(open(f"{where}/stability.json"))["stability"]
+    feet = st["feet"]
+except (OSError, ValueError, KeyError, TypeError):
+    print(f"chain: {stage}: contact step not checked (`gaitopt simulate --config {where}/config.toml "
+          f"--controls {where}/result.json --stability` says why)", file=sys.stderr)
+    sys.exit(0)
+bad = {f: r for f, r in feet.items() if r["max_growth_per_s"] > 0}
+worst = max(r["max_rho"] for r in feet.values())
+if bad:
+    said = "; ".join(f"{f} foot: spectral radius {r['max_rho']:.3f} at t = {r['at_s']:.3f} s, "
+                     f"perturbations grow {r['max_growth_per_s']:.0f}/s" for f, r in bad.items())
+    print(f"chain: WARNING: {stage}'s x passes through an unstable explicit contact step ({said}); "
+          "finite differences there are unreliable and later stages may stall: a smaller "
+          "[gait.contact] b_max or [gait] dt_s keeps the step stable (README)", file=sys.stderr)
+else:
+    print(f"chain: {stage}: contact step stable along its x (largest spectral radius {worst:.4f})",
+          file=sys.stderr)
+PY
+}
 prev=""
 first=1
 for entry in $stages; do
@@ -120,6 +154,9 @@ for entry in $stages; do
     fi
     if [ -f "$dir/result.json" ] && ! why=$(succeeded "$dir/result.json"); then
         echo "chain: $stage ended without success ($why); the chain goes on from its end" >&2
+    fi
+    if [ -f "$dir/result.json" ] && grep -q '^problem = "gait"' "$dir/config.toml" 2> /dev/null; then
+        contact_check "$dir" "$stage"
     fi
     prev="$dir"
 done

@@ -24,13 +24,17 @@ def _gait_config(path: str | None):
 
 
 def load_controls(path: str, n: int) -> np.ndarray:
-    """A controls file: .npy float64 vector of n values in [0, 1]; clear errors otherwise."""
-    try:
-        x = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: controls file not found") from None
-    except ValueError as exc:
-        raise ConfigError(f"{path}: not a .npy array file ({exc})") from None
+    """A controls file: .npy float64 vector of n values in [0, 1], or a run's result.json (its
+    "x", written exactly: JSON floats round-trip); clear errors otherwise."""
+    if str(path).endswith(".json"):
+        x = _result_x(path)
+    else:
+        try:
+            x = np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: controls file not found") from None
+        except ValueError as exc:
+            raise ConfigError(f"{path}: not a .npy array file ({exc})") from None
     if x.dtype != np.float64 or x.shape != (n,):
         raise ConfigError(f"{path}: controls must be a float64 vector of shape ({n},), got {x.dtype} {x.shape}")
     bad = np.flatnonzero(~np.isfinite(x) | (x < 0) | (x > 1))
@@ -120,6 +124,20 @@ def cmd_info(args) -> int:
             print(f"{k:>14}: {info[k]}")
         print(f"{'layout':>14}: {info['controls_layout']}")
     return 0
+
+
+def _result_x(path: str) -> np.ndarray:
+    try:
+        doc = json.loads(open(path).read())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: controls file not found") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a readable JSON file ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("x"), list) \
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in doc["x"]):
+        raise ConfigError(f"{path}: expected a run's result.json with its controls as a list of numbers "
+                          f"under \"x\"")
+    return np.array(doc["x"], dtype=np.float64)
 
 
 def cmd_simulate(args) -> int:
@@ -295,7 +313,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     gs.set_defaults(func=cmd_guess)
     sim = sub.add_parser("simulate", help="simulate one half cycle and print cost and constraints")
     sim.add_argument("--config", help="run TOML with a [gait] section")
-    sim.add_argument("--controls", help=".npy float64 vector of the 810 controls (default: the initial guess)")
+    sim.add_argument("--controls", help=".npy float64 vector of the 810 controls, or a run's result.json "
+                                        "(its x; default: the initial guess)")
     sim.add_argument("--out", help="write the trajectory as MCAP here")
     sim.add_argument("--json", action="store_true")
     sim.add_argument("--stability", action="store_true",

@@ -174,3 +174,48 @@ def test_chain_makes_its_guess_on_the_first_stages_model(tmp_path):
     made = (base / "guess.npy").read_bytes()
     assert made == (tmp_path / "soft.npy").read_bytes() != (tmp_path / "default.npy").read_bytes()
     assert (tmp_path / "track.npy").read_bytes() == (tmp_path / "default.npy").read_bytes()
+
+
+def test_chain_checks_each_gait_stages_contact_step(tmp_path):
+    """After a gait stage, chain.sh reports the explicit contact step's stability along its x
+    (`gaitopt simulate --stability` on the stage's config and result.json, kept in
+    stability.json): the published controls on their own model are stable (largest spectral
+    radius 1.0000, tests/sim/test_contact_stability.py); with b_max = 530 N s/m they pass an
+    unstable step early in the first stance (that test: 1.30 per step at t = 50 ms, predicted and
+    measured), and the chain warns, naming the foot, the radius and the time the tool found.
+    A stage of another problem is not checked."""
+    import json
+    import subprocess
+
+    import numpy as np
+    root = WALKING.parents[1]
+    x = np.load(root / "results" / "walking" / "controls.npy").tolist()
+    published = (root / "results" / "walking" / "config.toml").read_text()
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "s.toml").write_text('problem = "gait"\n')
+    base = tmp_path / "runs"
+    for name, extra in (("soft", ""), ("stiff", "\n[gait.contact]\nb_max = 530.0\n"), ("other", None)):
+        (base / name).mkdir(parents=True)
+        (base / name / "result.json").write_text(json.dumps({"success": True, "x": x}))
+        (base / name / "config.toml").write_text('problem = "hs071"\n' if extra is None else published + extra)
+    env = {**__import__("os").environ, "STAGES": "soft:s stiff:s other:s", "CONFIG_DIR": str(conf),
+           "X0": "none"}
+    out = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "chain: soft: contact step stable along its x (largest spectral radius 1.0000)" in out.stderr, out.stderr
+    warn = re.search(r"chain: WARNING: stiff's x passes through an unstable explicit contact step "
+                     r"\((\w+) foot: spectral radius ([\d.]+) at t = ([\d.]+) s", out.stderr)
+    assert warn, out.stderr
+    feet = json.loads((base / "stiff" / "stability.json").read_text())["stability"]["feet"]
+    r = feet[warn.group(1)]  # the line says what the tool found for that foot
+    assert r["max_growth_per_s"] > 0 and f"{r['max_rho']:.3f}" == warn.group(2) > "1.0", (r, warn.group(0))
+    assert f"{r['at_s']:.3f}" == warn.group(3) and r["at_s"] < 0.1, (r, warn.group(0))  # in the first stance
+    assert "chain: other:" not in out.stderr and "WARNING: other" not in out.stderr, out.stderr
+    for name in ("soft", "stiff"):
+        assert json.loads((base / name / "stability.json").read_text())["stability"]["feet"]
+    assert not (base / "other" / "stability.json").exists()
+    again = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,  # kept: not recomputed
+                           capture_output=True, text=True, timeout=120)
+    assert warn.group(0) in again.stderr
