@@ -156,7 +156,11 @@ for entry in $stages; do
         echo "chain: $stage ended without success ($why); the chain goes on from its end" >&2
     fi
     if [ -f "$dir/result.json" ] && grep -q '^problem = "gait"' "$dir/config.toml" 2> /dev/null; then
-        contact_check "$dir" "$stage"
+        if grep -q '^shooting_nodes = \[ *[0-9]' "$dir/config.toml"; then
+            echo "chain: $stage: contact step not checked (a multiple-shooting stage: its x holds states too)" >&2
+        else
+            contact_check "$dir" "$stage"
+        fi
     fi
     prev="$dir"
 done

@@ -183,7 +183,8 @@ def test_chain_checks_each_gait_stages_contact_step(tmp_path):
     radius 1.0000, tests/sim/test_contact_stability.py); with b_max = 530 N s/m they pass an
     unstable step early in the first stance (that test: 1.30 per step at t = 50 ms, predicted and
     measured), and the chain warns, naming the foot, the radius and the time the tool found.
-    A stage of another problem is not checked."""
+    A stage of another problem is not checked, nor a multiple-shooting one (its x holds states
+    too), which the chain says."""
     import json
     import subprocess
 
@@ -195,11 +196,15 @@ def test_chain_checks_each_gait_stages_contact_step(tmp_path):
     conf.mkdir()
     (conf / "s.toml").write_text('problem = "gait"\n')
     base = tmp_path / "runs"
-    for name, extra in (("soft", ""), ("stiff", "\n[gait.contact]\nb_max = 530.0\n"), ("other", None)):
+    shooting = published.replace("shooting_nodes = []", "shooting_nodes = [4, 7, 10]", 1)
+    assert shooting != published
+    for name, extra in (("soft", ""), ("stiff", "\n[gait.contact]\nb_max = 530.0\n"), ("other", None),
+                        ("shoot", "")):
         (base / name).mkdir(parents=True)
         (base / name / "result.json").write_text(json.dumps({"success": True, "x": x}))
-        (base / name / "config.toml").write_text('problem = "hs071"\n' if extra is None else published + extra)
-    env = {**__import__("os").environ, "STAGES": "soft:s stiff:s other:s", "CONFIG_DIR": str(conf),
+        (base / name / "config.toml").write_text('problem = "hs071"\n' if extra is None else
+                                                 (shooting if name == "shoot" else published) + extra)
+    env = {**__import__("os").environ, "STAGES": "soft:s stiff:s other:s shoot:s", "CONFIG_DIR": str(conf),
            "X0": "none"}
     out = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,
                          capture_output=True, text=True, timeout=600)
@@ -216,6 +221,7 @@ def test_chain_checks_each_gait_stages_contact_step(tmp_path):
     for name in ("soft", "stiff"):
         assert json.loads((base / name / "stability.json").read_text())["stability"]["feet"]
     assert not (base / "other" / "stability.json").exists()
+    assert "chain: shoot: contact step not checked (a multiple-shooting stage" in out.stderr, out.stderr
     again = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,  # kept: not recomputed
                            capture_output=True, text=True, timeout=120)
     assert warn.group(0) in again.stderr
