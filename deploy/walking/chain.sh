@@ -99,7 +99,7 @@ contact_check() {
         else rm -f "$1/stability.json.part"; fi
     fi
     .venv/bin/python - "$1" "$2" <<'PY' || true
-import json, sys
+import json, math, sys
 where, stage = sys.argv[1], sys.argv[2]
 try:
     st = json.load(open(f"{where}/stability.json"))["stability"]
@@ -108,7 +108,12 @@ except (OSError, ValueError, KeyError, TypeError):
     print(f"chain: {stage}: contact step not checked (`gaitopt simulate --config {where}/config.toml "
           f"--controls {where}/result.json --stability` says why)", file=sys.stderr)
     sys.exit(0)
-bad = {f: r for f, r in feet.items() if r["max_growth_per_s"] > 0}
+# at most how much a perturbation can grow over the unstable samples: exp(rate x their time)
+span_s = st["samples"] * st["dt_s"]
+gain = {f: math.exp(min(50.0, r["max_growth_per_s"] * r["unstable_fraction"] * span_s))
+        for f, r in feet.items()}
+bad = {f: r for f, r in feet.items() if gain[f] >= 10.0}
+mild = {f: r for f, r in feet.items() if r["max_growth_per_s"] > 0 and f not in bad}
 worst = max(r["max_rho"] for r in feet.values())
 if bad:
     said = "; ".join(f"{f} foot: spectral radius {r['max_rho']:.3f} at t = {r['at_s']:.3f} s, "
@@ -117,7 +122,9 @@ if bad:
           "finite differences there are unreliable and later stages may stall: a smaller "
           "[gait.contact] b_max or [gait] dt_s keeps the step stable (README)", file=sys.stderr)
 else:
-    print(f"chain: {stage}: contact step stable along its x (largest spectral radius {worst:.4f})",
+    brief = "".join(f"; briefly above 1 on the {f} foot at t = {r['at_s']:.3f} s, where a perturbation "
+                    f"grows {gain[f]:.2g}x at most" for f, r in mild.items())
+    print(f"chain: {stage}: contact step stable along its x (largest spectral radius {worst:.4f}{brief})",
           file=sys.stderr)
 PY
 }

@@ -183,8 +183,9 @@ def test_chain_checks_each_gait_stages_contact_step(tmp_path):
     radius 1.0000, tests/sim/test_contact_stability.py); with b_max = 530 N s/m they pass an
     unstable step early in the first stance (that test: 1.30 per step at t = 50 ms, predicted and
     measured), and the chain warns, naming the foot, the radius and the time the tool found.
-    A stage of another problem is not checked, nor a multiple-shooting one (its x holds states
-    too), which the chain says."""
+    At b_max = 150 a radius a hair above 1 for a moment is reported with the most a
+    perturbation could grow there (well under the warning's 10x). A stage of another problem
+    is not checked, nor a multiple-shooting one (its x holds states too), which the chain says."""
     import json
     import subprocess
 
@@ -199,12 +200,12 @@ def test_chain_checks_each_gait_stages_contact_step(tmp_path):
     shooting = published.replace("shooting_nodes = []", "shooting_nodes = [4, 7, 10]", 1)
     assert shooting != published
     for name, extra in (("soft", ""), ("stiff", "\n[gait.contact]\nb_max = 530.0\n"), ("other", None),
-                        ("shoot", "")):
+                        ("shoot", ""), ("mild", "\n[gait.contact]\nb_max = 150.0\n")):
         (base / name).mkdir(parents=True)
         (base / name / "result.json").write_text(json.dumps({"success": True, "x": x}))
         (base / name / "config.toml").write_text('problem = "hs071"\n' if extra is None else
                                                  (shooting if name == "shoot" else published) + extra)
-    env = {**__import__("os").environ, "STAGES": "soft:s stiff:s other:s shoot:s", "CONFIG_DIR": str(conf),
+    env = {**__import__("os").environ, "STAGES": "soft:s stiff:s other:s shoot:s mild:s", "CONFIG_DIR": str(conf),
            "X0": "none"}
     out = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,
                          capture_output=True, text=True, timeout=600)
@@ -222,6 +223,14 @@ def test_chain_checks_each_gait_stages_contact_step(tmp_path):
         assert json.loads((base / name / "stability.json").read_text())["stability"]["feet"]
     assert not (base / "other" / "stability.json").exists()
     assert "chain: shoot: contact step not checked (a multiple-shooting stage" in out.stderr, out.stderr
+    # b_max 150: the left foot's radius is a hair above 1 for a moment (1.0027 at 0.415 s, 3/s:
+    # session 12): a perturbation could grow by a few per mille there, no warning
+    mild = re.search(r"chain: mild: contact step stable along its x \(largest spectral radius ([\d.]+); "
+                     r"briefly above 1 on the (\w+) foot at t = ([\d.]+) s, where a perturbation grows "
+                     r"([\d.]+)x at most\)", out.stderr)
+    assert mild, out.stderr
+    assert 1.0 < float(mild.group(1)) < 1.01 and 1.0 <= float(mild.group(4)) < 1.1, mild.group(0)
+    assert "WARNING: mild" not in out.stderr
     again = subprocess.run(["bash", str(WALKING / "chain.sh"), str(base)], env=env,  # kept: not recomputed
                            capture_output=True, text=True, timeout=120)
     assert warn.group(0) in again.stderr
