@@ -184,9 +184,9 @@ class Worker:
         """Close the session (in a thread of its own, waited for ABANDON_CLOSE_S at most) and
         open a new one, with our liveliness token for the run we serve declared on it. Nothing
         the run depends on is lost: our identity (key) stays, jobs leased to us are requeued
-        by the coordinator when the old token goes, and results still to deliver are sent
-        again over the new session (the coordinator answers them as usual: accepted, late or
-        duplicate)."""
+        by the coordinator (when the old token's deletion reaches it, when we next ask for
+        work, or at their lease deadline), and results still to deliver are sent again over
+        the new session (answered as usual: accepted, late or duplicate)."""
         self.reopened += 1
         self.log(f"no reply from the coordinator for {silent_s:.0f} s ({reason}); reopening the "
                  f"zenoh session (a wedged transport does not recover by itself)")
@@ -200,12 +200,15 @@ class Worker:
         if not self._open():
             return  # stopped meanwhile; run() ends and closes nothing more
         if self.run_id is not None:
-            try:
-                self.token = self.session.token(keys.worker_token(self.run_id, self.identity, self.cred))
-            except Exception as exc:  # noqa: BLE001 - the run is looked up (and the token declared) again
-                self.log(f"could not declare our liveliness token on the new session ({exc}); "
-                         "looking the run up again")
-                self.run_id, self.ctx = None, None
+            self._declare_token()
+
+    def _declare_token(self) -> None:
+        """Our liveliness token for the run we serve, on the current session (no lease comes
+        without it); a failure is logged and the next lease request tries again."""
+        try:
+            self.token = self.session.token(keys.worker_token(self.run_id, self.identity, self.cred))
+        except Exception as exc:  # noqa: BLE001 - retried before the next lease request
+            self.log(f"could not declare our liveliness token ({exc}); trying again")
 
     def _discover(self) -> bool:
         info = self._query(keys.RUN, m.RunQuery(worker_id=self.cfg.worker_id), (m.RunInfo,),
@@ -220,7 +223,7 @@ class Worker:
         if info.run_id != self.run_id:
             self._forget_run()
             self.run_id = info.run_id
-            self.token = self.session.token(keys.worker_token(self.run_id, self.identity, self.cred))
+            self._declare_token()
             self.log(f"serving run {self.run_id} (problem {info.problem}, state {info.state})")
         return True
 
@@ -378,6 +381,8 @@ class Worker:
     def _request_lease(self):
         """A LeaseRequest's reply (Lease, NoWork or ErrorReply), or None when none came; after
         five in a row without one, the run is looked up again (resumed, or a new one)."""
+        if self.token is None and self.session is not None:  # a renewal could not declare it
+            self._declare_token()
         req = m.LeaseRequest(run_id=self.run_id, worker_id=self.cfg.worker_id, host=self.cfg.host,
                              max_jobs=self.cfg.max_jobs, worker_key=self.key, numerics=self.numerics)
         rep = self._query(keys.lease(self.run_id, self.cred), req, (m.Lease, m.NoWork))

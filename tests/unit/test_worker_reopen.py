@@ -35,6 +35,9 @@ class FakeSession:
         return Reply(self.opener.reply)
 
     def token(self, key):
+        if self.opener.refuse_tokens > 0:
+            self.opener.refuse_tokens -= 1
+            raise RuntimeError("session closing")
         self.tokens.append(key)
         return key
 
@@ -49,6 +52,7 @@ class Opener:
     def __init__(self, mode: str):
         self.mode = mode
         self.reply = b""
+        self.refuse_tokens = 0  # token declarations to refuse (raise), then accept
         self.sessions: list[FakeSession] = []
 
     def __call__(self, role, mode, connect=(), site=None, insecure=False, warn=None):
@@ -114,3 +118,15 @@ def test_reopen_after_must_be_zero_or_at_least_the_query_timeout():
     w, opener = _worker("timeout", reopen_after_s=0.0)  # 0: never
     _ask(w, 5)
     assert len(opener.sessions) == 1
+
+
+def test_a_token_the_new_session_refused_is_declared_before_the_next_lease_request():
+    from protocol import keys
+    w, opener = _worker("timeout", reopen_after_s=TIMEOUT)
+    opener.refuse_tokens = 1
+    _ask(w, 1)  # renews; the new session refuses the token once (logged, not raised)
+    assert len(opener.sessions) == 2 and w.token is None and w.run_id == "r1"
+    opener.mode = "fast"
+    w._request_lease()  # declares it first (the request itself then fails at once)
+    assert len(opener.sessions) == 2
+    assert opener.sessions[1].tokens == [w.token] == [keys.worker_token("r1", w.identity, w.cred)]
