@@ -147,7 +147,9 @@ def _logaddexp0(x):
 def muscle_kernel(dt, lm, a, lmt, vmt, mc, mr, lm_next, mo):
     """One linearly implicit Euler step of the fibre lengths, model.muscle.muscle_step
     ((M1)-(M3)): lm_next (54,) m and the MuscleOutput fields at the START of the step into
-    mo (8, 54) (rows in MuscleOutput field order). lm and lm_next may be the same array."""
+    mo (8, 54) (rows in MuscleOutput field order), all but pennation: nothing in a step needs
+    the angle itself, and its acos was ~1.8 us of a ~45 us step (fill_pennation gives it, as
+    FusedStep.muscle_output does). lm and lm_next may be the same array."""
     for i in range(lm.shape[0]):
         l = lm[i]
         ln = l * mr[MR_INV_LOPT, i]
@@ -181,7 +183,6 @@ def muscle_kernel(dt, lm, a, lmt, vmt, mc, mr, lm_next, mo):
         mo[MO_VM, i] = vn * vmax
         mo[MO_ACTIVE, i] = afv * fmax
         mo[MO_PASSIVE, i] = (ftca - afv) * fmax
-        mo[MO_PENN, i] = math.acos(ca)
         mo[MO_FL, i] = fl
         mo[MO_FV, i] = ys
         lm_next[i] = l + dt * (vn * vmax + dt * dv_dlmt * vmt[i]) / (1.0 - dt * jac)
@@ -352,6 +353,13 @@ def step_kernel(dt, q, qd, pos, vel, u, lm, a, z, geo, gscratch, mc, mr, cc, me,
     activation_kernel(dt, u, a, mc, a_next)
 
 
+def fill_pennation(mo: np.ndarray, mr: np.ndarray) -> None:
+    """mo[MO_PENN] (54,) rad from mo[MO_LM]: acos of the cosine muscle_kernel computes,
+    sqrt(1 - h^2 / lm^2), the same operations (model.muscle's alpha)."""
+    lm = mo[MO_LM]
+    mo[MO_PENN] = np.arccos(np.sqrt(1.0 - mr[MR_H2] / (lm * lm)))
+
+
 class FusedStep:
     """One simulation step (rollout steps 2-6) through ``step_kernel``, into reused buffers.
 
@@ -374,7 +382,7 @@ class FusedStep:
         self.lig_damping = float(ligaments.DAMPING)
         n_m, n_arm = self.mr.shape[1], self.geo[GEO_ARM_MUSCLE].shape[0]
         self.mo = np.zeros((len(MO_FIELDS), n_m))
-        self.muscle_output = MuscleOutput(*self.mo)
+        self._muscle_output = MuscleOutput(*self.mo)
         self.tau, self.forces = np.zeros(N_DOF), np.zeros((N_POINTS, 3))
         self.t_lig, self.rates, self.acc = np.zeros(N_LIG), np.zeros(5), np.zeros(N_ACC)
         self.lmt, self.arm, self.vmt = np.zeros(n_m), np.zeros(n_arm), np.zeros(n_m)
@@ -397,6 +405,12 @@ class FusedStep:
                     self.lm_next if lm_next is None else lm_next, self.a_next if a_next is None else a_next,
                     self.z_next if z_next is None else z_next, *self.outputs)
 
+    @property
+    def muscle_output(self) -> MuscleOutput:
+        """The last step's MuscleOutput (views on ``mo``), its pennation filled now."""
+        fill_pennation(self.mo, self.mr)
+        return self._muscle_output
+
     def moment_arm_matrix(self) -> np.ndarray:
         """(54, 23) m/rad: the moment arms of the last step as a dense matrix (tests, debugging)."""
         r = np.zeros((self.mr.shape[1], N_DOF))
@@ -404,5 +418,5 @@ class FusedStep:
         return r
 
 
-__all__ = ["FusedStep", "step_kernel", "muscle_kernel", "activation_kernel",
+__all__ = ["FusedStep", "step_kernel", "muscle_kernel", "fill_pennation", "activation_kernel",
            "ligament_kernel", "contact_kernel", "metabolic_kernel"]

@@ -87,11 +87,15 @@ def test_muscle_step_and_outputs(sim):
         vmt = -(r @ qd)
         lm_ref, mo_ref = muscle.muscle_step(sim.table, lm, a, lmt, vmt, DT)
         lm_next = np.zeros(N_MUSCLES)
+        fs.mo[fused.MO_PENN] = np.nan  # the kernel leaves pennation to fill_pennation
         fused.muscle_kernel(DT, lm, a, lmt, vmt, fs.mc, fs.mr, lm_next, fs.mo)
         close(lm_next, lm_ref)
         assert np.max(np.abs(lm_next - lm)) > 1e-6  # the states are off balance: a real step
+        assert np.isnan(fs.mo[fused.MO_PENN]).all()
+        out = fs.muscle_output  # fills it
         for name, row in zip(fused.MO_FIELDS, fs.mo):
             close(row, getattr(mo_ref, name))
+            assert getattr(out, name) is not None and np.shares_memory(getattr(out, name), fs.mo)
 
 
 def test_contact_forces_and_bristle_step(sim):
