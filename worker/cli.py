@@ -46,9 +46,6 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--processes must be >= 1 (or 0 = one per CPU), got {args.processes}")
     if args.max_jobs < 1:
         raise ConfigError(f"--max-jobs must be >= 1, got {args.max_jobs}")
-    if not (args.reopen_after == 0 or args.reopen_after >= WorkerConfig.request_timeout_s):  # (NaN too)
-        raise ConfigError(f"--reopen-after must be 0 (never) or >= the {WorkerConfig.request_timeout_s:g} s "
-                          f"query timeout, got {args.reopen_after}")
     wid = args.id or default_worker_id()
     try:
         keys.check_id(wid, "--id")
@@ -59,7 +56,10 @@ def _run(args: argparse.Namespace) -> int:
     if site is not None:
         site.check("worker")
     site_mod.check_endpoints(tuple(args.connect), site, args.insecure)
-    cfg = WorkerConfig(connect=tuple(args.connect), worker_id=wid, host=socket.gethostname(),
-                       max_jobs=args.max_jobs, verbose=args.verbose, reopen_after_s=args.reopen_after,
-                       site=str(site.dir) if site else "", insecure=args.insecure)
+    try:
+        cfg = WorkerConfig(connect=tuple(args.connect), worker_id=wid, host=socket.gethostname(),
+                           max_jobs=args.max_jobs, verbose=args.verbose, reopen_after_s=args.reopen_after,
+                           site=str(site.dir) if site else "", insecure=args.insecure)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     return run_pool(cfg, args.processes)

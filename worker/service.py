@@ -72,6 +72,11 @@ class WorkerConfig:
     insecure: bool = False  # allow plain tcp/ on a non-loopback address
     reopen_after_s: float = 60.0
 
+    def __post_init__(self):
+        if not (self.reopen_after_s == 0 or self.reopen_after_s >= self.request_timeout_s):  # (NaN too)
+            raise ValueError(f"reopen_after_s (--reopen-after): {self.reopen_after_s} s; must be 0 (never) "
+                             f"or at least the {self.request_timeout_s:g} s query timeout")
+
 
 def default_worker_id(suffix: str = "") -> str:
     """host-pid[-suffix], reduced to the characters a key chunk allows."""
@@ -101,9 +106,6 @@ class Worker:
         module-level function: spawned children import it). open_session: the session opener
         (``protocol.site.open_role_session``'s signature; an in-process transport in tests)."""
         keys.check_id(config.worker_id, "worker id")
-        if not (config.reopen_after_s == 0 or config.reopen_after_s >= config.request_timeout_s):
-            raise ValueError(f"WorkerConfig.reopen_after_s: {config.reopen_after_s} s; must be 0 (never) "
-                             f"or at least request_timeout_s ({config.request_timeout_s} s)")
         self.cfg = config
         # This process's secret: sent only in lease requests; the coordinator knows us by
         # the identity derived from it (protocol/messages.py, "Binding").
