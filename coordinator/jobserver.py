@@ -104,7 +104,6 @@ class _Current:
     losses: dict = field(default_factory=dict)  # index -> workers lost while holding it
     broken: set = field(default_factory=set)  # workers that reported a worker error on this batch
     verifier: Any = None  # coordinator.verify.Verifier of this batch
-    alone_since: dict = field(default_factory=dict)  # index -> since when no other worker could check it
 
 
 #: What each queryable of the server may be sent (Session.serve tag -> message types); a
@@ -184,6 +183,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self.status.numerics = load_numerics(served.numerics_path)
         self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
         self._next_forget = 0.0
+        self._alone = None  # verification.alone_due's state: (able sources, since), monotonic s
         self.status.max_workers = served.max_workers
         self.status.barred_workers = sorted(self.barred)
         self.limits = TokenBuckets(served.peer_rate_per_s, served.peer_burst,

@@ -70,8 +70,9 @@ class ServerConfig:
         "relative tolerance of that comparison, 0 = bitwise equal (measured: rollouts are), "
         "1 (default 0)"))
     verify_wait_s: float = field(default=2.0, metadata=doc(
-        "a job chosen for verification whose one answer no other worker could check for "
-        "this long is answered with it (counted as unverified), s (default 2)"))
+        "a job chosen for verification that no other worker can check is answered with its "
+        "one answer (counted as unverified) once the able workers have been the same for this "
+        "long: a one-worker run waits once, not per batch, s (default 2)"))
     max_workers: int = field(default=1024, metadata=doc(
         "most workers tracked at once (beyond it unproven ones are evicted), count (default 1024)"))
     peer_rate_per_s: float = field(default=1000.0, metadata=doc(

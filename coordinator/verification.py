@@ -60,23 +60,24 @@ class VerifyingServer:
                  f"workers; its jobs {lost[:10]} are requeued")
 
     def _settle_unverifiable(self) -> None:
-        """A chosen job with one answer, queued, that no other able worker could take for
-        verify_wait_s (a one-worker run): the answer stands, counted as unverified. Able:
-        live, not barred, not among its answerers, and heard from within verify_wait_s."""
+        """A chosen job with one answer, queued, that no other able worker can take, once the
+        able workers have been the same for verify_wait_s (a one-worker run, or one host
+        certificate): the answer stands, counted as unverified. Able: live, not barred, and
+        heard from within verify_wait_s. The wait is for the run, not per job (``alone_due``):
+        a one-worker run waits once, not in every batch that draws a job for verification."""
         cur = self.cur
         if cur is None or not cur.verifier.answers:
             return
         # able: live, not barred, and asking (a token holder that never asks for work, a
         # hoarder say, must not keep a job waiting for ever)
         recent = time.time() - max(1.0, self.s.verify_wait_s)
-        able = {source(w.id) for w in self.status.live_workers()
-                if w.last_seen >= recent and w.id not in self.barred} - self.barred
-        now = time.monotonic()
+        able = frozenset({source(w.id) for w in self.status.live_workers()
+                          if w.last_seen >= recent and w.id not in self.barred} - self.barred)
+        self._alone, due = alone_due(self._alone, able, time.monotonic(), self.s.verify_wait_s)
+        if not due:
+            return
         for i in list(cur.verifier.answers):
             if not cur.board.is_queued(i) or able - cur.verifier.answered_by(i):
-                cur.alone_since.pop(i, None)
-                continue
-            if now - cur.alone_since.setdefault(i, now) < self.s.verify_wait_s:
                 continue
             got = cur.verifier.give_up(i)
             if got is None:
@@ -87,3 +88,14 @@ class VerifyingServer:
                     self.journal.append(cur.key, i, res)
                 self.status.accepted(ident)
                 self.status.unverified_jobs += 1
+
+
+def alone_due(state: tuple | None, able: frozenset, now: float, wait_s: float) -> tuple[tuple, bool]:
+    """(new state, due): ``state`` is (the able sources, since when they have been those),
+    monotonic s; due once the same set has stood for ``wait_s``. A change of the set (a worker
+    joins, leaves or falls silent) starts the wait again: a second opinion may be coming. Per
+    job this wait cost every short batch of a one-worker run verify_wait_s (2 s by default,
+    most of the wall time of a small problem's solve)."""
+    if state is None or state[0] != able:
+        state = (able, now)
+    return state, now - state[1] >= wait_s
