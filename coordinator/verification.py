@@ -27,6 +27,13 @@ class VerifyingServer:
         agree (liars barred), or None after requeueing the job for another worker."""
         cur = self.cur
         v = cur.verifier.offer(r.index, r.worker_id, res)
+        if v.action == "again" and self._alone_settles() and not self._alone[0] - v.exclude:
+            # nobody else could take it and the wait is over: the answer stands now (asking
+            # again would leave the one worker polling until the next _settle_unverifiable)
+            got = cur.verifier.give_up(r.index)
+            if got is not None:
+                self.status.unverified_jobs += 1
+                return got[1]
         if v.action == "again":
             cur.board.requeue(r.index, v.exclude)
             cur.board.renew(r.worker_id, now)
@@ -59,6 +66,20 @@ class VerifyingServer:
         self.log(f"worker {identity} barred: its answer to {where} was contradicted by two other "
                  f"workers; its jobs {lost[:10]} are requeued")
 
+    def _able_sources(self) -> frozenset:
+        """The sources (verify.source) that could give a second opinion now: live, not barred,
+        and asking (heard from within verify_wait_s; a token holder that never asks for work,
+        a hoarder say, must not keep a job waiting for ever)."""
+        recent = time.time() - max(1.0, self.s.verify_wait_s)
+        return frozenset({source(w.id) for w in self.status.live_workers()
+                          if w.last_seen >= recent and w.id not in self.barred} - self.barred)
+
+    def _alone_settles(self) -> bool:
+        """Have the able sources been the same for verify_wait_s (alone_due; updates it)?"""
+        self._alone, due = alone_due(self._alone, self._able_sources(), time.monotonic(),
+                                     self.s.verify_wait_s)
+        return due
+
     def _settle_unverifiable(self) -> None:
         """A chosen job with one answer, queued, that no other able worker can take, once the
         able workers have been the same for verify_wait_s (a one-worker run, or one host
@@ -68,14 +89,9 @@ class VerifyingServer:
         cur = self.cur
         if cur is None or not cur.verifier.answers:
             return
-        # able: live, not barred, and asking (a token holder that never asks for work, a
-        # hoarder say, must not keep a job waiting for ever)
-        recent = time.time() - max(1.0, self.s.verify_wait_s)
-        able = frozenset({source(w.id) for w in self.status.live_workers()
-                          if w.last_seen >= recent and w.id not in self.barred} - self.barred)
-        self._alone, due = alone_due(self._alone, able, time.monotonic(), self.s.verify_wait_s)
-        if not due:
+        if not self._alone_settles():
             return
+        able = self._alone[0]
         for i in list(cur.verifier.answers):
             if not cur.board.is_queued(i) or able - cur.verifier.answered_by(i):
                 continue
