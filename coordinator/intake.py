@@ -146,8 +146,7 @@ class ResultIntake:
             self._flush_journal()  # durable before the acks
         reply = codec.encode(m.AckBatch(run_id=self.s.run_id, batch_id=rb.batch_id, acks=tuple(acks)))
         if rb.next_jobs > 0:  # the lease's last results and the next LeaseRequest in one round trip
-            lease = self._lease_answer(ident, rb.host, rb.next_jobs)
-            reply = codec.with_lease(reply, lease)
+            return self._answer_or_park(inc, ident, rb.host, rb.next_jobs, prefix=reply)
         inc.reply(reply)
 
     def _flush_journal(self) -> None:

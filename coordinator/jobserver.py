@@ -184,6 +184,10 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
         self._next_forget = 0.0
         self._alone = None  # verification.alone_due's state: (able sources, since), monotonic s
+        # lease requests held until there is work (leasing.PARK_S): identity -> (query, host,
+        # max_jobs, AckBatch prefix, deadline); and the (batch, queued) they were last tried at
+        self._parked: dict = {}
+        self._park_tried = None
         self.status.max_workers = served.max_workers
         self.status.barred_workers = sorted(self.barred)
         self.limits = TokenBuckets(served.peer_rate_per_s, served.peer_burst,
@@ -220,6 +224,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         MAX_LOSSES). The listen endpoint is the same, so it is free only once the old
         session is closed: the new one is opened after, retried for REOPEN_TRIES x REOPEN_WAIT_S
         (RuntimeError after that: the run stops, resumable from its checkpoint and journal)."""
+        self._release_parked(time.monotonic(), final=True)
         self.session.close()
         err: Exception | None = None
         for _ in range(REOPEN_TRIES):
@@ -268,6 +273,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
             inc.reply(self._snapshot)
 
     def close(self) -> None:
+        self._release_parked(time.monotonic(), final=True)
         self._closed.set()
         # joined before the session closes: a reply in progress is a zenoh call, and a thread
         # left inside one when the interpreter finalizes aborts it (protocol/transport.py)
@@ -306,12 +312,14 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self.status.iteration, self.status.phase, self.status.batch_id = (
             batch.iteration, batch.phase, batch.seq)
         next_expire = 0.0
+        self._release_parked(time.monotonic())  # workers waiting since the last batch start now
         while not board.done():
             if self.stop.is_set():
                 return None
             self._update_jobs()
             self._pump(0.05)
             now = time.monotonic()
+            self._release_parked(now)
             self._forget(now)
             self._check_access(now)
             if now >= next_expire:
@@ -332,6 +340,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         end = time.monotonic() + seconds
         while time.monotonic() < end and not self.stop.is_set():
             self._pump(min(0.05, end - time.monotonic()))
+            self._release_parked(time.monotonic())
             self._forget(time.monotonic())
             self._check_access(time.monotonic())
 
@@ -447,7 +456,8 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         except codec.ProtocolError as exc:
             self._reject(inc, str(exc))
         finally:
-            inc.drop()  # no-op once replied; a query must always be finalized
+            if not inc.held:  # (a held query is answered by _release_parked)
+                inc.drop()  # no-op once replied; a query must always be finalized
 
     def _on_liveliness(self, ev: LivelinessEvent) -> None:
         got = keys.worker_of_token(ev.key)

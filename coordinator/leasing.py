@@ -23,6 +23,11 @@ from protocol.session import Incoming
 from .sqp import EvalResult
 
 NO_WORK_RETRY_S = 0.05  # a worker that found nothing to lease asks again after this
+#: s a lease request that finds nothing to lease is held before it is answered NoWork: it is
+#: answered with a Lease as soon as jobs are queued (the next batch, a requeue) instead of
+#: the worker asking again every NO_WORK_RETRY_S (a storm of NoWork at every batch's tail with
+#: many workers). Well below a worker's query timeout (worker.service, request_timeout_s 10).
+PARK_S = 1.0
 #: a floating-point environment digest as model.numerics.fingerprint makes it (16 hex digits;
 #: up to 64, a whole sha256, accepted); anything else never reaches a log or numerics.json
 DIGEST = re.compile(r"[0-9a-f]{16,64}")
@@ -54,7 +59,54 @@ class LeasingServer:
         why = self._numerics_refusal(ident, req.numerics)
         if why:
             return self._reject(inc, why, refused="numerics")
-        inc.reply(self._lease_answer(ident, req.host, req.max_jobs))
+        self._answer_or_park(inc, ident, req.host, req.max_jobs)
+
+    def _answer_or_park(self, inc: Incoming, ident: str, host: str, max_jobs: int,
+                        prefix: bytes = b"") -> None:
+        """Reply to a request for work: a Lease, a NoWork that waiting cannot change (no
+        liveliness, barred, failed on this batch), or, when there is simply nothing to lease
+        now, hold the query up to PARK_S (_release_parked answers it). ``prefix``: the encoded
+        AckBatch the lease rides in (a ResultBatch's next_jobs), or b"" for a LeaseRequest."""
+        ans = self._lease_answer(ident, host, max_jobs, park=True)
+        if ans is not None:
+            return inc.reply(codec.with_lease(prefix, ans) if prefix else ans)
+        old = self._parked.pop(ident, None)
+        if old is not None:  # the same worker asks again: its earlier query is moot
+            self._reply_parked(old, self._no_work("all jobs leased"))
+        inc.held = True
+        self._parked[ident] = (inc, host, max_jobs, prefix, time.monotonic() + PARK_S)
+        self._park_tried = None
+
+    def _no_work(self, reason: str) -> bytes:
+        return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason=reason))
+
+    @staticmethod
+    def _reply_parked(entry: tuple, ans: bytes) -> None:
+        inc, _, _, prefix, _ = entry
+        inc.reply(codec.with_lease(prefix, ans) if prefix else ans)
+
+    def _release_parked(self, now: float, final: bool = False) -> None:
+        """Answer held lease requests: with a Lease once jobs are queued (tried again only when
+        the batch or its queued count changed since the last try), NoWork at their deadline,
+        or all of them NoWork (``final``: the session closes or is swapped)."""
+        if not self._parked:
+            return
+        if final:
+            entries, self._parked = list(self._parked.values()), {}
+            for e in entries:
+                self._reply_parked(e, self._no_work("the coordinator is closing its session"))
+            return
+        mark = None if self.cur is None else (self.cur.batch.seq, self.cur.board.counts()["queued"])
+        tried, self._park_tried = self._park_tried, mark
+        for ident, e in list(self._parked.items()):  # in the order they asked
+            ans = None
+            if mark is not None and mark[1] > 0 and mark != tried:
+                ans = self._lease_answer(ident, e[1], e[2], park=True)
+            if ans is None and now >= e[4]:
+                ans = self._no_work("all jobs leased")
+            if ans is not None:
+                del self._parked[ident]
+                self._reply_parked(e, ans)
 
     def _numerics_refusal(self, ident: str, numerics: str) -> str:
         """Why worker ``ident`` may not take jobs of this run for its floating-point
@@ -80,11 +132,12 @@ class LeasingServer:
                 "model.numerics` prints a host's digest). Run it where the digest matches, or "
                 "set [server] mixed_numerics = true (the run is then not bitwise reproducible)")
 
-    def _lease_answer(self, worker_id: str, host: str, max_jobs: int) -> bytes:
+    def _lease_answer(self, worker_id: str, host: str, max_jobs: int, park: bool = False) -> bytes | None:
         """The encoded Lease or NoWork for worker identity ``worker_id`` (keys.worker_identity:
         proven by its key in a LeaseRequest, or by its lease tokens in a ResultBatch asking for
         next_jobs) that holds nothing and asks for up to ``max_jobs`` jobs. The Lease carries a
-        new token; it must go only into the reply to the query that asked."""
+        new token; it must go only into the reply to the query that asked. park: None instead
+        of a NoWork that only says there is nothing to lease now (between batches, all leased)."""
         w = self.status.workers.get(worker_id)
         if w is None or not w.alive:
             # Leases only to a session that holds its liveliness token (so each identity is
@@ -107,7 +160,8 @@ class LeasingServer:
                 self.log(f"worker {worker_id} asks for work while holding jobs {stale[:10]}: "
                          "their lease never reached it; requeued")
         if self.cur is None:
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2, reason="between batches"))
+            return None if park else codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
+                                                            reason="between batches"))
         if worker_id in self.cur.broken:
             return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
                                          reason="this worker failed on this batch"))
@@ -126,7 +180,7 @@ class LeasingServer:
         idx = self.cur.board.lease(worker_id, now, max(1, min(max_jobs, cap, share)),
                                    take_from=unproven)
         if not idx:
-            return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason="all jobs leased"))
+            return None if park else self._no_work("all jobs leased")
         reqs = self.cur.batch.requests
         jobs = tuple(m.Job(index=int(i), kind=reqs[i].kind, var=int(reqs[i].var),
                            step=float(reqs[i].step),

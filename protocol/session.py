@@ -46,6 +46,7 @@ class Incoming:
     _query: Any
     _reply_key: str
     _done: bool = False
+    held: bool = False  # the owner keeps it to answer later (a parked lease request)
 
     def reply(self, data: bytes) -> None:
         self._finish(data, error=False)

@@ -1,0 +1,122 @@
+"""A lease request that finds nothing to lease is held (coordinator.leasing.PARK_S), answered
+with a Lease as soon as jobs are queued, or NoWork at its deadline; the job server over
+protocol.inproc with two hand-driven workers (the same over Zenoh: tests/system)."""
+from __future__ import annotations
+
+import secrets
+import threading
+import time
+
+import numpy as np
+
+from coordinator import sqp
+from coordinator.jobserver import JobServer, Served
+from coordinator.leasing import PARK_S
+from model.numerics import fingerprint
+from model.registry import make_problem
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.inproc import Hub
+from protocol.session import StopFlag
+
+RUN = "r1"
+
+
+class HandWorker:
+    """A worker identity on its own session, with its liveliness token, asking by hand."""
+
+    def __init__(self, hub: Hub, name: str):
+        self.session = hub.open()
+        self.name, self.key = name, secrets.token_hex(16)
+        ident = keys.worker_identity(name, self.key)
+        self.session.token(keys.worker_token(RUN, ident))
+
+    def ask(self, timeout: float = 10.0):
+        req = m.LeaseRequest(run_id=RUN, worker_id=self.name, host="h", max_jobs=4,
+                             worker_key=self.key, numerics=fingerprint())
+        rep = self.session.request(keys.lease(RUN), codec.encode(req), timeout)
+        return None if rep.data is None else codec.decode(rep.data)
+
+    def ask_later(self) -> dict:
+        """Ask in a thread; the dict gets "rep" (the decoded reply) and "s" (how long it took)."""
+        out: dict = {}
+
+        def run():
+            t0 = time.monotonic()
+            out["rep"] = self.ask()
+            out["s"] = time.monotonic() - t0
+        out["thread"] = threading.Thread(target=run, daemon=True)
+        out["thread"].start()
+        return out
+
+    def report(self, lease: m.Lease, error: bool = False):
+        res = tuple(m.ResultMsg(run_id=RUN, batch_id=lease.batch_id, index=j.index, worker_id=self.name,
+                                cost=float(j.index), eq=np.zeros(1), ineq=np.zeros(1), ok=not error,
+                                reason=m.WORKER_ERROR + "test" if error else "", cpu_s=0.0,
+                                token=lease.token) for j in lease.jobs)
+        msg = res[0] if error else m.ResultBatch(run_id=RUN, batch_id=lease.batch_id, worker_id=self.name,
+                                                 results=res, host="h")
+        rep = self.session.request(keys.result(RUN), codec.encode(msg), 10.0)
+        return codec.decode(rep.data)
+
+
+def _server(hub):
+    spec = make_problem("hs071").spec
+    srv = JobServer(Served(run_id=RUN, problem="hs071", problem_toml="", spec=spec, lease_timeout_s=60.0,
+                           batch_size=4), hub.open(), StopFlag(install=False), log=lambda t: None)
+    return srv, spec
+
+
+def _pump_until(srv, cond, timeout=10.0):
+    end = time.monotonic() + timeout
+    while not cond() and time.monotonic() < end:
+        srv._pump(0.02)
+        srv._release_parked(time.monotonic())
+    assert cond()
+
+
+def test_a_held_request_gets_the_jobs_another_worker_gave_back():
+    hub = Hub()
+    srv, spec = _server(hub)
+    a, b = HandWorker(hub, "a"), HandWorker(hub, "b")
+    batch = sqp.Batch(iteration=0, phase="gradient", base_x=np.asarray(spec.x0, dtype=np.float64),
+                      requests=tuple(sqp.Request(index=i, kind="base") for i in range(2)), seq=0)
+    served: dict = {}
+    t = threading.Thread(target=lambda: served.setdefault("res", srv.serve_batch(batch)), daemon=True)
+    t.start()
+    # both workers are new (unproven): one job per lease; a proves itself, then takes the other
+    first = a.ask()
+    assert isinstance(first, m.Lease) and [j.index for j in first.jobs] == [0]
+    ack = a.report(first)
+    assert [x.status for x in ack.acks] == ["accepted"]
+    second = a.ask()
+    assert isinstance(second, m.Lease) and [j.index for j in second.jobs] == [1]
+    # nothing is queued now: b's request is held, not answered NoWork
+    held = b.ask_later()
+    held["thread"].join(0.3 * PARK_S)
+    assert held["thread"].is_alive(), held
+    # a cannot evaluate the batch: its job is requeued, and the held request gets it
+    assert a.report(second, error=True).status == "requeued"
+    held["thread"].join(5.0)
+    rep = held["rep"]
+    assert isinstance(rep, m.Lease) and [j.index for j in rep.jobs] == [1], rep
+    assert [x.status for x in b.report(rep).acks] == ["accepted"]
+    t.join(5.0)
+    assert [r.cost for r in served["res"]] == [0.0, 1.0]
+
+
+def test_a_held_request_is_answered_no_work_at_its_deadline_and_when_the_server_closes():
+    hub = Hub()
+    srv, _ = _server(hub)
+    a = HandWorker(hub, "a")
+    _pump_until(srv, lambda: any(w.alive for w in srv.status.workers.values()))
+    # no batch yet: held, then NoWork once PARK_S has passed
+    held = a.ask_later()
+    _pump_until(srv, lambda: not held["thread"].is_alive(), timeout=3 * PARK_S + 5)
+    assert isinstance(held["rep"], m.NoWork) and held["s"] >= PARK_S, held
+    # held again; closing the server answers it at once
+    again = a.ask_later()
+    _pump_until(srv, lambda: srv._parked)
+    srv.close()
+    again["thread"].join(5.0)
+    assert isinstance(again["rep"], m.NoWork) and again["s"] < PARK_S, again
