@@ -224,7 +224,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         MAX_LOSSES). The listen endpoint is the same, so it is free only once the old
         session is closed: the new one is opened after, retried for REOPEN_TRIES x REOPEN_WAIT_S
         (RuntimeError after that: the run stops, resumable from its checkpoint and journal)."""
-        self._release_parked(time.monotonic(), final=True)
+        self._release_parked(time.monotonic(), final="the coordinator reopens its session")
         self.session.close()
         err: Exception | None = None
         for _ in range(REOPEN_TRIES):
@@ -273,7 +273,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
             inc.reply(self._snapshot)
 
     def close(self) -> None:
-        self._release_parked(time.monotonic(), final=True)
+        self._release_parked(time.monotonic(), final="the coordinator is closing")
         self._closed.set()
         # joined before the session closes: a reply in progress is a zenoh call, and a thread
         # left inside one when the interpreter finalizes aborts it (protocol/transport.py)
@@ -312,7 +312,6 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self.status.iteration, self.status.phase, self.status.batch_id = (
             batch.iteration, batch.phase, batch.seq)
         next_expire = 0.0
-        self._release_parked(time.monotonic())  # workers waiting since the last batch start now
         while not board.done():
             if self.stop.is_set():
                 return None
@@ -329,6 +328,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
                 if expired:
                     self.status.expired_leases += len(expired)
                     self.log(f"batch {batch.seq}: lease of job(s) {list(expired)[:10]} expired; requeued")
+        self._release_parked(time.monotonic(), final="between batches")
         self._update_jobs()
         res = board.results()
         if isinstance(res, dict):

@@ -67,15 +67,14 @@ class LeasingServer:
         liveliness, barred, failed on this batch), or, when there is simply nothing to lease
         now, hold the query up to PARK_S (_release_parked answers it). ``prefix``: the encoded
         AckBatch the lease rides in (a ResultBatch's next_jobs), or b"" for a LeaseRequest."""
+        old = self._parked.pop(ident, None)
+        if old is not None:  # the same worker asks again: its earlier query is moot (given up)
+            self._reply_parked(old, self._no_work("all jobs leased"))
         ans = self._lease_answer(ident, host, max_jobs, park=True)
         if ans is not None:
             return inc.reply(codec.with_lease(prefix, ans) if prefix else ans)
-        old = self._parked.pop(ident, None)
-        if old is not None:  # the same worker asks again: its earlier query is moot
-            self._reply_parked(old, self._no_work("all jobs leased"))
         inc.held = True
         self._parked[ident] = (inc, host, max_jobs, prefix, time.monotonic() + PARK_S)
-        self._park_tried = None
 
     def _no_work(self, reason: str) -> bytes:
         return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason=reason))
@@ -85,23 +84,27 @@ class LeasingServer:
         inc, _, _, prefix, _ = entry
         inc.reply(codec.with_lease(prefix, ans) if prefix else ans)
 
-    def _release_parked(self, now: float, final: bool = False) -> None:
-        """Answer held lease requests: with a Lease once jobs are queued (tried again only when
-        the batch or its queued count changed since the last try), NoWork at their deadline,
-        or all of them NoWork (``final``: the session closes or is swapped)."""
+    def _release_parked(self, now: float, final: str = "") -> None:
+        """Answer held lease requests: with a Lease once jobs are queued (tried only when the
+        batch or its queued count changed since the last pass, and only while some are
+        queued), NoWork at their deadline, or all of them NoWork with reason ``final`` (the
+        batch is done: none is held through the optimizer's step, which can outlast a
+        worker's query timeout; the session closes or is swapped)."""
         if not self._parked:
             return
         if final:
             entries, self._parked = list(self._parked.values()), {}
             for e in entries:
-                self._reply_parked(e, self._no_work("the coordinator is closing its session"))
+                self._reply_parked(e, self._no_work(final))
             return
         mark = None if self.cur is None else (self.cur.batch.seq, self.cur.board.counts()["queued"])
-        tried, self._park_tried = self._park_tried, mark
+        lease = mark is not None and mark[1] > 0 and mark != self._park_tried
+        self._park_tried = mark
         for ident, e in list(self._parked.items()):  # in the order they asked
             ans = None
-            if mark is not None and mark[1] > 0 and mark != tried:
+            if lease:
                 ans = self._lease_answer(ident, e[1], e[2], park=True)
+                lease = self.cur.board.counts()["queued"] > 0  # the rest wait for a change
             if ans is None and now >= e[4]:
                 ans = self._no_work("all jobs leased")
             if ans is not None:

@@ -86,10 +86,13 @@ class VerifyingServer:
         certificate): the answer stands, counted as unverified. Able: live, not barred, and
         heard from within verify_wait_s. The wait is for the run, not per job (``alone_due``):
         a one-worker run waits once, not in every batch that draws a job for verification."""
-        cur = self.cur
-        if cur is None or not cur.verifier.answers:
+        if self.s.verify_fraction <= 0:
             return
-        if not self._alone_settles():
+        # sampled every tick (10 Hz), answers waiting or not: a worker that joins and falls
+        # silent between two answers to chosen jobs still starts the wait again
+        due = self._alone_settles()
+        cur = self.cur
+        if not due or cur is None or not cur.verifier.answers:
             return
         able = self._alone[0]
         for i in list(cur.verifier.answers):

@@ -120,3 +120,44 @@ def test_a_held_request_is_answered_no_work_at_its_deadline_and_when_the_server_
     srv.close()
     again["thread"].join(5.0)
     assert isinstance(again["rep"], m.NoWork) and again["s"] < PARK_S, again
+
+
+class FakeQuery:
+    """An Incoming stand-in that records its one reply (no transport: the logic alone)."""
+
+    def __init__(self):
+        self.held, self.replies = False, []
+
+    def reply(self, data: bytes) -> None:
+        self.replies.append(codec.decode(data))
+
+
+def test_a_worker_asking_again_gets_its_earlier_held_query_answered_first():
+    """A worker that gave up on a held query and asks again while jobs are queued: the new
+    query gets the Lease at once and the old one NoWork; no later release leases into the old
+    one (whose reply nobody reads), which would also requeue the jobs the worker is computing."""
+    from coordinator.jobboard import JobBoard
+    from coordinator.jobserver import _Current
+    from coordinator.verify import Verifier
+    hub = Hub()
+    srv, spec = _server(hub)
+    ident = keys.bound_identity(keys.ANONYMOUS, keys.worker_identity("c", secrets.token_hex(16)))
+    srv.status.token(ident, True)
+    srv.status.seen(ident, "h").jobs_done = 1  # proven: a whole lease
+    batch = sqp.Batch(iteration=0, phase="gradient", base_x=np.asarray(spec.x0, dtype=np.float64),
+                      requests=tuple(sqp.Request(index=i, kind="base") for i in range(2)), seq=0)
+    board = JobBoard(RUN, 0, 0, 2, 60.0)
+    srv.cur = _Current(batch=batch, board=board, key="k", announce=b"",
+                       verifier=Verifier(0, 0, 2, 0.0))
+    srv.status.seen("other", "h").jobs_done = 1  # proven too: its jobs are not taken over
+    board.lease("other", time.monotonic(), 2)  # nothing queued: c's first query is held
+    q1 = FakeQuery()
+    srv._answer_or_park(q1, ident, "h", 4)
+    assert q1.held and not q1.replies and ident in srv._parked
+    board.worker_lost("other")  # its jobs are queued again; c asks again before any release
+    q2 = FakeQuery()
+    srv._answer_or_park(q2, ident, "h", 4)
+    assert isinstance(q1.replies[-1], m.NoWork) and isinstance(q2.replies[-1], m.Lease)
+    assert [j.index for j in q2.replies[-1].jobs] == [0, 1] and not srv._parked
+    srv._release_parked(time.monotonic() + 2 * PARK_S)
+    assert len(q1.replies) == 1 and board.counts() == {"queued": 0, "in_flight": 2, "done": 0}
