@@ -261,6 +261,7 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
     # ------------------------------------------------------------------ status
     def refresh_status(self) -> None:
         """Publish the current status document to the status thread (one atomic swap)."""
+        self.status.waiting = frozenset(self._parked)
         self._snapshot = json.dumps(self.status.document()).encode()
         self._snap_at = time.monotonic()
 

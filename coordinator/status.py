@@ -85,6 +85,7 @@ class Status:
     lost_workers: int = 0
     evaluations: int = 0
     in_flight_by_worker: dict = field(default_factory=dict)  # worker id -> jobs it holds now
+    waiting: frozenset = frozenset()  # worker ids whose lease request is held for work (coordinator.leasing)
     refused: dict = field(default_factory=dict)  # why -> messages refused for lack of a valid token/key
     forgotten_workers: int = 0  # silent workers holding nothing, dropped from `workers`
     access_reloads: int = 0  # sessions reopened because the site's worker credentials changed
@@ -189,10 +190,11 @@ class Status:
                 {"id": w.name, "identity": w.id, "credential": w.credential, "host": w.host,
                  "jobs_done": w.jobs_done,
                  "in_flight": int(self.in_flight_by_worker.get(w.id, 0)),
-                 "last_seen": round(w.last_seen, 3), "alive": w.alive}
+                 "last_seen": round(w.last_seen, 3), "alive": w.alive, "waiting": w.id in self.waiting}
                 for w in sorted(self.workers.values(), key=lambda w: w.id)
             ],
             "live_workers": len(self.live_workers()),
+            "waiting_workers": len(self.waiting),
             "checkpoint": dict(self.checkpoint),
             "rejected_messages": self.rejected_messages,
             "duplicate_results": self.duplicate_results,
@@ -242,6 +244,7 @@ def format_table(doc: dict) -> str:
            f"   unverified {v.get('unverified_jobs', 0)}   barred {', '.join(v.get('barred_workers') or []) or '-'}"]
           if (v := doc.get("verification") or {}) else []),
         f"workers    {doc.get('live_workers', 0)} live"
+        + (f", {doc['waiting_workers']} waiting for work" if doc.get("waiting_workers") else "")
         + (f"   numerics {doc['numerics']}" if doc.get("numerics") else "")
         + (f"   access control reloaded {doc['access_reloads']}x" if doc.get("access_reloads") else "")
         + (f"   refused {sum(doc['refused'].values())} without a valid lease/key "
@@ -254,7 +257,8 @@ def format_table(doc: dict) -> str:
                      f"{'last_seen':>10} alive")
         for w in workers:
             ago = now - w["last_seen"] if w.get("last_seen") else None
+            leased = "wait" if w.get("waiting") else w.get("in_flight", 0)
             lines.append(f"  {w['id']:<32} {w.get('credential', ''):<16} {w.get('host', ''):<20} {w['jobs_done']:>9} "
-                         f"{w.get('in_flight', 0):>6} "
+                         f"{leased:>6} "
                          f"{_fmt(ago, '.1f') + ' s ago':>10} {'yes' if w.get('alive') else 'no'}")
     return "\n".join(lines)

@@ -3,6 +3,7 @@ with a Lease as soon as jobs are queued, or NoWork at its deadline; the job serv
 protocol.inproc with two hand-driven workers (the same over Zenoh: tests/system)."""
 from __future__ import annotations
 
+import json
 import secrets
 import threading
 import time
@@ -95,6 +96,14 @@ def test_a_held_request_gets_the_jobs_another_worker_gave_back():
     held = b.ask_later()
     held["thread"].join(0.3 * PARK_S)
     assert held["thread"].is_alive(), held
+    # status says who waits for work (the document, and the table's leased column)
+    from coordinator.status import format_table
+    srv.refresh_status()
+    doc = json.loads(srv._snapshot)
+    assert doc["waiting_workers"] == 1
+    assert [w["waiting"] for w in doc["workers"]] == [False, True]  # (sorted by identity: a, b)
+    table = format_table(doc)
+    assert "2 live, 1 waiting for work" in table and "wait" in table.splitlines()[-1]
     # a cannot evaluate the batch: its job is requeued, and the held request gets it
     assert a.report(second, error=True).status == "requeued"
     held["thread"].join(5.0)
