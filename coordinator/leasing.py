@@ -70,7 +70,7 @@ class LeasingServer:
         old = self._parked.pop(ident, None)
         if old is not None:  # the same worker asks again: its earlier query is moot (given up)
             self._reply_parked(old, self._no_work("all jobs leased"))
-        ans = self._lease_answer(ident, host, max_jobs, park=True)
+        ans = self._lease_answer(ident, host, max_jobs)
         if ans is not None:
             return inc.reply(codec.with_lease(prefix, ans) if prefix else ans)
         inc.held = True
@@ -103,7 +103,7 @@ class LeasingServer:
         for ident, e in list(self._parked.items()):  # in the order they asked
             ans = None
             if lease:
-                ans = self._lease_answer(ident, e[1], e[2], park=True)
+                ans = self._lease_answer(ident, e[1], e[2])
                 lease = self.cur.board.counts()["queued"] > 0  # the rest wait for a change
             if ans is None and now >= e[4]:
                 ans = self._no_work("all jobs leased")
@@ -135,12 +135,12 @@ class LeasingServer:
                 "model.numerics` prints a host's digest). Run it where the digest matches, or "
                 "set [server] mixed_numerics = true (the run is then not bitwise reproducible)")
 
-    def _lease_answer(self, worker_id: str, host: str, max_jobs: int, park: bool = False) -> bytes | None:
+    def _lease_answer(self, worker_id: str, host: str, max_jobs: int) -> bytes | None:
         """The encoded Lease or NoWork for worker identity ``worker_id`` (keys.worker_identity:
         proven by its key in a LeaseRequest, or by its lease tokens in a ResultBatch asking for
         next_jobs) that holds nothing and asks for up to ``max_jobs`` jobs. The Lease carries a
-        new token; it must go only into the reply to the query that asked. park: None instead
-        of a NoWork that only says there is nothing to lease now (between batches, all leased)."""
+        new token; it must go only into the reply to the query that asked. None when there is
+        just nothing to lease now (between batches, all leased): the query is held for work."""
         w = self.status.workers.get(worker_id)
         if w is None or not w.alive:
             # Leases only to a session that holds its liveliness token (so each identity is
@@ -163,8 +163,7 @@ class LeasingServer:
                 self.log(f"worker {worker_id} asks for work while holding jobs {stale[:10]}: "
                          "their lease never reached it; requeued")
         if self.cur is None:
-            return None if park else codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=0.2,
-                                                            reason="between batches"))
+            return None
         if worker_id in self.cur.broken:
             return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=5.0,
                                          reason="this worker failed on this batch"))
@@ -183,7 +182,7 @@ class LeasingServer:
         idx = self.cur.board.lease(worker_id, now, max(1, min(max_jobs, cap, share)),
                                    take_from=unproven)
         if not idx:
-            return None if park else self._no_work("all jobs leased")
+            return None
         reqs = self.cur.batch.requests
         jobs = tuple(m.Job(index=int(i), kind=reqs[i].kind, var=int(reqs[i].var),
                            step=float(reqs[i].step),
