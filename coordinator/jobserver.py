@@ -184,8 +184,8 @@ class JobServer(LeasingServer, ResultIntake, VerifyingServer):
         self._log_window = (0.0, 0, 0)  # (window start, logged, suppressed)
         self._next_forget = 0.0
         self._alone = None  # verification.alone_due's state: (able sources, since), monotonic s
-        # lease requests held until there is work (leasing.PARK_S): identity -> (query, host,
-        # max_jobs, AckBatch prefix, deadline); and the (batch, queued) they were last tried at
+        # lease requests held until there is work (leasing.PARK_S): identity -> leasing.Held;
+        # and the (batch, queued) they were last tried at
         self._parked: dict = {}
         self._park_tried = None
         self.status.max_workers = served.max_workers

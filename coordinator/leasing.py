@@ -11,7 +11,7 @@ import json
 import math
 import re
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -31,6 +31,16 @@ PARK_S = 1.0
 #: a floating-point environment digest as model.numerics.fingerprint makes it (16 hex digits;
 #: up to 64, a whole sha256, accepted); anything else never reaches a log or numerics.json
 DIGEST = re.compile(r"[0-9a-f]{16,64}")
+
+
+class Held(NamedTuple):
+    """A lease request held for work (LeasingServer._answer_or_park)."""
+
+    inc: Incoming
+    host: str
+    max_jobs: int
+    prefix: bytes  # the encoded AckBatch the lease rides in, or b"" for a LeaseRequest
+    deadline: float  # monotonic s: answered NoWork then
 
 
 def barred_credential(cred: str) -> str:
@@ -74,15 +84,14 @@ class LeasingServer:
         if ans is not None:
             return inc.reply(codec.with_lease(prefix, ans) if prefix else ans)
         inc.held = True
-        self._parked[ident] = (inc, host, max_jobs, prefix, time.monotonic() + PARK_S)
+        self._parked[ident] = Held(inc, host, max_jobs, prefix, time.monotonic() + PARK_S)
 
     def _no_work(self, reason: str) -> bytes:
         return codec.encode(m.NoWork(run_id=self.s.run_id, retry_s=NO_WORK_RETRY_S, reason=reason))
 
     @staticmethod
-    def _reply_parked(entry: tuple, ans: bytes) -> None:
-        inc, _, _, prefix, _ = entry
-        inc.reply(codec.with_lease(prefix, ans) if prefix else ans)
+    def _reply_parked(h: Held, ans: bytes) -> None:
+        h.inc.reply(codec.with_lease(h.prefix, ans) if h.prefix else ans)
 
     def _release_parked(self, now: float, final: str = "") -> None:
         """Answer held lease requests: with a Lease once jobs are queued (tried only when the
@@ -94,22 +103,22 @@ class LeasingServer:
             return
         if final:
             entries, self._parked = list(self._parked.values()), {}
-            for e in entries:
-                self._reply_parked(e, self._no_work(final))
+            for h in entries:
+                self._reply_parked(h, self._no_work(final))
             return
         mark = None if self.cur is None else (self.cur.batch.seq, self.cur.board.counts()["queued"])
         lease = mark is not None and mark[1] > 0 and mark != self._park_tried
         self._park_tried = mark
-        for ident, e in list(self._parked.items()):  # in the order they asked
+        for ident, h in list(self._parked.items()):  # in the order they asked
             ans = None
             if lease:
-                ans = self._lease_answer(ident, e[1], e[2])
+                ans = self._lease_answer(ident, h.host, h.max_jobs)
                 lease = self.cur.board.counts()["queued"] > 0  # the rest wait for a change
-            if ans is None and now >= e[4]:
+            if ans is None and now >= h.deadline:
                 ans = self._no_work("all jobs leased")
             if ans is not None:
                 del self._parked[ident]
-                self._reply_parked(e, ans)
+                self._reply_parked(h, ans)
 
     def _numerics_refusal(self, ident: str, numerics: str) -> str:
         """Why worker ``ident`` may not take jobs of this run for its floating-point
